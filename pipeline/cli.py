@@ -1,0 +1,57 @@
+"""``clad-data``: the Click entry point. Commands load lazily so ``--help`` stays fast.
+
+Each command lives in ``pipeline/commands/<name>.py`` as a thin layer: parse options into a
+frozen config, call one library function, report. Library errors (``schemas.CladDataError``)
+become one-line ``click.ClickException``s there.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import click
+
+# command name -> "module:attribute"; modules are imported only when the command runs
+COMMANDS = {
+    "ingest": "pipeline.commands.ingest:ingest",
+    "windows": "pipeline.commands.windows:windows",
+    "features": "pipeline.commands.features:features",
+    "text": "pipeline.commands.text:text",
+    "simulate": "pipeline.commands.simulate:simulate",
+    "validate": "pipeline.commands.validate:validate",
+    "info": "pipeline.commands.info:info",
+    "demo": "pipeline.commands.demo:demo",
+}
+
+
+class LazyGroup(click.Group):
+    """A group whose subcommands are imported on first use."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(name for name in COMMANDS if _available(name))
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in COMMANDS or not _available(cmd_name):
+            return None
+        module_name, attribute = COMMANDS[cmd_name].split(":")
+        return getattr(importlib.import_module(module_name), attribute)
+
+
+def _available(name: str) -> bool:
+    module_name = COMMANDS[name].split(":")[0]
+    return importlib.util.find_spec(module_name) is not None
+
+
+@click.group(cls=LazyGroup)
+@click.version_option(package_name="clad")
+def main() -> None:
+    """Turn procedure-planning datasets into a versioned feature store.
+
+    \b
+    A typical run:
+      clad-data ingest crosstask --raw crosstask_release --store features.zarr
+      clad-data features import --dataset crosstask --from processed_data
+      clad-data text --dataset crosstask --encoder minilm
+      clad-data windows --dataset crosstask --setting kepp --T 3-6
+      clad-data validate
+    """

@@ -1,0 +1,1 @@
+"""Thin Click commands over the ``pipeline`` library, one module per command."""

@@ -1,0 +1,70 @@
+"""Where everything lives in a store. The only place that spells out store paths.
+
+A store is a directory (default ``./features.zarr``) or an fsspec URL. It holds one or more
+datasets; each dataset is a Zarr v3 group ``<store>/<dataset>`` whose tables are Parquet files
+under ``<store>/<dataset>/tables/`` and whose arrays are:
+
+``features``            float32 [total_frames, D]   all videos' frames, concatenated in the
+                        order of the videos table
+``offsets``             int64   [V + 1]             video i owns ``features[offsets[i]:offsets[i+1]]``
+                        (an empty range: no features for that video)
+``text/<encoder>``      float32 [A, Dt]             one embedding per action description
+``windows/<name>/obs``      float32 [W, 2, M*D]     o_s and o_g, M frames concatenated
+``windows/<name>/text``     float32 [W, 2, Dt]      N_s and N_g (first / last action texts)
+``windows/<name>/actions``  int32   [W, T]
+``windows/<name>/task``     int32   [W]
+``windows/<name>/split``    int8    [W]             index into ``SPLITS``
+``windows/<name>/{obs,text}_{min,max}`` float32     per-dimension min-max of the train split
+
+``<name>`` is ``<setting>_T<N>`` and row w of every window array is row w of the Parquet table
+``windows_<setting>_T<N>``. ``manifest.json`` in the dataset directory records each stage's
+inputs, parameters and versions; it is written last, so a stage without an entry there is not
+committed.
+"""
+
+from __future__ import annotations
+
+DEFAULT_STORE = "features.zarr"
+MANIFEST = "manifest.json"
+TABLES_DIR = "tables"
+
+FEATURES = "features"
+OFFSETS = "offsets"
+TEXT_GROUP = "text"
+WINDOWS_GROUP = "windows"
+
+WINDOW_ARRAYS = ("obs", "text", "actions", "task", "split")
+NORM_ARRAYS = ("obs_min", "obs_max", "text_min", "text_max")
+
+SETTINGS = ("pdpp", "kepp")
+M_FRAMES = 3  # consecutive feature frames per observation
+
+
+def windows_name(setting: str, horizon: int) -> str:
+    """``kepp``, 3 -> ``kepp_T3``: the key shared by the windows table and its arrays."""
+    return f"{setting}_T{horizon}"
+
+
+def windows_table(setting: str, horizon: int) -> str:
+    """Table name of a windows table (``windows_kepp_T3``)."""
+    return f"windows_{windows_name(setting, horizon)}"
+
+
+def drops_table(setting: str, horizon: int) -> str:
+    """Table name of the sidecar listing the videos a windows stage dropped."""
+    return f"{windows_table(setting, horizon)}_drops"
+
+
+def table_path(dataset: str, table: str) -> str:
+    """Path of a table relative to the store root."""
+    return f"{dataset}/{TABLES_DIR}/{table}.parquet"
+
+
+def text_array(encoder: str) -> str:
+    """Array path of an encoder's action text embeddings, relative to the dataset group."""
+    return f"{TEXT_GROUP}/{encoder}"
+
+
+def window_group(setting: str, horizon: int) -> str:
+    """Group path of the materialised windows, relative to the dataset group."""
+    return f"{WINDOWS_GROUP}/{windows_name(setting, horizon)}"

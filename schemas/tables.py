@@ -1,0 +1,103 @@
+"""Arrow schemas of the store's tables (the contract between ``pipeline`` and ``clad``).
+
+Each table lives at ``<store>/<dataset>/tables/<name>.parquet`` and carries the dataset name
+and ``SCHEMA_VERSION`` in its schema metadata (keys ``clad.dataset``, ``clad.schema_version``).
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+SCHEMA_VERSION = "1.0"
+
+META_DATASET = b"clad.dataset"
+META_VERSION = b"clad.schema_version"
+
+SPLITS = ("train", "val", "test")
+
+TASKS = pa.schema(
+    [
+        pa.field("task_index", pa.int32(), nullable=False),  # 0..C-1
+        pa.field("task_key", pa.string(), nullable=False),  # native id (CrossTask "23521")
+        pa.field("name", pa.string(), nullable=False),
+    ]
+)
+
+ACTIONS = pa.schema(
+    [
+        pa.field("action_index", pa.int32(), nullable=False),  # 0..A-1
+        pa.field("description", pa.string(), nullable=False),
+        pa.field("task_index", pa.list_(pa.int32()), nullable=False),  # tasks that use it
+        pa.field("keys", pa.list_(pa.string()), nullable=False),  # native step keys
+    ]
+)
+
+VIDEOS = pa.schema(
+    [
+        pa.field("video_id", pa.string(), nullable=False),
+        pa.field("task_index", pa.int32(), nullable=False),
+        pa.field("split", pa.string(), nullable=False),  # train / val / test
+        pa.field("n_frames", pa.int32(), nullable=True),  # known once features are imported
+        pa.field("fps", pa.float32(), nullable=False),  # feature frames per second
+        pa.field("duration_s", pa.float64(), nullable=True),
+        pa.field("source", pa.string(), nullable=False),  # the annotation file, relative to --raw
+    ]
+)
+
+STEPS = pa.schema(
+    [
+        pa.field("video_id", pa.string(), nullable=False),
+        pa.field("order", pa.int32(), nullable=False),  # 0-based position in file order
+        pa.field("action_index", pa.int32(), nullable=False),
+        pa.field("start_s", pa.float64(), nullable=False),
+        pa.field("end_s", pa.float64(), nullable=False),
+    ]
+)
+
+WINDOWS = pa.schema(
+    [
+        pa.field("window_id", pa.int64(), nullable=False),
+        pa.field("video_id", pa.string(), nullable=False),
+        pa.field("split", pa.string(), nullable=False),
+        pa.field("task_index", pa.int32(), nullable=False),
+        pa.field("actions", pa.list_(pa.int32()), nullable=False),  # length T
+        pa.field("step_start", pa.list_(pa.int32()), nullable=False),  # frames, length T
+        pa.field("step_end", pa.list_(pa.int32()), nullable=False),  # frames, length T
+        pa.field("pad", pa.int8(), nullable=False),  # steps added by left padding
+        pa.field("obs_start_frames", pa.list_(pa.int32()), nullable=False),  # M frames of o_s
+        pa.field("obs_goal_frames", pa.list_(pa.int32()), nullable=False),  # M frames of o_g
+    ]
+)
+
+# Videos a windows stage dropped, with the rule that dropped them (never silently lost).
+WINDOW_DROPS = pa.schema(
+    [
+        pa.field("video_id", pa.string(), nullable=False),
+        pa.field("split", pa.string(), nullable=False),
+        pa.field("reason", pa.string(), nullable=False),
+    ]
+)
+
+BASE_TABLES: dict[str, pa.Schema] = {
+    "tasks": TASKS,
+    "actions": ACTIONS,
+    "videos": VIDEOS,
+    "steps": STEPS,
+}
+
+
+def schema_for(table_name: str) -> pa.Schema:
+    """The contract schema for a table name (``windows_kepp_T3`` maps to ``WINDOWS``)."""
+    if table_name in BASE_TABLES:
+        return BASE_TABLES[table_name]
+    if table_name.startswith("windows_"):
+        return WINDOW_DROPS if table_name.endswith("_drops") else WINDOWS
+    raise KeyError(f"no schema for table {table_name!r}")
+
+
+def with_metadata(schema: pa.Schema, dataset: str, extra: dict[str, str] | None = None) -> pa.Schema:
+    """The schema with the dataset name, the schema version and ``extra`` in its metadata."""
+    meta = {META_DATASET: dataset.encode(), META_VERSION: SCHEMA_VERSION.encode()}
+    for key, value in (extra or {}).items():
+        meta[f"clad.{key}".encode()] = str(value).encode()
+    return schema.with_metadata(meta)

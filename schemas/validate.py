@@ -1,0 +1,54 @@
+"""Checks at the boundary: a table against its contract, and the tables of a dataset together."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from schemas.errors import SchemaError
+from schemas.tables import META_DATASET, META_VERSION, SCHEMA_VERSION, SPLITS, schema_for
+
+
+def validate_table(table: pa.Table, name: str, path: str, dataset: str | None = None) -> None:
+    """Raise ``SchemaError`` naming ``path`` and the field if ``table`` breaks its contract."""
+    expected = schema_for(name)
+    for field in expected:
+        if field.name not in table.schema.names:
+            raise SchemaError(path, "missing column", field.name)
+        actual = table.schema.field(field.name).type
+        if actual != field.type:
+            raise SchemaError(path, f"type {actual}, expected {field.type}", field.name)
+        if not field.nullable and table.column(field.name).null_count:
+            raise SchemaError(path, "null values in a non-nullable column", field.name)
+    meta = table.schema.metadata or {}
+    if META_VERSION not in meta:
+        raise SchemaError(path, "no schema version in the table metadata", "clad.schema_version")
+    if meta[META_VERSION].decode() != SCHEMA_VERSION:
+        found = meta[META_VERSION].decode()
+        raise SchemaError(path, f"schema version {found}, expected {SCHEMA_VERSION}", "clad.schema_version")
+    if dataset is not None and meta.get(META_DATASET, b"").decode() != dataset:
+        raise SchemaError(path, f"table is not for dataset {dataset!r}", "clad.dataset")
+    if "split" in table.schema.names:
+        bad = pc.invert(pc.is_in(table.column("split"), value_set=pa.array(SPLITS)))
+        if pc.any(bad).as_py():
+            first = table.column("split").filter(bad)[0].as_py()
+            raise SchemaError(path, f"unknown split {first!r} (expected one of {SPLITS})", "split")
+
+
+def check_dense_index(table: pa.Table, column: str, path: str) -> int:
+    """Check ``column`` is exactly 0..n-1 in row order; return n."""
+    values = table.column(column).to_pylist()
+    for position, value in enumerate(values):
+        if value != position:
+            raise SchemaError(path, f"row {position} has {value}, expected {position}", column)
+    return len(values)
+
+
+def check_references(values: pa.Array | pa.ChunkedArray, n: int, path: str, field: str) -> None:
+    """Check every index in ``values`` lies in [0, n)."""
+    flat = pc.list_flatten(values) if pa.types.is_list(values.type) else values
+    if len(flat) == 0:
+        return
+    lo, hi = pc.min(flat).as_py(), pc.max(flat).as_py()
+    if lo < 0 or hi >= n:
+        raise SchemaError(path, f"index out of range [0, {n}): min {lo}, max {hi}", field)
