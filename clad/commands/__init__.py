@@ -1,0 +1,1 @@
+"""Thin Click commands of clad-train / clad-eval / clad-plan."""
