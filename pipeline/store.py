@@ -27,8 +27,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import __version__
-from schemas import SCHEMA_VERSION, StoreError
-from schemas import layout
+from schemas import SCHEMA_VERSION, StoreError, layout
 from schemas.tables import with_metadata
 from schemas.validate import validate_table
 

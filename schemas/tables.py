@@ -95,7 +95,9 @@ def schema_for(table_name: str) -> pa.Schema:
     raise KeyError(f"no schema for table {table_name!r}")
 
 
-def with_metadata(schema: pa.Schema, dataset: str, extra: dict[str, str] | None = None) -> pa.Schema:
+def with_metadata(
+    schema: pa.Schema, dataset: str, extra: dict[str, str] | None = None
+) -> pa.Schema:
     """The schema with the dataset name, the schema version and ``extra`` in its metadata."""
     meta = {META_DATASET: dataset.encode(), META_VERSION: SCHEMA_VERSION.encode()}
     for key, value in (extra or {}).items():

@@ -25,7 +25,9 @@ def validate_table(table: pa.Table, name: str, path: str, dataset: str | None = 
         raise SchemaError(path, "no schema version in the table metadata", "clad.schema_version")
     if meta[META_VERSION].decode() != SCHEMA_VERSION:
         found = meta[META_VERSION].decode()
-        raise SchemaError(path, f"schema version {found}, expected {SCHEMA_VERSION}", "clad.schema_version")
+        raise SchemaError(
+            path, f"schema version {found}, expected {SCHEMA_VERSION}", "clad.schema_version"
+        )
     if dataset is not None and meta.get(META_DATASET, b"").decode() != dataset:
         raise SchemaError(path, f"table is not for dataset {dataset!r}", "clad.dataset")
     if "split" in table.schema.names:

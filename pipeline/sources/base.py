@@ -40,7 +40,12 @@ class Ingested:
     notes: tuple[str, ...] = ()  # things a user should know (e.g. videos in no split)
 
     def tables(self) -> dict[str, pa.Table]:
-        return {"tasks": self.tasks, "actions": self.actions, "videos": self.videos, "steps": self.steps}
+        return {
+            "tasks": self.tasks,
+            "actions": self.actions,
+            "videos": self.videos,
+            "steps": self.steps,
+        }
 
 
 class Source(Protocol):
