@@ -41,6 +41,9 @@ VIDEOS = pa.schema(
         pa.field("fps", pa.float32(), nullable=False),  # feature frames per second
         pa.field("duration_s", pa.float64(), nullable=True),
         pa.field("source", pa.string(), nullable=False),  # the annotation file, relative to --raw
+        # stem of the released per-video feature file (CrossTask "<task>_<vid>", COIN
+        # "<Class>_<recipe_type>_<vid>", NIV "<task>_<NNNN>"), so import needs no dataset logic
+        pa.field("feature_stem", pa.string(), nullable=False),
     ]
 )
 
@@ -77,6 +80,12 @@ WINDOW_DROPS = pa.schema(
         pa.field("reason", pa.string(), nullable=False),
     ]
 )
+
+# Metadata key of the videos table naming the dataset's video drop rule for windows
+# (DESIGN.md section 3): "any_start_beyond" (CrossTask: a step starts at or after n_frames),
+# "last_end_beyond" (COIN: ceil(last end) > n_frames), "none" (only missing features drop).
+DROP_RULE_KEY = "drop_rule"
+DROP_RULES = ("any_start_beyond", "last_end_beyond", "none")
 
 BASE_TABLES: dict[str, pa.Schema] = {
     "tasks": TASKS,
