@@ -38,6 +38,7 @@ NORM_ARRAYS = ("obs_min", "obs_max", "text_min", "text_max")
 
 SETTINGS = ("pdpp", "kepp")
 M_FRAMES = 3  # consecutive feature frames per observation
+HORIZONS = range(3, 7)  # plan lengths T the model supports (DESIGN.md section 1: 3..6)
 
 
 def windows_name(setting: str, horizon: int) -> str:
