@@ -60,6 +60,8 @@ class StageRecord:
     params: Mapping[str, Any]  # the stage's config, as JSON
     upstream: Mapping[str, str] = field(default_factory=dict)  # stage -> digest it read
     outputs: tuple[str, ...] = ()  # tables and arrays written
+    # what the run found (counts, skipped items); recorded, but not part of the digest
+    report: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def digest(self) -> str:
@@ -81,6 +83,7 @@ class StageRecord:
             "params": dict(self.params),
             "upstream": dict(self.upstream),
             "outputs": list(self.outputs),
+            "report": dict(self.report),
             "code_version": __version__,
             "schema_version": SCHEMA_VERSION,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
