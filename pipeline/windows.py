@@ -1,0 +1,224 @@
+"""The window rules of DESIGN.md section 3, pure and vectorised: numpy arrays in, named arrays out.
+
+Every function works on all steps (or all windows) of all videos at once; no store, no loops over
+videos. Steps arrive in file order grouped by video, as a CSR layout: video ``v`` owns step rows
+``offsets[v]:offsets[v+1]``. Frames are seconds (one feature frame per second).
+
+The rules, in the order they apply:
+
+1. ``step_frames``: ``s = floor(start)``, ``e = ceil(end)``.
+2. ``drop_reasons``: a video gives no windows when it has no features, no steps, fewer than
+   ``M`` frames (**our decision**: an observation needs ``M`` distinct frames, so such a video is
+   dropped as ``too_few_frames``), or when it breaks its dataset's drop rule (``DROP_RULES``).
+3. ``clamp_steps``: ``e = min(e, n - 1)``; ``s`` is clamped the same way so every frame index
+   lies in ``[0, n)`` (this never changes an observation: ``s >= n - 1`` already takes the last
+   ``M`` frames).
+4. ``window_steps``: left-pad a list shorter than ``T`` by repeating its first step, then every
+   ``L[i:i+T]`` with stride 1: ``max(k - T + 1, 1)`` windows per video.
+5. ``start_frames`` / ``goal_frames``: the ``M`` frames of ``o_s`` and ``o_g`` for a setting.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas.layout import M_FRAMES, SETTINGS
+from schemas.tables import DROP_RULES
+
+# Bump when any rule below changes what a windows table holds (recorded in its metadata).
+RULES_VERSION = "1"
+
+# Reasons a video gives no windows (the ``reason`` column of the drops table).
+MISSING_FEATURES = "missing_features"
+NO_STEPS = "no_steps"
+TOO_FEW_FRAMES = "too_few_frames"
+KEPT = ""
+
+
+@dataclass(frozen=True)
+class StepFrames:
+    """Frame span of every step."""
+
+    start: np.ndarray  # int64 [S]
+    end: np.ndarray  # int64 [S]
+
+
+@dataclass(frozen=True)
+class ClampedSteps:
+    """Step spans clamped into the video's frames, and which ends the clamp moved."""
+
+    start: np.ndarray  # int64 [S]
+    end: np.ndarray  # int64 [S]
+    end_clamped: np.ndarray  # bool [S]
+
+
+@dataclass(frozen=True)
+class WindowSteps:
+    """Which steps make each window."""
+
+    video: np.ndarray  # int64 [W]  index into the videos
+    steps: np.ndarray  # int64 [W, T]  global step rows, padding repeats the first step
+    pad: np.ndarray  # int8 [W]  steps added by left padding
+
+
+@dataclass(frozen=True)
+class Windows:
+    """Every window of a dataset for one setting and horizon, plus what was dropped."""
+
+    video: np.ndarray  # int64 [W]  index into the videos
+    actions: np.ndarray  # int32 [W, T]
+    step_start: np.ndarray  # int32 [W, T]  frames after floor and clamp
+    step_end: np.ndarray  # int32 [W, T]  frames after ceil and clamp
+    pad: np.ndarray  # int8 [W]
+    obs_start: np.ndarray  # int32 [W, M]  frames of o_s
+    obs_goal: np.ndarray  # int32 [W, M]  frames of o_g
+    drop_reason: np.ndarray  # str [V]  KEPT ("") for a video that gives windows
+    end_clamped: np.ndarray  # bool [S]  ends moved by the clamp, kept videos only
+
+
+def step_video(offsets: np.ndarray) -> np.ndarray:
+    """The video of every step row: int64 [S] from the CSR ``offsets`` [V+1]."""
+    return np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+
+
+def step_frames(start_s: np.ndarray, end_s: np.ndarray) -> StepFrames:
+    """Seconds to frames: the start rounds down, the end rounds up."""
+    return StepFrames(np.floor(start_s).astype(np.int64), np.ceil(end_s).astype(np.int64))
+
+
+def drop_reasons(
+    offsets: np.ndarray, frames: StepFrames, n_frames: np.ndarray, rule: str
+) -> np.ndarray:
+    """Why each video gives no windows (``KEPT`` when it does): str [V].
+
+    ``n_frames`` is int [V], 0 for a video without features. ``rule`` is the dataset's drop rule:
+    ``any_start_beyond`` drops a video any of whose steps has ``s >= n``, ``last_end_beyond``
+    one whose last step (in file order) has ``e > n``, ``none`` adds nothing.
+    """
+    if rule not in DROP_RULES:
+        raise ValueError(f"unknown drop rule {rule!r}; known: {', '.join(DROP_RULES)}")
+    n_videos = len(offsets) - 1
+    counts = np.diff(offsets)
+    reasons = np.full(n_videos, KEPT, dtype=object)
+    by_rule = _rule_breaks(offsets, frames, n_frames, rule)
+    # Later assignments win: the most basic reason is the one reported.
+    reasons[(n_frames < M_FRAMES) & (n_frames > 0)] = TOO_FEW_FRAMES
+    reasons[by_rule] = rule
+    reasons[counts == 0] = NO_STEPS
+    reasons[n_frames <= 0] = MISSING_FEATURES
+    return reasons
+
+
+def _rule_breaks(
+    offsets: np.ndarray, frames: StepFrames, n_frames: np.ndarray, rule: str
+) -> np.ndarray:
+    """bool [V]: the videos the dataset's drop rule removes."""
+    n_videos = len(offsets) - 1
+    if rule == "any_start_beyond":
+        video = step_video(offsets)
+        beyond = frames.start >= n_frames[video]
+        return np.bincount(video[beyond], minlength=n_videos) > 0
+    if rule == "last_end_beyond":
+        has_steps = np.diff(offsets) > 0
+        last = np.maximum(offsets[1:] - 1, 0)
+        last_end = frames.end[last] if len(frames.end) else np.zeros(n_videos, np.int64)
+        return has_steps & (last_end > n_frames)
+    return np.zeros(n_videos, dtype=bool)
+
+
+def clamp_steps(frames: StepFrames, n_step: np.ndarray) -> ClampedSteps:
+    """Clamp every span into ``[0, n)``, with ``n_step`` the frame count of each step's video."""
+    last = n_step - 1
+    end = np.minimum(frames.end, last)
+    start = np.clip(frames.start, 0, last)
+    return ClampedSteps(start, end, end < frames.end)
+
+
+def window_steps(offsets: np.ndarray, keep: np.ndarray, horizon: int) -> WindowSteps:
+    """The steps of every window of the kept videos, in video order then window order.
+
+    A video with ``k`` steps gives ``max(k - T + 1, 1)`` windows; when ``k < T`` its list is
+    left-padded by repeating the first step ``T - k`` times. Window ``i`` takes padded steps
+    ``i .. i+T-1``, i.e. real step ``max(i + j - pad, 0)`` at position ``j``.
+    """
+    videos = np.flatnonzero(keep)
+    k = np.diff(offsets)[videos]
+    per_video = np.maximum(k - horizon + 1, 1)
+    pad = np.maximum(horizon - k, 0)
+    video = np.repeat(videos, per_video)
+    first_window = np.cumsum(per_video) - per_video
+    i = np.arange(len(video)) - np.repeat(first_window, per_video)
+    local = i[:, None] + np.arange(horizon)[None, :] - np.repeat(pad, per_video)[:, None]
+    steps = offsets[video][:, None] + np.maximum(local, 0)
+    return WindowSteps(video, steps, np.repeat(pad, per_video).astype(np.int8))
+
+
+def start_frames(s: np.ndarray, n: np.ndarray, setting: str) -> np.ndarray:
+    """The M = 3 frames of ``o_s``: int64 [W, 3] from the first step's start ``s`` [W].
+
+    pdpp: ``s, s+1, s+2``; kepp: ``s-1, s, s+1`` (``0, 1, 2`` when ``s = 0``); both take the
+    last 3 frames when ``s + 3 > n``.
+    """
+    _check_setting(setting)
+    base = s if setting == "pdpp" else np.where(s == 0, 0, s - 1)
+    base = np.where(s + M_FRAMES > n, n - M_FRAMES, base)
+    return base[:, None] + np.arange(M_FRAMES)[None, :]
+
+
+def goal_frames(e: np.ndarray, n: np.ndarray, setting: str) -> np.ndarray:
+    """The M = 3 frames of ``o_g``: int64 [W, 3] from the last step's clamped end ``e`` [W].
+
+    With ``e' = max(2, e)``: pdpp ``e'-2, e'-1, e'``; kepp ``e'-1, e', e'+1``, or
+    ``e'-2, e'-1, e'`` when ``e' >= n - 1``.
+    """
+    _check_setting(setting)
+    e = np.maximum(M_FRAMES - 1, e)
+    base = e - 2
+    if setting == "kepp":
+        base = np.where(e >= n - 1, e - 2, e - 1)
+    return base[:, None] + np.arange(M_FRAMES)[None, :]
+
+
+def _check_setting(setting: str) -> None:
+    if setting not in SETTINGS:
+        raise ValueError(f"unknown setting {setting!r}; known: {', '.join(SETTINGS)}")
+
+
+def make_windows(
+    offsets: np.ndarray,
+    start_s: np.ndarray,
+    end_s: np.ndarray,
+    action: np.ndarray,
+    n_frames: np.ndarray,
+    rule: str,
+    setting: str,
+    horizon: int,
+) -> Windows:
+    """All windows of a dataset: the rules above, composed.
+
+    ``offsets`` int [V+1] (CSR of the steps, file order within a video); ``start_s``, ``end_s``
+    float [S] seconds; ``action`` int [S]; ``n_frames`` int [V], 0 without features.
+    """
+    offsets = np.asarray(offsets, dtype=np.int64)
+    n_frames = np.asarray(n_frames, dtype=np.int64)
+    frames = step_frames(np.asarray(start_s), np.asarray(end_s))
+    reasons = drop_reasons(offsets, frames, n_frames, rule)
+    keep = reasons == KEPT
+    video_of_step = step_video(offsets)
+    # Dropped videos may have n = 0; clamp with n >= 1 there (their spans are never used).
+    clamped = clamp_steps(frames, np.maximum(n_frames[video_of_step], 1))
+    chosen = window_steps(offsets, keep, horizon)
+    n = n_frames[chosen.video]
+    return Windows(
+        video=chosen.video,
+        actions=np.asarray(action, dtype=np.int32)[chosen.steps],
+        step_start=clamped.start[chosen.steps].astype(np.int32),
+        step_end=clamped.end[chosen.steps].astype(np.int32),
+        pad=chosen.pad,
+        obs_start=start_frames(clamped.start[chosen.steps[:, 0]], n, setting).astype(np.int32),
+        obs_goal=goal_frames(clamped.end[chosen.steps[:, -1]], n, setting).astype(np.int32),
+        drop_reason=reasons,
+        end_clamped=clamped.end_clamped & keep[video_of_step],
+    )
