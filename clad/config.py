@@ -1,0 +1,329 @@
+"""Every setting of a training run, as frozen dataclasses, with presets and overrides.
+
+A run's config is built in one way: a preset (``tiny``, ``small``, ``pdpp``, ``paper``), then an
+optional TOML file, then ``--set section.field=value`` overrides, each checked against the
+field's type. Sizes that depend on the data (C, A, O, Dt) are not here: they come from the store
+(:class:`DataDims`). The config travels into every artifact (``config.json``, checkpoints).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import tomllib
+
+
+class ConfigError(ValueError):
+    """A config file or override names an unknown field or gives a value of the wrong type."""
+
+
+VAEInputs = Literal["both", "visual", "language"]
+Sampler = Literal["ddpm", "ddim"]
+Device = Literal["auto", "cpu", "cuda"]
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    dim: int = 512  # width of the first level
+    dim_mults: tuple[int, ...] = (1, 2, 4)  # width multiplier per level; mid = dim * last
+    kernel_size: int = 3  # temporal conv of the residual blocks
+    updown_kernel: int = 1  # 1: length stays T (paper); 2: PDPP's T -> T-1 per level
+    n_groups: int = 32  # GroupNorm groups
+
+    def __post_init__(self) -> None:
+        _require(self.updown_kernel in (1, 2), "unet.updown_kernel", "must be 1 or 2")
+        for width in (self.dim * m for m in self.dim_mults):
+            _require(width % self.n_groups == 0, "unet.n_groups", f"must divide width {width}")
+
+    @property
+    def mid_dim(self) -> int:
+        return self.dim * self.dim_mults[-1]
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    inputs: VAEInputs = "both"  # what x_s, x_g hold: o ⊕ N (both), o only, N only
+    hidden: int = 512  # one hidden layer in the encoder and in the decoder
+    latent: int = 128
+    kl_weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    hidden: int = 0  # first layer width; 0: O // 3 (PDPP's head)
+    wide: int = 0  # middle layer width; 0: 4 * O
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    n_steps: int = 200  # N (use 50 for NIV)
+    cosine_s: float = 0.008
+    end_action_weight: float = 10.0  # loss weight of the first and last rows' action entries
+    sampler: Sampler = "ddim"  # used for validation
+    sample_steps: int = 10  # DDIM steps (DDPM always takes all N)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    constraint: bool = True  # the latent constraint branch; False gives PDPP
+    constraint_hidden: int = 2048  # hidden width of f: 2·latent -> hidden -> mid_dim
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """Optimisation of one training stage (VAE, classifier, diffusion)."""
+
+    steps: int = 1000
+    lr: float = 5e-4
+    weight_decay: float = 0.0
+    warmup_steps: int = 100  # linear warm-up from lr / 100
+    decay_every: int = 0  # multiply lr by decay_gamma every this many steps; 0: never
+    decay_gamma: float = 0.5
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    batch_size: int = 256  # global batch, split over DDP ranks
+    vae: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, lr=1e-3))
+    classifier: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, lr=1e-4))
+    diffusion: StageConfig = field(
+        default_factory=lambda: StageConfig(steps=24000, warmup_steps=2000, decay_every=8000)
+    )
+    grad_clip: float = 1.0
+    ema_decay: float = 0.995
+    ema_every: int = 10
+    ema_start: int = 400  # before this step the EMA copies the weights
+    checkpoint_every: int = 1000
+    eval_every: int = 2000  # validation SR of the EMA weights; picks best.pt
+    val_windows: int = 512  # validation subset sampled for model selection (0: all)
+    log_every: int = 50
+    num_workers: int = 0
+    seed: int = 0
+    device: Device = "auto"
+    amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)
+    compile: bool = False  # torch.compile the networks
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    store: str = "features.zarr"
+    dataset: str = ""
+    setting: Literal["pdpp", "kepp"] = "kepp"
+    horizon: int = 3
+    val_fraction: float = 0.1  # of the train videos, when the store has no val split
+    val_seed: int = 0
+    memory_limit_bytes: int = 0  # 0: the reader's default
+
+    def __post_init__(self) -> None:
+        _require(0.0 < self.val_fraction < 1.0, "data.val_fraction", "must be in (0, 1)")
+        _require(self.horizon >= 1, "data.horizon", "must be >= 1")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    preset: str = "paper"
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    out_dir: str = "runs/clad"
+
+
+@dataclass(frozen=True)
+class DataDims:
+    """The sizes a model takes from the store."""
+
+    n_tasks: int  # C
+    n_actions: int  # A
+    obs_dim: int  # O = M * D
+    text_dim: int  # Dt
+    horizon: int  # T
+
+
+def _require(ok: bool, name: str, problem: str) -> None:
+    if not ok:
+        raise ConfigError(f"{name}: {problem}")
+
+
+def _small() -> RunConfig:
+    """Trains on a CPU in minutes on the simulated default."""
+    stage = StageConfig(steps=600, lr=1e-3, warmup_steps=50)
+    return RunConfig(
+        preset="small",
+        model=ModelConfig(
+            constraint_hidden=256,
+            unet=UNetConfig(dim=64, dim_mults=(1, 2, 4)),
+            vae=VAEConfig(hidden=256, latent=32),
+            classifier=ClassifierConfig(hidden=128, wide=256),
+        ),
+        train=TrainConfig(
+            batch_size=64,
+            vae=replace(stage, steps=400),
+            classifier=replace(stage, steps=400),
+            diffusion=replace(stage, steps=1500, decay_every=1000),
+            ema_start=200,
+            checkpoint_every=500,
+            eval_every=500,
+            val_windows=256,
+        ),
+    )
+
+
+def _tiny() -> RunConfig:
+    """A few steps in seconds, for tests."""
+    stage = StageConfig(steps=4, lr=1e-3, warmup_steps=2)
+    return RunConfig(
+        preset="tiny",
+        model=ModelConfig(
+            constraint_hidden=32,
+            unet=UNetConfig(dim=16, dim_mults=(1, 2), n_groups=8),
+            vae=VAEConfig(hidden=32, latent=8),
+            classifier=ClassifierConfig(hidden=16, wide=32),
+            diffusion=DiffusionConfig(n_steps=20, sample_steps=4),
+        ),
+        train=TrainConfig(
+            batch_size=8,
+            vae=stage,
+            classifier=stage,
+            diffusion=replace(stage, steps=6),
+            ema_every=2,
+            ema_start=2,
+            checkpoint_every=3,
+            eval_every=3,
+            val_windows=16,
+            log_every=2,
+        ),
+    )
+
+
+def _pdpp() -> RunConfig:
+    """PDPP: the same diffusion without the constraint branch, at PDPP's U-Net size."""
+    paper = RunConfig()
+    model = replace(
+        paper.model,
+        constraint=False,
+        unet=UNetConfig(dim=256, dim_mults=(1, 2, 4), updown_kernel=2),
+    )
+    return replace(paper, preset="pdpp", model=model)
+
+
+PRESETS = {
+    "tiny": _tiny,
+    "small": _small,
+    "pdpp": _pdpp,
+    "paper": RunConfig,
+}
+
+
+def preset(name: str) -> RunConfig:
+    if name not in PRESETS:
+        raise ConfigError(f"preset: unknown {name!r} (one of {', '.join(PRESETS)})")
+    return PRESETS[name]()
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """A JSON-able dict of a config dataclass (tuples become lists)."""
+    return dataclasses.asdict(config)
+
+
+def from_dict(cls: type, data: Mapping[str, Any], where: str = "") -> Any:
+    """Rebuild ``cls`` from a (possibly partial) dict; unknown keys or wrong types raise."""
+    return _merge(cls(), data, where)
+
+
+def _merge(base: Any, data: Mapping[str, Any], where: str) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(base)}
+    hints = typing.get_type_hints(type(base))
+    changes = {}
+    for key, value in data.items():
+        name = f"{where}{key}"
+        if key not in fields:
+            raise ConfigError(f"{name}: unknown field (one of {', '.join(fields)})")
+        current = getattr(base, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{name}: expected a table, got {value!r}")
+            changes[key] = _merge(current, value, f"{name}.")
+        else:
+            changes[key] = _coerce(value, hints[key], name)
+    try:
+        return replace(base, **changes)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where.rstrip('.') or 'config'}: {exc}") from exc
+
+
+def _coerce(value: Any, hint: Any, name: str) -> Any:
+    """Check ``value`` against a field's type hint; ints widen to floats, lists to tuples."""
+    origin = typing.get_origin(hint)
+    if origin is Literal:
+        if value not in typing.get_args(hint):
+            raise ConfigError(f"{name}: {value!r} is not one of {typing.get_args(hint)}")
+        return value
+    if origin in (tuple, list) or hint in (tuple, list):
+        (item,) = typing.get_args(hint)[:1] or (Any,)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{name}: expected a list, got {value!r}")
+        return tuple(_coerce(v, item, name) for v in value)
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(f"{name}: union-typed fields are not supported")
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if hint is Any or (isinstance(value, hint) and not (hint is int and isinstance(value, bool))):
+        return value
+    raise ConfigError(f"{name}: expected {hint.__name__}, got {value!r}")
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``train.diffusion.steps=500`` -> (["train", "diffusion", "steps"], 500).
+
+    The value is read as TOML (numbers, booleans, lists, quoted strings); a bare word is a string.
+    """
+    if "=" not in text:
+        raise ConfigError(f"--set {text}: expected key=value")
+    key, raw = text.split("=", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def _nest(path: list[str], value: Any) -> dict[str, Any]:
+    out: Any = value
+    for key in reversed(path):
+        out = {key: out}
+    return out
+
+
+def build_config(
+    preset_name: str,
+    config_file: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    base: Mapping[str, Any] | None = None,
+) -> RunConfig:
+    """Preset, then the TOML file, then ``base`` (CLI options), then ``--set`` overrides."""
+    config = preset(preset_name)
+    if config_file is not None:
+        path = Path(config_file)
+        try:
+            data = tomllib.loads(path.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"{path}: {exc}") from exc
+        config = _merge(config, data, f"{path}: ")
+    if base:
+        config = _merge(config, base, "")
+    for text in overrides:
+        keys, value = parse_override(text)
+        config = _merge(config, _nest(keys, value), "")
+    return config

@@ -1,0 +1,142 @@
+"""CLAD: the temporal U-Net, the noise schedule and the latent constraint branch, composed.
+
+The constraint branch (``ModelConfig.constraint``) is the frozen VAE plus ``f``: the latents of
+(o_s ⊕ N_s, o_g ⊕ N_g) go through ``f`` to ``z_c``, which the U-Net adds at its mid block. Without
+it the model is PDPP. The network predicts x0; the task and obs blocks are projected onto the
+condition before the network, after it, and after every sampling step (DESIGN.md section 5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from clad.config import DataDims, ModelConfig
+from clad.layout import PlanLayout
+from clad.schedule import NoiseSchedule
+from clad.unet import TemporalUNet
+from clad.vae import VAE
+
+
+@dataclass
+class LossOutput:
+    loss: torch.Tensor  # scalar: weighted squared error, summed over a plan, mean over the batch
+    action_error: torch.Tensor  # scalar, detached: unweighted squared error of the action block
+
+
+@dataclass
+class PlanSample:
+    actions: torch.Tensor  # [B, T] int64, argmax of the scores (ties -> lowest index)
+    action_scores: torch.Tensor  # [B, T, A] the action block of the sampled x0
+
+
+class ConstraintMLP(nn.Module):
+    """f: (z_s ⊕ z_g) [B, 2·latent] -> z_c [B, mid_dim]."""
+
+    def __init__(self, latent: int, hidden: int, out: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(2 * latent, hidden), nn.Mish(), nn.Linear(hidden, out))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """z [B, 2, latent] -> [B, out]."""
+        return self.net(z.flatten(1))
+
+
+class CLAD(nn.Module):
+    def __init__(self, cfg: ModelConfig, dims: DataDims):
+        super().__init__()
+        self.cfg = cfg
+        self.dims = dims
+        self.layout = PlanLayout(dims.n_tasks, dims.n_actions, dims.obs_dim)
+        self.unet = TemporalUNet(self.layout.width, cfg.unet)
+        self.schedule = NoiseSchedule(cfg.diffusion.n_steps, cfg.diffusion.cosine_s)
+        self.vae: VAE | None = None
+        self.constraint: ConstraintMLP | None = None
+        if cfg.constraint:
+            self.vae = VAE(cfg.vae, dims.obs_dim, dims.text_dim)
+            self.constraint = ConstraintMLP(cfg.vae.latent, cfg.constraint_hidden, cfg.unet.mid_dim)
+
+    def freeze_vae(self) -> None:
+        """Stage 2 trains everything but the VAE."""
+        if self.vae is not None:
+            self.vae.requires_grad_(False)
+            self.vae.eval()
+
+    def train(self, mode: bool = True) -> CLAD:
+        super().train(mode)
+        if self.vae is not None and not next(self.vae.parameters()).requires_grad:
+            self.vae.eval()  # a frozen VAE stays in eval mode
+        return self
+
+    def constraint_code(
+        self, obs: torch.Tensor, text: torch.Tensor, sample: bool
+    ) -> torch.Tensor | None:
+        """z_c [B, mid_dim] from obs [B, 2, O], text [B, 2, Dt]; None without the branch."""
+        if self.vae is None or self.constraint is None:
+            return None
+        with torch.no_grad():
+            z = self.vae.latents(obs, text, sample=sample)
+        return self.constraint(z)
+
+    def forward(
+        self, obs: torch.Tensor, text: torch.Tensor, task: torch.Tensor, actions: torch.Tensor
+    ) -> LossOutput:
+        """The training loss. obs [B, 2, O], text [B, 2, Dt], task [B], actions [B, T]."""
+        x0 = self.layout.pack(obs, task, actions)
+        condition = self.layout.condition(obs, task, actions.shape[1])
+        t = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), device=x0.device)
+        x_t = self.layout.project(self.schedule.add_noise(x0, torch.randn_like(x0), t), condition)
+        pred = self.layout.project(
+            self.unet(x_t, t, self.constraint_code(obs, text, sample=True)), condition
+        )
+        weights = self.layout.action_weights(actions.shape[1], self.cfg.diffusion.end_action_weight)
+        error = (pred.float() - x0.float()) ** 2
+        loss = (error * weights.to(error.device)).sum(dim=(1, 2)).mean()
+        action_error = self.layout.action_scores(error).sum(dim=(1, 2)).mean().detach()
+        return LossOutput(loss, action_error)
+
+    def loss(self, batch) -> LossOutput:
+        """The training loss of a ``clad.data.Batch`` (already on the model's device)."""
+        return self(batch.obs, batch.text, batch.task, batch.actions)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        obs: torch.Tensor,
+        text: torch.Tensor,
+        task_index: torch.Tensor,
+        sampler: str = "ddim",
+        steps: int = 10,
+        generator: torch.Generator | None = None,
+        horizon: int | None = None,
+    ) -> PlanSample:
+        """Plans for obs [B, 2, O], text [B, 2, Dt], task_index [B] (ĉ at test time).
+
+        ``sampler`` is "ddim" (``steps`` deterministic steps) or "ddpm" (all N ancestral
+        steps); ``generator`` seeds the initial noise (and DDPM's). The horizon defaults to the
+        one the model was built for.
+        """
+        horizon = horizon or self.dims.horizon
+        condition = self.layout.condition(obs, task_index, horizon)
+        z_c = self.constraint_code(obs, text, sample=False)
+        shape = (obs.shape[0], horizon, self.layout.width)
+        x = torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)
+        x = self.layout.project(x, condition)
+        timesteps = self.schedule.timesteps(sampler, steps)
+        for i, t in enumerate(timesteps):
+            t_batch = torch.full((shape[0],), t, device=obs.device, dtype=torch.long)
+            x0_pred = self.layout.project(self.unet(x, t_batch, z_c).to(x.dtype), condition)
+            if sampler == "ddpm":
+                x = self.schedule.ddpm_step(x0_pred, x, t, generator)
+            else:
+                t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
+                x = self.schedule.ddim_step(x0_pred, x, t, t_prev)
+            x = self.layout.project(x, condition)
+        scores = self.layout.action_scores(x).float()
+        return PlanSample(actions=scores.argmax(dim=-1), action_scores=scores)
+
+
+def parameter_count(module: nn.Module | None) -> int:
+    return 0 if module is None else sum(p.numel() for p in module.parameters())
