@@ -1,0 +1,1 @@
+"""Per-video features into the store: import released files (``importer``), safely (``safe_load``)."""

@@ -1,0 +1,382 @@
+"""``features import``: released per-video feature files -> one concatenated Zarr array.
+
+Layout (``schemas.layout``): ``features`` float32 [total_frames, D] holds every video's frames in
+the order of the videos table and ``offsets`` int64 [V + 1] says where each video's rows are
+(an empty range: no file). ``features`` is sharded: ``shard_frames`` rows per shard object,
+``chunk_frames`` rows per inner chunk, so a window read touches a few small byte ranges.
+
+The run, in order:
+
+1. scan: hash every matched file (sha256 of the whole file; ~3 s per 1.7 GB per core); if the
+   manifest's ``features`` entry has the same digest, stop (a no-op re-run). Else load every
+   file once to check shape, dtype, dim and finiteness and to learn its length; nothing is
+   written before every file has passed.
+2. plan: offsets from the lengths; one work unit per shard, listing the file slices that land
+   in it. A unit is written by exactly one task, so no two writers ever share a shard.
+3. write: units run on the scheduler; after each, the driver records it in the ``features``
+   array's ``clad.import`` attribute (the progress marker). A re-run after ``kill -9`` finds
+   the marker with the same plan digest and writes only the missing units.
+4. commit: ``offsets``, then the videos table (``n_frames``) and, for files that carry steps
+   (NIV), the steps table; the manifest entry last. Readers trust only committed stages.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+from tqdm import tqdm
+
+from pipeline.distributed import Runner, SchedulerConfig, runner
+from pipeline.features.safe_load import load_feature_file
+from pipeline.features.steps import StepsReport, merge_file_steps
+from pipeline.store import StageRecord, Store, digest_of
+from schemas import InputError, StoreError, layout
+
+STAGE = "features"
+PROGRESS_ATTR = "clad.import"
+EXTENSIONS = (".npy", ".npz")
+# test hook: SIGKILL this process after that many units are recorded (crash-and-resume tests)
+KILL_AFTER_ENV = "CLAD_IMPORT_KILL_AFTER_UNITS"
+
+
+@dataclass(frozen=True)
+class ImportConfig:
+    """Settings of one ``features import`` run (``params()`` goes into the manifest)."""
+
+    dataset: str
+    source: Path  # directory holding <feature_stem>.npy or .npz per video
+    dim: int | None = None  # expected feature dim; None: the first file's
+    chunk_frames: int = 128  # rows per inner chunk (what one random window read fetches)
+    shard_frames: int = 16384  # rows per shard object (32 MiB at D=512); a multiple of the chunk
+    files_per_task: int = 64  # files per scan task
+    scheduler: SchedulerConfig = field(default_factory=SchedulerConfig)
+
+    def __post_init__(self) -> None:
+        if self.chunk_frames < 1 or self.shard_frames % self.chunk_frames:
+            raise ValueError(
+                f"shard_frames {self.shard_frames} must be a multiple of chunk_frames "
+                f"{self.chunk_frames}"
+            )
+
+    def params(self) -> dict[str, Any]:
+        return {
+            "dim": self.dim,
+            "chunk_frames": self.chunk_frames,
+            "shard_frames": self.shard_frames,
+        }
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    """What an import did; ``report`` is also stored in the manifest entry."""
+
+    dataset: str
+    n_videos: int
+    with_features: int
+    total_frames: int
+    dim: int
+    missing: tuple[str, ...]  # video ids without a feature file (empty offset range)
+    steps: StepsReport  # steps taken from files, and where they disagree with the csvs
+    skipped: bool = False  # the stage was already up to date: nothing written
+    resumed_units: int = 0  # shards found complete from an interrupted run
+    written_units: int = 0
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Rows ``[src_lo, src_hi)`` of file ``path`` go to unit rows starting at ``dst_lo``."""
+
+    path: str
+    src_lo: int
+    src_hi: int
+    dst_lo: int
+    n_frames: int  # the file's length at scan time (a changed file is an error)
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One shard of ``features``: rows ``[start, stop)``, written whole by one task."""
+
+    index: int
+    start: int
+    stop: int
+    segments: tuple[Segment, ...]
+
+
+def import_features(store: Store, config: ImportConfig) -> ImportResult:
+    """Import the feature files of ``config.source`` into ``store`` (see the module docstring)."""
+    if (
+        not config.scheduler.shares_memory
+        and not store.local
+        and store.fs.protocol
+        in (
+            "memory",
+            ("memory",),
+        )
+    ):
+        raise StoreError(store.url, "an in-memory store needs --scheduler threads", "scheduler")
+    videos = store.read_table(config.dataset, "videos")
+    files = _match_files(Path(config.source), videos.column("feature_stem").to_pylist())
+    with runner(config.scheduler) as run:
+        hashes = _run_scan(run, files, config, parse=False)
+        record = StageRecord(
+            STAGE,
+            inputs={Path(p).name: h for p, h in zip(files, hashes, strict=True) if p is not None},
+            params=config.params(),
+            upstream=_upstream(store, config.dataset),
+            outputs=(layout.FEATURES, layout.OFFSETS, "videos", "steps"),
+        )
+        if store.is_current(config.dataset, record):
+            return _result(config.dataset, store.manifest(config.dataset)[STAGE]["report"], True)
+        scans = _run_scan(run, files, config, parse=True)
+        lengths, dim = _check_lengths(files, scans, config)
+        steps = merge_file_steps(store, config.dataset, videos, files, scans)
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        store.uncommit(config.dataset, STAGE)
+        resumed, written = _write_features(store, config, run, files, offsets, dim, record)
+    _write_offsets(store, config.dataset, offsets)
+    _rewrite_tables(store, config.dataset, videos, lengths, steps)
+    report = _report(videos, files, offsets, dim, steps.report)
+    store.commit(config.dataset, _with_report(record, report))
+    return _result(config.dataset, report, False, resumed, written)
+
+
+def _match_files(source: Path, stems: list[str]) -> list[str | None]:
+    """Per video row: ``<source>/<stem>.npy`` (or ``.npz``), or None when there is none."""
+    if not source.is_dir():
+        raise InputError(source, "not a directory of feature files", "--from")
+    matched: list[str | None] = []
+    for stem in stems:
+        found = [
+            source / f"{stem}{ext}" for ext in EXTENSIONS if (source / f"{stem}{ext}").is_file()
+        ]
+        matched.append(str(found[0]) if found else None)
+    if not any(matched):
+        raise InputError(
+            source, "no file matches any video's feature_stem (.npy or .npz)", "--from"
+        )
+    return matched
+
+
+def _upstream(store: Store, dataset: str) -> dict[str, str]:
+    digest = store.stage_digest(dataset, "ingest")
+    return {"ingest": digest} if digest else {}
+
+
+# -- scan ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FileScan:
+    """What the scan learns of one file (small, travels back from workers)."""
+
+    sha256: str
+    n_frames: int = 0
+    dim: int = 0
+    steps: Any = None  # safe_load.FileSteps or None
+
+
+def _scan_batch(paths: list[str], parse: bool) -> list[FileScan]:
+    """Hash (and with ``parse``, load and check) each file, reading it once."""
+    scans = []
+    for path in paths:
+        data = Path(path).read_bytes()
+        digest = hashlib.sha256(data).hexdigest()
+        if not parse:
+            scans.append(FileScan(digest))
+            continue
+        loaded = load_feature_file(path, data)
+        scans.append(FileScan(digest, loaded.n_frames, loaded.dim, loaded.steps))
+    return scans
+
+
+def _run_scan(run: Runner, files: list[str | None], config: ImportConfig, parse: bool) -> list:
+    """Per video row: a ``FileScan`` (``parse``) or the file's sha256, None where no file."""
+    present = [p for p in files if p is not None]
+    size = config.files_per_task
+    batches = [present[i : i + size] for i in range(0, len(present), size)]
+    by_path: dict[str, FileScan] = {}
+    label = "checking feature files" if parse else "hashing feature files"
+    with tqdm(total=len(present), desc=label, unit="file", disable=None) as bar:
+        for batch, scans in run.map_unordered(_scan_tagged, batches, parse):
+            by_path.update(zip(batch, scans, strict=True))
+            bar.update(len(batch))
+    return [None if p is None else (by_path[p] if parse else by_path[p].sha256) for p in files]
+
+
+def _scan_tagged(batch: list[str], parse: bool) -> tuple[list[str], list[FileScan]]:
+    return batch, _scan_batch(batch, parse)
+
+
+def _check_lengths(
+    files: list[str | None], scans: list[FileScan | None], config: ImportConfig
+) -> tuple[np.ndarray, int]:
+    """Per-row frame counts (0: no file) and the feature dim all files must share."""
+    first = next(i for i, s in enumerate(scans) if s is not None)
+    dim = config.dim or scans[first].dim
+    for path, scan in zip(files, scans, strict=True):
+        if scan is not None and scan.dim != dim:
+            origin = "--dim" if config.dim else f"the first file {Path(files[first]).name}"
+            raise InputError(
+                path, f"feature dim {scan.dim}, expected {dim} ({origin})", "frames_features"
+            )
+    return np.array([0 if s is None else s.n_frames for s in scans], dtype=np.int64), dim
+
+
+# -- write ---------------------------------------------------------------------------------
+def plan_units(files: list[str | None], offsets: np.ndarray, shard_frames: int) -> list[Unit]:
+    """One unit per shard of ``[0, offsets[-1])``, listing the file rows that fall in it."""
+    total = int(offsets[-1])
+    units = []
+    for index, start in enumerate(range(0, total, shard_frames)):
+        stop = min(start + shard_frames, total)
+        first = int(np.searchsorted(offsets, start, side="right")) - 1
+        last = int(np.searchsorted(offsets, stop, side="left"))
+        segments = []
+        for row in range(first, last):
+            lo, hi = max(int(offsets[row]), start), min(int(offsets[row + 1]), stop)
+            if hi > lo:
+                n = int(offsets[row + 1] - offsets[row])
+                base = int(offsets[row])
+                segments.append(Segment(files[row], lo - base, hi - base, lo - start, n))
+        units.append(Unit(index, start, stop, tuple(segments)))
+    return units
+
+
+def write_unit(unit: Unit, store_url: str, dataset: str, dim: int) -> int:
+    """Load the unit's file slices and write its rows in one call (runs on a worker)."""
+    import zarr
+
+    buffer = np.empty((unit.stop - unit.start, dim), dtype=np.float32)
+    for seg in unit.segments:
+        frames = load_feature_file(seg.path).frames
+        if frames.shape[0] != seg.n_frames:
+            raise InputError(
+                seg.path, f"changed during import: {frames.shape[0]} frames, was {seg.n_frames}"
+            )
+        buffer[seg.dst_lo : seg.dst_lo + seg.src_hi - seg.src_lo] = frames[seg.src_lo : seg.src_hi]
+    array = zarr.open_array(
+        Store(store_url).zarr_store(), path=f"{dataset}/{layout.FEATURES}", mode="r+"
+    )
+    array[unit.start : unit.stop] = buffer
+    return unit.index
+
+
+def _write_features(
+    store: Store,
+    config: ImportConfig,
+    run: Runner,
+    files: list[str | None],
+    offsets: np.ndarray,
+    dim: int,
+    record: StageRecord,
+) -> tuple[int, int]:
+    """Write every unit not already recorded as done; returns (resumed, written) counts."""
+    units = plan_units(files, offsets, config.shard_frames)
+    plan = digest_of({"record": record.digest, "offsets": offsets.tolist(), "dim": dim})
+    array = _open_or_create(store, config, (int(offsets[-1]), dim), plan)
+    done = set(array.attrs[PROGRESS_ATTR]["done"])
+    todo = [u for u in units if u.index not in done]
+    kill_after = int(os.environ.get(KILL_AFTER_ENV, "0"))
+    url = store.root if store.local else store.url
+    with tqdm(total=len(units), initial=len(done), desc="writing shards", disable=None) as bar:
+        for count, index in enumerate(
+            run.map_unordered(write_unit, todo, url, config.dataset, dim), 1
+        ):
+            done.add(index)
+            array.update_attributes({PROGRESS_ATTR: {"plan": plan, "done": sorted(done)}})
+            bar.update(1)
+            if kill_after and count >= kill_after:
+                os.kill(os.getpid(), signal.SIGKILL)
+    return len(units) - len(todo), len(todo)
+
+
+def _open_or_create(store: Store, config: ImportConfig, shape: tuple[int, int], plan: str):
+    """The ``features`` array: the existing one when its progress marker is for this plan."""
+    group = store.group(config.dataset)
+    if layout.FEATURES in group:
+        existing = group[layout.FEATURES]
+        marker = existing.attrs.get(PROGRESS_ATTR) or {}
+        if marker.get("plan") == plan and existing.shape == shape:
+            return existing
+    array = group.create_array(
+        layout.FEATURES,
+        shape=shape,
+        chunks=(config.chunk_frames, shape[1]),
+        shards=(config.shard_frames, shape[1]),
+        dtype="float32",
+        compressors=None,  # DESIGN §8: compression saves 6-8 % and slows random reads ~25 %
+        fill_value=0.0,
+        overwrite=True,
+    )
+    array.update_attributes({PROGRESS_ATTR: {"plan": plan, "done": []}})
+    return array
+
+
+def _write_offsets(store: Store, dataset: str, offsets: np.ndarray) -> None:
+    group = store.group(dataset)
+    array = group.create_array(
+        layout.OFFSETS, shape=offsets.shape, chunks=offsets.shape, dtype="int64", overwrite=True
+    )
+    array[:] = offsets
+
+
+# -- commit --------------------------------------------------------------------------------
+def _rewrite_tables(
+    store: Store, dataset: str, videos: pa.Table, lengths: np.ndarray, steps
+) -> None:
+    """videos.n_frames from the files (null: no file); steps from the files where they carry them."""
+    n_frames = pa.array([int(n) if n else None for n in lengths], pa.int32())
+    videos = videos.set_column(videos.schema.get_field_index("n_frames"), "n_frames", n_frames)
+    tables = {"videos": videos}
+    if steps.table is not None:
+        tables["steps"] = steps.table
+    extra = {name: _own_metadata(store, dataset, name) for name in tables}
+    store.write_tables(dataset, tables, extra_metadata=extra)
+
+
+def _own_metadata(store: Store, dataset: str, table: str) -> dict[str, str]:
+    """A table's ``clad.*`` metadata other than what ``write_tables`` sets itself."""
+    meta = store.table_metadata(dataset, table)
+    return {k: v for k, v in meta.items() if k not in ("dataset", "schema_version")}
+
+
+def _report(videos: pa.Table, files, offsets: np.ndarray, dim: int, steps: StepsReport) -> dict:
+    ids = videos.column("video_id").to_pylist()
+    return {
+        "n_videos": len(ids),
+        "with_features": sum(p is not None for p in files),
+        "total_frames": int(offsets[-1]),
+        "dim": dim,
+        "missing": [v for v, p in zip(ids, files, strict=True) if p is None],
+        "steps": steps.to_json(),
+        "hash": "sha256 of each whole file",
+    }
+
+
+def _with_report(record: StageRecord, report: dict) -> StageRecord:
+    return StageRecord(
+        record.stage, record.inputs, record.params, record.upstream, record.outputs, report=report
+    )
+
+
+def _result(
+    dataset: str, report: dict, skipped: bool, resumed: int = 0, written: int = 0
+) -> ImportResult:
+    return ImportResult(
+        dataset=dataset,
+        n_videos=report["n_videos"],
+        with_features=report["with_features"],
+        total_frames=report["total_frames"],
+        dim=report["dim"],
+        missing=tuple(report["missing"]),
+        steps=StepsReport.from_json(report["steps"]),
+        skipped=skipped,
+        resumed_units=resumed,
+        written_units=written,
+    )

@@ -1,0 +1,78 @@
+"""Tiny real inputs for the feature-import tests: S3D-format files and the base tables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.store import StageRecord, Store
+from schemas.tables import ACTIONS, STEPS, TASKS, VIDEOS
+
+
+def write_s3d(path: Path, frames: np.ndarray, steps: dict | None = None) -> Path:
+    """A released-style feature file: a pickled dict saved with ``np.save``."""
+    record = {"frames_features": frames, **(steps or {})}
+    np.save(path, np.array(record, dtype=object), allow_pickle=True)
+    return path
+
+
+def frames_for(row: int, n_frames: int, dim: int) -> np.ndarray:
+    """Deterministic, distinct frames for video ``row`` (so misplaced rows are caught)."""
+    base = np.arange(n_frames * dim, dtype=np.float32).reshape(n_frames, dim) / 1000.0
+    return base + np.float32(row * 10)
+
+
+def write_tables(store: Store, dataset: str, lengths: list[int], n_actions: int = 4) -> list[str]:
+    """Base tables for ``len(lengths)`` videos of one task, two steps each; commit an ingest."""
+    ids = [f"v{i:03d}" for i in range(len(lengths))]
+    tasks = pa.table({"task_index": [0], "task_key": ["t0"], "name": ["task"]}, schema=TASKS)
+    actions = pa.table(
+        {
+            "action_index": list(range(n_actions)),
+            "description": [f"step {a}" for a in range(n_actions)],
+            "task_index": [[0]] * n_actions,
+            "keys": [[f"t0_{a + 1}"] for a in range(n_actions)],
+        },
+        schema=ACTIONS,
+    )
+    videos = pa.table(
+        {
+            "video_id": ids,
+            "task_index": [0] * len(ids),
+            "split": ["train" if i % 2 == 0 else "test" for i in range(len(ids))],
+            "n_frames": pa.nulls(len(ids), pa.int32()),
+            "fps": [1.0] * len(ids),
+            "duration_s": [float(n) for n in lengths],
+            "source": [f"annotations/{v}.csv" for v in ids],
+            "feature_stem": [f"t0_{v}" for v in ids],
+        },
+        schema=VIDEOS,
+    )
+    steps = pa.table(
+        {
+            "video_id": [v for v in ids for _ in range(2)],
+            "order": [0, 1] * len(ids),
+            "action_index": [0, 1] * len(ids),
+            "start_s": [0.5, 2.25] * len(ids),
+            "end_s": [2.0, 3.75] * len(ids),
+        },
+        schema=STEPS,
+    )
+    tables = {"tasks": tasks, "actions": actions, "videos": videos, "steps": steps}
+    store.write_tables(dataset, tables, extra_metadata={"videos": {"drop_rule": "none"}})
+    store.commit(dataset, StageRecord("ingest", inputs={"raw": "fixture"}, params={"n": len(ids)}))
+    return ids
+
+
+def write_files(source: Path, lengths: list[int], dim: int = 8) -> dict[str, np.ndarray]:
+    """One S3D-format file per video (lengths 0: no file); returns stem -> frames."""
+    source.mkdir(parents=True, exist_ok=True)
+    written = {}
+    for row, n in enumerate(lengths):
+        if n:
+            stem = f"t0_v{row:03d}"
+            written[stem] = frames_for(row, n, dim)
+            write_s3d(source / f"{stem}.npy", written[stem])
+    return written
