@@ -38,6 +38,7 @@ class Ingested:
     steps: pa.Table
     input_files: tuple[Path, ...]  # every file read (hashed into the manifest)
     notes: tuple[str, ...] = ()  # things a user should know (e.g. videos in no split)
+    drop_rule: str = "none"  # windows drop rule, one of schemas.tables.DROP_RULES
 
     def tables(self) -> dict[str, pa.Table]:
         return {

@@ -1,0 +1,62 @@
+"""``clad-data ingest``: raw annotations -> the store's base tables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from pipeline.commands.common import store_option, user_errors
+
+
+@click.command()
+@click.argument("dataset")
+@click.option(
+    "--raw",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="The downloaded release: a directory (or, for COIN, COIN.json).",
+)
+@store_option
+@click.option(
+    "--split",
+    default="pdpp",
+    show_default=True,
+    help="pdpp, official, random[:FRAC[:SEED]], or a file of 'VIDEO_ID[,SPLIT]' lines.",
+)
+@click.option(
+    "--vocabulary",
+    type=click.Choice(["merged", "per-task"]),
+    default=None,
+    help="CrossTask only: merge steps by name (105 actions, the default) or keep 133.",
+)
+@user_errors
+def ingest(dataset: str, raw: Path, store_url: str, split: str, vocabulary: str | None) -> None:
+    """Parse DATASET's raw annotations (crosstask, coin, niv) into the store's tables.
+
+    Writes tasks, actions, videos and steps atomically; re-running with unchanged inputs only
+    says the store is up to date. Splits: pdpp (PDPP's published 70/30 lists), official
+    (CrossTask videos_val.csv as test, COIN's subset), random[:FRAC[:SEED]] (per task, FRAC to
+    train; default 0.7:0), or a file with one VIDEO_ID (test) or VIDEO_ID,SPLIT per line,
+    unlisted videos train.
+
+    \b
+    Example:
+      clad-data ingest crosstask --raw crosstask_release --store features.zarr
+      clad-data ingest coin --raw coin --split official
+    """
+    from pipeline.ingest import run_ingest
+    from pipeline.sources.base import IngestConfig
+    from pipeline.store import Store
+
+    options = {"vocabulary": vocabulary} if vocabulary else {}
+    config = IngestConfig(dataset=dataset, raw=raw, split=split, options=options)
+    result = run_ingest(Store(store_url), config)
+    counts = ", ".join(f"{n} {name}" for name, n in result.counts.items())
+    splits = ", ".join(f"{name} {n}" for name, n in result.splits.items())
+    if result.up_to_date:
+        click.echo(f"{dataset}: up to date in {store_url} ({counts}; splits: {splits})")
+        return
+    click.echo(f"{dataset}: ingested {counts} into {store_url} (splits: {splits})")
+    for note in result.notes:
+        click.echo(f"  note: {note}")

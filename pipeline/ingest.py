@@ -1,0 +1,119 @@
+"""Ingest: parse a dataset's raw annotations with its reader and commit the four base tables.
+
+Order of work, so that bad input leaves the store untouched and a crash never leaves a store
+that claims a mix of old and new: (1) the reader parses everything in memory (any
+``InputError`` stops here, before the store is opened for writing); (2) the tables are checked
+against the contract and each other; (3) if the manifest already holds an ``ingest`` entry with
+the same digest (content hash of every input file, the config, code and schema versions), stop:
+up to date; (4) otherwise the ``ingest`` entry is removed, the tables are written (staged, then
+renamed into place) and the entry is committed last. A run interrupted in (4) leaves no entry,
+so the next run redoes it, and every later stage reads as out of date.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import pyarrow.compute as pc
+
+from pipeline.sources._parse import DATA_DIR
+from pipeline.sources.base import IngestConfig, Ingested, get_source, known_sources
+from pipeline.store import StageRecord, Store, hash_files
+from schemas import InputError, SchemaError
+from schemas.tables import DROP_RULE_KEY, DROP_RULES, with_metadata
+from schemas.validate import check_dense_index, check_references, validate_table
+
+STAGE = "ingest"
+NOTES_KEY = "ingest_notes"  # videos-table metadata: the reader's notes, as a JSON list
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    """What an ingest run found or wrote."""
+
+    dataset: str
+    up_to_date: bool  # True: the store already held exactly these tables; nothing written
+    counts: Mapping[str, int]  # table -> rows
+    splits: Mapping[str, int]  # split -> videos
+    notes: tuple[str, ...]  # the reader's notes (e.g. videos in no published split)
+    digest: str  # the manifest digest of this ingest
+
+
+def run_ingest(store: Store, config: IngestConfig) -> IngestResult:
+    """Parse ``config.raw`` with the dataset's reader and commit its tables to ``store``."""
+    try:
+        source = get_source(config.dataset)
+    except KeyError:
+        known = ", ".join(known_sources())
+        raise InputError(config.dataset, f"unknown dataset; known: {known}", "DATASET") from None
+    if not Path(config.raw).exists():
+        raise InputError(config.raw, "raw data not found", "--raw")
+    ingested = source.read(config)
+    check_ingested(ingested, config.dataset)
+    tables = ingested.tables()
+    record = StageRecord(
+        STAGE,
+        inputs=input_hashes(ingested.input_files, Path(config.raw)),
+        params=config.to_json(),
+        outputs=tuple(tables),
+    )
+    result = IngestResult(
+        dataset=config.dataset,
+        up_to_date=False,
+        counts={name: table.num_rows for name, table in tables.items()},
+        splits=dict(sorted(Counter(ingested.videos.column("split").to_pylist()).items())),
+        notes=ingested.notes,
+        digest=record.digest,
+    )
+    written = all(store.has_table(config.dataset, name) for name in tables)
+    if written and store.is_current(config.dataset, record):
+        return replace(result, up_to_date=True)
+    metadata = {DROP_RULE_KEY: ingested.drop_rule, NOTES_KEY: json.dumps(list(ingested.notes))}
+    store.uncommit(config.dataset, STAGE)
+    store.write_tables(config.dataset, tables, extra_metadata={"videos": metadata})
+    store.commit(config.dataset, record)
+    return result
+
+
+def check_ingested(ingested: Ingested, dataset: str) -> None:
+    """Raise ``SchemaError`` when a reader's tables break the contract or disagree."""
+    for name, table in ingested.tables().items():
+        tagged = table.cast(with_metadata(table.schema, dataset))
+        validate_table(tagged, name, f"{dataset} {name} table", dataset)
+    if ingested.drop_rule not in DROP_RULES:
+        raise SchemaError(dataset, f"drop rule {ingested.drop_rule!r} not in {DROP_RULES}")
+    n_tasks = check_dense_index(ingested.tasks, "task_index", f"{dataset} tasks table")
+    n_actions = check_dense_index(ingested.actions, "action_index", f"{dataset} actions table")
+    for table, column, n in (
+        (ingested.actions, "task_index", n_tasks),
+        (ingested.videos, "task_index", n_tasks),
+        (ingested.steps, "action_index", n_actions),
+    ):
+        check_references(table.column(column), n, f"{dataset} table", column)
+    ids = ingested.videos.column("video_id")
+    if len(set(ids.to_pylist())) != len(ids):
+        raise SchemaError(f"{dataset} videos table", "duplicate video ids", "video_id")
+    stray = pc.is_in(ingested.steps.column("video_id"), value_set=ids.combine_chunks())
+    if not pc.all(stray).as_py():
+        raise SchemaError(f"{dataset} steps table", "steps of a video not in videos", "video_id")
+
+
+def input_hashes(files: Iterable[Path], raw: Path) -> dict[str, str]:
+    """Content hashes keyed by path relative to ``--raw``; shipped lists as ``package:<name>``."""
+    root = raw if raw.is_dir() else raw.parent
+    groups: dict[str, list[Path]] = {"raw": [], "package": [], "external": []}
+    for path in files:
+        if path.is_relative_to(root):
+            groups["raw"].append(path)
+        elif path.is_relative_to(DATA_DIR):
+            groups["package"].append(path)
+        else:  # a split file the user named
+            groups["external"].append(path)
+    hashes = hash_files(groups["raw"], root=root)
+    hashes |= {f"package:{k}": v for k, v in hash_files(groups["package"], DATA_DIR).items()}
+    hashes |= {f"external:{k}": v for k, v in hash_files(groups["external"]).items()}
+    return hashes

@@ -1,0 +1,210 @@
+"""COIN reader: the official ``COIN.json`` or PDPP's list-of-records split files.
+
+``--raw`` is a directory holding ``COIN.json`` (``{"database": {vid: record}}``) and/or
+``pdpp_split/coin_{train_70,test_30}.json`` (lists of one-key objects ``{vid: record}``; the
+two files may also sit directly in ``--raw``), or one such json file. A record has
+``recipe_type`` (task index), ``class`` (task name), ``duration`` and ``subset``, and
+``annotation: [{id, segment: [start, end], label}]`` kept in file order; action index =
+``int(id) - 1``, description = ``label``.
+
+Splits: ``pdpp`` reads the videos from the two PDPP files (they are then the raw input and
+``COIN.json`` is not read); ``official`` (alias ``subset``) uses each record's ``subset``
+(``training`` / ``testing``); ``random[:FRAC[:SEED]]`` and split files as for every reader.
+Splits other than ``pdpp`` read ``COIN.json`` when present, else the PDPP files.
+
+Task and action indices stay COIN's own (0..C-1 and 0..A-1 with C, A one past the largest
+index seen). Indices no video uses (the PDPP files lack tasks 46 and 77 and their ten steps)
+get a row with an empty name/description, and a note lists them, so one-hot sizes match peers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipeline.sources import _parse
+from pipeline.sources._parse import Action, Parsed, SplitAssignment, Step, Task, Video
+from pipeline.sources.base import IngestConfig, Ingested, register
+from schemas import InputError
+
+PDPP_FILES = {"train": "coin_train_70.json", "test": "coin_test_30.json"}
+SUBSETS = {"training": "train", "testing": "test"}
+
+
+@dataclass(frozen=True)
+class Record:
+    """One parsed COIN video record."""
+
+    video: Video
+    task_name: str
+    labels: tuple[tuple[int, str], ...]  # (action index, label) per annotation
+    subset: object  # the raw ``subset`` value, checked only by the official split
+    path: Path
+
+
+def parse_record(vid: str, record: Any, path: Path, source: str) -> Record:
+    """A ``COIN.json`` video record; errors name the key path inside the file."""
+    record = _parse.expect(record, dict, path, vid)
+    for name in ("recipe_type", "class", "annotation"):
+        if name not in record:
+            raise InputError(path, "missing key", f"key '{vid}.{name}'")
+    task = _parse.expect(record["recipe_type"], int, path, f"{vid}.recipe_type")
+    if task < 0:
+        raise InputError(path, f"recipe_type {task} is negative", f"key '{vid}.recipe_type'")
+    name = _parse.expect(record["class"], str, path, f"{vid}.class")
+    annotation = _parse.expect(record["annotation"], list, path, f"{vid}.annotation")
+    if not annotation:
+        raise InputError(path, "no annotated steps", f"key '{vid}.annotation'")
+    steps, labels = [], []
+    for i, segment in enumerate(annotation):
+        key = f"{vid}.annotation[{i}]"
+        action, label, start, end = _parse_segment(segment, path, key)
+        steps.append(Step(action, start, end))
+        labels.append((action, label))
+    duration = record.get("duration")
+    if duration is not None:
+        duration = _parse.parse_number(duration, path, f"key '{vid}.duration'", "duration")
+    video = Video(vid, task, source, f"{name}_{task}_{vid}", tuple(steps), duration)
+    return Record(video, name, tuple(labels), record.get("subset"), path)
+
+
+def _parse_segment(segment: Any, path: Path, key: str) -> tuple[int, str, float, float]:
+    segment = _parse.expect(segment, dict, path, key)
+    for name in ("id", "segment", "label"):
+        if name not in segment:
+            raise InputError(path, "missing key", f"key '{key}.{name}'")
+    text = str(segment["id"])
+    if not text.isdigit() or int(text) < 1:
+        raise InputError(
+            path, f"step id {segment['id']!r} is not an integer >= 1", f"key '{key}.id'"
+        )
+    times = _parse.expect(segment["segment"], list, path, f"{key}.segment")
+    if len(times) != 2:
+        raise InputError(
+            path, f"{len(times)} values, expected [start, end]", f"key '{key}.segment'"
+        )
+    label = _parse.expect(segment["label"], str, path, f"{key}.label")
+    start, end = _parse.parse_segment(*times, path, f"key '{key}.segment'")
+    return int(text) - 1, label, start, end
+
+
+def read_database(path: Path, root: Path) -> list[Record]:
+    """Records of ``COIN.json`` (``{"database": ...}``) or of a PDPP list file."""
+    data = _parse.read_json(path)
+    source = str(path.relative_to(root))
+    if isinstance(data, dict):
+        if "database" not in data:
+            raise InputError(path, "expected {'database': {video id: record}}", "key 'database'")
+        database = _parse.expect(data["database"], dict, path, "database")
+        return [parse_record(vid, rec, path, source) for vid, rec in database.items()]
+    entries = _parse.expect(data, list, path, "")
+    records = []
+    for i, entry in enumerate(entries):
+        entry = _parse.expect(entry, dict, path, f"[{i}]")
+        if len(entry) != 1:
+            raise InputError(path, f"{len(entry)} keys, expected one {{vid: record}}", f"[{i}]")
+        ((vid, record),) = entry.items()
+        records.append(parse_record(vid, record, path, source))
+    return records
+
+
+def build_catalog(records: Sequence[Record]) -> tuple[list[Task], list[Action], list[str]]:
+    """Tasks and actions indexed as COIN numbers them, plus notes on unused indices."""
+    names: dict[int, str] = {}
+    labels: dict[int, str] = {}
+    used: dict[int, set[int]] = {}
+    for record in records:
+        task = record.video.task_index
+        if names.setdefault(task, record.task_name) != record.task_name:
+            key = f"key '{record.video.video_id}.class'"
+            raise InputError(record.path, f"task {task} is also named {names[task]!r}", key)
+        for action, label in record.labels:
+            if labels.setdefault(action, label) != label:
+                key = f"key '{record.video.video_id}.annotation'"
+                raise InputError(
+                    record.path, f"step id {action + 1} is also {labels[action]!r}", key
+                )
+            used.setdefault(action, set()).add(task)
+    tasks = [Task(str(i), names.get(i, "")) for i in range(max(names) + 1)]
+    actions = [
+        Action(labels.get(i, ""), tuple(sorted(used.get(i, ()))), (str(i + 1),))
+        for i in range(max(labels) + 1)
+    ]
+    notes = []
+    if missing := [i for i in range(len(tasks)) if i not in names]:
+        notes.append(f"tasks with no video (empty name): {missing}")
+    if missing := [i for i in range(len(actions)) if i not in labels]:
+        notes.append(f"actions with no annotation (empty description): {missing}")
+    return tasks, actions, notes
+
+
+@register("coin")
+class CoinSource:
+    """Reads COIN (see the module docstring)."""
+
+    name = "coin"
+    drop_rule = "last_end_beyond"
+
+    def read(self, config: IngestConfig) -> Ingested:
+        if config.options:
+            raise InputError("--option", f"coin has no option {sorted(config.options)[0]!r}")
+        raw = Path(config.raw)
+        root = raw if raw.is_dir() else raw.parent
+        pdpp = config.split == "pdpp"
+        files = self._pdpp_files(raw) if pdpp else self._database_files(raw)
+        records = [record for path in files for record in read_database(path, root)]
+        tasks, actions, notes = build_catalog(records)
+        subsets = {r.video.video_id: r for r in records}
+        named = {
+            "pdpp": lambda videos: self._pdpp_split(records),
+            "official": lambda videos: self._official(videos, subsets),
+            "subset": lambda videos: self._official(videos, subsets),
+        }
+        videos = [r.video for r in records]
+        assignment = _parse.resolve_split(config.split, videos, named)
+        parsed = Parsed(tasks, actions, videos, files, notes)
+        return _parse.assemble(parsed, assignment, self.drop_rule)
+
+    @staticmethod
+    def _pdpp_files(raw: Path) -> list[Path]:
+        for folder in (raw / "pdpp_split", raw):
+            if (folder / PDPP_FILES["train"]).is_file():
+                return [folder / name for name in PDPP_FILES.values()]
+        where = raw if raw.is_dir() else raw.parent
+        raise InputError(
+            where, f"--split pdpp needs pdpp_split/{' and '.join(PDPP_FILES.values())}"
+        )
+
+    @classmethod
+    def _database_files(cls, raw: Path) -> list[Path]:
+        if raw.is_file():
+            return [raw]
+        if not raw.is_dir():
+            raise InputError(raw, "not found (expected COIN.json or a directory holding it)")
+        if (raw / "COIN.json").is_file():
+            return [raw / "COIN.json"]
+        try:
+            return cls._pdpp_files(raw)
+        except InputError:
+            raise InputError(raw, "no COIN.json and no PDPP split files here") from None
+
+    @staticmethod
+    def _pdpp_split(records: Sequence[Record]) -> SplitAssignment:
+        """Each video's split is the PDPP file it came from."""
+        split_of = {name: split for split, name in PDPP_FILES.items()}
+        return SplitAssignment({r.video.video_id: split_of[r.path.name] for r in records})
+
+    @staticmethod
+    def _official(videos: Sequence[Video], records: dict[str, Record]) -> SplitAssignment:
+        splits = {}
+        for video in videos:
+            record = records[video.video_id]
+            if record.subset not in SUBSETS:
+                key = f"key '{video.video_id}.subset'"
+                raise InputError(
+                    record.path, f"subset {record.subset!r}, expected {tuple(SUBSETS)}", key
+                )
+            splits[video.video_id] = SUBSETS[record.subset]
+        return SplitAssignment(splits)
