@@ -1,0 +1,123 @@
+"""``clad-data windows``: slice a dataset's step lists into PDPP or KEPP windows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from pipeline.commands.common import store_option, user_errors
+from schemas.layout import HORIZONS, SETTINGS
+
+
+class HorizonsType(click.ParamType):
+    """``4`` or a range ``3-6``; only the horizons the model supports."""
+
+    name = "N|A-B"
+
+    def convert(self, value, param, ctx) -> tuple[int, ...]:
+        from pipeline.windowing import horizon_message
+
+        text = str(value).strip()
+        try:
+            low, _, high = text.partition("-")
+            horizons = tuple(range(int(low), int(high or low) + 1))
+        except ValueError:
+            self.fail(f"{text!r} is not a horizon N or a range A-B", param, ctx)
+        if not horizons:
+            self.fail(f"{text!r} is an empty range", param, ctx)
+        for horizon in horizons:
+            if horizon not in HORIZONS:
+                self.fail(horizon_message(horizon), param, ctx)
+        return horizons
+
+
+@click.command()
+@click.option("--dataset", required=True, help="Dataset name in the store.")
+@click.option(
+    "--setting",
+    type=click.Choice(SETTINGS),
+    required=True,
+    help="How o_s and o_g are picked: pdpp (s..s+2 / e-2..e) or kepp (s-1..s+1 / e-1..e+1).",
+)
+@click.option(
+    "--T",
+    "horizons",
+    type=HorizonsType(),
+    multiple=True,
+    required=True,
+    help=f"Horizon(s): N or A-B, repeatable; supported {HORIZONS.start}..{HORIZONS.stop - 1}.",
+)
+@click.option(
+    "--frames",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Dry run: JSON {video_id: n_frames} instead of imported features (absent = none).",
+)
+@click.option("--text-encoder", help="Text encoder of the materialised N_s/N_g arrays.")
+@click.option("--force", is_flag=True, help="Rebuild even when the stage is up to date.")
+@store_option
+@user_errors
+def windows(
+    dataset: str,
+    setting: str,
+    horizons: tuple[tuple[int, ...], ...],
+    frames: Path | None,
+    text_encoder: str | None,
+    force: bool,
+    store_url: str,
+) -> None:
+    """Build the windows of DATASET for one setting and one or more horizons.
+
+    Writes tables/windows_<setting>_T<N>.parquet and its _drops sidecar (every video that gave
+    no windows, with the reason), prints a summary per split, and, when the dataset has imported
+    features, materialises the window arrays.
+
+    \b
+    Example:
+      clad-data windows --dataset crosstask --setting kepp --T 3-6
+      clad-data windows --dataset coin --setting pdpp --T 3 --T 4 --frames n_frames.json
+    """
+    from pipeline.store import Store
+    from pipeline.windowing import WindowsConfig, build_windows
+
+    store = Store(store_url)
+    for horizon in sorted({h for group in horizons for h in group}):
+        config = WindowsConfig(dataset, setting, horizon, frames=frames, force=force)
+        result = build_windows(store, config)
+        _report(result)
+        if frames is None and store.stage_digest(dataset, "features") is not None:
+            _materialise(store, dataset, setting, horizon, text_encoder)
+
+
+def _report(result) -> None:
+    state = "up to date" if result.up_to_date else "written"
+    click.echo(
+        f"{result.table}: {result.n_windows} windows ({state}); "
+        f"{result.n_clamped_ends} step ends clamped"
+    )
+    for split, summary in result.splits.items():
+        line = (
+            f"  {split}: {summary.kept} of {summary.videos} videos kept, {summary.windows} windows"
+        )
+        if summary.dropped:
+            reasons = ", ".join(f"{r} {n}" for r, n in sorted(summary.dropped.items()))
+            line += f"; dropped {summary.videos - summary.kept} ({reasons})"
+        click.echo(line)
+    if any(s.dropped for s in result.splits.values()):
+        click.echo(f"  dropped videos are listed in {result.drops}")
+
+
+def _materialise(store, dataset: str, setting: str, horizon: int, text_encoder: str | None):
+    try:
+        from pipeline.materialise import materialise_windows
+    except ModuleNotFoundError as exc:
+        if exc.name != "pipeline.materialise":
+            raise
+        click.echo("  note: pipeline.materialise is not installed; window arrays not written")
+        return
+    done = materialise_windows(store, dataset, setting, horizon, text_encoder=text_encoder)
+    state = "up to date" if done.skipped else "written"
+    text = f", text {done.text_encoder} ({done.text_dim}-d)" if done.text_encoder else ""
+    click.echo(f"  arrays windows/{done.name}: obs {done.obs_dim}-d{text} ({state})")
+    for note in done.notes:
+        click.echo(f"  note: {note}")

@@ -1,0 +1,285 @@
+"""The windows stage: read a dataset's steps and videos, apply ``pipeline.windows``, write tables.
+
+It writes ``windows_<setting>_T<N>`` (one row per window, ``schemas.tables.WINDOWS``) and the
+sidecar ``windows_<setting>_T<N>_drops`` (every video that gave no windows, with its reason), then
+commits the manifest stage ``windows:<setting>_T<N>``. Feature lengths come from the videos
+table's ``n_frames`` (filled by the features stage) or, for a dry run, from a JSON file mapping
+video id to n_frames, where a video absent from the mapping has no features.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from pipeline.store import StageRecord, Store, hash_files
+from pipeline.windows import KEPT, RULES_VERSION, Windows, make_windows
+from schemas import SPLITS, InputError, SchemaError, StoreError
+from schemas.layout import HORIZONS, M_FRAMES, SETTINGS, drops_table, windows_name, windows_table
+from schemas.tables import DROP_RULE_KEY, DROP_RULES, WINDOW_DROPS, WINDOWS
+
+
+@dataclass(frozen=True)
+class WindowsConfig:
+    """Settings of one windows run (saved in the manifest)."""
+
+    dataset: str  # dataset name in the store
+    setting: str  # "pdpp" or "kepp": how o_s and o_g are picked (DESIGN.md section 3)
+    horizon: int  # T, the plan length; one of schemas.layout.HORIZONS
+    frames: Path | None = None  # JSON {video_id: n_frames} instead of imported features
+    force: bool = False  # rebuild even when the stage is up to date
+
+    def __post_init__(self) -> None:
+        if self.setting not in SETTINGS:
+            raise ValueError(f"setting {self.setting!r}: expected one of {', '.join(SETTINGS)}")
+        if self.horizon not in HORIZONS:
+            raise ValueError(horizon_message(self.horizon))
+
+    @property
+    def name(self) -> str:
+        return windows_name(self.setting, self.horizon)
+
+    @property
+    def stage(self) -> str:
+        return f"windows:{self.name}"
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "setting": self.setting,
+            "T": self.horizon,
+            "M": M_FRAMES,
+            "rules_version": RULES_VERSION,
+            "frames": self.frames is not None,
+        }
+
+
+def horizon_message(horizon: int) -> str:
+    """The one line that rejects an unsupported horizon."""
+    return (
+        f"horizon T={horizon} is not supported: the model plans T in "
+        f"{HORIZONS.start}..{HORIZONS.stop - 1}"
+    )
+
+
+@dataclass(frozen=True)
+class SplitSummary:
+    """What one split gave."""
+
+    videos: int
+    kept: int
+    windows: int
+    dropped: dict[str, int] = field(default_factory=dict)  # reason -> videos
+
+
+@dataclass(frozen=True)
+class WindowsResult:
+    """What a windows run wrote (or found up to date)."""
+
+    table: str  # windows table name
+    drops: str  # drops table name
+    n_windows: int
+    n_clamped_ends: int  # step ends the clamp moved, kept videos only
+    splits: dict[str, SplitSummary]
+    up_to_date: bool  # nothing was rewritten
+
+
+def build_windows(store: Store, config: WindowsConfig) -> WindowsResult:
+    """Build (or find up to date) the windows and drops tables of one setting and horizon."""
+    record = _stage_record(store, config)
+    names = (
+        windows_table(config.setting, config.horizon),
+        drops_table(config.setting, config.horizon),
+    )
+    ds = config.dataset
+    if (
+        not config.force
+        and store.is_current(ds, record)
+        and all(store.has_table(ds, n) for n in names)
+    ):
+        meta = store.table_metadata(ds, names[0])
+        return _result(store, ds, names, int(meta["n_clamped_ends"]), up_to_date=True)
+    videos = store.read_table(ds, "videos")
+    steps = store.read_table(ds, "steps")
+    n_frames = _n_frames(store, config, videos)
+    rule = _drop_rule(store, ds)
+    windows = _apply_rules(store, ds, videos, steps, n_frames, rule, config)
+    n_clamped = int(windows.end_clamped.sum())
+    meta = {**config.to_json(), "drop_rule": rule, "n_clamped_ends": n_clamped}
+    meta = {k: str(v) for k, v in meta.items() if k != "frames"}
+    store.uncommit(ds, config.stage)
+    store.write_tables(
+        ds,
+        {names[0]: _windows_table(videos, windows), names[1]: _drops_table(videos, windows)},
+        extra_metadata={names[0]: meta, names[1]: meta},
+    )
+    result = _result(store, ds, names, n_clamped, up_to_date=False)
+    store.commit(ds, replace(record, report=_report(result)))
+    return result
+
+
+def _stage_record(store: Store, config: WindowsConfig) -> StageRecord:
+    ingest = store.stage_digest(config.dataset, "ingest")
+    if ingest is None:
+        raise StoreError(
+            store.path(config.dataset), "dataset not ingested: run `clad-data ingest` first"
+        )
+    inputs = {}
+    if config.frames is not None:
+        if not config.frames.is_file():
+            raise InputError(config.frames, "no such frames file", "--frames")
+        inputs = {
+            f"frames:{k}": v for k, v in hash_files([config.frames], config.frames.parent).items()
+        }
+    # Upstream even with --frames: the features stage may rewrite the steps table (NIV).
+    features = store.stage_digest(config.dataset, "features")
+    return StageRecord(
+        config.stage,
+        inputs=inputs,
+        params=config.to_json(),
+        upstream={"ingest": ingest, "features": features},
+        outputs=(
+            windows_table(config.setting, config.horizon),
+            drops_table(config.setting, config.horizon),
+        ),
+    )
+
+
+def _drop_rule(store: Store, dataset: str) -> str:
+    rule = store.table_metadata(dataset, "videos").get(DROP_RULE_KEY)
+    path = store.table_path(dataset, "videos")
+    if rule is None:
+        raise SchemaError(path, "no drop rule in the table metadata", f"clad.{DROP_RULE_KEY}")
+    if rule not in DROP_RULES:
+        raise SchemaError(path, f"unknown drop rule {rule!r}", f"clad.{DROP_RULE_KEY}")
+    return rule
+
+
+def _n_frames(store: Store, config: WindowsConfig, videos: pa.Table) -> np.ndarray:
+    """int64 [V] feature length of every video, 0 where it has no features."""
+    if config.frames is not None:
+        mapping = read_frames_file(config.frames)
+        ids = videos.column("video_id").to_pylist()
+        return np.array([mapping.get(v, 0) for v in ids], dtype=np.int64)
+    if store.stage_digest(config.dataset, "features") is None:
+        raise StoreError(
+            store.path(config.dataset),
+            "no features imported: run `clad-data features import` or pass --frames FILE",
+            "features",
+        )
+    return videos.column("n_frames").fill_null(0).to_numpy().astype(np.int64)
+
+
+def read_frames_file(path: Path) -> dict[str, int]:
+    """Parse a ``--frames`` file: a JSON object mapping video id to a non-negative n_frames."""
+    try:
+        mapping = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(path, f"not readable as JSON ({exc})") from exc
+    if not isinstance(mapping, dict):
+        raise InputError(path, "expected a JSON object {video_id: n_frames}")
+    for key, value in mapping.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise InputError(path, f"n_frames must be an integer >= 0, got {value!r}", key)
+    return mapping
+
+
+def _apply_rules(
+    store: Store,
+    dataset: str,
+    videos: pa.Table,
+    steps: pa.Table,
+    n_frames: np.ndarray,
+    rule: str,
+    config: WindowsConfig,
+) -> Windows:
+    """Group the steps by video in file order (CSR) and run the pure rules."""
+    position = pc.index_in(steps.column("video_id"), value_set=videos.column("video_id"))
+    if position.null_count:
+        unknown = steps.column("video_id").filter(pc.is_null(position))[0].as_py()
+        path = store.table_path(dataset, "steps")
+        raise SchemaError(path, f"video {unknown!r} is not in the videos table", "video_id")
+    position = position.to_numpy()
+    order = np.lexsort((steps.column("order").to_numpy(), position))
+    counts = np.bincount(position, minlength=videos.num_rows)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    return make_windows(
+        offsets,
+        steps.column("start_s").to_numpy()[order],
+        steps.column("end_s").to_numpy()[order],
+        steps.column("action_index").to_numpy()[order],
+        n_frames,
+        rule,
+        config.setting,
+        config.horizon,
+    )
+
+
+def _lists(values: np.ndarray) -> pa.ListArray:
+    """int32 [W, K] -> list<int32> column of W rows of length K."""
+    rows, width = values.shape
+    offsets = pa.array(np.arange(rows + 1, dtype=np.int32) * width)
+    return pa.ListArray.from_arrays(offsets, pa.array(values.reshape(-1), pa.int32()))
+
+
+def _windows_table(videos: pa.Table, windows: Windows) -> pa.Table:
+    take = pa.array(windows.video)
+    columns = {
+        "window_id": pa.array(np.arange(len(windows.video), dtype=np.int64)),
+        "video_id": videos.column("video_id").take(take),
+        "split": videos.column("split").take(take),
+        "task_index": videos.column("task_index").take(take),
+        "actions": _lists(windows.actions),
+        "step_start": _lists(windows.step_start),
+        "step_end": _lists(windows.step_end),
+        "pad": pa.array(windows.pad, pa.int8()),
+        "obs_start_frames": _lists(windows.obs_start),
+        "obs_goal_frames": _lists(windows.obs_goal),
+    }
+    return pa.table(columns, schema=WINDOWS)
+
+
+def _drops_table(videos: pa.Table, windows: Windows) -> pa.Table:
+    dropped = np.flatnonzero(windows.drop_reason != KEPT)
+    columns = {
+        "video_id": videos.column("video_id").take(pa.array(dropped)),
+        "split": videos.column("split").take(pa.array(dropped)),
+        "reason": pa.array(windows.drop_reason[dropped].tolist(), pa.string()),
+    }
+    return pa.table(columns, schema=WINDOW_DROPS)
+
+
+def _result(
+    store: Store, dataset: str, names: tuple[str, str], n_clamped: int, up_to_date: bool
+) -> WindowsResult:
+    """Summarise per split from what is on disk, so a skipped run reports the same numbers."""
+    per_video = _counts(store.read_table(dataset, "videos").column("split"))
+    windows = store.read_table(dataset, names[0]).column("split")
+    per_window = _counts(windows)
+    drops = store.read_table(dataset, names[1])
+    splits = {}
+    for split in (s for s in SPLITS if s in per_video):
+        mine = drops.filter(pc.equal(drops.column("split"), split)).column("reason")
+        dropped = _counts(mine)
+        kept = per_video[split] - sum(dropped.values())
+        splits[split] = SplitSummary(per_video[split], kept, per_window.get(split, 0), dropped)
+    return WindowsResult(names[0], names[1], len(windows), n_clamped, splits, up_to_date)
+
+
+def _report(result: WindowsResult) -> dict[str, Any]:
+    """The manifest's record of what the run found."""
+    return {
+        "n_windows": result.n_windows,
+        "n_clamped_ends": result.n_clamped_ends,
+        "splits": {split: asdict(summary) for split, summary in result.splits.items()},
+    }
+
+
+def _counts(column: pa.ChunkedArray) -> dict[str, int]:
+    counts = pc.value_counts(column).to_pylist()
+    return {c["values"]: c["counts"] for c in counts}
