@@ -1,0 +1,245 @@
+"""The ``materialise:<setting>_T<N>`` stage: the window tensors training reads.
+
+For a windows table it writes, under ``windows/<setting>_T<N>/`` (``schemas.layout``):
+``obs`` [W, 2, M*D] (o_s, o_g: M feature frames concatenated), ``text`` [W, 2, Dt] (N_s, N_g:
+the embeddings of the first and last actions), ``actions`` [W, T], ``task`` [W], ``split`` [W],
+and the per-dimension min / max of obs and text over the train split (the VAE's [0, 1]
+scaling, DESIGN section 4). Row w of each array is row w of the windows table.
+
+Arrays are uncompressed (DESIGN section 8: compression saved little and slowed random reads)
+and chunked by ``CHUNK_WINDOWS`` windows, which serves whole-chunk sequential epochs and
+random batches alike. Features are gathered in blocks of whole chunks, one read per block.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+from tqdm import tqdm
+
+from pipeline.store import StageRecord, Store
+from schemas import SCHEMA_VERSION, SPLITS, StoreError, layout
+
+CHUNK_WINDOWS = 256
+BLOCK_CHUNKS = 32  # chunks gathered per features read (8192 windows)
+
+
+@dataclass(frozen=True)
+class MaterialiseResult:
+    """What a materialise stage wrote (or found up to date)."""
+
+    dataset: str
+    name: str  # <setting>_T<N>
+    n_windows: int
+    obs_dim: int
+    text_encoder: str | None  # None: no text stage existed, text arrays not written
+    text_dim: int | None
+    skipped: bool
+    notes: tuple[str, ...] = ()
+
+
+def materialise_stage(setting: str, horizon: int) -> str:
+    return f"materialise:{layout.windows_name(setting, horizon)}"
+
+
+def materialise_windows(
+    store: Store, dataset: str, setting: str, horizon: int, text_encoder: str | None = None
+) -> MaterialiseResult:
+    """Write the window tensors of ``windows_<setting>_T<horizon>`` into the store."""
+    name = layout.windows_name(setting, horizon)
+    encoder = pick_text_encoder(store, dataset, text_encoder)
+    record = _stage_record(store, dataset, setting, horizon, encoder)
+    notes = () if encoder else (f"no text stage in {dataset!r}: wrote {name} without text",)
+    group = store.group(dataset)
+    if store.is_current(dataset, record):
+        return _result(group[layout.window_group(setting, horizon)].attrs, notes, skipped=True)
+    table = layout.windows_table(setting, horizon)
+    windows, path = store.read_table(dataset, table), store.table_path(dataset, table)
+    rows = frame_rows(store, dataset, windows, path)
+    store.uncommit(dataset, record.stage)
+    out = group.require_group(layout.window_group(setting, horizon))
+    obs_dim = _write_obs(out, group[layout.FEATURES], rows, _split_codes(windows))
+    _write_labels(out, windows, horizon, path)
+    text_dim = None
+    if encoder:
+        emb = group[layout.text_array(encoder)][:]
+        text_dim = _write_text(out, emb, out["actions"][:], out["split"][:])
+    else:  # an earlier run's text would not match these windows
+        for stale in ("text", "text_min", "text_max"):
+            if stale in out:
+                del out[stale]
+    out.attrs.update(
+        {
+            "dataset": dataset,
+            "setting": setting,
+            "horizon": horizon,
+            "m_frames": layout.M_FRAMES,
+            "n_windows": len(rows),
+            "obs_dim": obs_dim,
+            "text_encoder": encoder,
+            "text_dim": text_dim,
+            "schema_version": SCHEMA_VERSION,
+            "digest": record.digest,
+        }
+    )
+    store.commit(dataset, record)
+    return _result(out.attrs, notes, skipped=False)
+
+
+def _result(attrs, notes: tuple[str, ...], skipped: bool) -> MaterialiseResult:
+    return MaterialiseResult(
+        dataset=attrs["dataset"],
+        name=layout.windows_name(attrs["setting"], attrs["horizon"]),
+        n_windows=attrs["n_windows"],
+        obs_dim=attrs["obs_dim"],
+        text_encoder=attrs["text_encoder"],
+        text_dim=attrs["text_dim"],
+        skipped=skipped,
+        notes=notes,
+    )
+
+
+def pick_text_encoder(store: Store, dataset: str, requested: str | None) -> str | None:
+    """The text embeddings to use: the one named, else the only one present, else None."""
+    present = sorted(s.split(":", 1)[1] for s in store.manifest(dataset) if s.startswith("text:"))
+    where = store.path(dataset, layout.MANIFEST)
+    if requested is not None:
+        if requested not in present:
+            listed = ", ".join(present) or "none"
+            raise StoreError(where, f"no text:{requested} stage (present: {listed})", "text")
+        return requested
+    if len(present) > 1:
+        raise StoreError(where, f"several text encoders ({', '.join(present)}): name one", "text")
+    return present[0] if present else None
+
+
+def _stage_record(
+    store: Store, dataset: str, setting: str, horizon: int, encoder: str | None
+) -> StageRecord:
+    name = layout.windows_name(setting, horizon)
+    upstream = {}
+    for stage in (f"windows:{name}", "features") + ((f"text:{encoder}",) if encoder else ()):
+        digest = store.stage_digest(dataset, stage)
+        if digest is None:
+            hint = "clad-data features import" if stage == "features" else "clad-data windows"
+            raise StoreError(store.path(dataset, layout.MANIFEST), f"run {hint} first", stage)
+        upstream[stage] = digest
+    return StageRecord(
+        stage=materialise_stage(setting, horizon),
+        inputs={},
+        params={
+            "setting": setting,
+            "T": horizon,
+            "M": layout.M_FRAMES,
+            "text": encoder,
+            "chunk_windows": CHUNK_WINDOWS,
+        },
+        upstream=upstream,
+        outputs=(layout.window_group(setting, horizon),),
+    )
+
+
+def frame_rows(store: Store, dataset: str, windows: pa.Table, path: str) -> np.ndarray:
+    """int64 [W, 2, M]: rows of ``features`` holding each window's o_s and o_g frames.
+
+    ``path`` names the windows table in errors.
+    """
+    group = store.group(dataset, mode="r")
+    if layout.OFFSETS not in group or layout.FEATURES not in group:
+        raise StoreError(
+            store.path(dataset), "no features: run clad-data features import", "features"
+        )
+    offsets = group[layout.OFFSETS][:].astype(np.int64)
+    video_ids = store.read_table(dataset, "videos").column("video_id")
+    video = pc.index_in(windows.column("video_id"), value_set=video_ids)
+    if video.null_count:
+        raise StoreError(path, "window of a video not in the videos table", "video_id")
+    video = video.to_numpy(zero_copy_only=False).astype(np.int64)
+    n_frames = (offsets[1:] - offsets[:-1])[video]
+    rows = []
+    for column in ("obs_start_frames", "obs_goal_frames"):
+        frames = _fixed_lists(windows, column, layout.M_FRAMES, path)
+        if ((frames < 0) | (frames >= n_frames[:, None])).any():
+            raise StoreError(path, "frame index outside its video's features", column)
+        rows.append(frames + offsets[video][:, None])
+    return np.stack(rows, axis=1)
+
+
+def _fixed_lists(table: pa.Table, column: str, width: int, path: str) -> np.ndarray:
+    """list<int32> column whose lists all have ``width`` values -> int64 [rows, width]."""
+    values = table.column(column).combine_chunks()
+    if table.num_rows and pc.any(pc.not_equal(pc.list_value_length(values), width)).as_py():
+        raise StoreError(path, f"lists must have {width} values", column)
+    flat = pc.list_flatten(values).to_numpy(zero_copy_only=False)
+    return flat.astype(np.int64).reshape(table.num_rows, width)
+
+
+def _split_codes(windows: pa.Table) -> np.ndarray:
+    codes = pc.index_in(windows.column("split"), value_set=pa.array(SPLITS))
+    return codes.to_numpy(zero_copy_only=False).astype(np.int8)
+
+
+def _create(group, name: str, shape: tuple[int, ...], dtype: str):
+    chunks = (CHUNK_WINDOWS, *shape[1:])
+    return group.create_array(
+        name, shape=shape, chunks=chunks, dtype=dtype, compressors=None, overwrite=True
+    )
+
+
+def _write_obs(out, features, rows: np.ndarray, split: np.ndarray) -> int:
+    """Gather features block by block (one read each) into ``obs``; write its train min-max."""
+    n, dim = len(rows), int(features.shape[1])
+    obs_dim = layout.M_FRAMES * dim
+    obs = _create(out, "obs", (n, 2, obs_dim), "float32")
+    lo = np.full(obs_dim, np.inf, np.float32)
+    hi = np.full(obs_dim, -np.inf, np.float32)
+    block = CHUNK_WINDOWS * BLOCK_CHUNKS
+    for start in tqdm(range(0, n, block), desc="obs", unit="block", leave=False):
+        wanted = rows[start : start + block]
+        unique, inverse = np.unique(wanted, return_inverse=True)
+        values = features.oindex[unique, :][inverse.reshape(-1)]
+        values = values.reshape(len(wanted), 2, obs_dim)
+        obs[start : start + len(wanted)] = values
+        train = values[split[start : start + block] == SPLITS.index("train")]
+        if len(train):
+            lo = np.minimum(lo, train.min(axis=(0, 1)))
+            hi = np.maximum(hi, train.max(axis=(0, 1)))
+    _write_norm(out, "obs", lo, hi)
+    return obs_dim
+
+
+def _write_norm(out, prefix: str, lo: np.ndarray, hi: np.ndarray) -> None:
+    if not np.isfinite(lo).all():
+        raise StoreError(out.path, "no train windows to fit the min-max scaling", "split")
+    for suffix, values in (("min", lo), ("max", hi)):
+        array = out.create_array(
+            f"{prefix}_{suffix}",
+            shape=values.shape,
+            dtype="float32",
+            compressors=None,
+            overwrite=True,
+        )
+        array[:] = values
+
+
+def _write_labels(out, windows: pa.Table, horizon: int, path: str) -> None:
+    actions = _fixed_lists(windows, "actions", horizon, path).astype(np.int32)
+    task = windows.column("task_index").to_numpy().astype(np.int32)
+    for name, values in (("actions", actions), ("task", task), ("split", _split_codes(windows))):
+        _create(out, name, values.shape, str(values.dtype))[:] = values
+
+
+def _write_text(out, emb: np.ndarray, actions: np.ndarray, split: np.ndarray) -> int:
+    """N_s, N_g = embeddings of each window's first and last action -> ``text`` [W, 2, Dt]."""
+    if actions.size and actions.max() >= len(emb):
+        raise StoreError(
+            out.path, f"action {actions.max()} has no embedding (A={len(emb)})", "text"
+        )
+    text = emb[actions[:, [0, -1]]].astype(np.float32)
+    _create(out, "text", text.shape, "float32")[:] = text
+    train = text[split == SPLITS.index("train")]  # not empty: the obs min-max checked it
+    _write_norm(out, "text", train.min(axis=(0, 1)), train.max(axis=(0, 1)))
+    return int(emb.shape[1])
