@@ -76,3 +76,22 @@ def write_files(source: Path, lengths: list[int], dim: int = 8) -> dict[str, np.
             written[stem] = frames_for(row, n, dim)
             write_s3d(source / f"{stem}.npy", written[stem])
     return written
+
+
+class RunsCode:
+    """What a malicious feature file holds: unpickling it would call ``os.system``."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def write_malicious(path: Path, marker: Path) -> Path:
+    """A feature file whose pickle would create ``marker`` if anything unpickled it freely."""
+    payload = {"frames_features": frames_for(0, 3, 8), "x": RunsCode(marker)}
+    np.save(path, np.array(payload, dtype=object), allow_pickle=True)
+    return path

@@ -6,22 +6,10 @@ import pickle
 
 import numpy as np
 import pytest
-from features_helpers import frames_for, write_s3d
+from features_helpers import RunsCode, frames_for, write_s3d
 
 from pipeline.features.safe_load import load_feature_file
 from schemas import InputError
-
-
-class RunsCode:
-    """What a malicious feature file holds: unpickling it would call ``os.system``."""
-
-    def __init__(self, marker):
-        self.marker = marker
-
-    def __reduce__(self):
-        import os
-
-        return (os.system, (f"touch {self.marker}",))
 
 
 def test_pickled_dict_npy_with_steps(tmp_path):

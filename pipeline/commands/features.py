@@ -1,0 +1,113 @@
+"""``clad-data features``: per-video features into the store (``import``; ``encode`` when present)."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from pathlib import Path
+
+import click
+
+from pipeline.commands.common import store_option, user_errors
+from pipeline.distributed import SCHEDULERS
+
+SHOW_MISSING = 10  # missing videos named on the terminal; the manifest lists them all
+
+
+@click.group()
+def features() -> None:
+    """Put per-video visual features into the store.
+
+    \b
+    Example:
+      clad-data features import --dataset crosstask --from processed_data
+    """
+
+
+@features.command("import")
+@click.option("--dataset", required=True, help="Dataset in the store (ingested first).")
+@click.option(
+    "--from",
+    "source",
+    required=True,
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="Directory of released feature files, <feature_stem>.npy or .npz per video.",
+)
+@store_option
+@click.option(
+    "--dim", type=int, default=None, help="Expected feature dim (default: the first file's)."
+)
+@click.option(
+    "--chunk-frames", type=int, default=128, show_default=True, help="Rows per inner chunk."
+)
+@click.option("--shard-frames", type=int, default=16384, show_default=True, help="Rows per shard.")
+@click.option("--scheduler", type=click.Choice(SCHEDULERS), default="threads", show_default=True)
+@click.option("--address", default=None, help="tcp://host:port of a dask scheduler (distributed).")
+@click.option("--workers", type=int, default=None, help="Local workers (default: one per core).")
+@user_errors
+def import_(
+    dataset: str,
+    source: Path,
+    store_url: str,
+    dim: int | None,
+    chunk_frames: int,
+    shard_frames: int,
+    scheduler: str,
+    address: str | None,
+    workers: int | None,
+) -> None:
+    """Import released per-video feature files (S3D pickled dicts, .npy, .npz).
+
+    Files are matched to videos by the videos table's feature_stem, checked (shape, dtype,
+    dim, no NaN/inf), and written to one concatenated float32 array with offsets. Pickled
+    files are read with a restricted unpickler: numpy arrays and plain containers only.
+    Re-running an unchanged import does nothing; an interrupted one resumes.
+
+    \b
+    Example:
+      clad-data features import --dataset crosstask --from processed_data \\
+          --store features.zarr --scheduler processes --workers 2
+    """
+    from pipeline.distributed import SchedulerConfig
+    from pipeline.features.importer import ImportConfig, import_features
+    from pipeline.store import Store
+
+    try:
+        sched = SchedulerConfig(scheduler, address=address, workers=workers)
+        config = ImportConfig(
+            dataset,
+            source,
+            dim=dim,
+            chunk_frames=chunk_frames,
+            shard_frames=shard_frames,
+            scheduler=sched,
+        )
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from exc
+    result = import_features(Store(store_url), config)
+    if result.skipped:
+        click.echo(f"{dataset}: features are up to date (nothing written)")
+        return
+    click.echo(
+        f"{dataset}: {result.with_features}/{result.n_videos} videos, {result.total_frames} "
+        f"frames x {result.dim} (shards: {result.written_units} written, "
+        f"{result.resumed_units} resumed)"
+    )
+    if result.missing:
+        shown = ", ".join(result.missing[:SHOW_MISSING])
+        more = (
+            f" and {len(result.missing) - SHOW_MISSING} more"
+            if len(result.missing) > SHOW_MISSING
+            else ""
+        )
+        click.echo(f"  {len(result.missing)} videos without features: {shown}{more}")
+    if result.steps.from_files:
+        click.echo(
+            f"  steps taken from {result.steps.from_files} files; "
+            f"{len(result.steps.disagreements)} disagree with the csvs (listed in the manifest)"
+        )
+
+
+# ``features encode`` is written separately; register it once its module exists
+if importlib.util.find_spec("pipeline.commands.features_encode") is not None:
+    features.add_command(importlib.import_module("pipeline.commands.features_encode").encode)

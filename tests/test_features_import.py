@@ -1,0 +1,222 @@
+"""``features import`` on tiny real stores: layout, checks, no-op, invalidation, crash and resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from features_helpers import frames_for, write_files, write_malicious, write_s3d, write_tables
+
+from pipeline.cli import main
+from pipeline.distributed import SchedulerConfig
+from pipeline.features.importer import KILL_AFTER_ENV, ImportConfig, import_features
+from pipeline.store import StageRecord, Store
+from schemas import InputError
+
+LENGTHS = [50, 0, 33, 70, 5, 41]  # video 1 has no file
+SMALL = {"chunk_frames": 8, "shard_frames": 32}  # 7 shards for 199 frames
+
+
+def _config(source: Path, workers: int = 2, **kw) -> ImportConfig:
+    return ImportConfig(
+        "toy", source, scheduler=SchedulerConfig("threads", workers=workers), **{**SMALL, **kw}
+    )
+
+
+def _read(store: Store) -> tuple[np.ndarray, np.ndarray]:
+    group = store.group("toy", mode="r")
+    return group["features"][:], group["offsets"][:]
+
+
+@pytest.fixture(params=["disk", "memory"])
+def store(request, tmp_path) -> Store:
+    if request.param == "disk":
+        return Store(tmp_path / "s.zarr")
+    return Store(f"memory://{uuid.uuid4().hex}/s.zarr")
+
+
+def test_import_concatenates_in_video_order_and_fills_n_frames(store, tmp_path):
+    ids = write_tables(store, "toy", LENGTHS)
+    files = write_files(tmp_path / "feat", LENGTHS)
+    result = import_features(store, _config(tmp_path / "feat"))
+    features, offsets = _read(store)
+    assert offsets.tolist() == np.concatenate([[0], np.cumsum(LENGTHS)]).tolist()
+    for row in range(len(LENGTHS)):
+        expected = files.get(f"t0_v{row:03d}", np.zeros((0, 8), np.float32))
+        assert np.array_equal(features[offsets[row] : offsets[row + 1]], expected)
+    assert result.missing == (ids[1],) and result.total_frames == sum(LENGTHS) and result.dim == 8
+    videos = store.read_table("toy", "videos")
+    assert videos.column("n_frames").to_pylist() == [n or None for n in LENGTHS]
+    assert store.table_metadata("toy", "videos")["drop_rule"] == "none"  # preserved
+    entry = store.manifest("toy")["features"]
+    assert entry["upstream"] == {"ingest": store.stage_digest("toy", "ingest")}
+    assert sorted(entry["inputs"]) == sorted(f"{stem}.npy" for stem in files)
+    assert entry["report"]["missing"] == [ids[1]]
+    assert store.group("toy", mode="r")["features"].shards == (32, 8)
+
+
+def test_rerun_is_a_noop_and_a_changed_file_invalidates(tmp_path):
+    store = Store(tmp_path / "s.zarr")
+    write_tables(store, "toy", LENGTHS)
+    write_files(tmp_path / "feat", LENGTHS)
+    first = import_features(store, _config(tmp_path / "feat"))
+    stamp = (
+        store.manifest("toy")["features"]["time"],
+        os.stat(tmp_path / "s.zarr/toy/manifest.json").st_mtime_ns,
+    )
+    again = import_features(store, _config(tmp_path / "feat"))
+    assert again.skipped and not first.skipped and again.missing == first.missing
+    assert os.stat(tmp_path / "s.zarr/toy/manifest.json").st_mtime_ns == stamp[1]
+    changed = frames_for(99, 20, 8)
+    write_s3d(tmp_path / "feat/t0_v002.npy", changed)
+    third = import_features(store, _config(tmp_path / "feat"))
+    features, offsets = _read(store)
+    assert not third.skipped and np.array_equal(features[offsets[2] : offsets[3]], changed)
+    assert store.read_table("toy", "videos").column("n_frames")[2].as_py() == 20
+    # a changed upstream stage also invalidates the import
+    store.commit("toy", StageRecord("ingest", inputs={"raw": "other"}, params={}))
+    assert not import_features(store, _config(tmp_path / "feat")).skipped
+
+
+@pytest.mark.parametrize(
+    ("corrupt", "message"),
+    [
+        (
+            lambda p: write_s3d(p, np.full((5, 8), np.nan, np.float32)),
+            r"t0_v003\.npy \[frames_features\]: non-finite value nan at frame 0",
+        ),
+        (
+            lambda p: write_s3d(p, frames_for(3, 5, 6)),
+            r"t0_v003\.npy \[frames_features\]: feature dim 6, expected 8",
+        ),
+        (
+            lambda p: write_malicious(p, p.with_suffix(".ran")),
+            r"t0_v003\.npy \[pickle\]: refused to unpickle global (posix|os)\.system",
+        ),
+    ],
+    ids=["nan", "dim", "pickle"],
+)
+def test_bad_file_fails_before_anything_is_written(tmp_path, corrupt, message):
+    store = Store(tmp_path / "s.zarr")
+    write_tables(store, "toy", LENGTHS)
+    write_files(tmp_path / "feat", LENGTHS)
+    corrupt(tmp_path / "feat/t0_v003.npy")
+    with pytest.raises(InputError, match=message):
+        import_features(store, _config(tmp_path / "feat"))
+    assert "features" not in store.manifest("toy")
+    assert "features" not in store.group("toy")
+    assert not (tmp_path / "feat/t0_v003.ran").exists()
+
+
+def test_no_matching_file_is_an_error(tmp_path):
+    store = Store(tmp_path / "s.zarr")
+    write_tables(store, "toy", LENGTHS)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match=r"empty \[--from\]: no file matches"):
+        import_features(store, _config(tmp_path / "empty"))
+
+
+def test_niv_file_steps_replace_the_csv_steps_and_disagreements_are_reported(tmp_path):
+    store = Store(tmp_path / "s.zarr")
+    ids = write_tables(store, "toy", [6, 6, 6])
+    source = tmp_path / "feat"
+    source.mkdir()
+    agree = {
+        "steps_ids": np.array([0, 1]),
+        "steps_starts": np.array([0.5, 2.25]),
+        "steps_ends": np.array([2.0, 3.75]),
+    }
+    scaled = {k: (v * 25 / 30 if k != "steps_ids" else v) for k, v in agree.items()}
+    other = {
+        "steps_ids": np.array([2]),
+        "steps_starts": np.array([1.0]),
+        "steps_ends": np.array([3.0]),
+    }
+    for row, steps in enumerate([agree, scaled, other]):
+        write_s3d(
+            source / f"t0_v{row:03d}.npy",
+            frames_for(row, 6, 8),
+            {"num_steps": len(steps["steps_ids"]), **steps},
+        )
+    result = import_features(store, _config(source))
+    assert result.steps.from_files == 3
+    assert set(result.steps.disagreements) == {ids[1], ids[2]}
+    assert "end ratio 0.833" in result.steps.disagreements[ids[1]]
+    assert "1 steps in the file, 2 in the csv" in result.steps.disagreements[ids[2]]
+    steps = store.read_table("toy", "steps").to_pylist()
+    assert [(s["video_id"], s["action_index"]) for s in steps][-1] == (ids[2], 2)
+    assert store.manifest("toy")["features"]["report"]["steps"]["n_disagreements"] == 2
+
+
+_CRASHING_RUN = """
+import sys
+from pathlib import Path
+from pipeline.distributed import SchedulerConfig
+from pipeline.features.importer import ImportConfig, import_features
+from pipeline.store import Store
+config = ImportConfig("toy", Path(sys.argv[2]), chunk_frames=8, shard_frames=32,
+                      scheduler=SchedulerConfig("threads", workers=2))
+import_features(Store(sys.argv[1]), config)
+"""
+
+
+def test_kill_9_mid_import_then_rerun_resumes_and_equals_a_clean_run(tmp_path):
+    crashed, clean = Store(tmp_path / "crashed.zarr"), Store(tmp_path / "clean.zarr")
+    for store in (crashed, clean):
+        write_tables(store, "toy", LENGTHS)
+    write_files(tmp_path / "feat", LENGTHS)
+    env = {**os.environ, KILL_AFTER_ENV: "3"}
+    proc = subprocess.run(
+        [sys.executable, "-c", _CRASHING_RUN, crashed.root, str(tmp_path / "feat")],
+        env=env,
+        capture_output=True,
+        timeout=120,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
+    assert "features" not in crashed.manifest("toy")  # readers see no committed features
+    marker = json.loads((tmp_path / "crashed.zarr/toy/features/zarr.json").read_text())
+    assert len(marker["attributes"]["clad.import"]["done"]) >= 3
+    resumed = import_features(crashed, _config(tmp_path / "feat"))
+    assert resumed.resumed_units >= 3 and resumed.resumed_units + resumed.written_units == 7
+    import_features(clean, _config(tmp_path / "feat", workers=1))
+    for got, want in zip(_read(crashed), _read(clean), strict=True):
+        assert np.array_equal(got, want)
+    assert crashed.read_table("toy", "videos").equals(clean.read_table("toy", "videos"))
+
+
+def test_cli_import_writes_the_store_and_reports_errors_in_one_line(tmp_path):
+    store = Store(tmp_path / "s.zarr")
+    write_tables(store, "toy", LENGTHS)
+    write_files(tmp_path / "feat", LENGTHS)
+    args = [
+        "features",
+        "import",
+        "--dataset",
+        "toy",
+        "--from",
+        str(tmp_path / "feat"),
+        "--store",
+        store.root,
+    ]
+    result = CliRunner().invoke(
+        main, [*args, "--shard-frames", "64", "--chunk-frames", "16", "--workers", "2"]
+    )
+    assert result.exit_code == 0, result.output
+    assert (
+        "5/6 videos, 199 frames x 8" in result.output
+        and "1 videos without features: v001" in result.output
+    )
+    assert store.group("toy", mode="r")["features"].shards == (64, 8)
+    again = CliRunner().invoke(main, [*args, "--shard-frames", "64", "--chunk-frames", "16"])
+    assert "up to date" in again.output
+    bad = CliRunner().invoke(main, [*args, "--dim", "7"])
+    assert bad.exit_code == 1 and "feature dim 8, expected 7 (--dim)" in bad.output
+    assert "Traceback" not in bad.output and len(bad.output.strip().splitlines()) == 1
