@@ -1,0 +1,465 @@
+"""A simulated CrossTask-like release: the default dataset of the demo and of tests.
+
+The world has structure, so that planning is learnable and language helps:
+
+- each task has an ordered *grammar* of steps; some steps are optional (left out of a video with
+  ``p_skip``), adjacent steps sometimes trade places (``p_swap``) and a step is sometimes done
+  again right after itself (``p_repeat``). A few step names are shared by two tasks, so the merged
+  action vocabulary is smaller than the number of (task, step) pairs, as in CrossTask;
+- steps take time (a typical duration per task-step, varied per video) with pauses between them;
+- the feature of second ``i`` (centre ``i + 0.5``) mixes the *appearance* of the step in
+  progress, the cumulative *state* of the distinct actions completed so far, the task's *scene*,
+  a *video* nuisance, and per-second noise (every vector has norm about 1 before its weight);
+- the action text embeddings are the step appearances plus noise: video and text share one space,
+  as S3D's joint video-text space does.
+
+Everything comes from one ``numpy`` ``SeedSequence``: the world from its first child, each video
+from its own child, and files are written in sorted order without timestamps, so the same seed
+gives byte-identical files.
+
+Files under ``out``, in the layouts of the real downloads: ``crosstask_release/`` (
+``tasks_primary.txt``, ``videos.csv``, ``videos_val.csv``, ``annotations/<task>_<vid>.csv``),
+``processed_data/<task>_<vid>.npy`` (a pickled ``{"frames_features": float32 [n_seconds, D]}``
+as in the PDPP release), ``act_lang_emb.npz`` (``ids`` = action index + 1, ``emb`` float32
+[A, D]), ``split.txt`` (a stratified train/test split for ``ingest --split FILE``) and
+``simulation.json`` (the config, the version, the grammars and statistics).
+
+The action order is CrossTask's merged-vocabulary rule (that of ``actions_one_hot.json``): step
+names in order of first appearance, tasks in ``tasks_primary.txt`` order, steps in list order.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import uuid
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import __version__
+from schemas import InputError
+
+RELEASE_DIR = "crosstask_release"
+FEATURES_DIR = "processed_data"
+TEXT_FILE = "act_lang_emb.npz"
+RECORD_FILE = "simulation.json"
+SPLIT_FILE = "split.txt"
+
+# Names the generator draws from: tasks, the step names two tasks may share, and the verbs and
+# objects that make every other step name. Text encoders see these strings.
+TASK_NAMES = (
+    "Make Pancakes", "Make Lemonade", "Grill Steak", "Make Fried Rice", "Build Shelves",
+    "Change Bike Tire", "Make Tea", "Make Salad", "Bake Bread", "Repot Plant", "Jack Up Car",
+    "Make Smoothie", "Paint Wall", "Make Omelette", "Clean Shoes", "Make Pizza", "Make Coffee",
+    "Fix Faucet", "Make Sandwich", "Wrap Gift",
+)  # fmt: skip
+SHARED_NAMES = (
+    "stir mixture", "pour water", "add salt", "add onion", "cut tomato", "wash hands",
+    "tighten screw", "wipe surface", "add sugar", "heat pan", "pour milk", "add cheese",
+)  # fmt: skip
+VERBS = (
+    "open", "close", "cut", "peel", "whisk", "pour", "place", "remove", "attach", "mix", "press",
+    "fold", "rinse", "season", "measure", "spread", "flip", "sand", "pump", "lift",
+)  # fmt: skip
+OBJECTS = (
+    "lid", "box", "bowl", "board", "lever", "bolt", "dough", "batter", "leaves", "bag", "valve",
+    "wheel", "frame", "pot", "jar", "sheet", "cup", "filter", "handle", "tray", "crust", "stem",
+    "brush", "tube",
+)  # fmt: skip
+ID_ALPHABET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789"
+
+
+@dataclass(frozen=True)
+class SimulateConfig:
+    """Settings of one simulated release; the defaults are the demo's dataset."""
+
+    out: Path  # directory to create (not recorded: the files do not depend on it)
+    seed: int = 0  # the one seed of everything
+    tasks: int = 6  # number of tasks C (at most len(TASK_NAMES))
+    videos_per_task: int = 40
+    steps_per_task: tuple[int, int] = (6, 9)  # grammar length range, inclusive
+    steps_per_video: tuple[int, int] = (4, 9)  # annotated segments per video, inclusive
+    shared_steps: int = 4  # step names used by two tasks (merged into one action)
+    p_optional: float = 0.35  # chance that a grammar step is optional
+    p_skip: float = 0.5  # chance that a video leaves an optional step out
+    p_swap: float = 0.08  # chance that two adjacent steps trade places
+    p_repeat: float = 0.08  # chance that a step is done again right after itself
+    step_seconds: tuple[float, float] = (6.0, 20.0)  # range of a task-step's typical duration
+    gap_seconds: float = 4.0  # mean pause between steps, and before the first / after the last
+    dim: int = 512  # feature and text dimension (S3D's 512)
+    step_weight: float = 1.0  # appearance of the step in progress
+    state_weight: float = 0.8  # cumulative state of the completed actions
+    scene_weight: float = 0.6  # the task's scene
+    video_weight: float = 0.8  # the video's nuisance (lighting, camera, person)
+    frame_noise: float = 6.0  # per-second noise; the main difficulty knob
+    text_noise: float = 0.6  # noise of a text embedding around its step appearance
+    val_fraction: float = 0.15  # share of each task's videos listed in videos_val.csv
+    test_fraction: float = 0.3  # share of each task's videos marked test in split.txt
+    overwrite: bool = False  # replace an existing, non-empty ``out``
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out", Path(self.out))
+        _check_range("steps_per_task", self.steps_per_task, 1)
+        _check_range("steps_per_video", self.steps_per_video, 1)
+        _check_range("step_seconds", self.step_seconds, 1.0)
+        if not 1 <= self.tasks <= len(TASK_NAMES):
+            raise ValueError(f"tasks: must be 1..{len(TASK_NAMES)}, got {self.tasks}")
+        if self.videos_per_task < 1 or self.dim < 2:
+            raise ValueError("videos_per_task and dim: must be >= 1 and >= 2")
+        # at most the shortest grammar's length, so every task has room for every shared name
+        most = 0 if self.tasks == 1 else min(len(SHARED_NAMES), self.steps_per_task[0])
+        if not 0 <= self.shared_steps <= most:
+            raise ValueError(f"shared_steps: must be 0..{most} for these tasks and grammars")
+        if self.steps_per_video[0] > self.steps_per_task[1]:
+            raise ValueError("steps_per_video: its minimum exceeds the longest grammar")
+        for name in ("p_optional", "p_skip", "p_swap", "p_repeat", "val_fraction", "test_fraction"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name}: must be in [0, 1), got {getattr(self, name)}")
+        for name in ("gap_seconds", "step_weight", "state_weight", "scene_weight",
+                     "video_weight", "frame_noise", "text_noise"):  # fmt: skip
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+
+    def to_json(self) -> dict[str, Any]:
+        """The settings that determine the files (everything but ``out`` and ``overwrite``)."""
+        record = asdict(self)
+        del record["out"], record["overwrite"]
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in record.items()}
+
+
+def _check_range(name: str, value: tuple[float, float], low: float) -> None:
+    if len(value) != 2 or not low <= value[0] <= value[1]:
+        raise ValueError(f"{name}: must be (min, max) with {low} <= min <= max, got {value}")
+
+
+@dataclass(frozen=True)
+class Task:
+    """One task of the world: its native id, name and grammar."""
+
+    key: str  # CrossTask-style numeric id, e.g. "52907"
+    name: str
+    steps: tuple[str, ...]  # step names in grammar order (step number = position + 1)
+    optional: tuple[bool, ...]  # per step: may a video leave it out
+    typical_seconds: tuple[float, ...]  # per step: typical duration
+
+
+@dataclass(frozen=True)
+class World:
+    """The tasks and the vectors that features and texts are made of (each row norm ~1)."""
+
+    tasks: tuple[Task, ...]
+    actions: tuple[str, ...]  # merged vocabulary: step names in first-appearance order
+    appearance: np.ndarray  # [A, D] what a step looks like while it is done
+    effect: np.ndarray  # [A, D] how a completed action changes the scene
+    scene: np.ndarray  # [C, D] what a task's setting looks like
+
+    def action_of(self, task: int, step: int) -> int:
+        """Action index of step ``step`` (0-based) of task ``task``."""
+        return self.actions.index(self.tasks[task].steps[step])
+
+
+@dataclass(frozen=True)
+class Video:
+    """One simulated video: its annotated segments and its features."""
+
+    task: int  # task index
+    video_id: str
+    steps: tuple[int, ...]  # 0-based step numbers into the task's grammar, in temporal order
+    starts: tuple[float, ...]  # seconds
+    ends: tuple[float, ...]
+    features: np.ndarray  # float32 [n_seconds, D]
+
+
+@dataclass(frozen=True)
+class SimulateResult:
+    """Where the release was written, and what it holds."""
+
+    out: Path
+    release_dir: Path  # pass to ``clad-data ingest crosstask --raw``
+    features_dir: Path  # pass to ``clad-data features import --from``
+    text_file: Path  # pass to ``clad-data text --encoder import --from``
+    n_tasks: int
+    n_actions: int  # merged vocabulary size A
+    n_task_steps: int  # (task, step) pairs, >= n_actions
+    n_videos: int
+    n_val_videos: int
+    steps_per_video: tuple[int, int, float]  # min, max, mean
+    seconds_per_video: tuple[int, int, float]  # min, max, mean
+    n_frames: int  # total feature frames
+
+
+def _unit(rng: np.random.Generator, rows: int, dim: int) -> np.ndarray:
+    """Random vectors of norm about 1 (float64 [rows, dim])."""
+    return rng.standard_normal((rows, dim)) / np.sqrt(dim)
+
+
+def build_world(config: SimulateConfig, rng: np.random.Generator) -> World:
+    """Tasks, grammars, the merged vocabulary and the appearance / effect / scene vectors."""
+    names = rng.permutation(len(TASK_NAMES))[: config.tasks]
+    lengths = rng.integers(config.steps_per_task[0], config.steps_per_task[1] + 1, config.tasks)
+    per_task: list[list[str]] = [[] for _ in range(config.tasks)]
+    for shared in rng.permutation(len(SHARED_NAMES))[: config.shared_steps]:
+        free = [t for t in range(config.tasks) if len(per_task[t]) < lengths[t]]
+        for t in rng.choice(free, size=2, replace=False):
+            per_task[t].append(SHARED_NAMES[shared])
+    pairs = rng.permutation(len(VERBS) * len(OBJECTS))
+    own = (f"{VERBS[p // len(OBJECTS)]} {OBJECTS[p % len(OBJECTS)]}" for p in pairs)
+    tasks = []
+    for t in range(config.tasks):
+        while len(per_task[t]) < lengths[t]:
+            per_task[t].append(next(own))
+        steps = tuple(per_task[t][i] for i in rng.permutation(lengths[t]))
+        optional = rng.random(lengths[t]) < config.p_optional
+        typical = rng.uniform(*config.step_seconds, size=lengths[t])
+        key = str(10000 + 997 * t + int(rng.integers(997)))  # distinct 5-digit ids
+        tasks.append(Task(key, TASK_NAMES[names[t]], steps, tuple(map(bool, optional)),
+                          tuple(float(round(s, 2)) for s in typical)))  # fmt: skip
+    actions = tuple(dict.fromkeys(s for task in tasks for s in task.steps))
+    n = len(actions)
+    return World(
+        tasks=tuple(tasks),
+        actions=actions,
+        appearance=_unit(rng, n, config.dim),
+        effect=_unit(rng, n, config.dim),
+        scene=_unit(rng, config.tasks, config.dim),
+    )
+
+
+def sample_steps(config: SimulateConfig, task: Task, rng: np.random.Generator) -> list[int]:
+    """A video's step sequence drawn from the task grammar (rejection to the length range)."""
+    low, high = config.steps_per_video
+    for _ in range(1000):
+        keep = [
+            i for i, opt in enumerate(task.optional) if not (opt and rng.random() < config.p_skip)
+        ]
+        i = 0
+        while i + 1 < len(keep):  # disjoint adjacent swaps
+            if rng.random() < config.p_swap:
+                keep[i], keep[i + 1] = keep[i + 1], keep[i]
+                i += 1
+            i += 1
+        seq = [s for s in keep for _ in range(2 if rng.random() < config.p_repeat else 1)]
+        if low <= len(seq) <= high:
+            return seq
+    raise ValueError(f"steps_per_video: task {task.name!r} rarely yields {low}..{high} steps")
+
+
+def sample_video(
+    config: SimulateConfig, world: World, task: int, video_id: str, rng: np.random.Generator
+) -> Video:
+    """Segments (durations and pauses) and the per-second features of one video."""
+    spec = world.tasks[task]
+    steps = sample_steps(config, spec, rng)
+    starts, ends = [], []
+    clock = 1.0 + rng.exponential(config.gap_seconds)
+    for s in steps:
+        length = max(1.0, spec.typical_seconds[s] * rng.lognormal(0.0, 0.25))
+        starts.append(round(clock, 2))
+        ends.append(round(clock + length, 2))
+        clock = ends[-1] + rng.exponential(config.gap_seconds)
+    n_seconds = int(np.ceil(ends[-1] + 2.0 + rng.exponential(config.gap_seconds)))
+    actions = [world.action_of(task, s) for s in steps]
+    features = _features(config, world, task, actions, starts, ends, n_seconds, rng)
+    return Video(task, video_id, tuple(steps), tuple(starts), tuple(ends), features)
+
+
+def _features(
+    config: SimulateConfig,
+    world: World,
+    task: int,
+    actions: list[int],
+    starts: list[float],
+    ends: list[float],
+    n_seconds: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """float32 [n_seconds, D]: step + state + scene + video + noise at each second's centre."""
+    centre = np.arange(n_seconds) + 0.5
+    out = config.scene_weight * world.scene[task] + config.video_weight * _unit(rng, 1, config.dim)
+    out = np.repeat(out, n_seconds, axis=0)
+    done = np.zeros((n_seconds, len(world.actions)), dtype=bool)
+    for a, start, end in zip(actions, starts, ends, strict=True):
+        inside = (centre >= start) & (centre < end)
+        look = world.appearance[a] + 0.3 * _unit(rng, 1, config.dim)[0]  # this instance's look
+        out[inside] += config.step_weight * look
+        done[centre >= end, a] = True
+    # the state is the normalised sum of the effects of the distinct actions done so far
+    scale = 1.0 / np.sqrt(len(world.tasks[task].steps))
+    out += config.state_weight * scale * (done @ world.effect)
+    out += config.frame_noise * _unit(rng, n_seconds, config.dim)
+    return out.astype(np.float32)
+
+
+def text_embeddings(config: SimulateConfig, world: World, rng: np.random.Generator) -> np.ndarray:
+    """float32 [A, D]: each action's appearance plus noise (one shared video-text space)."""
+    noise = config.text_noise * _unit(rng, len(world.actions), config.dim)
+    return (world.appearance + noise).astype(np.float32)
+
+
+def simulate(config: SimulateConfig) -> SimulateResult:
+    """Write the release under ``config.out``: staged in a sibling directory, then renamed."""
+    out = config.out
+    if out.exists() and any(out.iterdir()) and not config.overwrite:
+        raise InputError(out, "exists and is not empty (--overwrite replaces it)", "out")
+    root = np.random.SeedSequence(config.seed)
+    world_seq, text_seq, ids_seq, val_seq, split_seq, videos_seq = root.spawn(6)
+    world = build_world(config, np.random.default_rng(world_seq))
+    ids = _video_ids(config, np.random.default_rng(ids_seq))
+    stage = out.parent / f".{out.name}.{uuid.uuid4().hex[:8]}.tmp"
+    try:
+        videos = _write_videos(config, world, ids, videos_seq, stage)
+        val = _write_release(
+            config, world, videos, stage / RELEASE_DIR, np.random.default_rng(val_seq)
+        )
+        emb = text_embeddings(config, world, np.random.default_rng(text_seq))
+        _write_split(config, world, videos, stage / SPLIT_FILE, np.random.default_rng(split_seq))
+        _write_npz(stage / TEXT_FILE, ids=np.arange(1, len(emb) + 1, dtype=np.int64), emb=emb)
+        result = _result(config, world, videos, val)
+        _write_record(stage / RECORD_FILE, config, world, result)
+        if out.exists():
+            shutil.rmtree(out)
+        stage.rename(out)
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage)
+    return result
+
+
+def _video_ids(config: SimulateConfig, rng: np.random.Generator) -> list[list[str]]:
+    """Distinct 11-character YouTube-like ids, ``[task][video]``."""
+    n = config.tasks * config.videos_per_task
+    seen: dict[str, None] = {}
+    while len(seen) < n:
+        seen["".join(rng.choice(list(ID_ALPHABET), 11))] = None
+    flat = list(seen)
+    k = config.videos_per_task
+    return [flat[t * k : (t + 1) * k] for t in range(config.tasks)]
+
+
+def _write_videos(
+    config: SimulateConfig,
+    world: World,
+    ids: list[list[str]],
+    videos_seq: np.random.SeedSequence,
+    stage: Path,
+) -> list[Video]:
+    """Sample every video from its own seed and save its feature file; annotations come later."""
+    (stage / FEATURES_DIR).mkdir(parents=True)
+    seeds = videos_seq.spawn(config.tasks * config.videos_per_task)
+    videos = []
+    jobs = [(t, v) for t in range(config.tasks) for v in range(config.videos_per_task)]
+    for (t, v), seed in tqdm(list(zip(jobs, seeds, strict=True)), desc="simulate", unit="video"):
+        video = sample_video(config, world, t, ids[t][v], np.random.default_rng(seed))
+        path = stage / FEATURES_DIR / f"{world.tasks[t].key}_{video.video_id}.npy"
+        np.save(path, {"frames_features": video.features}, allow_pickle=True)
+        videos.append(video)
+    return videos
+
+
+def _write_release(
+    config: SimulateConfig,
+    world: World,
+    videos: list[Video],
+    release: Path,
+    rng: np.random.Generator,
+) -> int:
+    """The CrossTask release files; returns the number of videos listed in videos_val.csv."""
+    (release / "annotations").mkdir(parents=True)
+    records = [
+        f"{t.key}\n{t.name}\nhttps://www.wikihow.com/{t.name.replace(' ', '-')}\n"
+        f"{len(t.steps)}\n{','.join(t.steps)}\n\n"
+        for t in world.tasks
+    ]
+    (release / "tasks_primary.txt").write_text("".join(records))
+    rows = []
+    for video in videos:
+        key = world.tasks[video.task].key
+        lines = [
+            f"{s + 1},{a:.2f},{b:.2f}\n"
+            for s, a, b in zip(video.steps, video.starts, video.ends, strict=True)
+        ]
+        (release / "annotations" / f"{key}_{video.video_id}.csv").write_text("".join(lines))
+        rows.append(f"{key},{video.video_id},https://www.youtube.com/watch?v={video.video_id}\n")
+    (release / "videos.csv").write_text("".join(rows))
+    # the official validation list: a fixed share of each task's videos, like CrossTask's
+    k = config.videos_per_task
+    n_val = int(round(config.val_fraction * k))
+    val = [
+        rows[t * k + int(i)]
+        for t in range(config.tasks)
+        for i in sorted(rng.permutation(k)[:n_val])
+    ]
+    (release / "videos_val.csv").write_text("".join(val))
+    return len(val)
+
+
+def _write_split(
+    config: SimulateConfig, world: World, videos: list[Video], path: Path, rng: np.random.Generator
+) -> None:
+    """A stratified train/test split file for ``ingest --split FILE``: ``<task>_<vid>,SPLIT``."""
+    k = config.videos_per_task
+    n_test = int(round(config.test_fraction * k))
+    lines = []
+    for t in range(config.tasks):
+        test = set(rng.permutation(k)[:n_test].tolist())
+        for v in range(k):
+            video = videos[t * k + v]
+            lines.append(
+                f"{world.tasks[t].key}_{video.video_id},{'test' if v in test else 'train'}\n"
+            )
+    path.write_text("# simulated release: a stratified random split\n" + "".join(lines))
+
+
+def _write_npz(path: Path, **arrays: np.ndarray) -> None:
+    """Like ``np.savez`` but byte-reproducible: zip entries carry a fixed timestamp."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as archive:
+        for name in sorted(arrays):
+            buffer = io.BytesIO()
+            np.lib.format.write_array(
+                buffer, np.ascontiguousarray(arrays[name]), allow_pickle=False
+            )
+            archive.writestr(
+                zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buffer.getvalue()
+            )
+
+
+def _result(
+    config: SimulateConfig, world: World, videos: list[Video], n_val: int
+) -> SimulateResult:
+    lengths = np.array([len(v.steps) for v in videos])
+    seconds = np.array([len(v.features) for v in videos])
+    return SimulateResult(
+        out=config.out,
+        release_dir=config.out / RELEASE_DIR,
+        features_dir=config.out / FEATURES_DIR,
+        text_file=config.out / TEXT_FILE,
+        n_tasks=len(world.tasks),
+        n_actions=len(world.actions),
+        n_task_steps=sum(len(t.steps) for t in world.tasks),
+        n_videos=len(videos),
+        n_val_videos=n_val,
+        steps_per_video=(int(lengths.min()), int(lengths.max()), round(float(lengths.mean()), 3)),
+        seconds_per_video=(int(seconds.min()), int(seconds.max()), round(float(seconds.mean()), 3)),
+        n_frames=int(seconds.sum()),
+    )
+
+
+def _write_record(path: Path, config: SimulateConfig, world: World, result: SimulateResult) -> None:
+    """simulation.json: what made the files, the grammars (the ground truth) and statistics."""
+    stats = {k: v for k, v in asdict(result).items() if not isinstance(v, Path)}
+    record = {
+        "generator": "pipeline.simulate",
+        "version": __version__,
+        "numpy": np.__version__,
+        "config": config.to_json(),
+        "tasks": [asdict(t) for t in world.tasks],
+        "actions": list(world.actions),
+        "stats": stats,
+    }
+    path.write_text(json.dumps(record, indent=2) + "\n")

@@ -1,0 +1,179 @@
+"""The simulated release: determinism, layout, statistics, grammar adherence, alignment."""
+
+from __future__ import annotations
+
+import json
+from itertools import pairwise
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from pipeline.cli import main
+from pipeline.simulate import SimulateConfig, simulate
+from schemas import InputError
+
+TINY = {"tasks": 2, "videos_per_task": 3, "dim": 16}
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def release(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Default difficulty and dimension, fewer videos (a second or two)."""
+    out = tmp_path_factory.mktemp("sim") / "release"
+    simulate(SimulateConfig(out=out, videos_per_task=12))
+    return out
+
+
+def _read(release: Path) -> tuple[list[dict], list[str], list[tuple[int, str, list[list[float]]]]]:
+    """Tasks from simulation.json, actions, and per video (task index, video id, rows)."""
+    record = json.loads((release / "simulation.json").read_text())
+    tasks, raw = record["tasks"], release / "crosstask_release"
+    index = {t["key"]: i for i, t in enumerate(tasks)}
+    videos = []
+    for line in (raw / "videos.csv").read_text().splitlines():
+        key, vid, _ = line.split(",")
+        rows = (raw / "annotations" / f"{key}_{vid}.csv").read_text().split()
+        videos.append((index[key], vid, [[float(x) for x in r.split(",")] for r in rows]))
+    return tasks, record["actions"], videos
+
+
+def follows_grammar(steps: list[int], optional: list[bool]) -> bool:
+    """Steps (1-based) = the grammar with optional steps left out, disjoint adjacent swaps,
+    and immediate repeats."""
+    collapsed = [s for i, s in enumerate(steps) if i == 0 or s != steps[i - 1]]
+    ordered = sorted(collapsed)
+    required = {i + 1 for i, opt in enumerate(optional) if not opt}
+    if len(set(collapsed)) != len(collapsed) or not required <= set(collapsed):
+        return False
+    i = 0
+    while i < len(collapsed):
+        if collapsed[i] == ordered[i]:
+            i += 1
+        elif i + 1 < len(collapsed) and (collapsed[i], collapsed[i + 1]) == (
+            ordered[i + 1],
+            ordered[i],
+        ):
+            i += 2
+        else:
+            return False
+    return True
+
+
+def test_grammar_checker_rejects_what_the_grammar_cannot_make() -> None:
+    assert follows_grammar([1, 3, 2, 2, 4], [False, False, False, False])
+    assert not follows_grammar([3, 1, 2], [False, False, False])  # a rotation, not a swap
+    assert not follows_grammar([1, 2, 1], [False, False])  # a repeat that is not immediate
+    assert not follows_grammar([1, 3], [False, False, False])  # a required step left out
+
+
+def test_same_seed_gives_byte_identical_files(tmp_path: Path) -> None:
+    first = simulate(SimulateConfig(out=tmp_path / "a", seed=3, **TINY))
+    simulate(SimulateConfig(out=tmp_path / "b", seed=3, **TINY))
+    simulate(SimulateConfig(out=tmp_path / "c", seed=4, **TINY))
+    a, b, c = (_files(tmp_path / name) for name in "abc")
+    assert len(a) == 2 * 3 * 2 + 6 and a == b
+    assert a != c
+    assert first.n_videos == 6 and sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "c"]
+
+
+def test_layout_matches_the_crosstask_release(release: Path) -> None:
+    raw = release / "crosstask_release"
+    records = raw.joinpath("tasks_primary.txt").read_text().strip().split("\n\n")
+    assert len(records) == 6
+    for record in records:
+        key, name, url, count, steps = record.split("\n")
+        assert key.isdigit() and url.startswith("https://") and int(count) == len(steps.split(","))
+    videos = raw.joinpath("videos.csv").read_text().splitlines()
+    val = raw.joinpath("videos_val.csv").read_text().splitlines()
+    assert len(videos) == 72 and set(val) < set(videos) and len(val) == 6 * 2
+    split = [line.split(",") for line in release.joinpath("split.txt").read_text().splitlines()[1:]]
+    assert len(split) == 72 and sum(s == "test" for _, s in split) == 6 * 4
+    key, vid = videos[0].split(",")[:2]
+    data = np.load(release / "processed_data" / f"{key}_{vid}.npy", allow_pickle=True).item()
+    assert list(data) == ["frames_features"]
+    frames = data["frames_features"]
+    assert frames.dtype == np.float32 and frames.shape[1] == 512
+    last_end = float(
+        raw.joinpath("annotations", f"{key}_{vid}.csv").read_text().split()[-1].split(",")[2]
+    )
+    assert frames.shape[0] >= np.ceil(last_end) + 1
+
+
+def test_text_embeddings_follow_the_merged_vocabulary(release: Path) -> None:
+    tasks, actions, _ = _read(release)
+    order = list(dict.fromkeys(step for task in tasks for step in task["steps"]))
+    assert actions == order
+    assert len(actions) < sum(len(t["steps"]) for t in tasks)  # shared steps were merged
+    with np.load(release / "act_lang_emb.npz") as text:
+        assert text["ids"].tolist() == list(range(1, len(actions) + 1))
+        assert text["emb"].shape == (len(actions), 512) and text["emb"].dtype == np.float32
+
+
+def test_videos_follow_their_grammar_within_the_length_range(release: Path) -> None:
+    tasks, _, videos = _read(release)
+    lengths = [len(rows) for _, _, rows in videos]
+    assert min(lengths) >= 4 and max(lengths) <= 9 and max(lengths) > min(lengths)
+    repeats = swaps = skips = 0
+    for task, _, rows in videos:
+        steps = [int(r[0]) for r in rows]
+        assert follows_grammar(steps, tasks[task]["optional"]), (task, steps)
+        assert all(a < b for _, a, b in rows) and all(r[2] <= n[1] for r, n in pairwise(rows))
+        collapsed = [s for i, s in enumerate(steps) if i == 0 or s != steps[i - 1]]
+        repeats += len(collapsed) < len(steps)
+        swaps += collapsed != sorted(collapsed)
+        skips += len(collapsed) < len(tasks[task]["steps"])
+    assert repeats and swaps and skips  # the grammar's variations all occur
+
+
+def test_nearest_text_recognises_steps_far_above_chance(release: Path) -> None:
+    tasks, actions, videos = _read(release)
+    with np.load(release / "act_lang_emb.npz") as text:
+        emb = text["emb"] / np.linalg.norm(text["emb"], axis=1, keepdims=True)
+    hits = total = 0
+    for task, vid, rows in videos:
+        path = release / "processed_data" / f"{tasks[task]['key']}_{vid}.npy"
+        frames = np.load(path, allow_pickle=True).item()["frames_features"]
+        for step, start, end in rows:
+            inside = [i for i in range(len(frames)) if start <= i + 0.5 < end]
+            guess = np.argmax(frames[inside] @ emb.T, axis=1)
+            hits += int(np.sum(guess == actions.index(tasks[task]["steps"][int(step) - 1])))
+            total += len(inside)
+    chance = 1 / len(actions)
+    assert hits / total > max(0.5, 10 * chance)
+
+
+def test_bad_settings_and_an_occupied_out_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="steps_per_video"):
+        SimulateConfig(out=tmp_path, steps_per_video=(5, 3))
+    with pytest.raises(ValueError, match="p_skip"):
+        SimulateConfig(out=tmp_path, p_skip=1.0)
+    with pytest.raises(ValueError, match="shared_steps"):
+        SimulateConfig(out=tmp_path, tasks=1, shared_steps=1)
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "keep.txt").write_text("mine")
+    with pytest.raises(InputError, match="out"):
+        simulate(SimulateConfig(out=tmp_path / "taken", **TINY))
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["keep.txt", "taken"]
+
+
+def test_cli_writes_the_release_and_refuses_bad_options(tmp_path: Path) -> None:
+    runner = CliRunner()
+    args = ["simulate", "--out", str(tmp_path / "sim"), "--tasks", "2", "--videos-per-task", "2"]
+    result = runner.invoke(main, [*args, "--dim", "8", "--steps-per-video", "4", "8"])
+    assert result.exit_code == 0, result.output
+    assert "2 tasks" in result.output
+    assert len(list((tmp_path / "sim" / "processed_data").glob("*.npy"))) == 4
+    assert json.loads((tmp_path / "sim" / "simulation.json").read_text())["config"]["dim"] == 8
+    again = runner.invoke(main, args)
+    assert (
+        again.exit_code == 1 and "--overwrite" in again.output and "Traceback" not in again.output
+    )
+    bad = runner.invoke(main, [*args, "--overwrite", "--tasks", "99"])
+    assert bad.exit_code == 2 and "tasks" in bad.output
