@@ -135,7 +135,7 @@ class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    out_dir: str = "runs/clad"
+    out_dir: str = ""  # the run directory; "" lets clad-train name it
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,117 @@
+"""``clad-train``: train CLAD (or PDPP) on a store's windows."""
+
+from __future__ import annotations
+
+import click
+
+from schemas.layout import DEFAULT_STORE, SETTINGS
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option(
+    "--store",
+    "store_url",
+    default=DEFAULT_STORE,
+    show_default=True,
+    help="Store directory or fsspec URL.",
+)
+@click.option("--dataset", required=True, help="Dataset inside the store.")
+@click.option("--setting", type=click.Choice(SETTINGS), default="kepp", show_default=True)
+@click.option(
+    "--T", "horizon", type=click.IntRange(1), default=3, show_default=True, help="Plan horizon T."
+)
+@click.option(
+    "--preset",
+    type=click.Choice(["tiny", "small", "pdpp", "paper"]),
+    default="paper",
+    show_default=True,
+    help="paper: the paper's sizes; small: minutes on a CPU; pdpp: the PDPP baseline.",
+)
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(exists=True, dir_okay=False),
+    help="TOML file overriding the preset (tables as in config.json).",
+)
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override one field, e.g. --set train.diffusion.steps=500 (repeatable).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    default=None,
+    help="Run directory [default: runs/<dataset>_<setting>_T<T>_<preset>].",
+)
+@click.option(
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default=None,
+    help="Where to train [default: the config's, auto].",
+)
+@click.option(
+    "--compile/--no-compile", "compile_", default=None, help="torch.compile the networks."
+)
+@click.option("--seed", type=int, default=None, help="Seed of weights, batches and noise.")
+@click.option(
+    "--resume/--no-resume",
+    default=True,
+    show_default=True,
+    help="Continue from RUN_DIR/checkpoints/last.pt when it exists.",
+)
+def train(
+    store_url: str,
+    dataset: str,
+    setting: str,
+    horizon: int,
+    preset: str,
+    config_file: str | None,
+    overrides: tuple[str, ...],
+    out_dir: str | None,
+    device: str | None,
+    compile_: bool | None,
+    seed: int | None,
+    resume: bool,
+) -> None:
+    """Train the VAE, the task classifier and the diffusion planner on a store's windows.
+
+    Sizes (tasks, actions, feature dims) come from the store; a validation split is carved from
+    the train videos (10 %, seeded) unless the store has one, and picks best.pt. Multi-GPU:
+    launch with torchrun. Writes RUN_DIR/{config.json, metrics.jsonl, run.json,
+    checkpoints/{last,best}.pt}.
+
+    \b
+    Example:
+      clad-train --store features.zarr --dataset crosstask --setting kepp --T 3 --preset paper
+      clad-train --dataset sim --preset small --set train.diffusion.steps=500 --device cpu
+      torchrun --nproc_per_node 4 -m clad.commands.train --dataset crosstask --T 4
+    """
+    from dataclasses import replace
+
+    from clad.config import ConfigError, build_config
+    from schemas import CladDataError
+
+    base: dict = {
+        "data": {"store": store_url, "dataset": dataset, "setting": setting, "horizon": horizon}
+    }
+    if out_dir:
+        base["out_dir"] = out_dir
+    train_options = {"device": device, "compile": compile_, "seed": seed}
+    base["train"] = {k: v for k, v in train_options.items() if v is not None}
+    try:
+        config = build_config(preset, config_file, overrides, base)
+        if not config.out_dir:
+            config = replace(config, out_dir=f"runs/{dataset}_{setting}_T{horizon}_{preset}")
+        from clad.train import train as run_training
+
+        result = run_training(config, resume=resume, report=click.echo)
+    except (ConfigError, CladDataError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")
+
+
+if __name__ == "__main__":
+    train()

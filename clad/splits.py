@@ -1,0 +1,73 @@
+"""Which windows train and which select the model: a validation split carved from train.
+
+The store's ``val`` split is used when it has one; otherwise a seeded fraction of the train
+*videos* (not windows: windows of one video overlap) becomes validation. The test split is never
+opened here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from clad.config import DataConfig, DataDims
+from schemas import StoreError
+
+
+@dataclass(frozen=True)
+class TrainSplits:
+    ws: Any  # the open clad.data.WindowStore
+    train: np.ndarray  # window indices
+    val: np.ndarray
+    val_subset: np.ndarray  # the fixed part of val sampled for model selection
+    val_source: str  # "store" or "carved"
+
+
+def open_windows(data: DataConfig) -> Any:
+    """Open the windows of ``data`` (dataset, setting, horizon) in the store."""
+    from clad.data import WindowStore
+
+    return WindowStore.open(
+        data.store,
+        data.dataset,
+        data.setting,
+        data.horizon,
+        memory_limit_bytes=data.memory_limit_bytes or None,
+    )
+
+
+def data_dims(ws: Any) -> DataDims:
+    m = ws.meta
+    return DataDims(
+        n_tasks=int(m.n_tasks),
+        n_actions=int(m.n_actions),
+        obs_dim=int(m.obs_dim),
+        text_dim=int(m.text_dim),
+        horizon=int(m.horizon),
+    )
+
+
+def carve_splits(ws: Any, data: DataConfig, val_windows: int) -> TrainSplits:
+    """Train / val window indices; ``val_windows`` > 0 bounds the selection subset."""
+    train = np.asarray(ws.split("train"))
+    val = np.asarray(ws.split("val"))
+    source = "store"
+    rng = np.random.default_rng(data.val_seed)
+    if len(val) == 0:
+        videos = np.asarray(ws.video_ids())[train]
+        unique = np.unique(videos)
+        n_val = max(1, round(len(unique) * data.val_fraction))
+        if n_val >= len(unique):
+            raise StoreError(
+                data.store, f"{len(unique)} train videos: too few to carve val", "split"
+            )
+        is_val = np.isin(videos, rng.choice(unique, n_val, replace=False))
+        train, val, source = train[~is_val], train[is_val], "carved"
+    if len(train) == 0:
+        raise StoreError(data.store, f"{data.dataset}: no train windows", "split")
+    subset = val
+    if 0 < val_windows < len(val):
+        subset = np.sort(rng.choice(val, val_windows, replace=False))
+    return TrainSplits(ws, train, val, subset, source)
