@@ -37,17 +37,19 @@ def _lists(rows: list[list[int]]) -> pa.Array:
     return pa.array(rows, pa.list_(pa.int32()))
 
 
-def write_base(store: Store, lengths: list[int], splits: list[str]) -> None:
+def write_base(
+    store: Store, lengths: list[int], splits: list[str], n_actions: int = N_ACTIONS
+) -> None:
     ids = [f"v{i}" for i in range(len(lengths))]
     tasks = pa.table(
         {"task_index": [0, 1], "task_key": ["a", "b"], "name": ["A", "B"]}, schema=TASKS
     )
     actions = pa.table(
         {
-            "action_index": list(range(N_ACTIONS)),
-            "description": [f"step {i}" for i in range(N_ACTIONS)],
-            "task_index": [[i % 2] for i in range(N_ACTIONS)],
-            "keys": [[str(i)] for i in range(N_ACTIONS)],
+            "action_index": list(range(n_actions)),
+            "description": [f"step {i}" for i in range(n_actions)],
+            "task_index": [[i % 2] for i in range(n_actions)],
+            "keys": [[str(i)] for i in range(n_actions)],
         },
         schema=ACTIONS,
     )

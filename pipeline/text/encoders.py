@@ -158,7 +158,9 @@ class MiniLMEncoder:
         self.model = SentenceTransformer(
             str(self.model_dir), device=config.device, local_files_only=True
         )
-        self.dim = int(self.model.get_sentence_embedding_dimension())
+        # renamed get_embedding_dimension in sentence-transformers 6; the old name still works
+        dimension = getattr(self.model, "get_embedding_dimension", None)
+        self.dim = int((dimension or self.model.get_sentence_embedding_dimension)())
         self.batch_size = config.batch_size
 
     def inputs(self) -> dict[str, str]:
