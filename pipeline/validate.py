@@ -1,0 +1,240 @@
+"""``validate_store``: check a whole store against ``schemas`` and report every problem found.
+
+Checks, per dataset: each table against its Arrow contract; dense task and action indices;
+references between tables in range (videos -> tasks, steps -> videos and actions, windows ->
+videos, tasks and actions); ``offsets`` monotone, aligned with the videos table and ending at
+``features``' length; ``videos.n_frames`` equal to the offset differences; every window array's
+rows equal to its table's; text embeddings one per action; arrays present but not committed in
+the manifest; and manifest stages whose upstream digest is no longer the current one.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.store import Store
+from schemas import CladDataError, layout
+from schemas.tables import BASE_TABLES
+from schemas.validate import check_dense_index, check_references, validate_table
+
+WINDOWS_RE = re.compile(r"^windows_(?P<name>[a-z]+_T(?P<T>\d+))$")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One thing wrong with a store: where, which field, what."""
+
+    path: str
+    problem: str
+    field: str | None = None
+
+    def __str__(self) -> str:
+        return f"{self.path}" + (f" [{self.field}]" if self.field else "") + f": {self.problem}"
+
+
+def validate_store(store: Store, datasets: list[str] | None = None) -> list[Problem]:
+    """Every problem in ``store`` (empty: the store is consistent)."""
+    names = datasets if datasets is not None else store.datasets()
+    if not names:
+        return [Problem(store.url, "no datasets (no manifest.json under the store root)")]
+    problems = []
+    for dataset in names:
+        problems.extend(_dataset_problems(store, dataset))
+    return problems
+
+
+def _dataset_problems(store: Store, dataset: str) -> Iterator[Problem]:
+    tables = yield from _read_tables(store, dataset)
+    yield from _check(lambda: _check_indices(store, dataset, tables))
+    yield from _check_arrays(store, dataset, tables)
+    yield from _check_manifest(store, dataset)
+
+
+def _check(func) -> Iterator[Problem]:
+    """Run a check that raises ``CladDataError``s; yield what it raised or returned."""
+    try:
+        yield from func() or ()
+    except CladDataError as exc:
+        yield Problem(exc.path, exc.problem, exc.field)
+
+
+def _read_tables(store: Store, dataset: str):
+    """Read and validate every table; yields problems, returns the tables that passed."""
+    tables_dir = store.path(dataset, layout.TABLES_DIR)
+    found = store.fs.ls(tables_dir, detail=False) if store.fs.exists(tables_dir) else []
+    names = sorted(
+        p.rsplit("/", 1)[-1][: -len(".parquet")] for p in found if p.endswith(".parquet")
+    )
+    for missing in sorted(set(BASE_TABLES) - set(names)):
+        yield Problem(store.table_path(dataset, missing), "missing table")
+    tables: dict[str, pa.Table] = {}
+    for name in names:
+        path = store.table_path(dataset, name)
+        try:
+            table = store.read_table(dataset, name, validate=False)
+            validate_table(table, name, path, dataset)
+        except KeyError:
+            yield Problem(path, "a table the contract does not know")
+            continue
+        except CladDataError as exc:
+            yield Problem(exc.path, exc.problem, exc.field)
+            continue
+        tables[name] = table
+    return tables
+
+
+def _check_indices(store: Store, dataset: str, tables: dict[str, pa.Table]) -> list[Problem]:
+    """Dense indices and references between tables (only for the tables that are present)."""
+    path = lambda name: store.table_path(dataset, name)  # noqa: E731
+    n_tasks = n_actions = None
+    problems = []
+    for name, column in (("tasks", "task_index"), ("actions", "action_index")):
+        if name in tables:
+            try:
+                n = check_dense_index(tables[name], column, path(name))
+            except CladDataError as exc:
+                problems.append(Problem(exc.path, exc.problem, exc.field))
+                continue
+            n_tasks, n_actions = (n, n_actions) if name == "tasks" else (n_tasks, n)
+    video_ids = set(tables["videos"].column("video_id").to_pylist()) if "videos" in tables else None
+    if video_ids is not None and len(video_ids) != tables["videos"].num_rows:
+        problems.append(Problem(path("videos"), "duplicate video ids", "video_id"))
+    for name, table in tables.items():
+        problems.extend(_references(path(name), table, n_tasks, n_actions, video_ids))
+    return problems
+
+
+def _references(path: str, table: pa.Table, n_tasks, n_actions, video_ids) -> Iterator[Problem]:
+    columns = table.schema.names
+    checks = [("task_index", n_tasks), ("action_index", n_actions)]
+    if "actions" in columns:
+        checks.append(("actions", n_actions))
+    for column, n in checks:
+        if column in columns and n is not None:
+            yield from _check(lambda c=column, n=n: check_references(table.column(c), n, path, c))
+    if video_ids is not None and "video_id" in columns and not path.endswith("videos.parquet"):
+        unknown = set(table.column("video_id").to_pylist()) - video_ids
+        if unknown:
+            yield Problem(
+                path, f"{len(unknown)} unknown videos, e.g. {sorted(unknown)[0]!r}", "video_id"
+            )
+
+
+def _check_arrays(store: Store, dataset: str, tables: dict[str, pa.Table]) -> Iterator[Problem]:
+    try:
+        group = store.group(dataset, mode="r")
+    except CladDataError:
+        return  # no arrays yet: nothing to check
+    committed = store.manifest(dataset)
+    if layout.FEATURES in group or layout.OFFSETS in group:
+        if "features" not in committed:
+            yield Problem(
+                store.path(dataset, layout.FEATURES),
+                "present but not committed in the "
+                "manifest (an interrupted import?): re-run features import",
+            )
+        yield from _check_offsets(store, dataset, group, tables.get("videos"))
+    yield from _check_windows(store, dataset, group, tables)
+    yield from _check_text(store, dataset, group, tables.get("actions"))
+
+
+def _check_offsets(store: Store, dataset: str, group, videos: pa.Table | None) -> Iterator[Problem]:
+    where = store.path(dataset, layout.OFFSETS)
+    if layout.FEATURES not in group or layout.OFFSETS not in group:
+        yield Problem(
+            store.path(dataset), "features and offsets must both be present", layout.OFFSETS
+        )
+        return
+    features, offsets = group[layout.FEATURES], group[layout.OFFSETS][:]
+    if features.ndim != 2 or features.dtype != np.float32:
+        yield Problem(
+            store.path(dataset, layout.FEATURES),
+            f"{features.dtype} {features.shape}, expected float32 [frames, D]",
+        )
+    if offsets.ndim != 1 or len(offsets) == 0 or offsets[0] != 0 or np.any(np.diff(offsets) < 0):
+        yield Problem(where, "offsets must start at 0 and never decrease")
+        return
+    if offsets[-1] != features.shape[0]:
+        yield Problem(where, f"last offset {offsets[-1]}, features has {features.shape[0]} rows")
+    if videos is None:
+        return
+    if len(offsets) != videos.num_rows + 1:
+        yield Problem(
+            where, f"{len(offsets)} offsets for {videos.num_rows} videos (expected V + 1)"
+        )
+        return
+    lengths = np.diff(offsets)
+    n_frames = np.array([n or 0 for n in videos.column("n_frames").to_pylist()])
+    bad = np.flatnonzero(n_frames != lengths)
+    if len(bad):
+        vid = videos.column("video_id")[int(bad[0])].as_py()
+        yield Problem(
+            store.table_path(dataset, "videos"),
+            f"{len(bad)} videos whose n_frames differ from the offsets, e.g. {vid!r}: "
+            f"{n_frames[bad[0]]} vs {lengths[bad[0]]}",
+            "n_frames",
+        )
+
+
+def _check_windows(
+    store: Store, dataset: str, group, tables: dict[str, pa.Table]
+) -> Iterator[Problem]:
+    if layout.WINDOWS_GROUP not in group:
+        return
+    for name in sorted(group[layout.WINDOWS_GROUP].group_keys()):
+        table_name = f"windows_{name}"
+        where = store.path(dataset, layout.WINDOWS_GROUP, name)
+        if table_name not in tables:
+            yield Problem(where, f"no valid table {table_name!r} for these window arrays")
+            continue
+        windows = group[layout.WINDOWS_GROUP][name]
+        rows = tables[table_name].num_rows
+        for array in layout.WINDOW_ARRAYS:
+            if array not in windows:
+                yield Problem(f"{where}/{array}", "missing window array")
+            elif windows[array].shape[0] != rows:
+                yield Problem(
+                    f"{where}/{array}", f"{windows[array].shape[0]} rows, table has {rows}"
+                )
+        match = WINDOWS_RE.match(table_name)
+        if match and "actions" in windows and windows["actions"].shape[1:] != (int(match["T"]),):
+            yield Problem(
+                f"{where}/actions", f"shape {windows['actions'].shape}, expected [W, {match['T']}]"
+            )
+
+
+def _check_text(store: Store, dataset: str, group, actions: pa.Table | None) -> Iterator[Problem]:
+    if layout.TEXT_GROUP not in group or actions is None:
+        return
+    for name in sorted(group[layout.TEXT_GROUP].array_keys()):
+        rows = group[layout.TEXT_GROUP][name].shape[0]
+        if rows != actions.num_rows:
+            yield Problem(
+                store.path(dataset, layout.text_array(name)),
+                f"{rows} rows for {actions.num_rows} actions",
+            )
+
+
+def _check_manifest(store: Store, dataset: str) -> Iterator[Problem]:
+    """Stages built from an upstream digest that is no longer the committed one (stale)."""
+    where = store.path(dataset, layout.MANIFEST)
+    try:
+        stages = store.manifest(dataset)
+    except CladDataError as exc:
+        yield Problem(exc.path, exc.problem, exc.field)
+        return
+    for stage, record in sorted(stages.items()):
+        for upstream, digest in sorted(record.get("upstream", {}).items()):
+            current = stages.get(upstream, {}).get("digest")
+            if current != digest:
+                now = f"now {current[:12]}" if current else "no longer committed"
+                yield Problem(
+                    where,
+                    f"stage {stage!r} was built from {upstream} {digest[:12]}, {now}: re-run {stage}",
+                    f"stages.{stage}.upstream.{upstream}",
+                )

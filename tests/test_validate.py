@@ -1,0 +1,116 @@
+"""``validate_store`` and ``clad-data validate``: a clean store passes; each break is named."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+from features_helpers import write_files, write_tables
+
+from pipeline.cli import main
+from pipeline.distributed import SchedulerConfig
+from pipeline.features.importer import ImportConfig, import_features
+from pipeline.store import StageRecord, Store
+from pipeline.validate import validate_store
+from schemas import layout
+from schemas.tables import WINDOWS
+
+LENGTHS = [20, 0, 15, 9]
+
+
+@pytest.fixture
+def store(tmp_path) -> Store:
+    store = Store(tmp_path / "s.zarr")
+    write_tables(store, "toy", LENGTHS)
+    write_files(tmp_path / "feat", LENGTHS)
+    config = ImportConfig(
+        "toy",
+        tmp_path / "feat",
+        chunk_frames=4,
+        shard_frames=16,
+        scheduler=SchedulerConfig(workers=1),
+    )
+    import_features(store, config)
+    return store
+
+
+def _messages(store: Store) -> list[str]:
+    return [str(p) for p in validate_store(store)]
+
+
+def test_clean_store_has_no_problems(store):
+    assert _messages(store) == []
+
+
+def test_n_frames_disagreeing_with_offsets(store):
+    videos = store.read_table("toy", "videos")
+    wrong = pa.array([20, None, 14, 9], pa.int32())
+    store.write_tables("toy", {"videos": videos.set_column(3, "n_frames", wrong)})
+    assert _messages(store) == [
+        f"{store.table_path('toy', 'videos')} [n_frames]: 1 videos whose n_frames differ from "
+        "the offsets, e.g. 'v002': 14 vs 15"
+    ]
+
+
+def test_stale_stage_after_upstream_change(store):
+    store.commit("toy", StageRecord("ingest", inputs={"raw": "changed"}, params={}))
+    (message,) = _messages(store)
+    assert "[stages.features.upstream.ingest]: stage 'features' was built from ingest" in message
+    assert message.endswith("re-run features")
+
+
+def test_uncommitted_arrays_and_misaligned_offsets(store):
+    store.uncommit("toy", "features")
+    group = store.group("toy")
+    group.create_array(layout.OFFSETS, shape=(4,), dtype="int64", overwrite=True)[:] = [
+        0,
+        20,
+        20,
+        35,
+    ]
+    messages = _messages(store)
+    assert any("features: present but not committed" in m for m in messages)
+    assert any("last offset 35, features has 44 rows" in m for m in messages)
+    assert any("4 offsets for 4 videos (expected V + 1)" in m for m in messages)
+
+
+def test_references_out_of_range(store):
+    steps = store.read_table("toy", "steps")
+    bad = steps.set_column(2, "action_index", pa.array([0, 9] * 4, pa.int32()))
+    bad = bad.set_column(0, "video_id", pa.array(["v000"] * 7 + ["ghost"]))
+    store.write_tables("toy", {"steps": bad})
+    messages = _messages(store)
+    path = store.table_path("toy", "steps")
+    assert f"{path} [action_index]: index out of range [0, 4): min 0, max 9" in messages
+    assert f"{path} [video_id]: 1 unknown videos, e.g. 'ghost'" in messages
+
+
+def test_window_arrays_must_match_their_table(store):
+    store.write_tables("toy", {"windows_pdpp_T3": WINDOWS.empty_table()})
+    out = store.group("toy").require_group(layout.window_group("pdpp", 3))
+    for name in layout.WINDOW_ARRAYS[:-1]:  # "split" missing
+        out.create_array(name, shape=(2, 3), dtype="int32")
+    messages = _messages(store)
+    where = store.path("toy", layout.window_group("pdpp", 3))
+    assert f"{where}/obs: 2 rows, table has 0" in messages
+    assert f"{where}/split: missing window array" in messages
+
+
+def test_bad_table_schema_is_reported_with_its_field(store):
+    tasks = pa.table({"task_index": pa.array([0], pa.int64()), "task_key": ["t0"], "name": ["x"]})
+
+    pq.write_table(tasks, store.table_path("toy", "tasks"), filesystem=store.fs)
+    messages = _messages(store)
+    assert (
+        f"{store.table_path('toy', 'tasks')} [task_index]: type int64, expected int32" in messages
+    )
+
+
+def test_cli_lists_problems_and_exits_non_zero(store):
+    ok = CliRunner().invoke(main, ["validate", "--store", store.root])
+    assert ok.exit_code == 0 and "ok (toy)" in ok.output
+    store.commit("toy", StageRecord("ingest", inputs={"raw": "changed"}, params={}))
+    bad = CliRunner().invoke(main, ["validate", "--store", store.root])
+    assert bad.exit_code == 1 and "stage 'features' was built from ingest" in bad.output
+    assert "Error: 1 problems in" in bad.output and "Traceback" not in bad.output
