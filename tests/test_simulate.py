@@ -177,3 +177,46 @@ def test_cli_writes_the_release_and_refuses_bad_options(tmp_path: Path) -> None:
     )
     bad = runner.invoke(main, [*args, "--overwrite", "--tasks", "99"])
     assert bad.exit_code == 2 and "tasks" in bad.output
+
+
+def test_release_goes_through_ingest_features_text_and_windows(tmp_path: Path) -> None:
+    from pipeline.store import Store
+
+    sim = tmp_path / "sim"
+    simulate(SimulateConfig(out=sim, tasks=3, videos_per_task=4, dim=32))
+    store_url = str(tmp_path / "s.zarr")
+    runner = CliRunner()
+    commands = [
+        ["ingest", "crosstask", "--raw", str(sim / "crosstask_release"), "--split", str(sim / "split.txt")],
+        ["features", "import", "--dataset", "crosstask", "--from", str(sim / "processed_data"), "--workers", "1"],
+        ["text", "--dataset", "crosstask", "--encoder", "import", "--name", "sim", "--embeddings", str(sim / "act_lang_emb.npz")],
+        ["windows", "--dataset", "crosstask", "--setting", "kepp", "--T", "3-4", "--text-encoder", "sim"],
+    ]  # fmt: skip
+    for args in commands:
+        result = runner.invoke(main, [*args, "--store", store_url])
+        assert result.exit_code == 0, (args[0], result.output)
+
+    store = Store(store_url)
+    tasks, actions, videos = _read(sim)
+    assert store.read_table("crosstask", "actions").column("description").to_pylist() == actions
+    table = store.read_table("crosstask", "videos").to_pylist()  # in the reader's own order
+    stem = {vid: f"{tasks[t]['key']}_{vid}" for t, vid, _ in videos}
+    assert sorted(row["video_id"] for row in table) == sorted(stem)
+    test = {
+        line.split(",")[0]
+        for line in (sim / "split.txt").read_text().splitlines()
+        if "test" in line
+    }
+    assert all(
+        row["split"] == ("test" if stem[row["video_id"]] in test else "train") for row in table
+    )
+    group = store.group("crosstask", mode="r")
+    paths = [sim / "processed_data" / f"{stem[row['video_id']]}.npy" for row in table]
+    frames = [np.load(p, allow_pickle=True).item()["frames_features"] for p in paths]
+    np.testing.assert_array_equal(group["features"][:], np.concatenate(frames))
+    with np.load(sim / "act_lang_emb.npz") as text:
+        np.testing.assert_array_equal(group["text/sim"][:], text["emb"])
+    for horizon in (3, 4):
+        expected = sum(max(len(rows), horizon) - horizon + 1 for _, _, rows in videos)
+        windows = store.read_table("crosstask", f"windows_kepp_T{horizon}")
+        assert windows.num_rows == expected == group[f"windows/kepp_T{horizon}/obs"].shape[0]

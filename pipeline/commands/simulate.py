@@ -62,9 +62,11 @@ def simulate(out: Path, **settings: object) -> None:
     \b
     Example:
       clad-data simulate --out sim --tasks 6 --videos-per-task 40 --seed 0
-      clad-data ingest crosstask --raw sim/crosstask_release --split random:0.7:0
+      clad-data ingest crosstask --raw sim/crosstask_release --split sim/split.txt
       clad-data features import --dataset crosstask --from sim/processed_data
-      clad-data text --dataset crosstask --encoder import --from sim/act_lang_emb.npz
+      clad-data text --dataset crosstask --encoder import --name sim \
+          --embeddings sim/act_lang_emb.npz
+      clad-data windows --dataset crosstask --setting kepp --T 3-4 --text-encoder sim
     """
     settings = {k: tuple(v) if isinstance(v, list | tuple) else v for k, v in settings.items()}
     try:
