@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -153,6 +154,29 @@ def test_no_drop_lengths_give_max_k_minus_t_plus_1_windows(tmp_path, fixture_vid
         drops = store.read_table(dataset, f"windows_{setting}_T{horizon}_drops").to_pylist()
         assert {d["reason"] for d in drops} <= {"no_steps"}
         assert sum(s.windows for s in result.splits.values()) == result.n_windows
+
+
+RAW = {"crosstask": "crosstask/crosstask_release", "coin": "coin", "niv": "niv"}
+
+
+@needs_fixtures
+@pytest.mark.parametrize("dataset", ["crosstask", "coin", "niv"])
+def test_windows_of_the_ingest_stage(tmp_path, dataset):
+    """The same counts on the tables the real readers write (``clad-data ingest``)."""
+    from pipeline.ingest import run_ingest
+    from pipeline.sources.base import IngestConfig
+
+    store = Store(tmp_path / "s.zarr")
+    run_ingest(store, IngestConfig(dataset=dataset, raw=FIXTURES / RAW[dataset], split="pdpp"))
+    steps = store.read_table(dataset, "steps").to_pylist()
+    k, last = Counter(s["video_id"] for s in steps), {}
+    for step in steps:
+        last[step["video_id"]] = max(last.get(step["video_id"], 0), math.ceil(step["end_s"]) + 5)
+    frames = _write_frames(tmp_path / "frames.json", last)
+    result = build_windows(store, WindowsConfig(dataset, "kepp", 4, frames=frames))
+    per_video = Counter(store.read_table(dataset, "windows_kepp_T4").column("video_id").to_pylist())
+    assert per_video == {v: max(n - 3, 1) for v, n in k.items()}
+    assert result.n_windows == sum(per_video.values()) and result.n_clamped_ends == 0
 
 
 def _perturbed(videos: list) -> dict[str, int]:
