@@ -64,7 +64,7 @@ def simulate(out: Path, **settings: object) -> None:
       clad-data simulate --out sim --tasks 6 --videos-per-task 40 --seed 0
       clad-data ingest crosstask --raw sim/crosstask_release --split sim/split.txt
       clad-data features import --dataset crosstask --from sim/processed_data
-      clad-data text --dataset crosstask --encoder import --name sim \
+      clad-data text --dataset crosstask --encoder import --name sim \\
           --embeddings sim/act_lang_emb.npz
       clad-data windows --dataset crosstask --setting kepp --T 3-4 --text-encoder sim
     """
