@@ -111,7 +111,8 @@ class EvalReport:
     results: tuple[MethodResult, ...]
     config: Mapping[str, Any] = field(default_factory=dict)  # the EvalConfig, as JSON
     versions: Mapping[str, str] = field(default_factory=dict)
-    store_digest: str | None = None
+    store_digests: Mapping[int, str] = field(default_factory=dict)  # T -> windows digest
+    notes: tuple[str, ...] = ()  # warnings worth reading beside the numbers
 
     @property
     def horizons(self) -> list[int]:
@@ -125,13 +126,14 @@ class EvalReport:
             "dataset": self.dataset,
             "setting": self.setting,
             "store": self.store,
-            "store_digest": self.store_digest,
+            "store_digests": {str(t): d for t, d in sorted(self.store_digests.items())},
             "split": self.split,
             "miou_batch_size": self.miou_batch_size,
             "task_names": list(self.task_names),
             "config": dict(self.config),
             "versions": dict(self.versions),
             "results": [r.to_json() for r in self.results],
+            "notes": list(self.notes),
         }
 
 
@@ -147,9 +149,11 @@ class ReportFiles:
 def _table(report: EvalReport, horizon: int) -> list[str]:
     headers = [METRIC_NAMES[m] for m in METRIC_NAMES]
     headers[list(METRIC_NAMES).index("miou_batch")] = f"mIoU (batch {report.miou_batch_size})"
+    digest = report.store_digests.get(horizon)
     lines = [
         f"## T = {horizon}",
         "",
+        *([f"Windows digest `{digest[:12]}`.", ""] if digest else []),
         "| method | GT a1/aT | sampler | " + " | ".join(headers) + " | windows | seeds |",
         "|---|---|---|" + "---:|" * len(headers) + "---:|---:|",
     ]
@@ -163,11 +167,10 @@ def _table(report: EvalReport, horizon: int) -> list[str]:
 
 def render_markdown(report: EvalReport) -> str:
     """The report as Markdown: what was evaluated, then one table per horizon."""
-    digest = f", digest `{report.store_digest[:12]}`" if report.store_digest else ""
     lines = [
         f"# clad-eval: {report.dataset} ({report.setting}), {report.split} split",
         "",
-        f"Store `{report.store}`{digest}.",
+        f"Store `{report.store}`.",
         "Values are percentages: the mean over sampling seeds ± the half-width of a 95 % "
         "t-interval. *GT a1/aT*: the first and last predicted actions were replaced by the "
         "ground truth (the paper's protocol for baselines). mSIoU is per window; "
@@ -177,6 +180,7 @@ def render_markdown(report: EvalReport) -> str:
     ]
     for horizon in report.horizons:
         lines += _table(report, horizon)
+    lines += [f"Note: {note}" for note in report.notes] + ([""] if report.notes else [])
     versions = ", ".join(f"{k} {v}" for k, v in sorted(report.versions.items()))
     if versions:
         lines += [f"Versions: {versions}.", ""]

@@ -44,7 +44,8 @@ def _report() -> EvalReport:
         results=tuple(results),
         config={"seeds": 3},
         versions={"clad": "0.1.0"},
-        store_digest="abcdef0123456789",
+        store_digests={3: "abcdef0123456789", 4: "0123456789abcdef"},
+        notes=("a note",),
     )
 
 
@@ -62,7 +63,7 @@ def test_summary_of_exact_and_random_plans():
 def test_markdown_has_one_table_per_horizon():
     text = render_markdown(_report())
     assert "## T = 3" in text and "## T = 4" in text
-    assert "mIoU (batch 8)" in text and "abcdef012345" in text
+    assert "mIoU (batch 8)" in text and "abcdef012345" in text and "Note: a note" in text
     rows = [line for line in text.splitlines() if line.startswith("| random")]
     assert len(rows) == 2 and all("| yes |" in row and "±" in row for row in rows)
     oracle = next(line for line in text.splitlines() if line.startswith("| oracle"))

@@ -1,0 +1,336 @@
+"""``clad-eval``'s library: test-split metrics of trained runs and of baselines, per horizon.
+
+A run directory holds one trained model at one horizon. For every horizon evaluated, the
+baselines (random plans, nearest neighbour) are computed on the same store and the same test
+windows. A model samples once per seed with one generator per seed (never re-seeded per batch);
+each metric is reported as the mean across seeds with a 95 % t-interval. Baselines, which cannot
+read the start and goal descriptions, get the ground-truth first and last actions (the paper's
+protocol, ``gt_ends``); CLAD never does. The table says which rows had them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from clad import __version__
+from clad.baselines import NearestNeighbourPlanner, random_plans, with_gt_ends
+from clad.report import EvalReport, MethodResult, summarize_plans, write_report
+from schemas import SCHEMA_VERSION, StoreError
+from schemas.layout import DEFAULT_STORE
+
+BASELINES = ("random", "nearest-neighbour")
+
+
+@dataclass(frozen=True)
+class SamplerSpec:
+    """How a model samples: DDIM with ``steps`` steps, or DDPM over all N steps."""
+
+    kind: Literal["ddim", "ddpm"] = "ddim"
+    steps: int = 10  # DDIM steps; ignored by DDPM, which always takes all N
+
+    @classmethod
+    def parse(cls, text: str) -> SamplerSpec:
+        """``"ddim:10"``, ``"ddim"`` (10 steps) or ``"ddpm"``."""
+        kind, _, steps = text.strip().partition(":")
+        if kind not in ("ddim", "ddpm") or (steps and not steps.isdigit()):
+            raise ValueError(f"sampler {text!r}: expected ddim:STEPS or ddpm")
+        if kind == "ddpm" and steps:
+            raise ValueError(f"sampler {text!r}: ddpm always takes all N steps; write ddpm")
+        spec = cls(kind, int(steps) if steps else 10)  # type: ignore[arg-type]
+        if spec.steps < 1:
+            raise ValueError(f"sampler {text!r}: needs at least one step")
+        return spec
+
+    def label(self, n_steps: int) -> str:
+        """``ddim:10`` or ``ddpm:200`` (the model's N)."""
+        return f"ddpm:{n_steps}" if self.kind == "ddpm" else f"ddim:{self.steps}"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Every setting of one ``clad-eval`` run (saved in the report)."""
+
+    runs: tuple[str, ...] = ()  # run directories; each is one model at one horizon
+    store: str | None = None  # default: the store the first run was trained on
+    dataset: str | None = None  # needed without runs (baselines only)
+    setting: str | None = None  # needed without runs
+    horizons: tuple[int, ...] = ()  # default: the runs' horizons; filters the runs
+    seeds: int = 5  # sampling seeds 0..seeds-1 (random plans too)
+    sampler: SamplerSpec = dataclasses.field(default_factory=SamplerSpec)
+    checkpoint: Literal["best", "last"] = "best"  # best.pt falls back to last.pt
+    gt_ends: bool = True  # give the baselines the ground-truth first and last actions
+    baselines: tuple[str, ...] = BASELINES
+    nn_distance: Literal["cosine", "l2"] = "cosine"
+    split: str = "test"
+    batch_size: int = 256  # windows per model call
+    miou_batch_size: int = 256  # batch size of the peers' batch-level mIoU column
+    device: str = "auto"
+    out_dir: str | None = "eval"  # where the report goes; None: do not write one
+
+    def __post_init__(self) -> None:
+        if self.seeds < 1:
+            raise ValueError(f"seeds: need at least 1, got {self.seeds}")
+        if self.batch_size < 1 or self.miou_batch_size < 1:
+            raise ValueError("batch_size and miou_batch_size must be >= 1")
+        unknown = set(self.baselines) - set(BASELINES)
+        if unknown:
+            raise ValueError(
+                f"baselines: unknown {sorted(unknown)} (known: {', '.join(BASELINES)})"
+            )
+        if not self.runs and not (self.dataset and self.setting and self.horizons):
+            raise ValueError("without --run, give --dataset, --setting and --T for the baselines")
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class ModelRun:
+    """A trained run, loaded for evaluation."""
+
+    run_dir: Path
+    checkpoint: Path
+    loaded: Any  # clad.checkpoint.LoadedRun
+    method: str  # the table label: CLAD, PDPP, or an ablation's name
+
+    @property
+    def horizon(self) -> int:
+        return int(self.loaded.meta.horizon)
+
+    @property
+    def is_baseline(self) -> bool:
+        """A model without the constraint branch is PDPP, a baseline: it gets the GT ends."""
+        return not self.loaded.config.model.constraint
+
+
+def method_name(model_config: Any) -> str:
+    """The table label of a run from its ``ModelConfig``."""
+    if not model_config.constraint:
+        return "PDPP"
+    return {
+        "both": "CLAD",
+        "visual": "CLAD (visual-only VAE)",
+        "language": "CLAD (language-only VAE)",
+    }[model_config.vae.inputs]
+
+
+def find_checkpoint(run_dir: Path, which: str) -> Path:
+    """``checkpoints/best.pt`` (or ``last.pt`` when there is no best, or when asked)."""
+    folder = run_dir / "checkpoints"
+    names = ["best.pt", "last.pt"] if which == "best" else ["last.pt"]
+    for name in names:
+        if (folder / name).is_file():
+            return folder / name
+    raise StoreError(folder, f"no {' or '.join(names)}: is {run_dir} a finished clad-train run?")
+
+
+def load_runs(config: EvalConfig, device: str) -> list[ModelRun]:
+    """The runs of ``config`` at the horizons asked for, with unique labels."""
+    from clad.checkpoint import load_checkpoint
+
+    runs = []
+    for text in config.runs:
+        run_dir = Path(text)
+        checkpoint = find_checkpoint(run_dir, config.checkpoint)
+        loaded = load_checkpoint(checkpoint, map_location=device)
+        if config.horizons and loaded.meta.horizon not in config.horizons:
+            continue
+        runs.append(ModelRun(run_dir, checkpoint, loaded, method_name(loaded.config.model)))
+    _check_same_data(runs)
+    labels = [(r.method, r.horizon) for r in runs]
+    for run in runs:
+        if labels.count((run.method, run.horizon)) > 1:
+            run.method = f"{run.method} [{run.run_dir.name}]"
+    return runs
+
+
+def _check_same_data(runs: list[ModelRun]) -> None:
+    kinds = {(r.loaded.meta.dataset, r.loaded.meta.setting) for r in runs}
+    if len(kinds) > 1:
+        found = ", ".join(f"{d}/{s}" for d, s in sorted(kinds))
+        raise StoreError(
+            runs[0].run_dir, f"one report covers one dataset/setting; got {found}", "run"
+        )
+
+
+@dataclass(frozen=True)
+class EvalWindows:
+    """The evaluated windows of one horizon, in store order (the batch-mIoU order)."""
+
+    store: Any  # clad.data.WindowStore
+    batch: Any  # clad.data.Batch of all of them (a test split fits in memory: ~60 MB CrossTask)
+    actions: np.ndarray  # int64 [N, T] ground truth
+    task: np.ndarray  # int64 [N]
+
+    @classmethod
+    def open(cls, store_url: str, dataset: str, setting: str, horizon: int, split: str):
+        from clad.data import WindowStore
+
+        ws = WindowStore.open(store_url, dataset, setting, horizon)
+        indices = ws.split(split)
+        if len(indices) == 0:
+            raise StoreError(
+                f"{store_url}/{dataset}", f"no {split} windows at T={horizon}", "split"
+            )
+        batch = ws.get(indices)
+        return cls(ws, batch, batch.actions.numpy(), batch.task.numpy())
+
+    @property
+    def sizes(self) -> tuple[int, int]:
+        return self.store.meta.n_tasks, self.store.meta.n_actions
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+@torch.no_grad()
+def model_plans(
+    run: ModelRun, windows: EvalWindows, config: EvalConfig, device: str
+) -> dict[int, np.ndarray]:
+    """Plans int64 [N, T] per seed: ĉ from the classifier, then one sampling pass per seed.
+
+    Each seed has one generator for the whole pass (never re-seeded per batch), so a seed's
+    plans depend only on the window order and the batch size.
+    """
+    model, classifier, spec = run.loaded.model, run.loaded.classifier, config.sampler
+    generators = {s: torch.Generator(device=device).manual_seed(s) for s in range(config.seeds)}
+    plans: dict[int, list[np.ndarray]] = {s: [] for s in generators}
+    starts = range(0, len(windows), config.batch_size)
+    for lo in tqdm(starts, desc=f"{run.method} T={run.horizon}", leave=False):
+        part = slice(lo, lo + config.batch_size)
+        obs = windows.batch.obs[part].to(device)
+        text = windows.batch.text[part].to(device)
+        task_hat = classifier.predict(obs)
+        for seed, generator in generators.items():
+            sample = model.sample(obs, text, task_hat, spec.kind, spec.steps, generator=generator)
+            plans[seed].append(sample.actions.cpu().numpy().astype(np.int64))
+    return {seed: np.concatenate(parts) for seed, parts in plans.items()}
+
+
+def nearest_neighbour_plans(windows: EvalWindows, config: EvalConfig) -> np.ndarray:
+    """int64 [N, T]: the plan of the nearest train window of each evaluated window."""
+    ws = windows.store
+    train = ws.split("train")
+    if len(train) == 0:
+        raise StoreError(f"{ws.store_url}/{ws.dataset}", "no train windows to copy plans from")
+    step = 8192  # read the train windows in slices: one vectorised read each
+    parts = [ws.get(train[i : i + step]) for i in range(0, len(train), step)]
+    obs = np.concatenate([p.obs.numpy() for p in parts])
+    actions = np.concatenate([p.actions.numpy() for p in parts])
+    planner = NearestNeighbourPlanner(obs, actions, config.nn_distance)
+    return planner.plan(windows.batch.obs.numpy()).actions
+
+
+def baseline_results(windows: EvalWindows, config: EvalConfig) -> list[MethodResult]:
+    """Random plans (one draw per seed) and nearest neighbour (deterministic: one 'seed')."""
+    gt, horizon = windows.actions, windows.actions.shape[1]
+    ends = (lambda p: with_gt_ends(p, gt)) if config.gt_ends else (lambda p: p)
+    common = dict(gt_ends=config.gt_ends, sampler="-")
+    results = []
+    if "random" in config.baselines:
+        n_actions = windows.sizes[1]
+        plans = {s: ends(random_plans(len(gt), horizon, n_actions, s)) for s in range(config.seeds)}
+        results.append(_summarize("random", plans, windows, config, **common))
+    if "nearest-neighbour" in config.baselines:
+        plans = {0: ends(nearest_neighbour_plans(windows, config))}
+        label = f"nearest neighbour ({config.nn_distance})"
+        results.append(_summarize(label, plans, windows, config, **common))
+    return results
+
+
+def _summarize(method: str, plans, windows: EvalWindows, config: EvalConfig, **kw) -> MethodResult:
+    return summarize_plans(
+        method, plans, windows.actions, windows.task, windows.sizes, config.miou_batch_size, **kw
+    )
+
+
+def run_result(
+    run: ModelRun, windows: EvalWindows, config: EvalConfig, device: str
+) -> MethodResult:
+    """A model's plans per seed, the GT ends applied when it is a baseline (PDPP)."""
+    plans = model_plans(run, windows, config, device)
+    gt_ends = config.gt_ends and run.is_baseline
+    if gt_ends:
+        plans = {s: with_gt_ends(p, windows.actions) for s, p in plans.items()}
+    sampler = config.sampler.label(run.loaded.config.model.diffusion.n_steps)
+    return _summarize(
+        run.method, plans, windows, config, gt_ends=gt_ends, sampler=sampler, run=str(run.run_dir)
+    )
+
+
+def _check_fits(run: ModelRun, windows: EvalWindows) -> list[str]:
+    """Raise when a model cannot read these windows; return a note when the digests differ."""
+    dims, meta = run.loaded.dims, windows.store.meta
+    ours = (dims.n_tasks, dims.n_actions, dims.obs_dim, dims.text_dim)
+    theirs = (meta.n_tasks, meta.n_actions, meta.obs_dim, meta.text_dim)
+    if ours != theirs:
+        raise StoreError(
+            run.checkpoint,
+            f"model sizes (C, A, O, Dt) {ours} do not fit the store's {theirs}",
+            "dims",
+        )
+    if run.loaded.meta.store_digest != meta.digest:
+        return [f"{run.method} T={run.horizon} was trained on other windows (digest differs)."]
+    return []
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
+def evaluate(config: EvalConfig, report: Callable[[str], None] = print) -> EvalReport:
+    """Evaluate every run and the baselines per horizon; write the report to ``out_dir``."""
+    device = resolve_device(config.device)
+    runs = load_runs(config, device)
+    if config.runs and not runs:
+        raise StoreError(config.runs[0], f"no run at T in {list(config.horizons)}", "T")
+    first = runs[0].loaded if runs else None
+    dataset = first.meta.dataset if first else config.dataset
+    setting = first.meta.setting if first else config.setting
+    store_url = config.store or (first.config.data.store if first else DEFAULT_STORE)
+    horizons = sorted(set(config.horizons) or {r.horizon for r in runs})
+    results, notes, digests = [], [], {}
+    for horizon in horizons:
+        windows = EvalWindows.open(store_url, dataset, setting, horizon, config.split)
+        digests[horizon] = windows.store.meta.digest
+        for run in (r for r in runs if r.horizon == horizon):
+            notes += _check_fits(run, windows)
+            results.append(run_result(run, windows, config, device))
+            report(f"T={horizon} {run.method}: SR {results[-1].metrics['sr'].format()}")
+        results += baseline_results(windows, config)
+    task_names = tuple(windows.store.task_names())
+    out = EvalReport(
+        dataset=dataset,
+        setting=setting,
+        store=store_url,
+        split=config.split,
+        miou_batch_size=config.miou_batch_size,
+        task_names=task_names,
+        results=tuple(results),
+        config=config.to_json(),
+        versions=_versions(),
+        store_digests=digests,
+        notes=tuple(notes),
+    )
+    if config.out_dir:
+        write_report(out, config.out_dir)
+    return out
+
+
+def _versions() -> dict[str, str]:
+    return {
+        "clad": __version__,
+        "torch": str(torch.__version__),
+        "numpy": np.__version__,
+        "schema": SCHEMA_VERSION,
+    }
