@@ -46,6 +46,11 @@ class WindowsConfig:
         return windows_name(self.setting, self.horizon)
 
     @property
+    def tables(self) -> tuple[str, str]:
+        """The windows table and its drops sidecar."""
+        return windows_table(self.setting, self.horizon), drops_table(self.setting, self.horizon)
+
+    @property
     def stage(self) -> str:
         return f"windows:{self.name}"
 
@@ -92,11 +97,7 @@ class WindowsResult:
 def build_windows(store: Store, config: WindowsConfig) -> WindowsResult:
     """Build (or find up to date) the windows and drops tables of one setting and horizon."""
     record = _stage_record(store, config)
-    names = (
-        windows_table(config.setting, config.horizon),
-        drops_table(config.setting, config.horizon),
-    )
-    ds = config.dataset
+    names, ds = config.tables, config.dataset
     if (
         not config.force
         and store.is_current(ds, record)
@@ -143,10 +144,7 @@ def _stage_record(store: Store, config: WindowsConfig) -> StageRecord:
         inputs=inputs,
         params=config.to_json(),
         upstream={"ingest": ingest, "features": features},
-        outputs=(
-            windows_table(config.setting, config.horizon),
-            drops_table(config.setting, config.horizon),
-        ),
+        outputs=config.tables,
     )
 
 
