@@ -1,0 +1,437 @@
+"""Reading materialised windows for training: named ``Batch``es of obs, text, actions, task.
+
+``WindowStore.open`` reads ``<store>/<dataset>/windows/<setting>_T<N>/`` (``schemas.layout``),
+written by ``clad-data windows`` after the features import. The window tensors are loaded into
+memory when they fit under a limit (a CrossTask tensor is ~135 MB, DESIGN section 8), and read
+from Zarr otherwise: then epochs visit chunks in a shuffled order and shuffle windows within a
+buffer of chunks, so every chunk is read whole, once per epoch.
+
+Zarr handles are opened lazily in the process that reads and dropped when the store is pickled,
+so ``make_loader`` is safe with worker processes. This module reads the store through
+``schemas`` only; it does not import ``pipeline``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import fsspec
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+import zarr
+import zarr.storage
+
+from schemas import SPLITS, StoreError, layout
+from schemas.validate import validate_table
+
+BUFFER_CHUNKS = 8  # chunks shuffled together in streamed mode
+
+
+@dataclass(frozen=True)
+class WindowsMeta:
+    """What the window tensors are: sizes read from the store, never typed in."""
+
+    dataset: str
+    setting: str  # pdpp or kepp
+    horizon: int  # T
+    m_frames: int  # M frames per observation
+    n_tasks: int  # C
+    n_actions: int  # A
+    obs_dim: int  # O = M * D
+    text_dim: int  # Dt (0 when the windows were materialised without text)
+    text_encoder: str | None
+    n_windows: int  # W
+    schema_version: str
+    digest: str  # the materialise stage's digest: identifies exactly these tensors
+
+
+@dataclass(frozen=True)
+class Norm:
+    """Per-dimension min / max over the train split (the VAE's [0, 1] scaling)."""
+
+    obs_min: np.ndarray  # float32 [O]
+    obs_max: np.ndarray  # float32 [O]
+    text_min: np.ndarray  # float32 [Dt]
+    text_max: np.ndarray  # float32 [Dt]
+
+
+@dataclass
+class Batch:
+    """B windows: obs [B, 2, O] and text [B, 2, Dt] float32 (start, goal); actions [B, T],
+    task [B] and index [B] (window rows) int64."""
+
+    obs: torch.Tensor
+    text: torch.Tensor
+    actions: torch.Tensor
+    task: torch.Tensor
+    index: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
+        return Batch(*(t.to(device, non_blocking=non_blocking) for t in self._tensors()))
+
+    def pin_memory(self) -> Batch:
+        """Called by ``DataLoader(pin_memory=True)``."""
+        return Batch(*(t.pin_memory() for t in self._tensors()))
+
+    def _tensors(self) -> tuple[torch.Tensor, ...]:
+        return (self.obs, self.text, self.actions, self.task, self.index)
+
+
+def _fs(store_url: str) -> tuple[Any, str]:
+    return fsspec.core.url_to_fs(str(store_url))
+
+
+def _zarr_group(store_url: str, path: str):
+    fs, root = _fs(store_url)
+    if "file" in fs.protocol:
+        store = zarr.storage.LocalStore(root, read_only=True)
+    else:
+        store = zarr.storage.FsspecStore.from_url(str(store_url), read_only=True)
+    return zarr.open_group(store, mode="r", path=path)
+
+
+def _default_memory_limit() -> int:
+    try:  # a quarter of physical memory leaves room for the model and the workers
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 4
+    except (ValueError, OSError, AttributeError):
+        return 4 << 30
+
+
+class WindowStore:
+    """The materialised windows of one dataset, setting and horizon."""
+
+    def __init__(self, store_url: str, dataset: str, setting: str, horizon: int):
+        self.store_url, self.dataset = str(store_url), dataset
+        self.setting, self.horizon = setting, horizon
+        self.group_path = f"{dataset}/{layout.window_group(setting, horizon)}"
+        self._pid: int | None = None
+        self._arrays: dict[str, Any] = {}
+        self._memory: dict[str, torch.Tensor] = {}
+        self._tables: dict[str, Any] = {}
+
+    @classmethod
+    def open(
+        cls,
+        store_url: str | os.PathLike[str],
+        dataset: str,
+        setting: str,
+        horizon: int,
+        memory_limit_bytes: int | None = None,
+    ) -> WindowStore:
+        """Open (and load into memory when obs + text fit under ``memory_limit_bytes``)."""
+        ws = cls(str(store_url), dataset, setting, horizon)
+        digest = ws._committed_digest()
+        group = ws._handles()["group"]
+        if group.attrs.get("digest") != digest:
+            raise StoreError(
+                ws._where(), "arrays do not match the manifest: rerun clad-data windows"
+            )
+        ws.meta = ws._read_meta(group, digest)
+        ws.norm = ws._read_norm(group)
+        ws.chunk = int(group["obs"].chunks[0])
+        ws._actions = group["actions"][:].astype(np.int64)
+        ws._task = group["task"][:].astype(np.int64)
+        ws._split = group["split"][:]
+        limit = _default_memory_limit() if memory_limit_bytes is None else memory_limit_bytes
+        needed = group["obs"].nbytes + (group["text"].nbytes if "text" in group else 0)
+        if needed <= limit:
+            ws._memory = {name: torch.from_numpy(ws._read_all(name)) for name in ("obs", "text")}
+        return ws
+
+    @property
+    def in_memory(self) -> bool:
+        return bool(self._memory)
+
+    # -- opening -------------------------------------------------------------------------
+    def _where(self) -> str:
+        return f"{self.store_url}/{self.group_path}"
+
+    def _committed_digest(self) -> str:
+        fs, root = _fs(self.store_url)
+        path = f"{root.rstrip('/')}/{self.dataset}/{layout.MANIFEST}"
+        stage = f"materialise:{layout.windows_name(self.setting, self.horizon)}"
+        stages = json.loads(fs.cat_file(path))["stages"] if fs.exists(path) else {}
+        if stage not in stages:
+            hint = (
+                f"run clad-data windows --dataset {self.dataset} --setting {self.setting} "
+                f"--T {self.horizon} after features import"
+            )
+            raise StoreError(path, f"no materialised windows: {hint}", stage)
+        return stages[stage]["digest"]
+
+    def _handles(self) -> dict[str, Any]:
+        """Zarr handles of this process (a forked or unpickled copy opens its own)."""
+        if self._pid != os.getpid():
+            group = _zarr_group(self.store_url, self.group_path)
+            self._arrays = {"group": group, **{n: group[n] for n in ("obs", "text") if n in group}}
+            self._pid = os.getpid()
+        return self._arrays
+
+    def _read_meta(self, group, digest: str) -> WindowsMeta:
+        a = group.attrs
+        return WindowsMeta(
+            dataset=self.dataset,
+            setting=a["setting"],
+            horizon=int(a["horizon"]),
+            m_frames=int(a["m_frames"]),
+            n_tasks=self._table("tasks").num_rows,
+            n_actions=self._table("actions").num_rows,
+            obs_dim=int(a["obs_dim"]),
+            text_dim=int(a["text_dim"] or 0),
+            text_encoder=a["text_encoder"],
+            n_windows=int(a["n_windows"]),
+            schema_version=a["schema_version"],
+            digest=digest,
+        )
+
+    def _read_norm(self, group) -> Norm:
+        def read(name: str, dim: int) -> np.ndarray:
+            return group[name][:] if name in group else np.zeros(dim, np.float32)
+
+        dt = self.meta.text_dim
+        return Norm(
+            read("obs_min", 0), read("obs_max", 0), read("text_min", dt), read("text_max", dt)
+        )
+
+    def _table(self, name: str):
+        if name not in self._tables:
+            fs, root = _fs(self.store_url)
+            path = f"{root.rstrip('/')}/{layout.table_path(self.dataset, name)}"
+            if not fs.exists(path):
+                raise StoreError(path, f"no table {name!r}: run clad-data ingest first")
+            self._tables[name] = pq.read_table(path, filesystem=fs)
+            validate_table(self._tables[name], name, path, self.dataset)
+        return self._tables[name]
+
+    def _read_all(self, name: str) -> np.ndarray:
+        arrays = self._handles()
+        if name in arrays:
+            return arrays[name][:]
+        return np.zeros((self.meta.n_windows, 2, 0), np.float32)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_arrays"], state["_pid"] = {}, None  # never share open handles across processes
+        return state
+
+    # -- what the windows are ------------------------------------------------------------
+    def __len__(self) -> int:
+        return self.meta.n_windows
+
+    def split(self, name: str) -> np.ndarray:
+        """int64 window indices of the ``train``, ``val`` or ``test`` split."""
+        if name not in SPLITS:
+            raise ValueError(f"unknown split {name!r}: expected one of {', '.join(SPLITS)}")
+        return np.flatnonzero(self._split == SPLITS.index(name)).astype(np.int64)
+
+    def video_ids(self) -> np.ndarray:
+        """The video of every window (to carve a validation split by video)."""
+        table = layout.windows_table(self.setting, self.horizon)
+        return np.asarray(self._table(table).column("video_id").to_pylist(), dtype=object)
+
+    def action_descriptions(self) -> list[str]:
+        return self._table("actions").column("description").to_pylist()
+
+    def task_names(self) -> list[str]:
+        return self._table("tasks").column("name").to_pylist()
+
+    # -- reading -------------------------------------------------------------------------
+    def get(self, indices: np.ndarray) -> Batch:
+        """The windows at ``indices`` (any order, repeats allowed), in one vectorised read."""
+        idx = self._check(indices)
+        if self.in_memory:
+            rows = torch.from_numpy(idx)
+            obs, text = (self._memory[n].index_select(0, rows) for n in ("obs", "text"))
+        else:
+            unique, inverse = np.unique(idx, return_inverse=True)
+            obs, text = (self._read_rows(n, unique)[inverse] for n in ("obs", "text"))
+        return self._batch(idx, obs, text)
+
+    def batches(
+        self,
+        indices: np.ndarray,
+        batch_size: int,
+        shuffle: bool,
+        seed: int,
+        drop_last: bool = False,
+        buffer_chunks: int = BUFFER_CHUNKS,
+    ) -> Iterator[Batch]:
+        """One epoch over ``indices``; in streamed mode each chunk is read once, whole."""
+        rng = np.random.default_rng(seed)
+        buffers = plan_buffers(self._check(indices), self.chunk, shuffle, rng, buffer_chunks)
+        if self.in_memory:
+            for rows in cut_batches(buffers, batch_size, drop_last):
+                yield self.get(rows)
+            return
+        yield from self._streamed(buffers, batch_size, drop_last)
+
+    def _streamed(
+        self, buffers: list[np.ndarray], batch_size: int, drop_last: bool
+    ) -> Iterator[Batch]:
+        """Read each buffer's chunks whole; windows left over carry into the next buffer."""
+        rows, (obs, text) = np.zeros(0, np.int64), self._empty()
+        for buffer in buffers:
+            more_obs, more_text = self._read_chunks(buffer)
+            rows = np.concatenate([rows, buffer])
+            obs, text = np.concatenate([obs, more_obs]), np.concatenate([text, more_text])
+            while len(rows) >= batch_size:
+                yield self._batch(rows[:batch_size], obs[:batch_size], text[:batch_size])
+                rows, obs, text = rows[batch_size:], obs[batch_size:], text[batch_size:]
+        if len(rows) and not drop_last:
+            yield self._batch(rows, obs, text)
+
+    def _empty(self) -> tuple[np.ndarray, np.ndarray]:
+        return (
+            np.zeros((0, 2, self.meta.obs_dim), np.float32),
+            np.zeros((0, 2, self.meta.text_dim), np.float32),
+        )
+
+    def _read_chunks(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """obs, text of ``rows`` (in that order), reading the chunks that hold them whole."""
+        chunks = np.unique(rows // self.chunk)
+        span = np.concatenate([np.arange(c * self.chunk, (c + 1) * self.chunk) for c in chunks])
+        span = span[span < self.meta.n_windows]
+        where = np.searchsorted(span, rows)
+        return tuple(self._read_rows(n, span, whole_chunks=chunks)[where] for n in ("obs", "text"))
+
+    def _read_rows(
+        self, name: str, rows: np.ndarray, whole_chunks: np.ndarray | None = None
+    ) -> np.ndarray:
+        arrays = self._handles()
+        if name not in arrays:
+            return np.zeros((len(rows), 2, 0), np.float32)
+        if whole_chunks is None:
+            return arrays[name].oindex[rows]
+        parts = [arrays[name][c * self.chunk : (c + 1) * self.chunk] for c in whole_chunks]
+        return np.concatenate(parts)
+
+    def _check(self, indices: np.ndarray) -> np.ndarray:
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.meta.n_windows):
+            raise IndexError(f"window index out of range [0, {self.meta.n_windows})")
+        return idx
+
+    def _batch(self, idx: np.ndarray, obs, text) -> Batch:
+        """A Batch of rows ``idx`` given their obs and text (numpy arrays or tensors)."""
+        return Batch(
+            obs=torch.as_tensor(obs),
+            text=torch.as_tensor(text),
+            actions=torch.from_numpy(self._actions[idx]),
+            task=torch.from_numpy(self._task[idx]),
+            index=torch.from_numpy(np.array(idx, dtype=np.int64)),
+        )
+
+
+def plan_buffers(
+    indices: np.ndarray,
+    chunk: int,
+    shuffle: bool,
+    rng: np.random.Generator,
+    buffer_chunks: int = BUFFER_CHUNKS,
+) -> list[np.ndarray]:
+    """The epoch's order, as buffers of the windows of at most ``buffer_chunks`` chunks each.
+
+    Shuffled: chunks in a random order, windows shuffled within each buffer; in order:
+    ``indices`` as given, cut every ``buffer_chunks * chunk`` windows.
+    """
+    if not shuffle:
+        step = buffer_chunks * chunk
+        return [indices[i : i + step] for i in range(0, len(indices), step)]
+    owners = indices // chunk
+    chunks = rng.permutation(np.unique(owners))
+    buffers = []
+    for i in range(0, len(chunks), buffer_chunks):
+        rows = indices[np.isin(owners, chunks[i : i + buffer_chunks])]
+        buffers.append(rng.permutation(rows))
+    return buffers
+
+
+def cut_batches(buffers: list[np.ndarray], batch_size: int, drop_last: bool) -> list[np.ndarray]:
+    """Consecutive batches of ``batch_size`` over the concatenated buffers."""
+    order = np.concatenate(buffers) if buffers else np.zeros(0, np.int64)
+    stop = len(order) - len(order) % batch_size if drop_last else len(order)
+    return [order[i : min(i + batch_size, stop)] for i in range(0, stop, batch_size)]
+
+
+class _WindowDataset(torch.utils.data.Dataset):
+    """Item = one batch: the sampler hands over an array of window indices."""
+
+    def __init__(self, ws: WindowStore):
+        self.ws = ws
+
+    def __getitem__(self, rows: np.ndarray) -> Batch:
+        return self.ws.get(rows)
+
+    def __len__(self) -> int:
+        return len(self.ws)
+
+
+class EpochBatchSampler(torch.utils.data.Sampler):
+    """Batches of window indices, reshuffled each epoch from ``(seed, epoch)``."""
+
+    def __init__(
+        self, indices, batch_size: int, shuffle: bool, seed: int, chunk: int, drop_last: bool
+    ):
+        self.indices = np.asarray(indices, dtype=np.int64)
+        self.batch_size, self.shuffle, self.seed = batch_size, shuffle, seed
+        self.chunk, self.drop_last = chunk, drop_last
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        # planned eagerly: the loader may create several iterators per epoch
+        rng = np.random.default_rng([self.seed, self.epoch])
+        buffers = plan_buffers(self.indices, self.chunk, self.shuffle, rng)
+        return iter(cut_batches(buffers, self.batch_size, self.drop_last))
+
+    def __len__(self) -> int:
+        n, b = len(self.indices), self.batch_size
+        return n // b if self.drop_last else -(-n // b)
+
+
+class EpochLoader(torch.utils.data.DataLoader):
+    """A DataLoader whose every pass is the next epoch of its ``EpochBatchSampler``."""
+
+    def __iter__(self):
+        iterator = super().__iter__()  # the sampler's plan for this epoch is made here
+        self.sampler.set_epoch(self.sampler.epoch + 1)
+        return iterator
+
+
+def _identity(batch: Batch) -> Batch:
+    return batch
+
+
+def make_loader(
+    ws: WindowStore,
+    indices: np.ndarray,
+    batch_size: int,
+    shuffle: bool,
+    seed: int,
+    num_workers: int = 0,
+    drop_last: bool = False,
+    pin_memory: bool = False,
+) -> EpochLoader:
+    """A DataLoader yielding ``Batch``es; each worker reads whole batches with its own handles.
+
+    Epoch e is shuffled from ``(seed, e)``; ``loader.sampler.set_epoch(e)`` resumes at epoch e.
+    """
+    sampler = EpochBatchSampler(indices, batch_size, shuffle, seed, ws.chunk, drop_last)
+    return EpochLoader(
+        _WindowDataset(ws),
+        batch_size=None,  # the sampler's items are whole batches
+        sampler=sampler,
+        collate_fn=_identity,
+        num_workers=num_workers,
+        pin_memory=pin_memory,
+    )

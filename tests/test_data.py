@@ -1,0 +1,151 @@
+"""The training reader: in-memory and streamed modes agree; the DataLoader is worker-safe."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from materialise_helpers import DATASET, N_ACTIONS, toy_store
+
+from clad.data import WindowStore, make_loader, plan_buffers
+from pipeline.materialise import materialise_stage, materialise_windows
+from schemas import SPLITS, StoreError, layout
+
+
+@pytest.fixture(scope="module")
+def materialised(tmp_path_factory):
+    """900 windows (4 chunks of 256, the last partial) in a disk store."""
+    tmp = tmp_path_factory.mktemp("data")
+    toy = toy_store(tmp / "s.zarr", tmp, per_video=150)
+    materialise_windows(toy.store, DATASET, "kepp", 3)
+    group = toy.store.group(DATASET, mode="r")[layout.window_group("kepp", 3)]
+    arrays = {name: group[name][:] for name in ("obs", "text", "actions", "task", "split")}
+    return toy, arrays
+
+
+def _open(toy, streamed: bool) -> WindowStore:
+    limit = 0 if streamed else None
+    return WindowStore.open(toy.store.url, DATASET, "kepp", 3, memory_limit_bytes=limit)
+
+
+def _check_rows(batch, arrays) -> None:
+    rows = batch.index.numpy()
+    np.testing.assert_array_equal(batch.obs.numpy(), arrays["obs"][rows])
+    np.testing.assert_array_equal(batch.text.numpy(), arrays["text"][rows])
+    np.testing.assert_array_equal(batch.actions.numpy(), arrays["actions"][rows])
+    np.testing.assert_array_equal(batch.task.numpy(), arrays["task"][rows])
+    assert batch.actions.dtype == torch.int64 and batch.obs.dtype == torch.float32
+
+
+def test_meta_norm_and_tables(materialised):
+    toy, arrays = materialised
+    ws = _open(toy, streamed=False)
+    meta = ws.meta
+    assert ws.in_memory and len(ws) == meta.n_windows == 900
+    assert (meta.n_tasks, meta.n_actions, meta.obs_dim, meta.text_dim) == (2, N_ACTIONS, 24, 6)
+    assert (meta.horizon, meta.m_frames, meta.text_encoder) == (3, 3, "import")
+    assert meta.digest == toy.store.stage_digest(DATASET, materialise_stage("kepp", 3))
+    train = ws.split("train")
+    np.testing.assert_array_equal(train, np.flatnonzero(arrays["split"] == SPLITS.index("train")))
+    np.testing.assert_array_equal(ws.norm.obs_min, arrays["obs"][train].min(axis=(0, 1)))
+    assert ws.video_ids()[:2].tolist() == ["v0", "v0"] and len(ws.video_ids()) == 900
+    assert ws.action_descriptions()[1] == "step 1" and ws.task_names() == ["A", "B"]
+    with pytest.raises(ValueError, match="unknown split 'dev'"):
+        ws.split("dev")
+
+
+@pytest.mark.parametrize("streamed", [False, True])
+def test_get_reads_any_order_with_repeats(materialised, streamed):
+    toy, arrays = materialised
+    ws = _open(toy, streamed)
+    assert ws.in_memory is not streamed
+    batch = ws.get(np.array([899, 3, 3, 512, 0]))
+    assert len(batch) == 5 and batch.index.tolist() == [899, 3, 3, 512, 0]
+    _check_rows(batch, arrays)
+    with pytest.raises(IndexError):
+        ws.get(np.array([900]))
+
+
+def test_in_memory_and_streamed_give_the_same_windows(materialised):
+    toy, arrays = materialised
+    train = _open(toy, False).split("train")
+    epochs = {}
+    for streamed in (False, True):
+        ws = _open(toy, streamed)
+        batches = list(ws.batches(train, 64, shuffle=True, seed=3, buffer_chunks=2))
+        for batch in batches:
+            _check_rows(batch, arrays)
+        assert [len(b) for b in batches[:-1]] == [64] * (len(batches) - 1)
+        epochs[streamed] = np.concatenate([b.index.numpy() for b in batches])
+    for order in epochs.values():
+        assert sorted(order.tolist()) == sorted(train.tolist())  # every window once
+    assert not np.array_equal(epochs[True], np.sort(epochs[True]))  # shuffled
+
+
+def test_shuffle_is_seeded_and_drop_last_drops(materialised):
+    toy, _ = materialised
+    ws = _open(toy, True)
+    train = ws.split("train")
+
+    def order(seed):
+        return np.concatenate([b.index.numpy() for b in ws.batches(train, 50, True, seed)])
+
+    assert np.array_equal(order(1), order(1)) and not np.array_equal(order(1), order(2))
+    sizes = [len(b) for b in ws.batches(train, 50, shuffle=False, seed=0, drop_last=True)]
+    assert sizes == [50] * (len(train) // 50)
+    in_order = np.concatenate([b.index.numpy() for b in ws.batches(train, 50, False, 0)])
+    np.testing.assert_array_equal(in_order, train)
+
+
+def test_shuffled_buffers_hold_few_chunks():
+    indices = np.arange(0, 2000, 3)
+    buffers = plan_buffers(indices, 256, True, np.random.default_rng(0), buffer_chunks=2)
+    assert all(len(np.unique(b // 256)) <= 2 for b in buffers)
+    assert sorted(np.concatenate(buffers).tolist()) == indices.tolist()
+
+
+@pytest.mark.parametrize("streamed", [False, True])
+def test_loader_with_two_workers_covers_each_epoch(materialised, streamed):
+    toy, arrays = materialised
+    ws = _open(toy, streamed)
+    train = ws.split("train")
+    loader = make_loader(ws, train, batch_size=100, shuffle=True, seed=5, num_workers=2)
+    epochs = []
+    for _ in range(2):
+        batches = list(loader)
+        for batch in batches:
+            _check_rows(batch, arrays)
+        epochs.append(np.concatenate([b.index.numpy() for b in batches]))
+        assert len(batches) == len(loader)
+    assert sorted(epochs[0].tolist()) == sorted(epochs[1].tolist()) == sorted(train.tolist())
+    assert not np.array_equal(epochs[0], epochs[1])  # reshuffled per epoch
+    again = make_loader(ws, train, batch_size=100, shuffle=True, seed=5, num_workers=0)
+    np.testing.assert_array_equal(np.concatenate([b.index.numpy() for b in again]), epochs[0])
+
+
+def test_pickled_store_opens_its_own_handles(materialised):
+    toy, arrays = materialised
+    ws = _open(toy, True)
+    ws.get(np.array([1]))  # opens handles in this process
+    copy = pickle.loads(pickle.dumps(ws))
+    assert copy._arrays == {}
+    _check_rows(copy.get(np.array([7, 300])), arrays)
+
+
+def test_missing_windows_say_what_to_run(tmp_path):
+    toy = toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
+    with pytest.raises(
+        StoreError, match="run clad-data windows --dataset toy --setting kepp --T 3"
+    ):
+        WindowStore.open(toy.store.url, DATASET, "kepp", 3)
+
+
+def test_no_text_gives_empty_text_and_memory_store_works(tmp_path):
+    toy = toy_store("memory://data-no-text/s.zarr", tmp_path, per_video=5, text=False)
+    materialise_windows(toy.store, DATASET, "kepp", 3)
+    ws = WindowStore.open(toy.store.url, DATASET, "kepp", 3)
+    batch = ws.get(np.arange(4))
+    assert batch.text.shape == (4, 2, 0) and batch.obs.shape == (4, 2, 24)
+    assert ws.meta.text_encoder is None and ws.norm.text_min.shape == (0,)
