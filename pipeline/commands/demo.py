@@ -1,0 +1,42 @@
+"""``clad-data demo``: the whole job on the simulated default dataset (what ``./dev.sh demo`` runs)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from pipeline.commands.common import user_errors
+
+
+@click.command()
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("demo"),
+    show_default=True,
+    help="Directory for the release, the store and the results.",
+)
+@click.option("--quick", is_flag=True, help="A small world (2 tasks x 12 videos): seconds.")
+@click.option("--seeds", default=3, show_default=True, help="Evaluation seeds.")
+@user_errors
+def demo(out: Path, quick: bool, seeds: int) -> None:
+    """Simulate a dataset, build its store (ingest, features, text, windows), evaluate.
+
+    Writes OUT/sim (the simulated release), OUT/features.zarr (the store) and OUT/eval (the
+    results table and plots). Numbers on the simulated data are not comparable with the paper's.
+
+    \b
+    Example:
+      clad-data demo --out demo
+      clad-data demo --quick
+    """
+    from pipeline.demo import DemoConfig, run_demo
+
+    try:
+        config = DemoConfig(out=out, quick=quick, seeds=seeds)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from exc
+    result = run_demo(config, say=click.echo)
+    where = f"; results in {result.report}" if result.report else ""
+    click.echo(f"\ndemo done: store {result.store}{where}")

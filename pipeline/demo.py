@@ -1,0 +1,144 @@
+"""The demo: simulate -> ingest -> features import -> text import -> windows -> evaluate.
+
+It calls each stage's library function (no subprocesses) on the simulated default dataset, under
+one output directory: ``<out>/sim`` (the release), ``<out>/features.zarr`` (the store) and
+``<out>/eval`` (the results table and plots). Training and evaluating the models needs
+``clad.train`` and ``clad.evaluate``; where they are not installed the demo stops after the store
+is built and says so. Numbers on the simulated data are not comparable with the paper's.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from pipeline.simulate import SimulateConfig, simulate
+
+DATASET = "crosstask"  # the simulated release is in CrossTask's layout
+TEXT_NAME = "sim"  # the imported text embeddings' array name
+SETTING = "kepp"
+HORIZONS = (3, 4)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Settings of one demo run."""
+
+    out: Path = Path("demo")  # everything the demo writes goes here
+    quick: bool = False  # a smaller world (2 tasks x 12 videos): a smoke run in seconds
+    simulate: SimulateConfig | None = None  # the world; None: the default (or quick) one
+    seeds: int = 3  # evaluation seeds (random plans, model sampling)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out", Path(self.out))
+        if self.seeds < 1:
+            raise ValueError(f"seeds: need at least 1, got {self.seeds}")
+
+    def world(self) -> SimulateConfig:
+        """The simulation settings, writing into ``<out>/sim`` (replaced on every run)."""
+        if self.simulate is not None:
+            return replace(self.simulate, out=self.out / "sim", overwrite=True)
+        sizes = {"tasks": 2, "videos_per_task": 12} if self.quick else {}
+        return SimulateConfig(out=self.out / "sim", overwrite=True, **sizes)
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """What the demo built, and how far it got."""
+
+    release: Path
+    store: str
+    windows: dict[int, int] = field(default_factory=dict)  # T -> windows
+    report: Path | None = None  # the results table (Markdown), when evaluation ran
+    stopped: str | None = None  # why the demo stopped before training, if it did
+
+
+def banner(stage: int, total: int, title: str, say: Callable[[str], None]) -> None:
+    say(f"\n== [{stage}/{total}] {title} " + "=" * max(3, 60 - len(title)))
+
+
+def run_demo(config: DemoConfig, say: Callable[[str], None] = print) -> DemoResult:
+    """Build the store from a simulated release, then evaluate what the installed parts allow."""
+    from pipeline.store import Store
+
+    total = 6
+    banner(1, total, "simulate the default dataset", say)
+    sim = simulate(config.world())
+    say(f"{sim.n_tasks} tasks, {sim.n_actions} actions, {sim.n_videos} videos -> {sim.out}")
+    store_url = str(config.out / "features.zarr")
+    store = Store(store_url)
+    banner(2, total, "ingest crosstask (split.txt: stratified 70/30)", say)
+    _ingest(store, sim.release_dir, sim.out / "split.txt", say)
+    banner(3, total, "features import", say)
+    _features(store, sim.features_dir, say)
+    banner(4, total, "text --encoder import", say)
+    _text(store, sim.text_file, say)
+    banner(5, total, f"windows ({SETTING}, T = {', '.join(map(str, HORIZONS))})", say)
+    counts = {h: _windows(store, h, say) for h in HORIZONS}
+    result = DemoResult(release=sim.release_dir, store=store_url, windows=counts)
+    banner(6, total, "train and evaluate", say)
+    if importlib.util.find_spec("clad.evaluate") is not None:
+        result = replace(result, report=_baselines(config, store_url, say))
+    if importlib.util.find_spec("clad.train") is None:
+        reason = "clad.train is not installed: no models trained"
+    else:
+        reason = "model training is not wired into the demo yet: baselines only"
+    say(f"{reason} (store: {store_url}).")
+    return replace(result, stopped=reason)
+
+
+def _baselines(config: DemoConfig, store_url: str, say: Callable[[str], None]) -> Path:
+    """Random and nearest-neighbour plans on the test windows: the table and plots."""
+    from clad.evaluate import EvalConfig, evaluate
+    from clad.report import render_markdown
+
+    out_dir = config.out / "eval"
+    eval_config = EvalConfig(
+        store=store_url, dataset=DATASET, setting=SETTING, horizons=HORIZONS,
+        seeds=config.seeds, device="cpu", out_dir=str(out_dir),
+    )  # fmt: skip
+    say(render_markdown(evaluate(eval_config, report=say)))
+    return out_dir
+
+
+def _ingest(store, raw: Path, split: Path, say: Callable[[str], None]) -> None:
+    from pipeline.ingest import run_ingest
+    from pipeline.sources.base import IngestConfig
+
+    result = run_ingest(store, IngestConfig(dataset=DATASET, raw=raw, split=str(split)))
+    splits = ", ".join(f"{k} {v}" for k, v in sorted(result.splits.items()))
+    counts = ", ".join(f"{v} {k}" for k, v in result.counts.items())
+    say(f"{counts} (videos: {splits}){' - up to date' if result.up_to_date else ''}")
+
+
+def _features(store, source: Path, say: Callable[[str], None]) -> None:
+    from pipeline.distributed import SchedulerConfig
+    from pipeline.features.importer import ImportConfig, import_features
+
+    sched = SchedulerConfig("threads", workers=2)
+    result = import_features(store, ImportConfig(dataset=DATASET, source=source, scheduler=sched))
+    say(
+        f"{result.with_features}/{result.n_videos} videos, {result.total_frames} frames x {result.dim}"
+    )
+
+
+def _text(store, embeddings: Path, say: Callable[[str], None]) -> None:
+    from pipeline.text.encoders import TextConfig
+    from pipeline.text.stage import embed_actions
+
+    config = TextConfig(dataset=DATASET, encoder="import", name=TEXT_NAME, embeddings=embeddings)
+    result = embed_actions(store, config)
+    say(f"text/{result.name}: {result.n_actions} actions x {result.dim}")
+
+
+def _windows(store, horizon: int, say: Callable[[str], None]) -> int:
+    from pipeline.materialise import materialise_windows
+    from pipeline.windowing import WindowsConfig, build_windows
+
+    result = build_windows(store, WindowsConfig(DATASET, SETTING, horizon))
+    parts = ", ".join(f"{s} {v.windows}" for s, v in result.splits.items())
+    say(f"{result.table}: {result.n_windows} windows ({parts})")
+    materialise_windows(store, DATASET, SETTING, horizon, text_encoder=TEXT_NAME)
+    return result.n_windows
