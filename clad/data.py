@@ -26,7 +26,7 @@ import torch
 import zarr
 import zarr.storage
 
-from schemas import SPLITS, StoreError, layout
+from schemas import SCHEMA_VERSION, SPLITS, StoreError, layout
 from schemas.validate import validate_table
 
 BUFFER_CHUNKS = 8  # chunks shuffled together in streamed mode
@@ -134,6 +134,13 @@ class WindowStore:
             raise StoreError(
                 ws._where(), "arrays do not match the manifest: rerun clad-data windows"
             )
+        version = group.attrs.get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise StoreError(
+                ws._where(),
+                f"schema version {version}, expected {SCHEMA_VERSION}",
+                "schema_version",
+            )
         ws.meta = ws._read_meta(group, digest)
         ws.norm = ws._read_norm(group)
         ws.chunk = int(group["obs"].chunks[0])
@@ -170,7 +177,12 @@ class WindowStore:
     def _handles(self) -> dict[str, Any]:
         """Zarr handles of this process (a forked or unpickled copy opens its own)."""
         if self._pid != os.getpid():
-            group = _zarr_group(self.store_url, self.group_path)
+            try:
+                group = _zarr_group(self.store_url, self.group_path)
+            except FileNotFoundError as exc:  # zarr's GroupNotFoundError is one
+                raise StoreError(
+                    self._where(), "no window arrays: rerun clad-data windows"
+                ) from exc
             self._arrays = {"group": group, **{n: group[n] for n in ("obs", "text") if n in group}}
             self._pid = os.getpid()
         return self._arrays

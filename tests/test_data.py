@@ -11,6 +11,7 @@ from materialise_helpers import DATASET, N_ACTIONS, toy_store
 
 from clad.data import WindowStore, make_loader, plan_buffers
 from pipeline.materialise import materialise_stage, materialise_windows
+from pipeline.store import StageRecord
 from schemas import SPLITS, StoreError, layout
 
 
@@ -149,3 +150,11 @@ def test_no_text_gives_empty_text_and_memory_store_works(tmp_path):
     batch = ws.get(np.arange(4))
     assert batch.text.shape == (4, 2, 0) and batch.obs.shape == (4, 2, 24)
     assert ws.meta.text_encoder is None and ws.norm.text_min.shape == (0,)
+
+
+def test_arrays_not_matching_the_manifest_are_refused(tmp_path):
+    toy = toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
+    materialise_windows(toy.store, DATASET, "kepp", 3)
+    toy.store.commit(DATASET, StageRecord(materialise_stage("kepp", 3), {}, {"other": 1}))
+    with pytest.raises(StoreError, match="do not match the manifest"):
+        WindowStore.open(toy.store.url, DATASET, "kepp", 3)
