@@ -18,6 +18,7 @@ COMMANDS = {
     "features": "pipeline.commands.features:features",
     "text": "pipeline.commands.text:text",
     "simulate": "pipeline.commands.simulate:simulate",
+    "simulate-fmb": "pipeline.commands.fmb:simulate_fmb",
     "validate": "pipeline.commands.validate:validate",
     "info": "pipeline.commands.info:info",
     "demo": "pipeline.commands.demo:demo",

@@ -194,3 +194,10 @@ def check_frames(path: str, frames: Any) -> np.ndarray:
         value = frames[frame, dim]
         raise InputError(path, f"non-finite value {value} at frame {frame} (dim {dim})", FRAMES_KEY)
     return frames
+
+
+def load_object(path: str | Path, data: bytes | None = None) -> Any:
+    """The parsed content of a ``.npy`` / ``.npz`` / pickle file, unpickled as restrictedly as
+    feature files are (raw FMB episodes are pickled dicts of arrays, strings and dicts)."""
+    path = str(path)
+    return _parse(path, Path(path).read_bytes() if data is None else data)

@@ -1,0 +1,147 @@
+"""FMB: the episode generator, the reader (run-length steps, 70/30 split) and its command."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from pipeline.cli import main
+from pipeline.fmb_generate import FmbGenerateConfig, generate_fmb
+from pipeline.ingest import run_ingest
+from pipeline.sources.base import IngestConfig
+from pipeline.sources.fmb import Run, primitive_runs, read_metadata
+from pipeline.store import Store
+from schemas import InputError
+
+FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "fmb" / "fmb_metadata.json"
+
+
+@pytest.fixture(scope="module")
+def raw(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("fmb") / "raw"
+    generate_fmb(FmbGenerateConfig(out, episodes=10, image_size=16, cameras=("side_1",)))
+    return out
+
+
+def _episode(path: Path) -> dict:
+    return np.load(path, allow_pickle=True).item()  # our own generator's file
+
+
+def test_run_length_segmentation():
+    stream = ["grasp", "grasp", "move_up", "insert", "insert", "insert", "move_up"]
+    assert primitive_runs(stream) == [
+        Run("grasp", 0, 1), Run("move_up", 2, 2), Run("insert", 3, 5), Run("move_up", 6, 6),
+    ]  # fmt: skip
+    assert primitive_runs([]) == []
+
+
+def test_packaged_metadata_is_the_fixture():
+    if not FIXTURE.is_file():
+        pytest.skip("shared fixtures absent")
+    assert read_metadata() == json.loads(FIXTURE.read_text())
+
+
+def test_generator_writes_the_release_keys_deterministically(tmp_path, raw):
+    again = generate_fmb(FmbGenerateConfig(tmp_path / "b", episodes=10, image_size=16,
+                                           cameras=("side_1",)))  # fmt: skip
+    for rel in again.episodes:
+        assert (raw / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes()
+    episode = _episode(raw / again.episodes[0])
+    t = len(episode["primitive"])
+    assert episode["obs/side_1"].shape == (t, 16, 16, 3) and episode["obs/side_1"].dtype == np.uint8
+    assert episode["obs/side_1_depth"].shape == (t, 16, 16)
+    release = {
+        k for k in read_metadata()["raw_episode_npy_keys"] if not k.startswith("object_info")
+    }
+    present = {k for k in release if "side_2" not in k and "wrist" not in k}
+    assert present <= set(episode) and "object_info" in episode
+    assert episode["obs/q"].shape == (t, 7) and episode["obs/tcp_vel"].shape == (t, 6)
+    assert set(episode["primitive"]) <= set(
+        read_metadata()["all_primitive_strings_seen_by_builder"]
+    )
+
+
+def test_ingest_steps_are_the_primitive_runs(tmp_path, raw):
+    store = Store(tmp_path / "s.zarr")
+    run_ingest(store, IngestConfig("fmb", raw))
+    videos = store.read_table("fmb", "videos").to_pylist()
+    steps = store.read_table("fmb", "steps").to_pylist()
+    actions = store.read_table("fmb", "actions").to_pylist()
+    assert len(actions) == 7 and {v["fps"] for v in videos} == {10.0}
+    assert store.table_metadata("fmb", "videos")["drop_rule"] == "none"
+    keys = [a["keys"][0] for a in actions]
+    for video in videos:
+        stream = _episode(raw / video["source"])["primitive"]
+        mine = [s for s in steps if s["video_id"] == video["video_id"]]
+        runs = primitive_runs(list(stream))
+        assert [keys[s["action_index"]] for s in mine] == [r.primitive for r in runs]
+        assert [round(s["start_s"] * 10) for s in mine] == [r.first for r in runs]
+        assert [round(s["end_s"] * 10) for s in mine] == [r.last for r in runs]
+        assert video["duration_s"] == pytest.approx(len(stream) / 10)
+
+
+def test_split_is_seeded_seventy_thirty_per_episode_type(tmp_path, raw):
+    def splits(spec: str) -> dict[str, str]:
+        store = Store(tmp_path / f"{spec.replace(':', '_')}.zarr")
+        run_ingest(store, IngestConfig("fmb", raw, split=spec))
+        return {v["video_id"]: v["split"] for v in store.read_table("fmb", "videos").to_pylist()}
+
+    default = splits("pdpp")
+    assert default == splits("random:0.7:0")  # the paper's protocol is a seeded 70/30
+    assert default != splits("random:0.7:5")
+    by_task = Counter((vid.rsplit("__", 1)[0], split) for vid, split in default.items())
+    # 10 episodes over 3 types (4, 3, 3): round(0.7 n) of each type go to train
+    assert sorted(by_task.items()) == [
+        (("multi_object_manipulation__board_1", "test"), 1),
+        (("multi_object_manipulation__board_1", "train"), 2),
+        (("single_object_manipulation", "test"), 1),
+        (("single_object_manipulation", "train"), 3),
+        (("single_object_manipulation__insert_only", "test"), 1),
+        (("single_object_manipulation__insert_only", "train"), 2),
+    ]
+
+
+def test_object_vocabulary_fills_the_templates(tmp_path, raw):
+    store = Store(tmp_path / "s.zarr")
+    run_ingest(store, IngestConfig("fmb", raw, options={"actions": "primitive_object"}))
+    actions = store.read_table("fmb", "actions").to_pylist()
+    grasps = [a for a in actions if a["keys"][0].startswith("grasp:")]
+    assert len(grasps) >= 2 and all("{object}" not in a["description"] for a in actions)
+    assert grasps[0]["description"] == f"Pick up the {grasps[0]['keys'][0][6:]} object."
+
+
+def test_bad_episodes_name_the_file_and_field(tmp_path, raw):
+    rel = next(raw.rglob("*.npy")).relative_to(raw)
+    episode = _episode(raw / rel)
+    episode["primitive"] = np.array([*episode["primitive"][:-1], "dance"])
+    (tmp_path / "bad" / rel.parent).mkdir(parents=True)
+    np.save(tmp_path / "bad" / rel, np.array(episode, dtype=object), allow_pickle=True)
+    n = len(episode["primitive"]) - 1
+    with pytest.raises(
+        InputError, match=rf"\[primitive\]: unknown primitive 'dance' at timestep {n}"
+    ):
+        run_ingest(Store(tmp_path / "s.zarr"), IngestConfig("fmb", tmp_path / "bad"))
+    (tmp_path / "bad" / rel).write_bytes(pickle.dumps({"primitive": Counter()}))
+    with pytest.raises(InputError, match="refused to unpickle global collections.Counter"):
+        run_ingest(Store(tmp_path / "s.zarr"), IngestConfig("fmb", tmp_path / "bad"))
+    assert not Store(tmp_path / "s.zarr").has_table("fmb", "videos")
+
+
+def test_simulate_fmb_command(tmp_path):
+    out = tmp_path / "raw"
+    args = ["simulate-fmb", "--out", str(out), "--episodes", "3", "--image-size", "16"]
+    result = CliRunner().invoke(main, [*args, "--camera", "wrist_1", "--no-depth"])
+    assert result.exit_code == 0, result.output
+    files = sorted(out.rglob("*.npy"))
+    assert len(files) == 3 and "3 episodes" in result.output
+    assert {k for k in _episode(files[0]) if k.startswith("obs/wrist")} == {"obs/wrist_1"}
+    again = CliRunner().invoke(main, args)
+    assert again.exit_code != 0 and "exists and is not empty" in again.output
+    bad = CliRunner().invoke(main, [*args, "--overwrite", "--camera", "top"])
+    assert bad.exit_code != 0 and "cameras ['top']" in bad.output
