@@ -1,0 +1,120 @@
+"""``clad-eval``: test-split metrics of trained runs beside the baselines, per horizon."""
+
+from __future__ import annotations
+
+import click
+
+from schemas.layout import SETTINGS
+
+
+def parse_horizons(values: tuple[str, ...]) -> tuple[int, ...]:
+    """``("3", "5-6")`` -> ``(3, 5, 6)``; each value is T or a range LOW-HIGH."""
+    horizons: set[int] = set()
+    for value in values:
+        for part in value.split(","):
+            low, _, high = part.strip().partition("-")
+            if not low.isdigit() or (high and not high.isdigit()):
+                raise click.BadParameter(f"{value!r}: expected T or LOW-HIGH", param_hint="--T")
+            horizons.update(range(int(low), int(high or low) + 1))
+    return tuple(sorted(horizons))
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option(
+    "--run",
+    "runs",
+    multiple=True,
+    type=click.Path(exists=True, file_okay=False),
+    help="A clad-train run directory (repeatable; one model at one horizon each).",
+)
+@click.option("--store", "store_url", default=None, help="Store [default: the first run's].")
+@click.option("--dataset", default=None, help="Dataset, for baselines without --run.")
+@click.option("--setting", type=click.Choice(SETTINGS), default=None, help="For baselines only.")
+@click.option(
+    "--T", "horizons", multiple=True, help="Horizons: 3, 3-4 or 3,5 [default: the runs']."
+)
+@click.option(
+    "--seeds", type=click.IntRange(1), default=5, show_default=True, help="Sampling seeds."
+)
+@click.option("--sampler", default="ddim:10", show_default=True, help="ddim:STEPS or ddpm (all N).")
+@click.option(
+    "--gt-ends/--no-gt-ends",
+    default=True,
+    show_default=True,
+    help="Give baselines (PDPP, random, NN) the ground-truth first and last actions.",
+)
+@click.option(
+    "--checkpoint", type=click.Choice(["best", "last"]), default="best", show_default=True
+)
+@click.option("--out", "out_dir", default="eval", show_default=True, help="Report directory.")
+@click.option("--batch-size", type=click.IntRange(1), default=256, show_default=True)
+@click.option(
+    "--miou-batch-size",
+    type=click.IntRange(1),
+    default=256,
+    show_default=True,
+    help="Batch size of the peers' batch-level mIoU column.",
+)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+def evaluate(
+    runs: tuple[str, ...],
+    store_url: str | None,
+    dataset: str | None,
+    setting: str | None,
+    horizons: tuple[str, ...],
+    seeds: int,
+    sampler: str,
+    gt_ends: bool,
+    checkpoint: str,
+    out_dir: str,
+    batch_size: int,
+    miou_batch_size: int,
+    device: str,
+) -> None:
+    """Evaluate runs on the test split beside random and nearest-neighbour baselines.
+
+    Every metric (SR, mAcc, mSIoU, the peers' batch mIoU, first/last-step accuracy) is the mean
+    over sampling seeds with a 95 % t-interval. Baselines (PDPP runs, random, nearest
+    neighbour) get the ground-truth first and last actions unless --no-gt-ends; CLAD never
+    does. Writes OUT/report.md, OUT/report.json and OUT/plots/*.png.
+
+    \b
+    Example:
+      clad-eval --run runs/sim_kepp_T3_small --run runs/sim_kepp_T3_pdpp --seeds 5
+      clad-eval --run runs/crosstask_T3 --sampler ddpm --out eval/ddpm
+      clad-eval --store features.zarr --dataset sim --setting kepp --T 3-4   # baselines only
+    """
+    from clad.config import ConfigError
+    from clad.evaluate import EvalConfig, SamplerSpec
+    from clad.evaluate import evaluate as run_evaluation
+    from clad.report import render_markdown
+    from schemas import CladDataError
+
+    try:  # settings first: a bad option is a one-line error before anything loads
+        config = EvalConfig(
+            runs=runs,
+            store=store_url,
+            dataset=dataset,
+            setting=setting,
+            horizons=parse_horizons(horizons),
+            seeds=seeds,
+            sampler=SamplerSpec.parse(sampler),
+            checkpoint=checkpoint,  # type: ignore[arg-type]
+            gt_ends=gt_ends,
+            batch_size=batch_size,
+            miou_batch_size=miou_batch_size,
+            device=device,
+            out_dir=out_dir,
+        )
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from exc
+    try:
+        report = run_evaluation(config, report=lambda line: click.echo(line, err=True))
+    except (ConfigError, CladDataError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(render_markdown(report))
+    click.echo(f"report: {out_dir}/report.md, {out_dir}/report.json, {out_dir}/plots/")
+
+
+if __name__ == "__main__":
+    evaluate()

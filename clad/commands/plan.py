@@ -1,0 +1,94 @@
+"""``clad-plan``: a plan from a start and a goal observation and their descriptions."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option(
+    "--run",
+    "run_path",
+    required=True,
+    type=click.Path(exists=True),
+    help="A clad-train run directory (its best.pt, else last.pt) or a checkpoint file.",
+)
+@click.option(
+    "--start",
+    multiple=True,
+    required=True,
+    type=click.Path(exists=True, dir_okay=False),
+    help="Start observation: a .npy of [O] or [M, D], M images, or one video clip.",
+)
+@click.option(
+    "--goal",
+    multiple=True,
+    required=True,
+    type=click.Path(exists=True, dir_okay=False),
+    help="Goal observation, as --start (a clip gives its last M seconds).",
+)
+@click.option("--start-text", required=True, help="Description of the start state (N_s).")
+@click.option("--goal-text", required=True, help="Description of the goal state (N_g).")
+@click.option("--sampler", default="ddim:10", show_default=True, help="ddim:STEPS or ddpm.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the noise.")
+@click.option("--store", "store_url", default=None, help="Store [default: the run's].")
+@click.option("--encoder", default=None, help="Visual encoder for images/videos.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@click.option("--json", "as_json", is_flag=True, help="Print the plan as one JSON object.")
+def plan(
+    run_path: str,
+    start: tuple[str, ...],
+    goal: tuple[str, ...],
+    start_text: str,
+    goal_text: str,
+    sampler: str,
+    seed: int,
+    store_url: str | None,
+    encoder: str | None,
+    device: str,
+    as_json: bool,
+) -> None:
+    """Plan the T actions that lead from a start observation to a goal observation.
+
+    Observations are feature vectors (.npy) like those in the store, or pixels through a
+    visual encoder (--encoder, or the one the store's features stage used). Descriptions are
+    embedded as the store embedded its action texts; a store with imported embeddings accepts
+    only its own action descriptions.
+
+    \b
+    Example:
+      clad-plan --run runs/sim_kepp_T3_small --start s.npy --goal g.npy \\
+        --start-text "pour water" --goal-text "stir mixture"
+      clad-plan --run runs/sim_kepp_T3_small --start s.npy --goal g.npy \\
+        --start-text "pour water" --goal-text "stir mixture" --json
+    """
+    from clad.config import ConfigError
+    from clad.evaluate import SamplerSpec
+    from clad.plan import Planner
+    from schemas import CladDataError
+
+    try:
+        SamplerSpec.parse(sampler)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--sampler") from exc
+    try:
+        planner = Planner.from_checkpoint(
+            run_path, device=device, store=store_url, visual_encoder=encoder
+        )
+        start_obs = start[0] if len(start) == 1 else list(start)
+        goal_obs = goal[0] if len(goal) == 1 else list(goal)
+        result = planner.plan(start_obs, goal_obs, start_text, goal_text, sampler, seed)
+    except (ConfigError, CladDataError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    if as_json:
+        click.echo(json.dumps(result.to_json()))
+        return
+    click.echo(f"task: {result.task_name} ({result.sampler}, seed {result.seed})")
+    for step, (action, text) in enumerate(zip(result.actions, result.descriptions, strict=True)):
+        click.echo(f"{step + 1}. {text} [{action}]")
+
+
+if __name__ == "__main__":
+    plan()

@@ -1,0 +1,286 @@
+"""Planning for new inputs: ``Planner.from_checkpoint(path).plan(start, goal, start_text, ...)``.
+
+Observations are feature vectors as the store holds them: ``[O]`` or ``[M, D]`` (M frames of D,
+concatenated), from arrays or ``.npy``/``.npz`` files. Images (M files) and video clips (the
+first M seconds for the start, the last M for the goal) go through a visual encoder of
+``pipeline.encoders`` named by the caller or by the store's features stage.
+
+Descriptions are encoded the way the store encoded its action texts (the checkpoint names the
+text array; the array records its encoder). A description equal to a known action description
+takes that action's stored embedding. Other text needs an encoder that can read it: ``minilm``
+is loaded from ``pipeline.text`` on first use; imported embeddings have no text model, so new
+text is an error there. ``pipeline`` is imported only inside the functions that need it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from schemas import InputError, layout
+
+FEATURE_SUFFIXES = (".npy", ".npz")
+ObsInput = np.ndarray | str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """A plan of T actions, with the task the classifier saw."""
+
+    actions: tuple[int, ...]  # [T] action indices
+    descriptions: tuple[str, ...]  # [T] their descriptions
+    task: int  # ĉ, the predicted task
+    task_name: str
+    sampler: str  # "ddim:10" or "ddpm:200"
+    seed: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "actions": list(self.actions),
+            "descriptions": list(self.descriptions),
+            "task": self.task,
+            "task_name": self.task_name,
+            "sampler": self.sampler,
+            "seed": self.seed,
+        }
+
+
+def _open_array_group(store_url: str, path: str):
+    import fsspec
+    import zarr
+    import zarr.storage
+
+    fs, root = fsspec.core.url_to_fs(store_url)
+    if "file" in fs.protocol:
+        store = zarr.storage.LocalStore(root, read_only=True)
+    else:
+        store = zarr.storage.FsspecStore.from_url(store_url, read_only=True)
+    return zarr.open_group(store, mode="r", path=path)
+
+
+@dataclass(frozen=True)
+class StoredText:
+    """The store's action text embeddings and the encoder that made them."""
+
+    encoder: str  # minilm, s3d, import, ...
+    embeddings: np.ndarray | None  # float32 [A, Dt]; None when the store cannot be read
+
+    @classmethod
+    def read(cls, store_url: str, dataset: str, array: str) -> StoredText:
+        """From ``<store>/<dataset>/text/<array>``; the array name alone when it is missing."""
+        try:
+            group = _open_array_group(store_url, dataset)
+            stored = group[layout.text_array(array)]
+        except (FileNotFoundError, KeyError, ValueError, OSError):
+            return cls(encoder=array, embeddings=None)
+        return cls(encoder=str(stored.attrs.get("encoder", array)), embeddings=stored[:])
+
+
+class TextEmbedder:
+    """Descriptions -> float32 [n, Dt], as the store embedded its actions."""
+
+    def __init__(self, stored: StoredText, descriptions: Sequence[str], dataset: str):
+        self.stored = stored
+        self.index = {d: i for i, d in reversed(list(enumerate(descriptions)))}  # first wins
+        self.dataset = dataset
+        self._encoder = None
+
+    def __call__(self, texts: Sequence[str]) -> np.ndarray:
+        return np.stack([self._one(t) for t in texts]).astype(np.float32)
+
+    def _one(self, text: str) -> np.ndarray:
+        if text in self.index and self.stored.embeddings is not None:
+            return self.stored.embeddings[self.index[text]]
+        return self._encode(text)
+
+    def _encode(self, text: str) -> np.ndarray:
+        if self.stored.encoder != "minilm":
+            raise InputError(
+                text,
+                f"not one of the {len(self.index)} action descriptions, and the store's text "
+                f"encoder {self.stored.encoder!r} cannot embed new text (give a known description)",
+                "text",
+            )
+        if self._encoder is None:
+            try:
+                from pipeline.text.encoders import MiniLMEncoder, TextConfig
+            except ImportError as exc:
+                raise InputError(
+                    text, "encoding new text needs the pipeline package", "text"
+                ) from exc
+            self._encoder = MiniLMEncoder(TextConfig(self.dataset, encoder="minilm"))
+        return self._encoder.encode([text])[0]
+
+
+def load_features(value: np.ndarray | str | os.PathLike[str], m_frames: int, obs_dim: int):
+    """An observation as float32 [O] from an array or a ``.npy``/``.npz`` of [O] or [M, D]."""
+    where = "array" if isinstance(value, np.ndarray) else str(value)
+    if isinstance(value, np.ndarray):
+        array = value
+    else:
+        path = Path(value)
+        if not path.is_file():
+            raise InputError(path, "no such file", "observation")
+        try:
+            loaded = np.load(path, allow_pickle=False)  # never unpickle a file handed to us
+        except ValueError as exc:
+            raise InputError(path, f"not a plain .npy/.npz array ({exc})", "observation") from exc
+        if isinstance(loaded, np.lib.npyio.NpzFile):
+            with loaded:
+                if len(loaded.files) != 1:
+                    raise InputError(path, f"expected one array, has {loaded.files}", "observation")
+                loaded = loaded[loaded.files[0]]
+        array = loaded
+    array = np.asarray(array, dtype=np.float32)
+    flat = array.shape == (obs_dim,)
+    if flat or (array.ndim == 2 and array.shape[0] == m_frames and array.size == obs_dim):
+        return array.reshape(obs_dim)
+    raise InputError(
+        where, f"shape {array.shape}: expected [{obs_dim}] or [{m_frames}, {obs_dim // m_frames}]",
+        "observation",
+    )  # fmt: skip
+
+
+def encode_media(
+    paths: Sequence[Path], which: str, m_frames: int, encoder: str | None, device: str
+) -> np.ndarray:
+    """float32 [M * D] from M images, or from one clip (its first M seconds for the start)."""
+    if encoder is None:
+        raise InputError(
+            paths[0], "images and videos need a visual encoder: pass one (--encoder NAME) or "
+            "give features (.npy)", "encoder",
+        )  # fmt: skip
+    try:
+        from pipeline.encoders import media
+        from pipeline.encoders.base import EncoderOptions, get_encoder
+    except ImportError as exc:
+        raise InputError(paths[0], "encoding pixels needs the pipeline package", "encoder") from exc
+    enc = get_encoder(encoder, EncoderOptions(device=device))
+    if len(paths) == 1 and paths[0].suffix.lower() in media.VIDEO_SUFFIXES:
+        seconds = list(media.video_seconds(paths[0], enc.clip_len, enc.image_size))
+        if len(seconds) < m_frames:
+            raise InputError(paths[0], f"{len(seconds)} s long, needs {m_frames}", which)
+        seconds = seconds[:m_frames] if which == "start" else seconds[-m_frames:]
+        items = [s[0] if enc.kind == "image" else s for s in seconds]
+    else:
+        if len(paths) != m_frames or enc.kind != "image":
+            raise InputError(paths[0], f"give {m_frames} images for an image encoder", which)
+        items = [media.read_image(p) for p in paths]
+    return np.concatenate([enc.encode(item[None])[0] for item in items]).astype(np.float32)
+
+
+def _features_encoder(store_url: str, dataset: str) -> str | None:
+    """The visual encoder the store's features stage used, when its manifest names one."""
+    import fsspec
+
+    fs, root = fsspec.core.url_to_fs(store_url)
+    path = f"{root.rstrip('/')}/{dataset}/{layout.MANIFEST}"
+    try:
+        stages = json.loads(fs.cat_file(path))["stages"]
+    except (FileNotFoundError, OSError, KeyError, ValueError):
+        return None
+    for name, record in sorted(stages.items()):
+        params = record.get("params")
+        if name.startswith("features") and isinstance(params, dict) and params.get("encoder"):
+            return str(params["encoder"])
+    return None
+
+
+class Planner:
+    """A trained run, ready to plan from one start and goal at a time."""
+
+    def __init__(self, loaded: Any, text: TextEmbedder, device: str, visual_encoder: str | None):
+        self.loaded = loaded  # clad.checkpoint.LoadedRun
+        self.text = text
+        self.device = device
+        self.visual_encoder = visual_encoder
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | os.PathLike[str],
+        device: str = "auto",
+        store: str | None = None,
+        visual_encoder: str | None = None,
+    ) -> Planner:
+        """From a ``.pt`` file or a run directory (its best.pt, else last.pt).
+
+        ``store`` (default: the run's) provides the stored action text embeddings and the
+        visual encoder of its features stage.
+        """
+        from clad.checkpoint import load_checkpoint
+        from clad.evaluate import find_checkpoint, resolve_device
+
+        path = Path(path)
+        checkpoint = find_checkpoint(path, "best") if path.is_dir() else path
+        device = resolve_device(device)
+        loaded = load_checkpoint(checkpoint, map_location=device)
+        meta = loaded.meta
+        store_url = store or loaded.config.data.store
+        stored = StoredText.read(store_url, meta.dataset, meta.text_encoder)
+        text = TextEmbedder(stored, meta.action_descriptions, meta.dataset)
+        encoder = visual_encoder or _features_encoder(store_url, meta.dataset)
+        return cls(loaded, text, device, encoder)
+
+    @property
+    def horizon(self) -> int:
+        return int(self.loaded.dims.horizon)
+
+    def observation(self, value: ObsInput, which: str = "start") -> np.ndarray:
+        """float32 [O] from an array, a feature file, M images or one clip."""
+        dims = self.loaded.dims
+        m_frames = self._m_frames()
+        paths = [Path(value)] if isinstance(value, str | os.PathLike) else None
+        if not isinstance(value, np.ndarray) and paths is None:
+            paths = [Path(v) for v in value]
+        if paths is None or (len(paths) == 1 and paths[0].suffix.lower() in FEATURE_SUFFIXES):
+            return load_features(value if paths is None else paths[0], m_frames, dims.obs_dim)
+        obs = encode_media(paths, which, m_frames, self.visual_encoder, self.device)
+        if obs.shape != (dims.obs_dim,):
+            raise InputError(
+                paths[0], f"encoded to {obs.shape[0]} dims, the model reads {dims.obs_dim}", which
+            )
+        return obs
+
+    def _m_frames(self) -> int:
+        """M: frames per observation. The store's M where it divides O, else one vector."""
+        return layout.M_FRAMES if self.loaded.dims.obs_dim % layout.M_FRAMES == 0 else 1
+
+    @torch.no_grad()
+    def plan(
+        self,
+        start_obs: ObsInput,
+        goal_obs: ObsInput,
+        start_text: str,
+        goal_text: str,
+        sampler: str = "ddim:10",
+        seed: int = 0,
+    ) -> PlanResult:
+        """The plan from ``start_obs`` to ``goal_obs`` given the start and goal descriptions."""
+        from clad.evaluate import SamplerSpec
+
+        spec = SamplerSpec.parse(sampler)
+        obs = np.stack([self.observation(start_obs, "start"), self.observation(goal_obs, "goal")])
+        obs_t = torch.from_numpy(obs)[None].to(self.device)  # [1, 2, O]
+        text_t = torch.from_numpy(self.text([start_text, goal_text]))[None].to(self.device)
+        model, classifier = self.loaded.model, self.loaded.classifier
+        task = classifier.predict(obs_t)
+        generator = torch.Generator(device=self.device).manual_seed(seed)
+        sample = model.sample(obs_t, text_t, task, spec.kind, spec.steps, generator=generator)
+        actions = tuple(int(a) for a in sample.actions[0].cpu())
+        meta = self.loaded.meta
+        return PlanResult(
+            actions=actions,
+            descriptions=tuple(meta.action_descriptions[a] for a in actions),
+            task=int(task[0]),
+            task_name=meta.task_names[int(task[0])],
+            sampler=spec.label(model.cfg.diffusion.n_steps),
+            seed=seed,
+        )
