@@ -219,8 +219,8 @@ def _after_step(tr, stage, step, loss, extra, optimizer, scheduler, bar) -> None
     if stage == "diffusion" and (step % train_cfg.eval_every == 0 or step == total):
         _validate_and_keep_best(tr, step)
     if step % train_cfg.checkpoint_every == 0 or step == total:
-        training = {} if step == total else _training_state(stage, optimizer, scheduler)
-        tr.save(LAST, training)
+        # the optimiser state is kept at a stage's end too, so a run can be extended
+        tr.save(LAST, _training_state(stage, optimizer, scheduler))
         ddp.barrier(tr.ctx)
 
 

@@ -1,0 +1,74 @@
+"""Config: presets, TOML files, typed --set overrides, dict round trips."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from clad.config import PRESETS, ConfigError, RunConfig, build_config, from_dict, to_dict
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_presets_round_trip_through_json(name):
+    config = build_config(name)
+    assert config.preset == name
+    again = from_dict(RunConfig, json.loads(json.dumps(to_dict(config))))
+    assert again == config
+
+
+def test_pdpp_preset_is_the_baseline():
+    config = build_config("pdpp")
+    assert config.model.constraint is False
+    assert (config.model.unet.dim, config.model.unet.updown_kernel) == (256, 2)
+
+
+def test_overrides_are_typed():
+    config = build_config(
+        "small",
+        overrides=["train.diffusion.steps=12", "train.diffusion.lr=1", "model.vae.inputs=visual",
+                   "model.unet.dim_mults=[1, 2]", "train.amp=false", "data.dataset=sim"],
+    )  # fmt: skip
+    assert config.train.diffusion.steps == 12
+    assert config.train.diffusion.lr == 1.0 and isinstance(config.train.diffusion.lr, float)
+    assert config.model.vae.inputs == "visual"
+    assert config.model.unet.dim_mults == (1, 2)
+    assert config.train.amp is False
+    assert config.data.dataset == "sim"
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("train.diffusion.stepz=3", "train.diffusion.stepz: unknown field"),
+        ("train.diffusion.steps=many", "train.diffusion.steps: expected int"),
+        ("model.vae.inputs=audio", "model.vae.inputs"),
+        ("train.amp=1", "train.amp: expected bool"),
+        ("model.unet.n_groups=7", "unet.n_groups"),
+        ("data.val_fraction=1.5", "data.val_fraction"),
+        ("novalue", "expected key=value"),
+    ],
+)
+def test_bad_overrides_name_the_field(override, message):
+    with pytest.raises(ConfigError, match=message.replace(".", r"\.")):
+        build_config("small", overrides=[override])
+
+
+def test_toml_file_then_overrides(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_text(
+        "[train]\nbatch_size = 32\n[train.vae]\nsteps = 7\n[model]\nconstraint = false\n"
+    )
+    config = build_config("small", path, ["train.batch_size=16"])
+    assert config.train.batch_size == 16  # --set comes last
+    assert config.train.vae.steps == 7
+    assert config.train.vae.lr == build_config("small").train.vae.lr  # untouched
+    assert config.model.constraint is False
+    path.write_text("[train]\nbatchsize = 32\n")
+    with pytest.raises(ConfigError, match="run.toml: train.batchsize: unknown field"):
+        build_config("small", path)
+
+
+def test_unknown_preset():
+    with pytest.raises(ConfigError, match="preset: unknown 'huge'"):
+        build_config("huge")
