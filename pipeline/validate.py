@@ -128,8 +128,8 @@ def _references(path: str, table: pa.Table, n_tasks, n_actions, video_ids) -> It
 def _check_arrays(store: Store, dataset: str, tables: dict[str, pa.Table]) -> Iterator[Problem]:
     try:
         group = store.group(dataset, mode="r")
-    except CladDataError:
-        return  # no arrays yet: nothing to check
+    except (CladDataError, FileNotFoundError):  # zarr's GroupNotFoundError is one
+        return  # no arrays yet (tables only, before features import): nothing to check
     committed = store.manifest(dataset)
     if layout.FEATURES in group or layout.OFFSETS in group:
         if "features" not in committed:

@@ -43,6 +43,12 @@ def test_clean_store_has_no_problems(store):
     assert _messages(store) == []
 
 
+def test_tables_only_store_before_import_is_clean(tmp_path):
+    store = Store(tmp_path / "t.zarr")
+    write_tables(store, "toy", LENGTHS)
+    assert _messages(store) == []
+
+
 def test_n_frames_disagreeing_with_offsets(store):
     videos = store.read_table("toy", "videos")
     wrong = pa.array([20, None, 14, 9], pa.int32())
