@@ -206,16 +206,27 @@ def _apply_rules(
     order = np.lexsort((steps.column("order").to_numpy(), position))
     counts = np.bincount(position, minlength=videos.num_rows)
     offsets = np.concatenate([[0], np.cumsum(counts)])
+    fps = videos.column("fps").to_numpy().astype(np.float64)[position[order]]
     return make_windows(
         offsets,
-        steps.column("start_s").to_numpy()[order],
-        steps.column("end_s").to_numpy()[order],
+        seconds_to_frames(steps.column("start_s").to_numpy()[order], fps),
+        seconds_to_frames(steps.column("end_s").to_numpy()[order], fps),
         steps.column("action_index").to_numpy()[order],
         n_frames,
         rule,
         config.setting,
         config.horizon,
     )
+
+
+def seconds_to_frames(seconds: np.ndarray, fps: np.ndarray) -> np.ndarray:
+    """Step times in feature-frame units, which the rules floor and ceil.
+
+    An identity at one frame per second (the released S3D features). At other rates (FMB: 10)
+    the product is rounded to 1e-6 first, so ``0.7 s x 10`` is frame 7, not 7.000000000000001
+    (whose ceiling would be 8).
+    """
+    return np.where(fps == 1.0, seconds, np.round(seconds * fps, 6))
 
 
 def _lists(values: np.ndarray) -> pa.ListArray:

@@ -2,7 +2,8 @@
 
 Every function works on all steps (or all windows) of all videos at once; no store, no loops over
 videos. Steps arrive in file order grouped by video, as a CSR layout: video ``v`` owns step rows
-``offsets[v]:offsets[v+1]``. Frames are seconds (one feature frame per second).
+``offsets[v]:offsets[v+1]``. Step times arrive in feature frames: seconds for the released
+one-per-second features (the windows stage multiplies by each video's fps, 10 for FMB).
 
 The rules, in the order they apply:
 
@@ -159,9 +160,11 @@ def start_frames(s: np.ndarray, n: np.ndarray, setting: str) -> np.ndarray:
     """The M = 3 frames of ``o_s``: int64 [W, 3] from the first step's start ``s`` [W].
 
     pdpp: ``s, s+1, s+2``; kepp: ``s-1, s, s+1`` (``0, 1, 2`` when ``s = 0``); both take the
-    last 3 frames when ``s + 3 > n``.
+    last 3 frames when ``s + 3 > n``; fmb: ``s, s, s``.
     """
     _check_setting(setting)
+    if setting == "fmb":  # the first frame of the first action, repeated
+        return np.repeat(s[:, None], M_FRAMES, axis=1)
     base = s if setting == "pdpp" else np.where(s == 0, 0, s - 1)
     base = np.where(s + M_FRAMES > n, n - M_FRAMES, base)
     return base[:, None] + np.arange(M_FRAMES)[None, :]
@@ -171,9 +174,11 @@ def goal_frames(e: np.ndarray, n: np.ndarray, setting: str) -> np.ndarray:
     """The M = 3 frames of ``o_g``: int64 [W, 3] from the last step's clamped end ``e`` [W].
 
     With ``e' = max(2, e)``: pdpp ``e'-2, e'-1, e'``; kepp ``e'-1, e', e'+1``, or
-    ``e'-2, e'-1, e'`` when ``e' >= n - 1``.
+    ``e'-2, e'-1, e'`` when ``e' >= n - 1``; fmb: ``e, e, e``.
     """
     _check_setting(setting)
+    if setting == "fmb":  # the last frame of the last action, repeated
+        return np.repeat(e[:, None], M_FRAMES, axis=1)
     e = np.maximum(M_FRAMES - 1, e)
     base = e - 2
     if setting == "kepp":

@@ -36,7 +36,9 @@ WINDOWS_GROUP = "windows"
 WINDOW_ARRAYS = ("obs", "text", "actions", "task", "split")
 NORM_ARRAYS = ("obs_min", "obs_max", "text_min", "text_max")
 
-SETTINGS = ("pdpp", "kepp")
+# "fmb" (paper section IV-A): o_s is the first frame of the first action, o_g the last frame of
+# the last action, each repeated M times so every setting has the same observation layout
+SETTINGS = ("pdpp", "kepp", "fmb")
 M_FRAMES = 3  # consecutive feature frames per observation
 HORIZONS = range(3, 7)  # plan lengths T the model supports (DESIGN.md section 1: 3..6)
 

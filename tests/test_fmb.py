@@ -145,3 +145,29 @@ def test_simulate_fmb_command(tmp_path):
     assert again.exit_code != 0 and "exists and is not empty" in again.output
     bad = CliRunner().invoke(main, [*args, "--overwrite", "--camera", "top"])
     assert bad.exit_code != 0 and "cameras ['top']" in bad.output
+
+
+def test_fmb_windows_take_the_first_and_last_frame(tmp_path, raw):
+    from pipeline.windowing import WindowsConfig, build_windows, seconds_to_frames
+
+    assert np.ceil(seconds_to_frames(np.array([0.7, 2.3]), np.array([10.0, 10.0]))).tolist() == [
+        7,
+        23,
+    ]  # fmt: skip  (0.7 * 10 is 7.000000000000001 in floating point)
+    store = Store(tmp_path / "s.zarr")
+    run_ingest(store, IngestConfig("fmb", raw))
+    videos = store.read_table("fmb", "videos").to_pylist()
+    runs = {
+        v["video_id"]: primitive_runs(list(_episode(raw / v["source"])["primitive"]))
+        for v in videos
+    }
+    lengths = tmp_path / "frames.json"
+    lengths.write_text(json.dumps({v: r[-1].last + 1 for v, r in runs.items()}))
+    build_windows(store, WindowsConfig("fmb", "fmb", 3, frames=lengths))
+    windows = store.read_table("fmb", "windows_fmb_T3").to_pylist()
+    assert len(windows) == sum(max(len(r) - 3 + 1, 1) for r in runs.values())
+    for w in windows:
+        spans = {(r.first, r.last) for r in runs[w["video_id"]]}
+        assert set(zip(w["step_start"], w["step_end"], strict=True)) <= spans
+        assert w["obs_start_frames"] == [w["step_start"][0]] * 3  # first frame of first action
+        assert w["obs_goal_frames"] == [w["step_end"][-1]] * 3  # last frame of last action
