@@ -1,0 +1,317 @@
+"""Import and read speed of the store on a CrossTask-size corpus, against the peers' loader.
+
+Usage: python benchmarks/store_read.py [--videos 2750] [--seconds 300] [--workers 2]
+
+Simulated S3D-format files (pickled dicts with ``frames_features`` [n, 512] float32, n about
+``--seconds``; 2750 x 300 s is about 1.7 GB) and CrossTask-like tables (18 tasks, 105 actions,
+4-12 steps per video). One run measures:
+
+- ``features import`` (hash, check, write) with ``--workers`` processes, then the windows and
+  materialise stages (pdpp, T=3);
+- random batches of 256 windows (o_s, o_g: 2 x 3 x 512 floats each) from
+  the PDPP-style loader (``np.load`` of one pickled per-video file per window, then slice),
+  the raw concatenated ``features`` array in the store (one ``oindex`` read per batch),
+  ``clad.data.WindowStore`` in memory and streamed (memory limit below the tensor's size),
+  and a plain numpy gather from the same window bytes already in memory;
+- full shuffled epochs through ``WindowStore.batches`` (in memory and streamed).
+
+Page cache is warm for every path (each reads the same bytes once before timing). Medians of
+``--repeat`` timings; ratios are against the PDPP-style loader and the in-memory gather.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.distributed import SchedulerConfig
+from pipeline.features.importer import ImportConfig, import_features
+from pipeline.materialise import materialise_windows
+from pipeline.store import StageRecord, Store
+from pipeline.windowing import WindowsConfig, build_windows
+from schemas import layout
+from schemas.tables import ACTIONS, DROP_RULE_KEY, STEPS, TASKS, VIDEOS
+
+DATASET = "crosstask_sim"
+BATCH = 256
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What the benchmark builds and how long it measures."""
+
+    videos: int = 2750  # CrossTask size
+    seconds: int = 300  # mean video length (frames at 1 per second)
+    dim: int = 512  # S3D feature dim
+    workers: int = 2  # import workers (processes)
+    chunk_frames: int = 128  # features inner chunk rows (ImportConfig default)
+    repeat: int = 3  # timings per path (median reported)
+    pdpp_batches: int = 8  # batches timed for the slow per-file loader
+    batches: int = 50  # batches timed for the other paths
+    seed: int = 0
+    torch_threads: int = 1  # intra-op threads of the reader (1: no spinning on a shared 2-core box)
+
+
+# -- the corpus ----------------------------------------------------------------------------
+def write_corpus(config: BenchConfig, source: Path, store: Store) -> list[Path]:
+    """Feature files in ``source`` and the base tables in ``store``; returns the file paths."""
+    rng = np.random.default_rng(config.seed)
+    lengths = rng.integers(config.seconds * 4 // 5, config.seconds * 6 // 5 + 1, config.videos)
+    source.mkdir(parents=True)
+    paths = []
+    for row, n in enumerate(lengths):
+        frames = rng.random((int(n), config.dim), dtype=np.float32)
+        paths.append(source / f"task{row % 18}_vid{row:05d}.npy")
+        np.save(paths[-1], np.array({"frames_features": frames}, dtype=object), allow_pickle=True)
+    _write_tables(store, lengths, rng)
+    return paths
+
+
+def _write_tables(store: Store, lengths: np.ndarray, rng: np.random.Generator) -> None:
+    ids = [f"vid{row:05d}" for row in range(len(lengths))]
+    tasks = pa.table(
+        {
+            "task_index": range(18),
+            "task_key": [f"t{t}" for t in range(18)],
+            "name": [f"task {t}" for t in range(18)],
+        },
+        schema=TASKS,
+    )
+    actions = pa.table(
+        {
+            "action_index": range(105),
+            "description": [f"a{a}" for a in range(105)],
+            "task_index": [[a % 18] for a in range(105)],
+            "keys": [[f"t{a % 18}_{a}"] for a in range(105)],
+        },
+        schema=ACTIONS,
+    )
+    videos = pa.table(
+        {
+            "video_id": ids,
+            "task_index": [r % 18 for r in range(len(ids))],
+            "split": ["train" if rng.random() < 0.7 else "test" for _ in ids],
+            "n_frames": pa.nulls(len(ids), pa.int32()),
+            "fps": [1.0] * len(ids),
+            "duration_s": lengths.astype(float),
+            "source": [f"{v}.csv" for v in ids],
+            "feature_stem": [f"task{r % 18}_{v}" for r, v in enumerate(ids)],
+        },
+        schema=VIDEOS,
+    )
+    rows = []
+    for vid, n in zip(ids, lengths, strict=True):
+        k = int(rng.integers(4, 13))
+        starts = np.sort(rng.uniform(0, n - 20, k))
+        for order, start in enumerate(starts):
+            end = min(start + rng.uniform(2, 15), n - 1)
+            rows.append(
+                {
+                    "video_id": vid,
+                    "order": order,
+                    "action_index": int(rng.integers(105)),
+                    "start_s": float(start),
+                    "end_s": float(end),
+                }
+            )
+    steps = pa.Table.from_pylist(rows, schema=STEPS)
+    tables = {"tasks": tasks, "actions": actions, "videos": videos, "steps": steps}
+    store.write_tables(
+        DATASET, tables, extra_metadata={"videos": {DROP_RULE_KEY: "any_start_beyond"}}
+    )
+    store.commit(
+        DATASET, StageRecord("ingest", inputs={"simulated": "seed"}, params={"n": len(ids)})
+    )
+
+
+# -- read paths ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class WindowFrames:
+    """Where each window's 2 x M observation frames are, per file and in the store."""
+
+    files: list[Path]  # per window: its video's feature file
+    local: np.ndarray  # int64 [W, 2*M]: frames within the video (start frames, goal frames)
+    rows: np.ndarray  # int64 [W, 2*M]: rows of the concatenated ``features`` array
+
+
+def window_frames(store: Store, paths: list[Path]) -> WindowFrames:
+    table = store.read_table(DATASET, layout.windows_table("pdpp", 3))
+    videos = store.read_table(DATASET, "videos").column("video_id").to_pylist()
+    row_of = {v: i for i, v in enumerate(videos)}
+    video_rows = np.array([row_of[v] for v in table.column("video_id").to_pylist()])
+    local = np.concatenate(
+        [np.array(table.column(c).to_pylist()) for c in ("obs_start_frames", "obs_goal_frames")],
+        axis=1,
+    ).astype(np.int64)
+    offsets = store.group(DATASET, mode="r")[layout.OFFSETS][:]
+    return WindowFrames([paths[r] for r in video_rows], local, offsets[video_rows][:, None] + local)
+
+
+def pdpp_batch(frames: WindowFrames, idx: np.ndarray) -> np.ndarray:
+    """The peers' loader: load the video's pickled file per window, slice, concatenate."""
+    out = []
+    for w in idx:  # trusted, self-written files: the unrestricted load IS the baseline
+        video = np.load(frames.files[w], allow_pickle=True).item()["frames_features"]
+        out.append(video[frames.local[w]].reshape(2, -1))
+    return np.stack(out)
+
+
+def raw_store_batch(features, frames: WindowFrames, idx: np.ndarray) -> np.ndarray:
+    """One read of the concatenated features for the batch's frames, then a local gather."""
+    rows = frames.rows[idx].reshape(-1)
+    unique, inverse = np.unique(rows, return_inverse=True)
+    return features.oindex[unique, :][inverse].reshape(len(idx), 2, -1)
+
+
+def rate(fn: Callable[[np.ndarray], object], batches: list[np.ndarray], repeat: int) -> float:
+    """Windows per second: the median over ``repeat`` passes of ``fn`` over ``batches``."""
+    fn(batches[0])  # warm caches and handles
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        for idx in batches:
+            fn(idx)
+        times.append(time.perf_counter() - start)
+    return sum(len(b) for b in batches) / statistics.median(times)
+
+
+def epoch_rate(ws, indices: np.ndarray, repeat: int) -> float:
+    def one_epoch(seed: int) -> int:
+        return sum(len(b) for b in ws.batches(indices, BATCH, shuffle=True, seed=seed))
+
+    one_epoch(0)
+    times = []
+    for seed in range(repeat):
+        start = time.perf_counter()
+        n = one_epoch(seed + 1)
+        times.append(time.perf_counter() - start)
+    return n / statistics.median(times)
+
+
+# -- the run -------------------------------------------------------------------------------
+def run(config: BenchConfig, work: Path) -> None:
+    import torch
+
+    from clad.data import WindowStore
+
+    torch.set_num_threads(config.torch_threads)
+    store = Store(work / "store.zarr")
+    t0 = time.perf_counter()
+    paths = write_corpus(config, work / "processed_data", store)
+    size_gb = sum(p.stat().st_size for p in paths) / 1e9
+    print(
+        f"corpus: {config.videos} files, {size_gb:.2f} GB, written in {time.perf_counter() - t0:.1f} s"
+    )
+    sched = SchedulerConfig("processes", workers=config.workers)
+    t0 = time.perf_counter()
+    imported = import_features(
+        store,
+        ImportConfig(
+            DATASET, work / "processed_data", chunk_frames=config.chunk_frames, scheduler=sched
+        ),
+    )
+    import_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    build_windows(store, WindowsConfig(DATASET, "pdpp", 3))
+    materialise_windows(store, DATASET, "pdpp", 3)
+    windows_s = time.perf_counter() - t0
+    print(
+        f"import: {imported.total_frames} frames in {import_s:.1f} s ({config.workers} processes); "
+        f"windows + materialise: {windows_s:.1f} s"
+    )
+
+    frames = window_frames(store, paths)
+    n = len(frames.files)
+    rng = np.random.default_rng(config.seed)
+    batches = [rng.integers(0, n, BATCH) for _ in range(config.batches)]
+    memory = WindowStore.open(store.root, DATASET, "pdpp", 3)
+    limit = memory._memory["obs"].numel() * 4 // 4  # a quarter of the obs tensor: streamed
+    streamed = WindowStore.open(store.root, DATASET, "pdpp", 3, memory_limit_bytes=limit)
+    assert memory.in_memory and not streamed.in_memory
+    in_memory_obs = memory._memory["obs"].numpy().copy()  # the same bytes, as a plain array
+    features = store.group(DATASET, mode="r")[layout.FEATURES]
+    check = batches[0][:8]
+    assert np.array_equal(pdpp_batch(frames, check), raw_store_batch(features, frames, check))
+    assert np.array_equal(pdpp_batch(frames, check), memory.get(check).obs.numpy())
+
+    rows = [
+        (
+            "PDPP-style: np.load per window",
+            rate(lambda i: pdpp_batch(frames, i), batches[: config.pdpp_batches], config.repeat),
+        ),
+        (
+            "store: raw features, 1 read/batch",
+            rate(lambda i: raw_store_batch(features, frames, i), batches, config.repeat),
+        ),
+        ("store: WindowStore.get, in memory", rate(memory.get, batches, config.repeat)),
+        ("store: WindowStore.get, streamed", rate(streamed.get, batches, config.repeat)),
+        (
+            "in-memory numpy gather (same bytes)",
+            rate(lambda i: in_memory_obs[i], batches, config.repeat),
+        ),
+    ]
+    every = np.arange(n)
+    epochs = [
+        ("epoch: WindowStore in memory", epoch_rate(memory, every, config.repeat)),
+        ("epoch: WindowStore streamed", epoch_rate(streamed, every, config.repeat)),
+    ]
+    _print(config, rows, epochs, import_s, n, limit)
+
+
+def _print(config, rows, epochs, import_s: float, n_windows: int, limit: int) -> None:
+    pdpp, gather = rows[0][1], rows[4][1]
+    print(
+        f"\n{n_windows} windows (pdpp, T=3), batch {BATCH}; streamed memory limit "
+        f"{limit / 1e6:.0f} MB; torch threads {config.torch_threads}; load {os.getloadavg()[0]:.1f}"
+    )
+    print(f"{'read path':40s} {'windows/s':>12s} {'x PDPP':>8s} {'/ gather':>9s}")
+    for name, value in rows + epochs:
+        print(f"{name:40s} {value:12,.0f} {value / pdpp:8.1f} {value / gather:9.2f}")
+    store_random = rows[2][1]
+    targets = [
+        (f"import < 60 s on {config.workers} cores", import_s < 60, f"{import_s:.1f} s"),
+        ("random batches >= 40x PDPP", store_random >= 40 * pdpp, f"{store_random / pdpp:.0f}x"),
+        (
+            "within 2x of in-memory gather",
+            store_random * 2 >= gather,
+            f"{store_random / gather:.2f}x the gather",
+        ),
+        ("streamed >= 10,000 windows/s", epochs[1][1] >= 10_000, f"{epochs[1][1]:,.0f}/s"),
+    ]
+    print()
+    for name, ok, value in targets:
+        print(f"{'PASS' if ok else 'FAIL'}  {name:36s} {value}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    defaults = BenchConfig()
+    for name in (f.name for f in fields(BenchConfig)):
+        parser.add_argument(
+            f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name)
+        )
+    parser.add_argument(
+        "--workdir", type=Path, default=None, help="Where to build (default: a temp dir)."
+    )
+    args = vars(parser.parse_args())
+    workdir = args.pop("workdir")
+    config = BenchConfig(**args)
+    work = Path(tempfile.mkdtemp(prefix="store_read_", dir=workdir))
+    try:
+        run(config, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
