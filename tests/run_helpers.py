@@ -1,0 +1,72 @@
+"""Tiny trained runs for the evaluation and planning tests, made by the real writers and trainer.
+
+A toy store (``materialise_helpers.toy_store``) with windows at T = 3 and T = 4, materialised by
+``pipeline.materialise``, and ``tiny``-preset runs trained on it by ``clad.train.train``: CLAD and,
+with ``model.constraint = false``, PDPP. A few optimiser steps each: seconds on a CPU.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from materialise_helpers import DATASET, toy_store, write_windows
+
+from clad.config import build_config
+from clad.train import train
+from pipeline.materialise import materialise_windows
+
+LENGTHS = [20, 25, 30, 35, 40, 45]
+SPLITS = ["train", "train", "val", "train", "test", "train"]
+PER_VIDEO = 12  # windows per video: 12 test windows per horizon
+
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """Tiny convolutions on a shared 2-core machine run many times faster on one thread."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@dataclass(frozen=True)
+class TinyRuns:
+    store: Path
+    runs: dict[tuple[str, int], Path]  # (method, T) -> run directory
+
+
+def build_store(tmp: Path, horizons: tuple[int, ...] = (3, 4)) -> Path:
+    root = tmp / "store.zarr"
+    toy = toy_store(root, tmp, per_video=PER_VIDEO, horizon=horizons[0])
+    for horizon in horizons[1:]:
+        write_windows(toy.store, LENGTHS, SPLITS, PER_VIDEO, horizon)
+    for horizon in horizons:
+        materialise_windows(toy.store, DATASET, "kepp", horizon)
+    return root
+
+
+def train_tiny(store: Path, out: Path, horizon: int, constraint: bool = True) -> Path:
+    base = {
+        "data": {"store": str(store), "dataset": DATASET, "setting": "kepp", "horizon": horizon},
+        "out_dir": str(out),
+        "train": {"device": "cpu"},
+    }
+    overrides = [] if constraint else ["model.constraint=false"]
+    train(build_config("tiny", None, overrides, base), report=lambda _: None)
+    return out
+
+
+def tiny_runs(tmp: Path, horizons: tuple[int, ...] = (3, 4), pdpp: bool = True) -> TinyRuns:
+    store = build_store(tmp, horizons)
+    runs = {}
+    for horizon in horizons:
+        runs["CLAD", horizon] = train_tiny(store, tmp / f"clad_T{horizon}", horizon)
+        if pdpp:
+            runs["PDPP", horizon] = train_tiny(store, tmp / f"pdpp_T{horizon}", horizon, False)
+    return TinyRuns(store, runs)

@@ -1,0 +1,111 @@
+"""clad-plan and Planner on a tiny trained run: features in, step descriptions out."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from matplotlib.image import imsave
+from run_helpers import build_store, one_thread, train_tiny
+
+from clad.commands.plan import plan as plan_command
+from clad.plan import Planner, StoredText, TextEmbedder, load_features
+from schemas import InputError
+
+OBS_DIM, M, D = 24, 3, 8  # the toy store: M = 3 frames of D = 8
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    with one_thread():
+        yield
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, _one_thread):
+    tmp = tmp_path_factory.mktemp("plan")
+    return train_tiny(build_store(tmp, (3,)), tmp / "clad_T3", 3)
+
+
+@pytest.fixture()
+def obs_files(tmp_path):
+    rng = np.random.default_rng(0)
+    start, goal = rng.normal(size=OBS_DIM).astype(np.float32), rng.normal(size=(M, D))
+    np.save(tmp_path / "start.npy", start)
+    np.save(tmp_path / "goal.npy", goal.astype(np.float32))
+    return tmp_path / "start.npy", tmp_path / "goal.npy"
+
+
+def test_python_plan_is_a_plan_of_known_actions(run, obs_files):
+    planner = Planner.from_checkpoint(run, device="cpu")
+    descriptions = planner.loaded.meta.action_descriptions
+    result = planner.plan(*obs_files, "step 1", "step 3", seed=1)
+    assert len(result.actions) == planner.horizon == 3
+    assert result.descriptions == tuple(descriptions[a] for a in result.actions)
+    assert result.task_name == planner.loaded.meta.task_names[result.task]
+    again = planner.plan(
+        np.load(obs_files[0]), np.load(obs_files[1]).ravel(), "step 1", "step 3", seed=1
+    )
+    assert again == result  # arrays or files, [M, D] or [O]: the same observation
+
+
+def test_known_description_takes_the_stored_embedding(run):
+    planner = Planner.from_checkpoint(run / "checkpoints" / "last.pt", device="cpu")
+    stored = planner.text.stored
+    assert stored.encoder == "import" and stored.embeddings.shape == (5, 6)
+    np.testing.assert_array_equal(planner.text(["step 2"])[0], stored.embeddings[2])
+
+
+def test_cli_text_and_json(run, obs_files):
+    args = ["--run", str(run), "--start", str(obs_files[0]), "--goal", str(obs_files[1]),
+            "--start-text", "step 1", "--goal-text", "step 3", "--device", "cpu"]  # fmt: skip
+    result = CliRunner().invoke(plan_command, args)
+    assert result.exit_code == 0, result.output
+    lines = result.output.strip().splitlines()
+    assert lines[0].startswith("task: ") and len(lines) == 4 and lines[1].startswith("1. step ")
+    result = CliRunner().invoke(plan_command, [*args, "--json", "--sampler", "ddpm"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.output)
+    assert len(data["actions"]) == 3 and data["sampler"] == "ddpm:20"
+    assert data["descriptions"] == [f"step {a}" for a in data["actions"]]
+
+
+def test_cli_errors_name_the_input(run, obs_files, tmp_path):
+    base = ["--run", str(run), "--start", str(obs_files[0]), "--goal", str(obs_files[1])]
+    result = CliRunner().invoke(
+        plan_command, [*base, "--start-text", "open the lid", "--goal-text", "step 3"]
+    )
+    assert result.exit_code == 1 and "open the lid [text]" in result.output
+    assert "'import' cannot embed new text" in result.output and "Traceback" not in result.output
+    np.save(tmp_path / "bad.npy", np.zeros(25, np.float32))
+    bad = ["--run", str(run), "--start", str(tmp_path / "bad.npy"), "--goal", str(obs_files[1])]
+    result = CliRunner().invoke(
+        plan_command, [*bad, "--start-text", "step 1", "--goal-text", "step 3"]
+    )
+    assert result.exit_code == 1 and "bad.npy [observation]: shape (25,)" in result.output
+    images = []
+    for i in range(3):
+        images += ["--start", str(tmp_path / f"f{i}.png")]
+        imsave(tmp_path / f"f{i}.png", np.zeros((8, 8, 3)))
+    pixels = ["--run", str(run), *images, "--goal", str(obs_files[1])]
+    result = CliRunner().invoke(
+        plan_command, [*pixels, "--start-text", "step 1", "--goal-text", "step 3"]
+    )
+    assert result.exit_code == 1 and "need a visual encoder" in result.output
+
+
+def test_load_features_refuses_pickles(tmp_path):
+    path = tmp_path / "obj.npy"
+    np.save(path, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(InputError, match="not a plain"):
+        load_features(path, M, OBS_DIM)
+
+
+@pytest.mark.slow
+def test_minilm_embeds_new_text():
+    pytest.importorskip("sentence_transformers")
+    embedder = TextEmbedder(StoredText("minilm", np.zeros((1, 384), np.float32)), ["known"], "x")
+    emb = embedder(["known", "pour the water into the glass"])
+    assert emb.shape == (2, 384) and not emb[0].any() and np.linalg.norm(emb[1]) > 0.5
