@@ -118,7 +118,7 @@ class TrainConfig:
 class DataConfig:
     store: str = "features.zarr"
     dataset: str = ""
-    setting: Literal["pdpp", "kepp"] = "kepp"
+    setting: Literal["pdpp", "kepp", "fmb"] = "kepp"  # schemas.layout.SETTINGS
     horizon: int = 3
     val_fraction: float = 0.1  # of the train videos, when the store has no val split
     val_seed: int = 0

@@ -38,7 +38,8 @@ class HorizonsType(click.ParamType):
     "--setting",
     type=click.Choice(SETTINGS),
     required=True,
-    help="How o_s and o_g are picked: pdpp (s..s+2 / e-2..e) or kepp (s-1..s+1 / e-1..e+1).",
+    help="How o_s and o_g are picked: pdpp (s..s+2 / e-2..e), kepp (s-1..s+1 / e-1..e+1) "
+    "or fmb (the first frame s / the last frame e, repeated).",
 )
 @click.option(
     "--T",
