@@ -1,9 +1,10 @@
 """Planning for new inputs: ``Planner.from_checkpoint(path).plan(start, goal, start_text, ...)``.
 
 Observations are feature vectors as the store holds them: ``[O]`` or ``[M, D]`` (M frames of D,
-concatenated), from arrays or ``.npy``/``.npz`` files. Images (M files) and video clips (the
-first M seconds for the start, the last M for the goal) go through a visual encoder of
-``pipeline.encoders`` named by the caller or by the store's features stage.
+concatenated), from arrays or ``.npy``/``.npz`` files. Images (M files, or one held for M
+frames as in the ``fmb`` setting) and video clips (the first M seconds for the start, the last
+M for the goal) go through a visual encoder of ``pipeline.encoders`` named by the caller or by
+the store's features stage.
 
 Descriptions are encoded the way the store encoded its action texts (the checkpoint names the
 text array; the array records its encoder). A description equal to a known action description
@@ -170,9 +171,10 @@ def encode_media(
         seconds = seconds[:m_frames] if which == "start" else seconds[-m_frames:]
         items = [s[0] if enc.kind == "image" else s for s in seconds]
     else:
-        if len(paths) != m_frames or enc.kind != "image":
-            raise InputError(paths[0], f"give {m_frames} images for an image encoder", which)
+        if len(paths) not in (1, m_frames) or enc.kind != "image":
+            raise InputError(paths[0], f"give 1 or {m_frames} images to an image encoder", which)
         items = [media.read_image(p) for p in paths]
+        items = items * m_frames if len(items) == 1 else items  # one frame held M times (fmb)
     return np.concatenate([enc.encode(item[None])[0] for item in items]).astype(np.float32)
 
 
