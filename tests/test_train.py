@@ -1,0 +1,130 @@
+"""Training end to end on a tiny real store: the CLI's artifacts, resume, validation carving,
+DDP with two gloo processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from materialise_helpers import DATASET
+from train_helpers import one_thread, windows_store  # noqa: F401 (autouse fixture)
+
+from clad.checkpoint import load_checkpoint
+from clad.commands.train import train as train_command
+from clad.config import build_config
+from clad.data import WindowStore
+from clad.splits import carve_splits
+from clad.train import train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> str:
+    return windows_store(tmp_path_factory.mktemp("store"))
+
+
+def _config(store: str, out: Path, *overrides: str):
+    base = {"data": {"store": store, "dataset": DATASET}, "out_dir": str(out)}
+    return build_config("tiny", overrides=("train.device=cpu", *overrides), base=base)
+
+
+def test_cli_smoke_run_writes_the_run_directory(store, tmp_path):
+    out = tmp_path / "run"
+    result = CliRunner().invoke(
+        train_command,
+        ["--store", store, "--dataset", DATASET, "--preset", "tiny", "--out", str(out),
+         "--device", "cpu", "--seed", "3"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "parameters: VAE" in result.output and "selected: best-val" in result.output
+    config = json.loads((out / "config.json").read_text())
+    assert config["preset"] == "tiny" and config["train"]["seed"] == 3
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in records} == {"vae", "classifier", "diffusion", "val"}
+    assert all(np.isfinite(r["loss"]) for r in records if "loss" in r)
+    summary = json.loads((out / "run.json").read_text())
+    assert summary["progress"] == {"vae": 4, "classifier": 4, "diffusion": 6}
+    assert summary["splits"]["val_source"] == "store" and summary["selected"] == "best-val"
+    loaded = load_checkpoint(out / "checkpoints" / "best.pt")
+    assert loaded.weights == "ema" and loaded.meta.dataset == DATASET
+    assert loaded.dims.n_actions == 5 and loaded.dims.obs_dim == 24
+
+
+def test_cli_errors_are_one_line(store, tmp_path):
+    out = tmp_path / "run"
+    args = ["--store", store, "--dataset", DATASET, "--preset", "tiny", "--out", str(out)]
+    result = CliRunner().invoke(train_command, [*args, "--set", "train.vae.stepz=2"])
+    assert result.exit_code == 1
+    assert (
+        result.output.strip() == "Error: train.vae.stepz: unknown field (one of steps, lr, "
+        "weight_decay, warmup_steps, decay_every, decay_gamma)"
+    )
+    assert not out.exists()
+    result = CliRunner().invoke(
+        train_command,
+        ["--store", str(tmp_path / "none.zarr"), "--dataset", DATASET, "--out", str(out)],
+    )
+    assert result.exit_code == 1 and result.output.startswith("Error: ")
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_interrupted_run_resumes_to_the_same_weights(store, tmp_path):
+    whole = train(_config(store, tmp_path / "whole"), report=lambda _: None)
+    cut = tmp_path / "cut"
+    first = train(_config(store, cut, "train.diffusion.steps=3"), report=lambda _: None)
+    assert first.progress["diffusion"] == 3
+    resumed = train(_config(store, cut), report=lambda _: None)
+    assert resumed.progress == whole.progress
+    a = load_checkpoint(whole.last_checkpoint, weights="raw")
+    b = load_checkpoint(resumed.last_checkpoint, weights="raw")
+    for key, value in a.raw_state.items():
+        assert torch.equal(value, b.raw_state[key]), key
+    for key, value in a.ema_state.items():
+        assert torch.equal(value, b.ema_state[key]), key
+    steps = [json.loads(line)["step"] for line in (cut / "metrics.jsonl").read_text().splitlines()
+             if '"diffusion"' in line]  # fmt: skip
+    assert steps == [2, 3, 4, 6]  # logged every 2 and at each stage end, never twice
+
+
+def test_resume_refuses_another_model(store, tmp_path):
+    train(_config(store, tmp_path / "r"), report=lambda _: None)
+    with pytest.raises(Exception, match=r"last.pt \[model\]: was trained with another model"):
+        train(_config(store, tmp_path / "r", "model.vae.latent=4"), report=lambda _: None)
+
+
+def test_validation_is_carved_by_video_when_the_store_has_none(tmp_path):
+    splits = ["train", "train", "train", "train", "test", "train"]
+    url = windows_store(tmp_path, splits=splits, per_video=10)
+    ws = WindowStore.open(url, DATASET, "kepp", 3)
+    config = _config(url, tmp_path / "run", "data.val_fraction=0.2")
+    carved = carve_splits(ws, config.data, val_windows=0)
+    videos = np.asarray(ws.video_ids())
+    assert carved.val_source == "carved" and len(carved.val) == 10  # 1 of 5 videos
+    assert not set(videos[carved.val]) & set(videos[carved.train])
+    assert len(carved.train) + len(carved.val) == len(ws.split("train"))
+    assert not set(carved.train) & set(ws.split("test"))
+    again = carve_splits(ws, config.data, val_windows=0)
+    assert np.array_equal(again.val, carved.val)  # seeded
+
+
+@pytest.mark.slow  # three Python processes start torch: ~10 s idle, more on a busy machine
+def test_ddp_with_two_gloo_processes(store, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+               "--standalone", "-m", "clad.commands.train", "--store", store,
+               "--dataset", DATASET, "--preset", "tiny", "--out", str(out), "--device", "cpu"]  # fmt: skip
+    done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads((out / "run.json").read_text())
+    assert summary["world_size"] == 2
+    assert summary["progress"] == {"vae": 4, "classifier": 4, "diffusion": 6}
+    assert load_checkpoint(out / "checkpoints" / "last.pt").progress["diffusion"] == 6
