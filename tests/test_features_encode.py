@@ -15,7 +15,7 @@ pytest.importorskip("av")
 from features_helpers import write_tables  # noqa: E402
 
 from pipeline.cli import main  # noqa: E402
-from pipeline.encoders.base import EncoderOptions, get_encoder  # noqa: E402
+from pipeline.encoders.base import EncoderOptions  # noqa: E402
 from pipeline.encoders.media import write_video  # noqa: E402
 from pipeline.encoders.s3d_video import S3DVideo  # noqa: E402
 from pipeline.features import encode as encode_module  # noqa: E402
@@ -61,7 +61,7 @@ def test_fmb_episodes_give_one_feature_per_timestep(tmp_path, raw):
     assert np.diff(offsets).tolist() == lengths == [v["n_frames"] for v in videos]
     # row offsets[i] + t is frame t of video i's wrist camera, encoded alone
     frames = np.load(raw / videos[2]["source"], allow_pickle=True).item()["obs/wrist_1"]
-    alone = get_encoder("efficientnet-lite0", SMALL).encode(frames[-2:])
+    alone = encode_module._encoder("efficientnet-lite0", SMALL).encode(frames[-2:])  # cached
     np.testing.assert_allclose(features[offsets[3] - 2 : offsets[3]], alone, rtol=1e-4, atol=1e-4)
     params = store.manifest("fmb")["features"]["params"]
     assert params["encoder"]["name"] == "efficientnet-lite0" and params["camera"] == "wrist_1"

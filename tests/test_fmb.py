@@ -171,3 +171,45 @@ def test_fmb_windows_take_the_first_and_last_frame(tmp_path, raw):
         assert set(zip(w["step_start"], w["step_end"], strict=True)) <= spans
         assert w["obs_start_frames"] == [w["step_start"][0]] * 3  # first frame of first action
         assert w["obs_goal_frames"] == [w["step_end"][-1]] * 3  # last frame of last action
+
+
+@pytest.mark.slow
+def test_generated_fmb_goes_through_ingest_encode_windows_train_eval(tmp_path):
+    pytest.importorskip("efficientnet_lite_pytorch")
+    pytest.importorskip("sentence_transformers")
+    from run_helpers import one_thread
+
+    from clad.commands.evaluate import evaluate
+    from clad.config import build_config
+    from clad.train import train
+
+    store, raw = str(tmp_path / "s.zarr"), str(tmp_path / "raw")
+    steps = [
+        ["simulate-fmb", "--out", raw, "--episodes", "9", "--image-size", "16", "--camera",
+         "side_1", "--no-depth"],
+        ["ingest", "fmb", "--raw", raw, "--store", store],
+        ["features", "encode", "--dataset", "fmb", "--from", raw, "--store", store,
+         "--image-size", "32", "--device", "cpu"],
+        ["text", "--dataset", "fmb", "--store", store],
+        ["windows", "--dataset", "fmb", "--setting", "fmb", "--T", "3", "--store", store,
+         "--text-encoder", "minilm"],
+    ]  # fmt: skip
+    for args in steps:
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 0, (args[0], result.output)
+    obs = Store(store).group("fmb", mode="r")["windows/fmb_T3/obs"]
+    assert obs.shape[1:] == (2, 3 * 1280)  # o_s, o_g: one frame repeated M = 3 times
+    base = {
+        "data": {"store": store, "dataset": "fmb", "setting": "fmb", "horizon": 3},
+        "out_dir": str(tmp_path / "run"),
+        "train": {"device": "cpu"},
+    }
+    with one_thread():
+        train(build_config("tiny", None, (), base), report=lambda _: None)
+        result = CliRunner().invoke(
+            evaluate, ["--run", str(tmp_path / "run"), "--seeds", "1", "--device", "cpu",
+                       "--out", str(tmp_path / "eval")],
+        )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "eval" / "report.json").read_text())
+    assert "fmb" in json.dumps(report)
