@@ -150,10 +150,8 @@ def test_simulate_fmb_command(tmp_path):
 def test_fmb_windows_take_the_first_and_last_frame(tmp_path, raw):
     from pipeline.windowing import WindowsConfig, build_windows, seconds_to_frames
 
-    assert np.ceil(seconds_to_frames(np.array([0.7, 2.3]), np.array([10.0, 10.0]))).tolist() == [
-        7,
-        23,
-    ]  # fmt: skip  (0.7 * 10 is 7.000000000000001 in floating point)
+    frames = seconds_to_frames(np.array([0.7, 2.3]), np.array([10.0, 10.0]))
+    assert np.ceil(frames).tolist() == [7, 23]  # 0.7 * 10 is 7.000000000000001 in floating point
     store = Store(tmp_path / "s.zarr")
     run_ingest(store, IngestConfig("fmb", raw))
     videos = store.read_table("fmb", "videos").to_pylist()
