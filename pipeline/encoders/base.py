@@ -13,6 +13,7 @@ encoder is built, never when the CLI starts.
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -108,3 +109,12 @@ def to_float_pixels(pixels: np.ndarray, device: str, size: int):
     if x.shape[-2:] != (size, size):
         x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True)
     return x.clamp_(0.0, 1.0)
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a weights file (recorded with the features it made)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

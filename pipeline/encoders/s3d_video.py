@@ -16,8 +16,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from pipeline.encoders.base import EncoderOptions, resolve_device
-from pipeline.encoders.efficientnet import file_sha256
+from pipeline.encoders.base import EncoderOptions, file_sha256, resolve_device, to_float_pixels
 from schemas import InputError
 
 CLIP_LEN = 16
@@ -203,14 +202,12 @@ class S3DVideoEncoder:
 
     def encode(self, pixels: np.ndarray) -> np.ndarray:
         """uint8 [N, L, H, W, 3] -> float32 [N, 512]."""
-        from pipeline.encoders.base import to_float_pixels
-
         n, length = pixels.shape[:2]
         if length % 2:
             raise ValueError(f"clips need an even number of frames, got {length}")
         with torch.inference_mode():
-            frames = to_float_pixels(pixels.reshape(n * length, *pixels.shape[2:]),
-                                     self.device, self.image_size)  # fmt: skip
+            flat = pixels.reshape(n * length, *pixels.shape[2:])
+            frames = to_float_pixels(flat, self.device, self.image_size)
             side = self.image_size
             clips = frames.view(n, length, 3, side, side).permute(0, 2, 1, 3, 4)
             return self.model(clips.contiguous()).float().cpu().numpy()
