@@ -42,9 +42,15 @@ ENCODER_NAMES = ("efficientnet-lite0", "s3d")  # pipeline.encoders.base.ENCODERS
 @click.option(
     "--batch-size", type=int, default=64, show_default=True, help="Frames or clips per pass."
 )
-@click.option("--videos-per-task", type=int, default=4, show_default=True)
-@click.option("--work-dir", type=click.Path(path_type=Path), default=None,
-              help="Where per-video features wait before the import (default: in the store).")  # fmt: skip
+@click.option(
+    "--videos-per-task", type=int, default=4, show_default=True, help="Videos per scheduler task."
+)
+@click.option(
+    "--work-dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Where per-video features wait before the import (default: in the store).",
+)
 @click.option("--scheduler", type=click.Choice(SCHEDULERS), default="threads", show_default=True)
 @click.option("--address", default=None, help="tcp://host:port of a dask scheduler (distributed).")
 @click.option("--workers", type=int, default=None, help="Local workers (default: one per core).")
