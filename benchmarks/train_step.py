@@ -1,0 +1,101 @@
+"""Forward + backward step time of each preset on the CPU, and the share spent waiting for data.
+
+Builds a windows store of CrossTask's action and feature sizes (A = 105, O = 1536, Dt = 512; C = 2) in a temporary
+directory through the real writers, then times diffusion-stage training steps of each preset
+(batches read by ``StepBatches`` exactly as ``clad.train`` reads them). The baseline is the
+``pdpp`` preset's step, measured in the same run. The data share must stay under 5 %.
+
+    python benchmarks/train_step.py [--steps 5] [--presets tiny,small,pdpp,paper]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+
+def build_store(root: Path, n_videos: int = 40, per_video: int = 40) -> str:
+    import materialise_helpers as mh  # tiny real writers, here at CrossTask's sizes
+
+    from pipeline.materialise import materialise_windows
+    from pipeline.store import Store
+
+    mh.DIM, mh.N_ACTIONS, mh.TEXT_DIM = 512, 105, 512
+    lengths = [60 + i for i in range(n_videos)]
+    splits = ["train" if i % 5 else "val" for i in range(n_videos)]
+    store = Store(root / "bench.zarr")
+    mh.write_base(store, lengths, splits, n_actions=105)
+    mh.write_features(store, lengths)
+    mh.write_windows(store, lengths, splits, per_video, 3)
+    mh.write_text(store, root)
+    materialise_windows(store, mh.DATASET, "kepp", 3)
+    return str(root / "bench.zarr")
+
+
+def time_preset(name: str, url: str, steps: int) -> tuple[float, float]:
+    """(seconds per step, fraction of the step spent getting the batch)."""
+    from clad import ddp
+    from clad.config import build_config
+    from clad.splits import carve_splits, data_dims, open_windows
+    from clad.train_parts import StepBatches
+
+    config = build_config(name, base={"data": {"store": url, "dataset": "toy"}, "out_dir": "x"})
+    ws = open_windows(config.data)
+    ctx = ddp.DistContext(0, 1, 0, torch.device("cpu"))
+    batches = StepBatches(ws, carve_splits(ws, config.data, 0).train, config, ctx)
+    from clad.checkpoint import build_modules
+
+    model, _ = build_modules(config, data_dims(ws))
+    model.freeze_vae()
+    model.train()
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    data_time = step_time = 0.0
+    for step in range(steps + 1):  # step 0 warms up
+        t0 = time.perf_counter()
+        batch = batches("diffusion", step)
+        t1 = time.perf_counter()
+        loss = model(batch.obs, batch.text, batch.task, batch.actions).loss
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        t2 = time.perf_counter()
+        if step:
+            data_time += t1 - t0
+            step_time += t2 - t0
+    return step_time / steps, data_time / step_time
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--presets", default="tiny,small,pdpp,paper")
+    args = parser.parse_args()
+    names = args.presets.split(",")
+    if "pdpp" not in names:
+        names.append("pdpp")
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        url = build_store(Path(tmp))
+        rows = {name: time_preset(name, url, args.steps) for name in names}
+    base = rows["pdpp"][0]
+    print(f"\ntrain step (diffusion stage, CPU, {torch.get_num_threads()} threads, "
+          f"CrossTask sizes, preset batch sizes)")  # fmt: skip
+    print(f"{'preset':<8} {'s/step':>9} {'vs pdpp':>8} {'data share':>11}")
+    for name, (seconds, share) in rows.items():
+        flag = "" if share < 0.05 else "  (over 5 %)"
+        print(f"{name:<8} {seconds:>9.3f} {seconds / base:>7.2f}x {100 * share:>10.2f}%{flag}")
+    worst = max(share for _, share in rows.values())
+    print(f"worst data share {100 * worst:.2f} % (target < 5 %)")
+    np.testing.assert_array_less(worst, 0.05)
+
+
+if __name__ == "__main__":
+    main()
