@@ -21,7 +21,7 @@ setup() {
     if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
         "$VENV/bin/python" -m pip install --quiet --upgrade pip
         "$VENV/bin/python" -m pip install --quiet "$TORCH_SPEC"
-        "$VENV/bin/python" -m pip install --quiet -e '.[test,text]'
+        "$VENV/bin/python" -m pip install --quiet -e '.[test,text,vision]'
         printf '%s' "$want" > "$stamp"
     fi
 }
