@@ -1,11 +1,13 @@
 """Forward + backward step time of each preset on the CPU, and the share spent waiting for data.
 
-Builds a windows store of CrossTask's action and feature sizes (A = 105, O = 1536, Dt = 512; C = 2) in a temporary
-directory through the real writers, then times diffusion-stage training steps of each preset
-(batches read by ``StepBatches`` exactly as ``clad.train`` reads them). The baseline is the
+Builds a windows store of CrossTask's action and feature sizes (A = 105, O = 1536, Dt = 512;
+C = 2) in a temporary directory through the real writers, then times diffusion-stage training
+steps of each preset (batches read by ``StepBatches`` exactly as ``clad.train`` reads them). The baseline is the
 ``pdpp`` preset's step, measured in the same run. The data share must stay under 5 %.
 
     python benchmarks/train_step.py [--steps 5] [--presets tiny,small,pdpp,paper]
+
+The default leaves out paper (tens of seconds a step on a small CPU).
 """
 
 from __future__ import annotations
@@ -76,7 +78,7 @@ def time_preset(name: str, url: str, steps: int) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=5)
-    parser.add_argument("--presets", default="tiny,small,pdpp,paper")
+    parser.add_argument("--presets", default="tiny,small,pdpp")
     args = parser.parse_args()
     names = args.presets.split(",")
     if "pdpp" not in names:
