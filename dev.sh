@@ -19,9 +19,17 @@ setup() {
     local want
     want="$(cat pyproject.toml; echo "$TORCH_SPEC")"
     if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-        "$VENV/bin/python" -m pip install --quiet --upgrade pip
-        "$VENV/bin/python" -m pip install --quiet "$TORCH_SPEC"
-        "$VENV/bin/python" -m pip install --quiet -e '.[test,text,vision]'
+        local log="$VENV/setup.log"
+        echo "setting up $VENV ($TORCH_SPEC; log: $log) ..." >&2
+        if ! {
+            "$VENV/bin/python" -m pip install --upgrade pip &&
+                "$VENV/bin/python" -m pip install "$TORCH_SPEC" &&
+                "$VENV/bin/python" -m pip install -e '.[test,text,vision]'
+        } > "$log" 2>&1; then
+            tail -n 30 "$log" >&2
+            echo "set-up failed: see $log" >&2
+            exit 1
+        fi
         printf '%s' "$want" > "$stamp"
     fi
 }
