@@ -120,13 +120,18 @@ class DataConfig:
     dataset: str = ""
     setting: Literal["pdpp", "kepp", "fmb"] = "kepp"  # schemas.layout.SETTINGS
     horizon: int = 3
-    val_fraction: float = 0.1  # of the train videos, when the store has no val split
+    # "carve": validation = a seeded fraction of the train videos (the store's own "val" videos,
+    # such as the annotated videos in no PDPP list, are then used by nothing);
+    # "store": the store's "val" split (carving only when it is empty)
+    val_source: Literal["carve", "store"] = "carve"
+    val_fraction: float = 0.1  # of the train videos, when carving
     val_seed: int = 0
     memory_limit_bytes: int = 0  # 0: the reader's default
 
     def __post_init__(self) -> None:
         _require(0.0 < self.val_fraction < 1.0, "data.val_fraction", "must be in (0, 1)")
         _require(self.horizon >= 1, "data.horizon", "must be >= 1")
+        _require(self.val_source in ("carve", "store"), "data.val_source", "carve or store")
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,9 @@
 """Which windows train and which select the model: a validation split carved from train.
 
-The store's ``val`` split is used when it has one; otherwise a seeded fraction of the train
-*videos* (not windows: windows of one video overlap) becomes validation. The test split is never
-opened here.
+By default a seeded fraction of the train *videos* (not windows: windows of one video overlap)
+becomes validation; with ``data.val_source = "store"`` the store's own ``val`` split is used when it
+has one. The default carves because a store's ``val`` can be a handful of leftovers (CrossTask's
+two annotated videos in no PDPP list). The test split is never opened here.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ def data_dims(ws: Any) -> DataDims:
 def carve_splits(ws: Any, data: DataConfig, val_windows: int) -> TrainSplits:
     """Train / val window indices; ``val_windows`` > 0 bounds the selection subset."""
     train = np.asarray(ws.split("train"))
-    val = np.asarray(ws.split("val"))
+    val = np.asarray(ws.split("val")) if data.val_source == "store" else np.empty(0, np.int64)
     source = "store"
     rng = np.random.default_rng(data.val_seed)
     if len(val) == 0:

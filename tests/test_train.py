@@ -52,7 +52,7 @@ def test_cli_smoke_run_writes_the_run_directory(store, tmp_path):
     assert all(np.isfinite(r["loss"]) for r in records if "loss" in r)
     summary = json.loads((out / "run.json").read_text())
     assert summary["progress"] == {"vae": 4, "classifier": 4, "diffusion": 6}
-    assert summary["splits"]["val_source"] == "store" and summary["selected"] == "best-val"
+    assert summary["splits"]["val_source"] == "carved" and summary["selected"] == "best-val"
     loaded = load_checkpoint(out / "checkpoints" / "best.pt")
     assert loaded.weights == "ema" and loaded.meta.dataset == DATASET
     assert loaded.dims.n_actions == 5 and loaded.dims.obs_dim == 24
@@ -98,6 +98,18 @@ def test_resume_refuses_another_model(store, tmp_path):
     train(_config(store, tmp_path / "r"), report=lambda _: None)
     with pytest.raises(Exception, match=r"last.pt \[model\]: was trained with another model"):
         train(_config(store, tmp_path / "r", "model.vae.latent=4"), report=lambda _: None)
+
+
+def test_store_val_is_used_only_when_asked(tmp_path):
+    splits = ["train", "train", "train", "train", "val", "test"]
+    url = windows_store(tmp_path, splits=splits, per_video=10)
+    ws = WindowStore.open(url, DATASET, "kepp", 3)
+    asked = carve_splits(ws, _config(url, tmp_path / "a", "data.val_source='store'").data, 0)
+    assert asked.val_source == "store" and np.array_equal(asked.val, ws.split("val"))
+    default = carve_splits(ws, _config(url, tmp_path / "b").data, val_windows=0)
+    assert default.val_source == "carved"
+    assert not set(default.val) & set(ws.split("val"))  # the store's val is left unused
+    assert not set(default.train) & set(ws.split("val"))
 
 
 def test_validation_is_carved_by_video_when_the_store_has_none(tmp_path):
