@@ -59,7 +59,7 @@ class BenchConfig:
     pdpp_batches: int = 8  # batches timed for the slow per-file loader
     batches: int = 50  # batches timed for the other paths
     seed: int = 0
-    torch_threads: int = 1  # intra-op threads of the reader (1: no spinning on a shared 2-core box)
+    torch_threads: int = 0  # intra-op threads (0: torch's default; the reader must not care)
 
 
 # -- the corpus ----------------------------------------------------------------------------
@@ -204,7 +204,8 @@ def run(config: BenchConfig, work: Path) -> None:
 
     from clad.data import WindowStore
 
-    torch.set_num_threads(config.torch_threads)
+    if config.torch_threads:
+        torch.set_num_threads(config.torch_threads)
     store = Store(work / "store.zarr")
     t0 = time.perf_counter()
     paths = write_corpus(config, work / "processed_data", store)
@@ -235,10 +236,10 @@ def run(config: BenchConfig, work: Path) -> None:
     rng = np.random.default_rng(config.seed)
     batches = [rng.integers(0, n, BATCH) for _ in range(config.batches)]
     memory = WindowStore.open(store.root, DATASET, "pdpp", 3)
-    limit = memory._memory["obs"].numel() * 4 // 4  # a quarter of the obs tensor: streamed
+    limit = memory._memory["obs"].nbytes // 4  # a quarter of the obs tensor: streamed
     streamed = WindowStore.open(store.root, DATASET, "pdpp", 3, memory_limit_bytes=limit)
     assert memory.in_memory and not streamed.in_memory
-    in_memory_obs = memory._memory["obs"].numpy().copy()  # the same bytes, as a plain array
+    in_memory_obs = memory._memory["obs"].copy()  # the same bytes, as a plain array
     features = store.group(DATASET, mode="r")[layout.FEATURES]
     check = batches[0][:8]
     assert np.array_equal(pdpp_batch(frames, check), raw_store_batch(features, frames, check))
@@ -272,7 +273,7 @@ def _print(config, rows, epochs, import_s: float, n_windows: int, limit: int) ->
     pdpp, gather = rows[0][1], rows[4][1]
     print(
         f"\n{n_windows} windows (pdpp, T=3), batch {BATCH}; streamed memory limit "
-        f"{limit / 1e6:.0f} MB; torch threads {config.torch_threads}; load {os.getloadavg()[0]:.1f}"
+        f"{limit / 1e6:.0f} MB; torch threads {_threads()}; load {os.getloadavg()[0]:.1f}"
     )
     print(f"{'read path':40s} {'windows/s':>12s} {'x PDPP':>8s} {'/ gather':>9s}")
     for name, value in rows + epochs:
@@ -291,6 +292,12 @@ def _print(config, rows, epochs, import_s: float, n_windows: int, limit: int) ->
     print()
     for name, ok, value in targets:
         print(f"{'PASS' if ok else 'FAIL'}  {name:36s} {value}")
+
+
+def _threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
 
 
 def main() -> None:

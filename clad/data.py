@@ -114,7 +114,7 @@ class WindowStore:
         self.group_path = f"{dataset}/{layout.window_group(setting, horizon)}"
         self._pid: int | None = None
         self._arrays: dict[str, Any] = {}
-        self._memory: dict[str, torch.Tensor] = {}
+        self._memory: dict[str, np.ndarray] = {}
         self._tables: dict[str, Any] = {}
 
     @classmethod
@@ -150,7 +150,7 @@ class WindowStore:
         limit = _default_memory_limit() if memory_limit_bytes is None else memory_limit_bytes
         needed = group["obs"].nbytes + (group["text"].nbytes if "text" in group else 0)
         if needed <= limit:
-            ws._memory = {name: torch.from_numpy(ws._read_all(name)) for name in ("obs", "text")}
+            ws._memory = {name: ws._read_all(name) for name in ("obs", "text")}
         return ws
 
     @property
@@ -260,8 +260,9 @@ class WindowStore:
         """The windows at ``indices`` (any order, repeats allowed), in one vectorised read."""
         idx = self._check(indices)
         if self.in_memory:
-            rows = torch.from_numpy(idx)
-            obs, text = (self._memory[n].index_select(0, rows) for n in ("obs", "text"))
+            # numpy fancy indexing copies on the calling thread; torch's index_select spreads
+            # over the intra-op pool and, on a busy 2-core box, fell ~20x (to ~20k windows/s)
+            obs, text = (self._memory[n][idx] for n in ("obs", "text"))
         else:
             unique, inverse = np.unique(idx, return_inverse=True)
             obs, text = (self._read_rows(n, unique)[inverse] for n in ("obs", "text"))
