@@ -60,6 +60,7 @@ def run_ingest(store: Store, config: IngestConfig) -> IngestResult:
         inputs=input_hashes(ingested.input_files, Path(config.raw)),
         params=config.to_json(),
         outputs=tuple(tables),
+        report={"raw": str(Path(config.raw).resolve())},  # where from; not in the digest
     )
     result = IngestResult(
         dataset=config.dataset,

@@ -184,17 +184,21 @@ def test_release_goes_through_ingest_features_text_and_windows(tmp_path: Path) -
 
     sim = tmp_path / "sim"
     simulate(SimulateConfig(out=sim, tasks=3, videos_per_task=4, dim=32))
-    store_url = str(tmp_path / "s.zarr")
+    store_url = (tmp_path / "s.zarr").as_uri()  # every stage takes an fsspec URL
     runner = CliRunner()
     commands = [
         ["ingest", "crosstask", "--raw", str(sim / "crosstask_release"), "--split", str(sim / "split.txt")],
         ["features", "import", "--dataset", "crosstask", "--from", str(sim / "processed_data"), "--workers", "1"],
         ["text", "--dataset", "crosstask", "--encoder", "import", "--name", "sim", "--embeddings", str(sim / "act_lang_emb.npz")],
         ["windows", "--dataset", "crosstask", "--setting", "kepp", "--T", "3-4", "--text-encoder", "sim"],
+        ["validate"],
+        ["info"],
     ]  # fmt: skip
     for args in commands:
         result = runner.invoke(main, [*args, "--store", store_url])
         assert result.exit_code == 0, (args[0], result.output)
+    info = result.output
+    assert (tmp_path / "s.zarr" / "crosstask" / "manifest.json").is_file()  # the URL's directory
 
     store = Store(store_url)
     tasks, actions, videos = _read(sim)
@@ -214,9 +218,17 @@ def test_release_goes_through_ingest_features_text_and_windows(tmp_path: Path) -
     paths = [sim / "processed_data" / f"{stem[row['video_id']]}.npy" for row in table]
     frames = [np.load(p, allow_pickle=True).item()["frames_features"] for p in paths]
     np.testing.assert_array_equal(group["features"][:], np.concatenate(frames))
+    n_frames, n_actions = sum(len(f) for f in frames), len(actions)
+    assert f"features             {n_frames} x 32 float32  12/12 videos with features" in info
+    assert f"text/sim             {n_actions} x 32 float32  encoder import" in info
+    assert (
+        f"from: {sim / 'crosstask_release'}" in info and f"from: {sim / 'processed_data'}" in info
+    )
+    assert "built on: windows:kepp_T4, features, text:sim" in info
     with np.load(sim / "act_lang_emb.npz") as text:
         np.testing.assert_array_equal(group["text/sim"][:], text["emb"])
     for horizon in (3, 4):
         expected = sum(max(len(rows), horizon) - horizon + 1 for _, _, rows in videos)
         windows = store.read_table("crosstask", f"windows_kepp_T{horizon}")
         assert windows.num_rows == expected == group[f"windows/kepp_T{horizon}/obs"].shape[0]
+        assert f"windows/kepp_T{horizon}/obs  {expected} x 2 x 96 float32" in info

@@ -18,7 +18,7 @@ class TableSummary:
     name: str
     rows: int
     schema_version: str
-    stage: str | None  # the manifest stage that lists it among its outputs; None: uncommitted
+    stages: tuple[str, ...]  # the manifest stages that list it among their outputs; (): uncommitted
 
 
 @dataclass(frozen=True)
@@ -27,6 +27,16 @@ class StageSummary:
     time: str
     params: Mapping[str, Any]
     inputs: str  # e.g. "annotations/ (2750 files), tasks_primary.txt"
+    upstream: tuple[str, ...]  # the stages it was built from
+    source: str | None  # the directory it read (ingest --raw, features --from), when recorded
+
+
+@dataclass(frozen=True)
+class ArraySummary:
+    name: str  # path inside the dataset's Zarr group, e.g. "text/minilm"
+    shape: tuple[int, ...]
+    dtype: str
+    about: str  # e.g. "2750/2750 videos with features", "encoder minilm"
 
 
 @dataclass(frozen=True)
@@ -36,6 +46,7 @@ class DatasetSummary:
     splits: Mapping[str, int]  # split -> videos
     video_meta: Mapping[str, str]  # the videos table's clad.* metadata
     stages: tuple[StageSummary, ...]
+    arrays: tuple[ArraySummary, ...]
 
 
 def summarize(store) -> list[DatasetSummary]:
@@ -64,7 +75,7 @@ def _summarize_dataset(store, dataset: str) -> DatasetSummary:
         meta = store.table_metadata(dataset, name)
         rows = pq.read_metadata(store.table_path(dataset, name), filesystem=store.fs).num_rows
         tables.append(
-            TableSummary(name, rows, meta.get("schema_version", "?"), _writer(manifest, name))
+            TableSummary(name, rows, meta.get("schema_version", "?"), _writers(manifest, name))
         )
     splits, video_meta = {}, {}
     if "videos" in names:
@@ -73,24 +84,62 @@ def _summarize_dataset(store, dataset: str) -> DatasetSummary:
         video_meta = store.table_metadata(dataset, "videos")
     stages = tuple(
         StageSummary(
-            stage, rec.get("time", "?"), rec.get("params", {}), _inputs(rec.get("inputs", {}))
+            stage,
+            rec.get("time", "?"),
+            rec.get("params", {}),
+            _inputs(rec.get("inputs", {})),
+            tuple(rec.get("upstream", {})),
+            rec.get("report", {}).get("raw") or rec.get("report", {}).get("source"),
         )
         for stage, rec in manifest.items()
     )
-    return DatasetSummary(dataset, tuple(tables), splits, video_meta, stages)
+    arrays = _arrays(store, dataset, manifest)
+    return DatasetSummary(dataset, tuple(tables), splits, video_meta, stages, arrays)
 
 
-def _writer(manifest: Mapping[str, Any], table: str) -> str | None:
-    for stage, record in manifest.items():
-        for output in record.get("outputs", []):
-            if output.rsplit("/", 1)[-1].removesuffix(".parquet") == table:
-                return stage
-    return None
+def _writers(manifest: Mapping[str, Any], table: str) -> tuple[str, ...]:
+    return tuple(
+        stage
+        for stage, record in manifest.items()
+        if any(o.rsplit("/", 1)[-1].removesuffix(".parquet") == table for o in record["outputs"])
+    )
+
+
+def _arrays(store, dataset: str, manifest: Mapping[str, Any]) -> tuple[ArraySummary, ...]:
+    """The feature, text and window arrays of the dataset's Zarr group (none before import)."""
+    from schemas import CladDataError, layout
+
+    try:
+        group = store.group(dataset, mode="r")
+    except (CladDataError, FileNotFoundError):  # zarr's GroupNotFoundError is one
+        return ()
+    found = []
+    if layout.FEATURES in group:
+        report = manifest.get("features", {}).get("report", {})
+        about = f"{report.get('with_features', '?')}/{report.get('n_videos', '?')} videos"
+        found.append((layout.FEATURES, group[layout.FEATURES], about + " with features"))
+    if layout.TEXT_GROUP in group:
+        for name in sorted(group[layout.TEXT_GROUP].array_keys()):
+            array = group[layout.TEXT_GROUP][name]
+            source = array.attrs.get("source")
+            about = f"encoder {array.attrs.get('encoder', '?')}" + (f", {source}" if source else "")
+            found.append((layout.text_array(name), array, about))
+    if layout.WINDOWS_GROUP in group:
+        for name in sorted(group[layout.WINDOWS_GROUP].group_keys()):
+            windows = group[layout.WINDOWS_GROUP][name]
+            if "obs" in windows:
+                text = windows.attrs.get("text_encoder")
+                about = f"obs [W, 2, M*D]; text {text}" if text else "obs [W, 2, M*D]; no text"
+                found.append((f"{layout.WINDOWS_GROUP}/{name}/obs", windows["obs"], about))
+    return tuple(ArraySummary(n, tuple(a.shape), str(a.dtype), about) for n, a, about in found)
 
 
 def _inputs(inputs: Mapping[str, str], shown: int = 4) -> str:
     """Input files grouped by their top folder: ``annotations/ (2750 files), videos_val.csv``."""
-    groups = Counter(key.split("/", 1)[0] + "/" if "/" in key else key for key in inputs)
+    groups = Counter(
+        key.split("/", 1)[0] + "/" if "/" in key and not key.startswith("external:") else key
+        for key in inputs
+    )
     parts = [f"{name} ({n} files)" if n > 1 else name for name, n in groups.items()]
     more = f", ... ({len(parts) - shown} more)" if len(parts) > shown else ""
     return (", ".join(parts[:shown]) + more) or "none"
@@ -112,15 +161,29 @@ def render(store_url: str, datasets: list[DatasetSummary]) -> list[str]:
         lines.append("  tables:")
         width = max((len(t.name) for t in ds.tables), default=0)
         for t in ds.tables:
-            origin = f"from stage {t.stage}" if t.stage else "not in the manifest (uncommitted)"
+            origin = (
+                f"from stage{'s' if len(t.stages) > 1 else ''} {', '.join(t.stages)}"
+                if t.stages
+                else "not in the manifest (uncommitted)"
+            )
             lines.append(
                 f"    {t.name:<{width}}  {t.rows:>8} rows  schema {t.schema_version}  {origin}"
             )
+        if ds.arrays:
+            lines.append("  arrays:")
+            width = max(len(a.name) for a in ds.arrays)
+            for a in ds.arrays:
+                shape = " x ".join(str(n) for n in a.shape)
+                lines.append(f"    {a.name:<{width}}  {shape} {a.dtype}  {a.about}")
         lines.append("  stages:")
         for st in ds.stages:
             params = json.dumps(dict(st.params), sort_keys=True)
             lines.append(f"    {st.stage}  {st.time}  params {params}")
+            if st.source:
+                lines.append(f"      from: {st.source}")
             lines.append(f"      inputs: {st.inputs}")
+            if st.upstream:
+                lines.append(f"      built on: {', '.join(st.upstream)}")
     return lines
 
 
@@ -131,8 +194,9 @@ def info(store_url: str) -> None:
     """Summarise a store: datasets, table sizes, splits, schema versions, provenance.
 
     For each dataset: videos per split, the videos' drop rule and ingest notes, every table
-    with its rows, schema version and the manifest stage that wrote it, and each stage's
-    parameters and input files.
+    with its rows, schema version and the manifest stages that wrote it, the feature, text
+    and window arrays with their shapes, and each stage's parameters, source directory,
+    input files and the stages it was built on.
 
     \b
     Example:

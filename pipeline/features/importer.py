@@ -144,6 +144,7 @@ def import_features(store: Store, config: ImportConfig) -> ImportResult:
     _write_offsets(store, config.dataset, offsets)
     _rewrite_tables(store, config.dataset, videos, lengths, steps)
     report = _report(videos, files, offsets, dim, steps.report)
+    report["source"] = str(Path(config.source).resolve())  # where from (not in the digest)
     store.commit(config.dataset, _with_report(record, report))
     return _result(config.dataset, report, False, resumed, written)
 
