@@ -5,7 +5,9 @@ references between tables in range (videos -> tasks, steps -> videos and actions
 videos, tasks and actions); ``offsets`` monotone, aligned with the videos table and ending at
 ``features``' length; ``videos.n_frames`` equal to the offset differences; every window array's
 rows equal to its table's; text embeddings one per action; arrays present but not committed in
-the manifest; and manifest stages whose upstream digest is no longer the current one.
+the manifest; tables, text and window arrays whose stage is not committed (an interrupted run),
+window arrays whose digest is not their committed stage's; window frame indices outside their
+video's ``n_frames``; and manifest stages whose upstream digest is no longer the current one.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from pipeline.store import Store
 from schemas import CladDataError, layout
@@ -23,6 +26,8 @@ from schemas.tables import BASE_TABLES
 from schemas.validate import check_dense_index, check_references, validate_table
 
 WINDOWS_RE = re.compile(r"^windows_(?P<name>[a-z]+_T(?P<T>\d+))$")
+WINDOW_TABLE_RE = re.compile(r"^windows_(?P<name>[a-z]+_T\d+)(_drops)?$")
+FRAME_COLUMNS = ("step_start", "step_end", "obs_start_frames", "obs_goal_frames")
 
 
 @dataclass(frozen=True)
@@ -51,6 +56,13 @@ def validate_store(store: Store, datasets: list[str] | None = None) -> list[Prob
 def _dataset_problems(store: Store, dataset: str) -> Iterator[Problem]:
     tables = yield from _read_tables(store, dataset)
     yield from _check(lambda: _check_indices(store, dataset, tables))
+    yield from _check_window_frames(store, dataset, tables)
+    try:
+        store.manifest(dataset)
+    except CladDataError as exc:  # the checks below all read it
+        yield Problem(exc.path, exc.problem, exc.field)
+        return
+    yield from _check_committed_tables(store, dataset, tables)
     yield from _check_arrays(store, dataset, tables)
     yield from _check_manifest(store, dataset)
 
@@ -125,6 +137,55 @@ def _references(path: str, table: pa.Table, n_tasks, n_actions, video_ids) -> It
             )
 
 
+def _uncommitted(path: str, command: str) -> Problem:
+    return Problem(
+        path,
+        f"present but not committed in the manifest (an interrupted run?): re-run {command}",
+    )
+
+
+def _check_committed_tables(
+    store: Store, dataset: str, tables: dict[str, pa.Table]
+) -> Iterator[Problem]:
+    """Every table belongs to a committed stage (a crash mid-stage leaves it uncommitted)."""
+    committed = store.manifest(dataset)
+    for name in sorted(tables):
+        match = WINDOW_TABLE_RE.match(name)
+        stage = f"windows:{match['name']}" if match else "ingest"
+        if stage not in committed:
+            command = "clad-data windows" if match else "clad-data ingest"
+            yield _uncommitted(store.table_path(dataset, name), command)
+
+
+def _check_window_frames(
+    store: Store, dataset: str, tables: dict[str, pa.Table]
+) -> Iterator[Problem]:
+    """Every frame index of a window lies in [0, n_frames) of its video (when n_frames is known)."""
+    if "videos" not in tables:
+        return
+    videos = tables["videos"]
+    for name in sorted(n for n in tables if WINDOWS_RE.match(n)):
+        windows = tables[name]
+        row = pc.index_in(windows.column("video_id"), value_set=videos.column("video_id"))
+        known = pc.fill_null(row, -1).to_numpy(zero_copy_only=False)
+        n_frames = videos.column("n_frames").to_numpy(zero_copy_only=False)
+        for column in FRAME_COLUMNS:
+            lists = windows.column(column).combine_chunks()
+            frames = pc.list_flatten(lists).to_numpy(zero_copy_only=False)
+            owner = known[pc.list_parent_indices(lists).to_numpy()]
+            limit = np.where(owner >= 0, n_frames[np.maximum(owner, 0)], np.nan)
+            bad = np.flatnonzero((frames < 0) | (frames >= limit))  # NaN limits never fail
+            if len(bad):
+                w = int(pc.list_parent_indices(lists).to_numpy()[bad[0]])
+                yield Problem(
+                    store.table_path(dataset, name),
+                    f"{len(bad)} frame indices outside [0, n_frames), e.g. window "
+                    f"{windows.column('window_id')[w].as_py()}: frame {int(frames[bad[0]])} of a "
+                    f"{int(limit[bad[0]])}-frame video",
+                    column,
+                )
+
+
 def _check_arrays(store: Store, dataset: str, tables: dict[str, pa.Table]) -> Iterator[Problem]:
     try:
         group = store.group(dataset, mode="r")
@@ -193,8 +254,12 @@ def _check_windows(
             yield Problem(where, f"no valid table {table_name!r} for these window arrays")
             continue
         windows = group[layout.WINDOWS_GROUP][name]
+        yield from _check_materialised(store, dataset, name, windows)
         rows = tables[table_name].num_rows
+        with_text = windows.attrs.get("text_encoder") is not None
         for array in layout.WINDOW_ARRAYS:
+            if array == "text" and not with_text and array not in windows:
+                continue  # materialised without a text stage: a supported, reported choice
             if array not in windows:
                 yield Problem(f"{where}/{array}", "missing window array")
             elif windows[array].shape[0] != rows:
@@ -208,10 +273,23 @@ def _check_windows(
             )
 
 
+def _check_materialised(store: Store, dataset: str, name: str, windows) -> Iterator[Problem]:
+    """Window arrays are those of their committed materialise stage (the digest written last)."""
+    where = store.path(dataset, layout.WINDOWS_GROUP, name)
+    record = store.manifest(dataset).get(f"materialise:{name}")
+    if record is None:
+        yield _uncommitted(where, "clad-data windows")
+    elif windows.attrs.get("digest") != record["digest"]:
+        yield Problem(where, "arrays do not match their manifest entry: re-run clad-data windows")
+
+
 def _check_text(store: Store, dataset: str, group, actions: pa.Table | None) -> Iterator[Problem]:
     if layout.TEXT_GROUP not in group or actions is None:
         return
+    committed = store.manifest(dataset)
     for name in sorted(group[layout.TEXT_GROUP].array_keys()):
+        if f"text:{name}" not in committed:
+            yield _uncommitted(store.path(dataset, layout.text_array(name)), "clad-data text")
         rows = group[layout.TEXT_GROUP][name].shape[0]
         if rows != actions.num_rows:
             yield Problem(

@@ -11,8 +11,10 @@ from features_helpers import write_files, write_tables
 from pipeline.cli import main
 from pipeline.distributed import SchedulerConfig
 from pipeline.features.importer import ImportConfig, import_features
+from pipeline.materialise import materialise_windows
 from pipeline.store import StageRecord, Store
 from pipeline.validate import validate_store
+from pipeline.windowing import WindowsConfig, build_windows
 from schemas import layout
 from schemas.tables import WINDOWS
 
@@ -120,3 +122,141 @@ def test_cli_lists_problems_and_exits_non_zero(store):
     bad = CliRunner().invoke(main, ["validate", "--store", store.root])
     assert bad.exit_code == 1 and "stage 'features' was built from ingest" in bad.output
     assert "Error: 1 problems in" in bad.output and "Traceback" not in bad.output
+
+
+def _with_windows(store: Store) -> str:
+    """Build and materialise pdpp T=3 on the toy store; returns the window group's path."""
+    build_windows(store, WindowsConfig("toy", "pdpp", 3))
+    materialise_windows(store, "toy", "pdpp", 3)
+    assert _messages(store) == []
+    return store.path("toy", layout.window_group("pdpp", 3))
+
+
+def _rewrite(store: Store, name: str, change) -> None:
+    """Write a table back changed, without the contract check (as a hand edit would)."""
+    table = store.read_table("toy", name, validate=False)
+    pq.write_table(change(table), store.table_path("toy", name), filesystem=store.fs)
+
+
+def _set_column(name: str, values, type_) -> callable:
+    return lambda t: t.set_column(t.schema.get_field_index(name), name, pa.array(values, type_))
+
+
+def _break_window_frame(store: Store) -> None:
+    ends = store.read_table("toy", "windows_pdpp_T3").column("step_end").to_pylist()
+    ends[0][-1] = 99
+    _rewrite(store, "windows_pdpp_T3", _set_column("step_end", ends, pa.list_(pa.int32())))
+
+
+BREAKS = {
+    "missing base table": (
+        lambda s: s.fs.rm(s.table_path("toy", "tasks")),
+        "tasks.parquet: missing table",
+    ),
+    "unknown table": (
+        lambda s: pq.write_table(
+            pa.table({"x": [1]}), s.table_path("toy", "extra"), filesystem=s.fs
+        ),
+        "extra.parquet: a table the contract does not know",
+    ),
+    "duplicate video ids": (
+        lambda s: _rewrite(s, "videos", _set_column("video_id", ["v000"] * 4, pa.string())),
+        "videos.parquet [video_id]: duplicate video ids",
+    ),
+    "task index not dense": (
+        lambda s: _rewrite(s, "tasks", _set_column("task_index", [1], pa.int32())),
+        "tasks.parquet [task_index]: row 0 has 1, expected 0",
+    ),
+    "features not float32": (
+        lambda s: s.group("toy").create_array(
+            layout.FEATURES, shape=(44, 8), dtype="float64", overwrite=True
+        ),
+        "features: float64 (44, 8), expected float32 [frames, D]",
+    ),
+    "offsets decrease": (
+        lambda s: s.group("toy")[layout.OFFSETS].__setitem__(slice(None), [0, 20, 10, 35, 44]),
+        "offsets: offsets must start at 0 and never decrease",
+    ),
+    "features without offsets": (
+        lambda s: s.group("toy").__delitem__(layout.OFFSETS),
+        "[offsets]: features and offsets must both be present",
+    ),
+    "text rows and commit": (
+        lambda s: (
+            s.group("toy")
+            .require_group(layout.TEXT_GROUP)
+            .create_array("enc", shape=(3, 5), dtype="float32")
+        ),
+        "text/enc: 3 rows for 4 actions",
+    ),
+    "text not committed": (
+        lambda s: (
+            s.group("toy")
+            .require_group(layout.TEXT_GROUP)
+            .create_array("enc", shape=(4, 5), dtype="float32")
+        ),
+        "text/enc: present but not committed in the manifest (an interrupted run?): "
+        "re-run clad-data text",
+    ),
+    "tables not committed": (
+        lambda s: s.uncommit("toy", "ingest"),
+        "tasks.parquet: present but not committed in the manifest (an interrupted run?): "
+        "re-run clad-data ingest",
+    ),
+    "unreadable manifest": (
+        lambda s: s.fs.pipe(s.path("toy", layout.MANIFEST), b"{not json"),
+        "manifest.json [stages]: unreadable manifest",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BREAKS))
+def test_each_check_fires_on_its_break(store, case):
+    breaks, expected = BREAKS[case]
+    breaks(store)
+    messages = _messages(store)
+    assert any(expected in m for m in messages), messages
+
+
+WINDOW_BREAKS = {
+    "window frame past the video": (
+        _break_window_frame,
+        "windows_pdpp_T3.parquet [step_end]: 1 frame indices outside [0, n_frames), "
+        "e.g. window 0: frame 99 of a 20-frame video",
+    ),
+    "window arrays not committed": (
+        lambda s: s.uncommit("toy", "materialise:pdpp_T3"),
+        "pdpp_T3: present but not committed in the manifest (an interrupted run?): "
+        "re-run clad-data windows",
+    ),
+    "window arrays from another run": (
+        lambda s: s.group("toy")[layout.window_group("pdpp", 3)].attrs.update({"digest": "x"}),
+        "pdpp_T3: arrays do not match their manifest entry: re-run clad-data windows",
+    ),
+    "windows table not committed": (
+        lambda s: s.uncommit("toy", "windows:pdpp_T3"),
+        "windows_pdpp_T3_drops.parquet: present but not committed",
+    ),
+    "window arrays without their table": (
+        lambda s: s.fs.rm(s.table_path("toy", "windows_pdpp_T3")),
+        "pdpp_T3: no valid table 'windows_pdpp_T3' for these window arrays",
+    ),
+    "window actions of another horizon": (
+        lambda s: s.group("toy")[layout.window_group("pdpp", 3)].create_array(
+            "actions",
+            shape=(s.read_table("toy", "windows_pdpp_T3").num_rows, 4),
+            dtype="int32",
+            overwrite=True,
+        ),
+        "actions: shape",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(WINDOW_BREAKS))
+def test_each_window_check_fires_on_its_break(store, case):
+    _with_windows(store)
+    breaks, expected = WINDOW_BREAKS[case]
+    breaks(store)
+    messages = _messages(store)
+    assert any(expected in m for m in messages), messages
