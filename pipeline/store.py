@@ -117,6 +117,16 @@ class Store:
                 names.append(name)
         return sorted(names)
 
+    def require_dataset(self, dataset: str) -> None:
+        """Raise ``StoreError`` unless ``dataset`` has a committed ingest (an unknown name)."""
+        if self.stage_digest(dataset, "ingest") is None:
+            present = ", ".join(self.datasets()) or "none"
+            raise StoreError(
+                self.path(dataset),
+                f"dataset {dataset!r} not ingested (present: {present}): run clad-data ingest",
+                "--dataset",
+            )
+
     # -- tables --------------------------------------------------------------------------
     def table_path(self, dataset: str, table: str) -> str:
         return self.path(layout.table_path(dataset, table))

@@ -49,6 +49,10 @@ def validate_store(store: Store, datasets: list[str] | None = None) -> list[Prob
         return [Problem(store.url, "no datasets (no manifest.json under the store root)")]
     problems = []
     for dataset in names:
+        if not store.fs.exists(store.path(dataset, layout.MANIFEST)):
+            present = ", ".join(store.datasets()) or "none"
+            problems.append(Problem(store.path(dataset), f"no such dataset (present: {present})"))
+            continue
         problems.extend(_dataset_problems(store, dataset))
     return problems
 

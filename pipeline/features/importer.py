@@ -122,6 +122,7 @@ def import_features(store: Store, config: ImportConfig) -> ImportResult:
         )
     ):
         raise StoreError(store.url, "an in-memory store needs --scheduler threads", "scheduler")
+    store.require_dataset(config.dataset)
     videos = store.read_table(config.dataset, "videos")
     files = _match_files(Path(config.source), videos.column("feature_stem").to_pylist())
     with runner(config.scheduler) as run:

@@ -1,0 +1,124 @@
+"""Every stage command on a simulated release: fsspec URLs, unknown datasets, crash then re-run.
+
+The release is ``clad-data simulate``'s (2 tasks, 3 videos each, 16-d), so each command runs on
+real files through its real writers.
+"""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from pipeline.cli import main
+from pipeline.simulate import SimulateConfig, simulate
+from pipeline.store import Store
+from pipeline.validate import validate_store
+from schemas import StoreError
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("stages") / "sim"
+    simulate(SimulateConfig(out=out, tasks=2, videos_per_task=3, dim=16))
+    return out
+
+
+def stage_args(sim: Path) -> dict[str, list[str]]:
+    return {
+        "ingest": ["ingest", "crosstask", "--raw", str(sim / "crosstask_release"),
+                   "--split", str(sim / "split.txt")],
+        "features": ["features", "import", "--dataset", "crosstask",
+                     "--from", str(sim / "processed_data"), "--scheduler", "threads"],
+        "text": ["text", "--dataset", "crosstask", "--encoder", "import", "--name", "sim",
+                 "--embeddings", str(sim / "act_lang_emb.npz")],
+        "windows": ["windows", "--dataset", "crosstask", "--setting", "pdpp", "--T", "3"],
+    }  # fmt: skip
+
+
+def run(args: list[str], store_url: str):
+    return CliRunner().invoke(main, [*args, "--store", store_url])
+
+
+def build(sim: Path, store_url: str, stages=("ingest", "features", "text", "windows")) -> None:
+    for stage in stages:
+        result = run(stage_args(sim)[stage], store_url)
+        assert result.exit_code == 0, (stage, result.output)
+
+
+def test_memory_url_through_every_stage_validate_and_info(sim):
+    url = f"memory://{uuid.uuid4().hex}/s.zarr"
+    build(sim, url)
+    assert run(["validate"], url).output.strip().endswith("ok (crosstask)")
+    info = run(["info"], url).output
+    assert f"store {url}: 1 dataset(s)" in info and "windows/pdpp_T3/obs" in info
+    again = run(stage_args(sim)["ingest"], url)
+    assert again.exit_code == 0 and again.output.startswith("crosstask: up to date")
+
+
+@pytest.mark.parametrize("stage", ["features", "text", "windows", "validate"])
+def test_an_unknown_dataset_is_one_line_naming_it(sim, tmp_path, stage):
+    url = (tmp_path / "s.zarr").as_uri()
+    build(sim, url, stages=("ingest",))
+    args = stage_args(sim).get(stage, ["validate", "--dataset", "crosstask"])
+    args = [a if a != "crosstask" else "nosuch" for a in args]
+    result = run(args, url)
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) <= 2 and "nosuch" in lines[0], lines  # validate adds its count line
+
+
+def _crash_before_commit(monkeypatch, stage_prefix: str) -> None:
+    """Ctrl-C after a stage has written everything but before its manifest entry."""
+    real_commit = Store.commit
+
+    def commit(self, dataset, record):
+        if record.stage.startswith(stage_prefix):
+            raise KeyboardInterrupt
+        real_commit(self, dataset, record)
+
+    monkeypatch.setattr(Store, "commit", commit)
+
+
+@pytest.mark.parametrize(
+    ("command", "stage", "uncommitted"),
+    [
+        ("text", "text:sim", "text/sim: present but not committed"),
+        ("windows", "windows:pdpp_T3", "windows_pdpp_T3.parquet: present but not committed"),
+        ("windows", "materialise:pdpp_T3", "windows/pdpp_T3: present but not committed"),
+    ],
+)
+def test_a_crash_before_commit_reads_as_not_done_and_a_rerun_equals_a_clean_run(
+    sim, tmp_path, monkeypatch, command, stage, uncommitted
+):
+    from clad.data import WindowStore
+
+    clean_url, url = str(tmp_path / "clean.zarr"), str(tmp_path / "s.zarr")
+    build(sim, clean_url)
+    build(
+        sim,
+        url,
+        stages=("ingest", "features", "text") if command == "windows" else ("ingest", "features"),
+    )
+    _crash_before_commit(monkeypatch, stage)
+    assert "Aborted" in run(stage_args(sim)[command], url).output
+    monkeypatch.undo()
+    store = Store(url)
+    assert stage not in store.manifest("crosstask")
+    assert any(uncommitted in str(p) for p in validate_store(store)), validate_store(store)
+    with pytest.raises(StoreError):  # readers never take uncommitted arrays
+        WindowStore.open(url, "crosstask", "pdpp", 3)
+
+    build(sim, url, stages=("text", "windows") if command == "text" else ("windows",))
+    assert validate_store(store) == []
+    clean = Store(clean_url)
+    for name in ("text/sim", "windows/pdpp_T3/obs", "windows/pdpp_T3/text"):
+        np.testing.assert_array_equal(
+            store.group("crosstask", mode="r")[name][:], clean.group("crosstask", mode="r")[name][:]
+        )
+    table = "windows_pdpp_T3"
+    assert store.read_table("crosstask", table).equals(clean.read_table("crosstask", table))
+    assert store.stage_digest("crosstask", stage) == clean.stage_digest("crosstask", stage)
