@@ -122,3 +122,12 @@ def test_a_crash_before_commit_reads_as_not_done_and_a_rerun_equals_a_clean_run(
     table = "windows_pdpp_T3"
     assert store.read_table("crosstask", table).equals(clean.read_table("crosstask", table))
     assert store.stage_digest("crosstask", stage) == clean.stage_digest("crosstask", stage)
+
+
+def test_an_unknown_text_encoder_fails_before_any_window_is_written(sim, tmp_path):
+    url = str(tmp_path / "s.zarr")
+    build(sim, url, stages=("ingest", "features", "text"))
+    result = run([*stage_args(sim)["windows"], "--text-encoder", "nope"], url)
+    assert result.exit_code == 1
+    assert result.output.strip().endswith("[text]: no text:nope stage (present: sim)")
+    assert not Store(url).has_table("crosstask", "windows_pdpp_T3")

@@ -82,11 +82,16 @@ def windows(
     from pipeline.windowing import WindowsConfig, build_windows
 
     store = Store(store_url)
+    materialise = frames is None and store.stage_digest(dataset, "features") is not None
+    if materialise:  # a bad --text-encoder fails before any table is written
+        from pipeline.materialise import pick_text_encoder
+
+        pick_text_encoder(store, dataset, text_encoder)
     for horizon in sorted({h for group in horizons for h in group}):
         config = WindowsConfig(dataset, setting, horizon, frames=frames, force=force)
         result = build_windows(store, config)
         _report(result)
-        if frames is None and store.stage_digest(dataset, "features") is not None:
+        if materialise:
             _materialise(store, dataset, setting, horizon, text_encoder)
 
 
