@@ -22,7 +22,7 @@ from clad.classifier import TaskClassifier
 from clad.config import DataDims, RunConfig, from_dict, to_dict
 from clad.model import CLAD
 from clad.vae import VAE, Normalization
-from schemas import StoreError
+from schemas import StoreError, layout
 
 FORMAT = "clad-checkpoint"
 FORMAT_VERSION = 1
@@ -41,6 +41,8 @@ class RunMeta:
     action_descriptions: tuple[str, ...]
     task_names: tuple[str, ...]
     norm: dict[str, list[float]] = field(repr=False)  # obs_min, obs_max, text_min, text_max
+    # M frames per observation (O = M * D); checkpoints older than this field had layout's M
+    m_frames: int = layout.M_FRAMES
 
     @classmethod
     def from_store(cls, ws: Any) -> RunMeta:
@@ -57,6 +59,7 @@ class RunMeta:
             action_descriptions=tuple(ws.action_descriptions()),
             task_names=tuple(ws.task_names()),
             norm=norm,
+            m_frames=int(m.m_frames),
         )
 
     def normalization(self) -> Normalization:

@@ -4,7 +4,8 @@ Observations are feature vectors as the store holds them: ``[O]`` or ``[M, D]`` 
 concatenated), from arrays or ``.npy``/``.npz`` files. Images (M files, or one held for M
 frames as in the ``fmb`` setting) and video clips (the first M seconds for the start, the last
 M for the goal) go through a visual encoder of ``pipeline.encoders`` named by the caller or by
-the store's features stage.
+the store's features stage (with the input size and weights it recorded). M is the
+run's (its checkpoint records the windows' M).
 
 Descriptions are encoded the way the store encoded its action texts (the checkpoint names the
 text array; the array records its encoder). A description equal to a known action description
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from schemas import InputError, layout
+from schemas import InputError, StoreError, layout
 
 FEATURE_SUFFIXES = (".npy", ".npz")
 ObsInput = np.ndarray | str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
@@ -72,16 +73,19 @@ class StoredText:
 
     encoder: str  # minilm, s3d, import, ...
     embeddings: np.ndarray | None  # float32 [A, Dt]; None when the store cannot be read
+    where: str = ""  # the array's location, for errors
 
     @classmethod
     def read(cls, store_url: str, dataset: str, array: str) -> StoredText:
         """From ``<store>/<dataset>/text/<array>``; the array name alone when it is missing."""
+        where = f"{store_url.rstrip('/')}/{dataset}/{layout.text_array(array)}"
         try:
             group = _open_array_group(store_url, dataset)
             stored = group[layout.text_array(array)]
         except (FileNotFoundError, KeyError, ValueError, OSError):
-            return cls(encoder=array, embeddings=None)
-        return cls(encoder=str(stored.attrs.get("encoder", array)), embeddings=stored[:])
+            return cls(encoder=array, embeddings=None, where=where)
+        encoder = str(stored.attrs.get("encoder", array))
+        return cls(encoder=encoder, embeddings=stored[:], where=where)
 
 
 class TextEmbedder:
@@ -99,6 +103,11 @@ class TextEmbedder:
     def _one(self, text: str) -> np.ndarray:
         if text in self.index and self.stored.embeddings is not None:
             return self.stored.embeddings[self.index[text]]
+        if text in self.index and self.stored.encoder != "minilm":  # minilm can re-embed it
+            raise StoreError(
+                self.stored.where, "no such text array: give the store the run was trained on "
+                "(--store)", "text",
+            )  # fmt: skip
         return self._encode(text)
 
     def _encode(self, text: str) -> np.ndarray:
@@ -149,36 +158,26 @@ def load_features(value: np.ndarray | str | os.PathLike[str], m_frames: int, obs
     )  # fmt: skip
 
 
-def encode_media(
-    paths: Sequence[Path], which: str, m_frames: int, encoder: str | None, device: str
-) -> np.ndarray:
-    """float32 [M * D] from M images, or from one clip (its first M seconds for the start)."""
-    if encoder is None:
-        raise InputError(
-            paths[0], "images and videos need a visual encoder: pass one (--encoder NAME) or "
-            "give features (.npy)", "encoder",
-        )  # fmt: skip
-    try:
-        from pipeline.encoders import media
-        from pipeline.encoders.base import EncoderOptions, get_encoder
-    except ImportError as exc:
-        raise InputError(paths[0], "encoding pixels needs the pipeline package", "encoder") from exc
-    enc = get_encoder(encoder, EncoderOptions(device=device))
-    if len(paths) == 1 and paths[0].suffix.lower() in media.VIDEO_SUFFIXES:
-        seconds = list(media.video_seconds(paths[0], enc.clip_len, enc.image_size))
-        if len(seconds) < m_frames:
-            raise InputError(paths[0], f"{len(seconds)} s long, needs {m_frames}", which)
-        seconds = seconds[:m_frames] if which == "start" else seconds[-m_frames:]
-        items = [s[0] if enc.kind == "image" else s for s in seconds]
-    else:
-        if len(paths) not in (1, m_frames) or enc.kind != "image":
-            raise InputError(paths[0], f"give 1 or {m_frames} images to an image encoder", which)
-        items = [media.read_image(p) for p in paths]
-        items = items * m_frames if len(items) == 1 else items  # one frame held M times (fmb)
-    return np.concatenate([enc.encode(item[None])[0] for item in items]).astype(np.float32)
+@dataclass(frozen=True)
+class EncoderSpec:
+    """A visual encoder by name, with the input size and weights a store's features came from."""
+
+    name: str
+    image_size: int | None = None  # None: the encoder's native size
+    weights_sha256: str | None = None  # checked against the weights loaded, when recorded
+
+    @classmethod
+    def from_params(cls, value: Any) -> EncoderSpec | None:
+        """From a features stage's ``encoder`` entry: a name, or the encoder's ``describe()``."""
+        if isinstance(value, str) and value:
+            return cls(value)
+        if isinstance(value, dict) and value.get("name"):
+            size, sha = value.get("image_size"), value.get("weights_sha256")
+            return cls(str(value["name"]), int(size) if size else None, sha or None)
+        return None
 
 
-def _features_encoder(store_url: str, dataset: str) -> str | None:
+def store_encoder(store_url: str, dataset: str) -> EncoderSpec | None:
     """The visual encoder the store's features stage used, when its manifest names one."""
     import fsspec
 
@@ -190,19 +189,70 @@ def _features_encoder(store_url: str, dataset: str) -> str | None:
         return None
     for name, record in sorted(stages.items()):
         params = record.get("params")
-        if name.startswith("features") and isinstance(params, dict) and params.get("encoder"):
-            return str(params["encoder"])
+        if name.startswith("features") and isinstance(params, dict):
+            spec = EncoderSpec.from_params(params.get("encoder"))
+            if spec is not None:
+                return spec
     return None
+
+
+def build_encoder(spec: EncoderSpec | None, weights: Path | None, device: str, where: Path):
+    """A ``pipeline.encoders`` encoder for ``spec``; refuses weights other than the store's."""
+    if spec is None:
+        raise InputError(
+            where, "images and videos need a visual encoder: pass one (--encoder NAME) or "
+            "give features (.npy)", "encoder",
+        )  # fmt: skip
+    try:
+        from pipeline.encoders.base import EncoderOptions, get_encoder
+    except ImportError as exc:
+        raise InputError(where, "encoding pixels needs the pipeline package", "encoder") from exc
+    options = EncoderOptions(weights=weights, device=device, image_size=spec.image_size)
+    encoder = get_encoder(spec.name, options)
+    loaded_sha = encoder.describe().get("weights_sha256")
+    if spec.weights_sha256 and loaded_sha and loaded_sha != spec.weights_sha256:
+        raise InputError(
+            weights or spec.name, f"{spec.name} weights differ (sha256) from those the store's "
+            "features were computed with", "encoder_weights",
+        )  # fmt: skip
+    return encoder
+
+
+def encode_media(paths: Sequence[Path], which: str, m_frames: int, encoder: Any) -> np.ndarray:
+    """float32 [M * D] from M images, or from one clip (its first M seconds for the start)."""
+    from pipeline.encoders import media
+
+    if len(paths) == 1 and paths[0].suffix.lower() in media.VIDEO_SUFFIXES:
+        seconds = list(media.video_seconds(paths[0], encoder.clip_len, encoder.image_size))
+        if len(seconds) < m_frames:
+            raise InputError(paths[0], f"{len(seconds)} s long, needs {m_frames}", which)
+        seconds = seconds[:m_frames] if which == "start" else seconds[-m_frames:]
+        items = [s[0] if encoder.kind == "image" else s for s in seconds]
+    else:
+        if len(paths) not in (1, m_frames) or encoder.kind != "image":
+            raise InputError(paths[0], f"give 1 or {m_frames} images to an image encoder", which)
+        items = [media.read_image(p) for p in paths]
+        items = items * m_frames if len(items) == 1 else items  # one frame held M times (fmb)
+    return np.concatenate([encoder.encode(item[None])[0] for item in items]).astype(np.float32)
 
 
 class Planner:
     """A trained run, ready to plan from one start and goal at a time."""
 
-    def __init__(self, loaded: Any, text: TextEmbedder, device: str, visual_encoder: str | None):
+    def __init__(
+        self,
+        loaded: Any,
+        text: TextEmbedder,
+        device: str,
+        visual_encoder: EncoderSpec | None,
+        encoder_weights: Path | None = None,
+    ):
         self.loaded = loaded  # clad.checkpoint.LoadedRun
         self.text = text
         self.device = device
         self.visual_encoder = visual_encoder
+        self.encoder_weights = encoder_weights
+        self._encoder: Any = None  # built on the first image or clip, then kept
 
     @classmethod
     def from_checkpoint(
@@ -211,11 +261,14 @@ class Planner:
         device: str = "auto",
         store: str | None = None,
         visual_encoder: str | None = None,
+        encoder_weights: str | os.PathLike[str] | None = None,
     ) -> Planner:
         """From a ``.pt`` file or a run directory (its best.pt, else last.pt).
 
         ``store`` (default: the run's) provides the stored action text embeddings and the
-        visual encoder of its features stage.
+        visual encoder of its features stage (name, input size, weights hash), used for images
+        and clips unless ``visual_encoder`` names another. ``encoder_weights``: a weights file
+        for encoders without packaged weights (s3d).
         """
         from clad.checkpoint import load_checkpoint
         from clad.evaluate import find_checkpoint, resolve_device
@@ -228,32 +281,39 @@ class Planner:
         store_url = store or loaded.config.data.store
         stored = StoredText.read(store_url, meta.dataset, meta.text_encoder)
         text = TextEmbedder(stored, meta.action_descriptions, meta.dataset)
-        encoder = visual_encoder or _features_encoder(store_url, meta.dataset)
-        return cls(loaded, text, device, encoder)
+        spec = store_encoder(store_url, meta.dataset)
+        if visual_encoder and (spec is None or spec.name != visual_encoder):
+            spec = EncoderSpec(visual_encoder)  # another encoder: its own defaults
+        weights = Path(encoder_weights) if encoder_weights is not None else None
+        return cls(loaded, text, device, spec, weights)
 
     @property
     def horizon(self) -> int:
         return int(self.loaded.dims.horizon)
 
+    @property
+    def m_frames(self) -> int:
+        """M, frames per observation, as the run's windows had them (O = M * D)."""
+        return int(self.loaded.meta.m_frames)
+
     def observation(self, value: ObsInput, which: str = "start") -> np.ndarray:
         """float32 [O] from an array, a feature file, M images or one clip."""
         dims = self.loaded.dims
-        m_frames = self._m_frames()
         paths = [Path(value)] if isinstance(value, str | os.PathLike) else None
         if not isinstance(value, np.ndarray) and paths is None:
             paths = [Path(v) for v in value]
         if paths is None or (len(paths) == 1 and paths[0].suffix.lower() in FEATURE_SUFFIXES):
-            return load_features(value if paths is None else paths[0], m_frames, dims.obs_dim)
-        obs = encode_media(paths, which, m_frames, self.visual_encoder, self.device)
+            return load_features(value if paths is None else paths[0], self.m_frames, dims.obs_dim)
+        if self._encoder is None:
+            self._encoder = build_encoder(
+                self.visual_encoder, self.encoder_weights, self.device, paths[0]
+            )
+        obs = encode_media(paths, which, self.m_frames, self._encoder)
         if obs.shape != (dims.obs_dim,):
             raise InputError(
                 paths[0], f"encoded to {obs.shape[0]} dims, the model reads {dims.obs_dim}", which
             )
         return obs
-
-    def _m_frames(self) -> int:
-        """M: frames per observation. The store's M where it divides O, else one vector."""
-        return layout.M_FRAMES if self.loaded.dims.obs_dim % layout.M_FRAMES == 0 else 1
 
     @torch.no_grad()
     def plan(

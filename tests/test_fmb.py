@@ -211,3 +211,29 @@ def test_generated_fmb_goes_through_ingest_encode_windows_train_eval(tmp_path):
     assert result.exit_code == 0, result.output
     report = json.loads((tmp_path / "eval" / "report.json").read_text())
     assert "fmb" in json.dumps(report)
+    _plan_from_images(Store(store), tmp_path)
+
+
+def _plan_from_images(store: Store, tmp_path: Path) -> None:
+    """clad-plan on PNG frames encodes them as the store's features stage did (size 32)."""
+    from matplotlib.image import imsave
+
+    from clad.commands.plan import plan as plan_command
+    from clad.plan import Planner
+
+    video = store.read_table("fmb", "videos").to_pylist()[0]
+    frames = np.load(Path(tmp_path / "raw") / video["source"], allow_pickle=True).item()
+    imsave(tmp_path / "first.png", frames["obs/side_1"][0])
+    imsave(tmp_path / "last.png", frames["obs/side_1"][-1])
+    planner = Planner.from_checkpoint(tmp_path / "run", device="cpu")
+    assert planner.visual_encoder.name == "efficientnet-lite0"
+    assert planner.visual_encoder.image_size == 32
+    stored = store.group("fmb", mode="r")["features"][0]  # frame 0 of video 0
+    obs = planner.observation(tmp_path / "first.png")  # one image held for M = 3 frames
+    np.testing.assert_allclose(obs, np.tile(stored, 3), rtol=1e-4, atol=1e-4)
+    args = ["--run", str(tmp_path / "run"), "--start", str(tmp_path / "first.png"), "--goal",
+            str(tmp_path / "last.png"), "--start-text", "grasp the peg", "--goal-text",
+            "insert the peg", "--device", "cpu", "--json"]  # fmt: skip
+    result = CliRunner().invoke(plan_command, args)
+    assert result.exit_code == 0, result.output
+    assert len(json.loads(result.stdout)["actions"]) == 3, repr(result.output)

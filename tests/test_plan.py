@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 from matplotlib.image import imsave
 from run_helpers import build_store, one_thread, train_tiny
 
 from clad.commands.plan import plan as plan_command
-from clad.plan import Planner, StoredText, TextEmbedder, load_features
+from clad.plan import EncoderSpec, Planner, StoredText, TextEmbedder, load_features
 from schemas import InputError
 
 OBS_DIM, M, D = 24, 3, 8  # the toy store: M = 3 frames of D = 8
@@ -109,3 +111,39 @@ def test_minilm_embeds_new_text():
     embedder = TextEmbedder(StoredText("minilm", np.zeros((1, 384), np.float32)), ["known"], "x")
     emb = embedder(["known", "pour the water into the glass"])
     assert emb.shape == (2, 384) and not emb[0].any() and np.linalg.norm(emb[1]) > 0.5
+
+
+def test_m_frames_come_from_the_checkpoint(run):
+    planner = Planner.from_checkpoint(run, device="cpu")
+    assert planner.loaded.meta.m_frames == planner.m_frames == M  # recorded from the windows
+    planner.loaded.meta = replace(planner.loaded.meta, m_frames=4)  # a store with M = 4, D = 6
+    frames = np.arange(OBS_DIM, dtype=np.float32)
+    np.testing.assert_array_equal(planner.observation(frames.reshape(4, 6)), frames)
+    with pytest.raises(InputError, match=r"expected \[24\] or \[4, 6\]"):
+        planner.observation(frames.reshape(M, D))
+
+
+def test_encoder_spec_reads_what_a_features_stage_records():
+    described = {"name": "efficientnet-lite0", "dim": 1280, "image_size": 64, "weights": "w.pth",
+                 "weights_sha256": "ab"}  # fmt: skip
+    assert EncoderSpec.from_params(described) == EncoderSpec("efficientnet-lite0", 64, "ab")
+    assert EncoderSpec.from_params("s3d") == EncoderSpec("s3d")
+    assert EncoderSpec.from_params(None) is None and EncoderSpec.from_params({"dim": 3}) is None
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_without_a_gpu_is_a_one_line_error(run, obs_files):
+    args = ["--run", str(run), "--start", str(obs_files[0]), "--goal", str(obs_files[1]),
+            "--start-text", "step 1", "--goal-text", "step 3", "--device", "cuda"]  # fmt: skip
+    result = CliRunner().invoke(plan_command, args)
+    assert result.exit_code == 1
+    assert result.output.strip() == "Error: --device: cuda, but no CUDA device is available"
+
+
+def test_a_store_without_the_text_array_is_named(run, obs_files, tmp_path):
+    args = ["--run", str(run), "--start", str(obs_files[0]), "--goal", str(obs_files[1]),
+            "--start-text", "step 1", "--goal-text", "step 3",
+            "--store", str(tmp_path / "x.zarr")]  # fmt: skip
+    result = CliRunner().invoke(plan_command, args)
+    assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+    assert "x.zarr/" in result.output and "no such text array" in result.output

@@ -34,7 +34,17 @@ import click
 @click.option("--sampler", default="ddim:10", show_default=True, help="ddim:STEPS or ddpm.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the noise.")
 @click.option("--store", "store_url", default=None, help="Store [default: the run's].")
-@click.option("--encoder", default=None, help="Visual encoder for images/videos.")
+@click.option(
+    "--encoder",
+    default=None,
+    help="Visual encoder for images/videos [default: the store's features encoder].",
+)
+@click.option(
+    "--encoder-weights",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    help="Weights file for an encoder without packaged weights (s3d).",
+)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
 @click.option("--json", "as_json", is_flag=True, help="Print the plan as one JSON object.")
 def plan(
@@ -47,13 +57,15 @@ def plan(
     seed: int,
     store_url: str | None,
     encoder: str | None,
+    encoder_weights: str | None,
     device: str,
     as_json: bool,
 ) -> None:
     """Plan the T actions that lead from a start observation to a goal observation.
 
-    Observations are feature vectors (.npy) like those in the store, or pixels through a
-    visual encoder (--encoder, or the one the store's features stage used). Descriptions are
+    Observations are feature vectors (.npy) like those in the store, or pixels (M images, one
+    image held for M frames, or a video clip) through a visual encoder: the one the store's
+    features stage used, at its input size, unless --encoder names another. Descriptions are
     embedded as the store embedded its action texts; a store with imported embeddings accepts
     only its own action descriptions.
 
@@ -63,6 +75,8 @@ def plan(
         --start-text "pour water" --goal-text "stir mixture"
       clad-plan --run runs/sim_kepp_T3_small --start s.npy --goal g.npy \\
         --start-text "pour water" --goal-text "stir mixture" --json
+      clad-plan --run runs/fmb_fmb_T3_small --start first.png --goal last.png \\
+        --start-text "grasp the round peg" --goal-text "insert the round peg"
     """
     from clad.config import ConfigError
     from clad.evaluate import SamplerSpec
@@ -75,7 +89,11 @@ def plan(
         raise click.BadParameter(str(exc), param_hint="--sampler") from exc
     try:
         planner = Planner.from_checkpoint(
-            run_path, device=device, store=store_url, visual_encoder=encoder
+            run_path,
+            device=device,
+            store=store_url,
+            visual_encoder=encoder,
+            encoder_weights=encoder_weights,
         )
         start_obs = start[0] if len(start) == 1 else list(start)
         goal_obs = goal[0] if len(goal) == 1 else list(goal)
