@@ -32,13 +32,16 @@ class DistContext:
         return self.world_size > 1
 
 
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    """``auto`` picks CUDA when available; ``cuda`` under torchrun picks the local GPU."""
+def resolve_device(name: str, local_rank: int = 0, option: str = "train.device") -> torch.device:
+    """``auto`` picks CUDA when available; ``cuda`` under torchrun picks the local GPU.
+
+    ``cuda`` without a GPU is a ``ConfigError`` naming ``option``.
+    """
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda":
         if not torch.cuda.is_available():
-            raise ConfigError("train.device: cuda, but no CUDA device is available")
+            raise ConfigError(f"{option}: cuda, but no CUDA device is available")
         return torch.device("cuda", local_rank)
     return torch.device(name)
 

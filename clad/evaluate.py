@@ -50,8 +50,8 @@ class SamplerSpec:
         return spec
 
     def label(self, n_steps: int) -> str:
-        """``ddim:10`` or ``ddpm:200`` (the model's N)."""
-        return f"ddpm:{n_steps}" if self.kind == "ddpm" else f"ddim:{self.steps}"
+        """``ddim:10`` or ``ddpm:200`` (the model's N); DDIM never takes more than N steps."""
+        return f"ddpm:{n_steps}" if self.kind == "ddpm" else f"ddim:{min(self.steps, n_steps)}"
 
 
 @dataclass(frozen=True)
@@ -283,9 +283,11 @@ def _check_fits(run: ModelRun, windows: EvalWindows) -> list[str]:
 
 
 def resolve_device(device: str) -> str:
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return device
+    """``auto``: CUDA when there is a GPU; ``cuda`` without one is a one-line ``ConfigError``."""
+    from clad.ddp import resolve_device as resolve
+
+    resolved = resolve(device, option="--device")
+    return "cuda" if resolved.type == "cuda" else str(resolved)
 
 
 def evaluate(config: EvalConfig, report: Callable[[str], None] = print) -> EvalReport:

@@ -46,6 +46,7 @@ class TrainResult:
     selected: str  # "best-val" when best.pt exists, else "last"
     best_val_sr: float | None
     progress: dict[str, int]
+    is_main: bool = True  # rank 0 (or a single process): the one that reports
 
 
 @dataclass
@@ -358,6 +359,7 @@ def _finish(tr: Trainer) -> TrainResult:
         selected="best-val" if has_best else "last",
         best_val_sr=tr.state.best.get("val_sr") if has_best else None,
         progress=dict(tr.state.progress),
+        is_main=tr.ctx.is_main,
     )
     if tr.ctx.is_main:
         summary = {

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 from run_helpers import one_thread, tiny_runs
 
@@ -112,3 +113,13 @@ def test_parse_horizons_and_sampler():
     assert SamplerSpec.parse("ddim").steps == 10
     with pytest.raises(ValueError):
         SamplerSpec.parse("euler:5")
+    assert SamplerSpec.parse("ddim:50").label(20) == "ddim:20"  # DDIM takes at most N steps
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_without_a_gpu_is_a_one_line_error(tiny, tmp_path):
+    out = tmp_path / "eval"
+    args = [*_run_args(tiny), "--device", "cuda", "--out", str(out)]
+    result = CliRunner().invoke(eval_command, args)
+    assert result.exit_code == 1 and not out.exists()
+    assert result.output.strip() == "Error: --device: cuda, but no CUDA device is available"

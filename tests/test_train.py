@@ -136,6 +136,7 @@ def test_ddp_with_two_gloo_processes(store, tmp_path):
                "--dataset", DATASET, "--preset", "tiny", "--out", str(out), "--device", "cpu"]  # fmt: skip
     done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.count("run directory:") == done.stdout.count("parameters:") == 1  # rank 0
     summary = json.loads((out / "run.json").read_text())
     assert summary["world_size"] == 2
     assert summary["progress"] == {"vae": 4, "classifier": 4, "diffusion": 6}

@@ -53,7 +53,11 @@ from schemas.layout import DEFAULT_STORE, SETTINGS
     help="Where to train [default: the config's, auto].",
 )
 @click.option(
-    "--compile/--no-compile", "compile_", default=None, help="torch.compile the networks."
+    "--compile/--no-compile",
+    "compile_",
+    default=None,
+    help="torch.compile the networks (compiling takes minutes, even for tiny on a CPU; "
+    "worth it for long GPU runs).",
 )
 @click.option("--seed", type=int, default=None, help="Seed of weights, batches and noise.")
 @click.option(
@@ -110,7 +114,8 @@ def train(
         result = run_training(config, resume=resume, report=click.echo)
     except (ConfigError, CladDataError) as exc:
         raise click.ClickException(str(exc)) from exc
-    click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")
+    if result.is_main:  # under torchrun only rank 0 reports
+        click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")
 
 
 if __name__ == "__main__":
