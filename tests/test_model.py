@@ -117,3 +117,21 @@ def test_paper_preset_sizes_on_crosstask():
     # the paper reports 165.6 M for the diffusion model; the issue asks for 3 %
     assert diffusion / 1e6 == pytest.approx(165.6, rel=0.03)
     assert diffusion / 1e6 == pytest.approx(165.1 - 105 * 512 / 1e6, abs=0.05)
+
+
+@pytest.mark.parametrize(("inputs", "label"), [("visual", "CLAD (visual-only VAE)"),
+                                               ("language", "CLAD (language-only VAE)")])  # fmt: skip
+def test_ablations_read_only_their_inputs(inputs, label):
+    from dataclasses import replace
+
+    from clad.evaluate import method_name
+
+    cfg = preset("tiny").model
+    cfg = replace(cfg, vae=replace(cfg.vae, inputs=inputs))
+    torch.manual_seed(0)
+    model = CLAD(cfg, DataDims(C, A, OBS, DT, 3)).eval()
+    obs, text, _, _ = _batch(3)
+    code = model.constraint_code(obs, text, sample=False)
+    changed = (obs + 1, text) if inputs == "language" else (obs, text + 1)  # the ignored input
+    assert torch.equal(model.constraint_code(*changed, sample=False), code)
+    assert method_name(cfg) == label

@@ -82,15 +82,19 @@ def train(
 ) -> None:
     """Train the VAE, the task classifier and the diffusion planner on a store's windows.
 
-    Sizes (tasks, actions, feature dims) come from the store; a validation split is carved from
-    the train videos (10 %, seeded) unless the store has one, and picks best.pt. Multi-GPU:
-    launch with torchrun. Writes RUN_DIR/{config.json, metrics.jsonl, run.json,
-    checkpoints/{last,best}.pt}.
+    Sizes (tasks, actions, feature dims) come from the store. A validation split, carved from
+    the train videos (10 %, seeded; --set data.val_source=store takes the store's val split),
+    picks best.pt; the test split is never read. Ablations: --set model.vae.inputs=visual
+    (CLAD on visual observations only) or =language (the VAE on language only); --preset
+    pdpp is the PDPP baseline. Multi-GPU: launch with torchrun (only rank 0 writes and
+    prints). Writes RUN_DIR/{config.json, metrics.jsonl, run.json, checkpoints/{last,best}.pt}.
 
     \b
     Example:
       clad-train --store features.zarr --dataset crosstask --setting kepp --T 3 --preset paper
       clad-train --dataset sim --preset small --set train.diffusion.steps=500 --device cpu
+      clad-train --dataset sim --preset small --set model.vae.inputs=visual    # ablation
+      clad-train --dataset sim --preset small --set model.vae.inputs=language  # ablation
       torchrun --nproc_per_node 4 -m clad.commands.train --dataset crosstask --T 4
     """
     from dataclasses import replace
