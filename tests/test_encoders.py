@@ -38,6 +38,12 @@ def test_registry_knows_both_encoders_and_refuses_others():
         get_encoder("resnet9000")
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_without_a_gpu_is_a_user_error():
+    with pytest.raises(InputError, match="--device.*cuda, but no CUDA device is available"):
+        get_encoder("efficientnet-lite0", EncoderOptions(device="cuda"))
+
+
 def test_efficientnet_shape_at_a_small_input_size():
     encoder = get_encoder("efficientnet-lite0", EncoderOptions(device="cpu", image_size=64))
     frames = np.random.default_rng(0).integers(0, 256, (3, 50, 70, 3), dtype=np.uint8)

@@ -83,11 +83,16 @@ def get_encoder(name: str, options: EncoderOptions | None = None) -> VisualEncod
 
 
 def resolve_device(device: str) -> str:
-    """``"auto"`` becomes ``"cuda"`` when a GPU is visible, else ``"cpu"``."""
+    """``"auto"`` becomes ``"cuda"`` when a GPU is visible, else ``"cpu"``.
+
+    A CUDA device on a machine without one is an ``InputError`` naming ``--device``.
+    """
     import torch
 
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device", f"{device}, but no CUDA device is available")
     return device
 
 
