@@ -3,9 +3,10 @@
 Observations are feature vectors as the store holds them: ``[O]`` or ``[M, D]`` (M frames of D,
 concatenated), from arrays or ``.npy``/``.npz`` files. Images (M files, or one held for M
 frames as in the ``fmb`` setting) and video clips (the first M seconds for the start, the last
-M for the goal) go through a visual encoder of ``pipeline.encoders`` named by the caller or by
-the store's features stage (with the input size and weights it recorded). M is the
-run's (its checkpoint records the windows' M).
+M for the goal; in the ``fmb`` setting the first or the last second held for M frames) go
+through a visual encoder of ``pipeline.encoders`` named by the caller or by the store's
+features stage (with the input size and weights it recorded). M is the run's (its checkpoint
+records the windows' M).
 
 Descriptions are encoded the way the store encoded its action texts (the checkpoint names the
 text array; the array records its encoder). A description equal to a known action description
@@ -218,14 +219,23 @@ def build_encoder(spec: EncoderSpec | None, weights: Path | None, device: str, w
     return encoder
 
 
-def encode_media(paths: Sequence[Path], which: str, m_frames: int, encoder: Any) -> np.ndarray:
-    """float32 [M * D] from M images, or from one clip (its first M seconds for the start)."""
+def encode_media(
+    paths: Sequence[Path], which: str, m_frames: int, encoder: Any, hold: bool = False
+) -> np.ndarray:
+    """float32 [M * D] from M images, or from one clip (its first M seconds for the start).
+
+    ``hold`` (the ``fmb`` setting): a clip gives its first (start) or last (goal) second,
+    held for M frames, as the windows of that setting hold one frame.
+    """
     from pipeline.encoders import media
 
     if len(paths) == 1 and paths[0].suffix.lower() in media.VIDEO_SUFFIXES:
         seconds = list(media.video_seconds(paths[0], encoder.clip_len, encoder.image_size))
-        if len(seconds) < m_frames:
-            raise InputError(paths[0], f"{len(seconds)} s long, needs {m_frames}", which)
+        needed = 1 if hold else m_frames
+        if len(seconds) < needed:
+            raise InputError(paths[0], f"{len(seconds)} s long, needs {needed}", which)
+        if hold:
+            seconds = [seconds[0] if which == "start" else seconds[-1]] * m_frames
         seconds = seconds[:m_frames] if which == "start" else seconds[-m_frames:]
         items = [s[0] if encoder.kind == "image" else s for s in seconds]
     else:
@@ -308,7 +318,8 @@ class Planner:
             self._encoder = build_encoder(
                 self.visual_encoder, self.encoder_weights, self.device, paths[0]
             )
-        obs = encode_media(paths, which, self.m_frames, self._encoder)
+        hold = self.loaded.meta.setting == "fmb"
+        obs = encode_media(paths, which, self.m_frames, self._encoder, hold)
         if obs.shape != (dims.obs_dim,):
             raise InputError(
                 paths[0], f"encoded to {obs.shape[0]} dims, the model reads {dims.obs_dim}", which

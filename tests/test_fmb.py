@@ -231,6 +231,11 @@ def _plan_from_images(store: Store, tmp_path: Path) -> None:
     stored = store.group("fmb", mode="r")["features"][0]  # frame 0 of video 0
     obs = planner.observation(tmp_path / "first.png")  # one image held for M = 3 frames
     np.testing.assert_allclose(obs, np.tile(stored, 3), rtol=1e-4, atol=1e-4)
+    from pipeline.encoders.media import write_video
+
+    write_video(tmp_path / "clip.mp4", np.concatenate([frames["obs/side_1"]] * 2), fps=10)
+    held = planner.observation(tmp_path / "clip.mp4", "goal").reshape(3, -1)
+    assert (held == held[0]).all()  # the fmb setting: the clip's last second held M times
     args = ["--run", str(tmp_path / "run"), "--start", str(tmp_path / "first.png"), "--goal",
             str(tmp_path / "last.png"), "--start-text", "grasp the peg", "--goal-text",
             "insert the peg", "--device", "cpu", "--json"]  # fmt: skip
