@@ -1,10 +1,11 @@
-"""The demo: simulate -> ingest -> features import -> text import -> windows -> evaluate.
+"""The demo: simulate -> ingest -> features import -> text import -> windows -> train -> evaluate.
 
 It calls each stage's library function (no subprocesses) on the simulated default dataset, under
-one output directory: ``<out>/sim`` (the release), ``<out>/features.zarr`` (the store) and
-``<out>/eval`` (the results table and plots). Training and evaluating the models needs
-``clad.train`` and ``clad.evaluate``; where they are not installed the demo stops after the store
-is built and says so. Numbers on the simulated data are not comparable with the paper's.
+one output directory: ``<out>/sim`` (the release), ``<out>/features.zarr`` (the store),
+``<out>/runs/<model>_T<N>`` (CLAD and the PDPP baseline, one run per horizon) and ``<out>/eval``
+(the results table and plots). Every stage resumes or is a no-op on a re-run. Where ``clad`` is
+not installed the demo stops after the store is built and says so. Numbers on the simulated data
+are not comparable with the paper's.
 """
 
 from __future__ import annotations
@@ -20,6 +21,27 @@ DATASET = "crosstask"  # the simulated release is in CrossTask's layout
 TEXT_NAME = "sim"  # the imported text embeddings' array name
 SETTING = "kepp"
 HORIZONS = (3, 4)
+
+# The CPU budget of the demo's training (the whole demo must stay under 10 minutes on 2 cores):
+# the ``small`` preset with fewer steps. PDPP is the same network without the constraint branch
+# (at the CPU size: the PDPP-size U-Net of the ``pdpp`` preset needs a GPU).
+TRAIN_PRESET = "small"
+TRAIN_BUDGET = (
+    "train.vae.steps=300",
+    "train.classifier.steps=300",
+    "train.diffusion.steps=1000",
+    "train.diffusion.decay_every=700",
+    "train.eval_every=500",
+    "train.checkpoint_every=500",
+)
+QUICK_BUDGET = (
+    "train.vae.steps=60",
+    "train.classifier.steps=60",
+    "train.diffusion.steps=120",
+    "train.eval_every=60",
+    "train.checkpoint_every=60",
+)
+MODELS = {"clad": (), "pdpp": ("model.constraint=false",)}  # run name -> extra overrides
 
 
 @dataclass(frozen=True)
@@ -63,7 +85,7 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = print) -> DemoResu
     """Build the store from a simulated release, then evaluate what the installed parts allow."""
     from pipeline.store import Store
 
-    total = 6
+    total = 7
     banner(1, total, "simulate the default dataset", say)
     sim = simulate(config.world())
     say(f"{sim.n_tasks} tasks, {sim.n_actions} actions, {sim.n_videos} videos -> {sim.out}")
@@ -78,28 +100,51 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = print) -> DemoResu
     banner(5, total, f"windows ({SETTING}, T = {', '.join(map(str, HORIZONS))})", say)
     counts = {h: _windows(store, h, say) for h in HORIZONS}
     result = DemoResult(release=sim.release_dir, store=store_url, windows=counts)
-    banner(6, total, "train and evaluate", say)
-    if importlib.util.find_spec("clad.evaluate") is not None:
-        result = replace(result, report=_baselines(config, store_url, say))
     if importlib.util.find_spec("clad.train") is None:
-        reason = "clad.train is not installed: no models trained"
-    else:
-        reason = "model training is not wired into the demo yet: baselines only"
-    say(f"{reason} (store: {store_url}).")
-    return replace(result, stopped=reason)
+        reason = "clad is not installed: the store is built, no models trained"
+        say(f"{reason} (store: {store_url}).")
+        return replace(result, stopped=reason)
+    banner(6, total, f"train CLAD and PDPP ({TRAIN_PRESET} preset, CPU)", say)
+    runs = [_train(config, store_url, name, h, say) for h in HORIZONS for name in MODELS]
+    banner(7, total, "evaluate on the test split", say)
+    return replace(result, report=_evaluate(config, store_url, runs, say))
 
 
-def _baselines(config: DemoConfig, store_url: str, say: Callable[[str], None]) -> Path:
-    """Random and nearest-neighbour plans on the test windows: the table and plots."""
+def _train(
+    config: DemoConfig, store_url: str, name: str, horizon: int, say: Callable[[str], None]
+) -> Path:
+    """Train one model at one horizon into ``<out>/runs/<name>_T<horizon>`` (resumes)."""
+    from clad.config import build_config
+    from clad.train import train
+
+    run_dir = config.out / "runs" / f"{name}_T{horizon}"
+    data = {"store": store_url, "dataset": DATASET, "setting": SETTING, "horizon": horizon}
+    budget = QUICK_BUDGET if config.quick else TRAIN_BUDGET
+    overrides = ("train.device='cpu'", *budget, *MODELS[name])
+    run = build_config(
+        TRAIN_PRESET, overrides=overrides, base={"data": data, "out_dir": str(run_dir)}
+    )
+    say(f"-- {name} T={horizon} -> {run_dir}")
+    result = train(run, report=say)
+    if result.best_val_sr is not None:
+        say(f"   validation SR {result.best_val_sr:.1f} ({result.selected} checkpoint)")
+    return run_dir
+
+
+def _evaluate(
+    config: DemoConfig, store_url: str, runs: list[Path], say: Callable[[str], None]
+) -> Path:
+    """CLAD, PDPP and the baselines on the test windows: the table and plots."""
     from clad.evaluate import EvalConfig, evaluate
     from clad.report import render_markdown
 
     out_dir = config.out / "eval"
     eval_config = EvalConfig(
-        store=store_url, dataset=DATASET, setting=SETTING, horizons=HORIZONS,
-        seeds=config.seeds, device="cpu", out_dir=str(out_dir),
+        runs=tuple(str(r) for r in runs), store=store_url, dataset=DATASET, setting=SETTING,
+        horizons=HORIZONS, seeds=config.seeds, device="cpu", out_dir=str(out_dir),
     )  # fmt: skip
     say(render_markdown(evaluate(eval_config, report=say)))
+    say(f"report: {out_dir / 'report.md'}, plots: {out_dir / 'plots'}")
     return out_dir
 
 

@@ -17,14 +17,15 @@ from pipeline.commands.common import user_errors
     show_default=True,
     help="Directory for the release, the store and the results.",
 )
-@click.option("--quick", is_flag=True, help="A small world (2 tasks x 12 videos): seconds.")
+@click.option("--quick", is_flag=True, help="A small world and a short training: a smoke run in about a minute.")
 @click.option("--seeds", default=3, show_default=True, help="Evaluation seeds.")
 @user_errors
 def demo(out: Path, quick: bool, seeds: int) -> None:
-    """Simulate a dataset, build its store (ingest, features, text, windows), evaluate.
+    """Simulate a dataset, build its store, train CLAD and PDPP, evaluate against baselines.
 
-    Writes OUT/sim (the simulated release), OUT/features.zarr (the store) and OUT/eval (the
-    results table and plots). Numbers on the simulated data are not comparable with the paper's.
+    Writes OUT/sim (the simulated release), OUT/features.zarr (the store), OUT/runs (CLAD and
+    PDPP for T = 3 and 4) and OUT/eval (the results table and plots). A re-run resumes. Numbers on
+    the simulated data are not comparable with the paper's.
 
     \b
     Example:
