@@ -32,7 +32,7 @@ from pipeline.commands.common import store_option, user_errors
 )
 @user_errors
 def ingest(dataset: str, raw: Path, store_url: str, split: str, vocabulary: str | None) -> None:
-    """Parse DATASET's raw annotations (crosstask, coin, niv) into the store's tables.
+    """Parse DATASET's raw annotations (crosstask, coin, niv, fmb) into the store's tables.
 
     Writes tasks, actions, videos and steps atomically; re-running with unchanged inputs only
     says the store is up to date. Splits: pdpp (PDPP's published 70/30 lists), official
