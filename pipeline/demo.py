@@ -49,8 +49,10 @@ class DemoConfig:
     """Settings of one demo run."""
 
     out: Path = Path("demo")  # everything the demo writes goes here
-    quick: bool = False  # a smaller world (2 tasks x 12 videos): a smoke run in seconds
+    quick: bool = False  # a smaller world (2 tasks x 12 videos) and a short training
     simulate: SimulateConfig | None = None  # the world; None: the default (or quick) one
+    preset: str = TRAIN_PRESET  # the clad-train preset of both models
+    train_overrides: tuple[str, ...] | None = None  # None: the (quick) CPU budget
     seeds: int = 3  # evaluation seeds (random plans, model sampling)
 
     def __post_init__(self) -> None:
@@ -104,7 +106,7 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = print) -> DemoResu
         reason = "clad is not installed: the store is built, no models trained"
         say(f"{reason} (store: {store_url}).")
         return replace(result, stopped=reason)
-    banner(6, total, f"train CLAD and PDPP ({TRAIN_PRESET} preset, CPU)", say)
+    banner(6, total, f"train CLAD and PDPP ({config.preset} preset, CPU)", say)
     runs = [_train(config, store_url, name, h, say) for h in HORIZONS for name in MODELS]
     banner(7, total, "evaluate on the test split", say)
     return replace(result, report=_evaluate(config, store_url, runs, say))
@@ -119,10 +121,12 @@ def _train(
 
     run_dir = config.out / "runs" / f"{name}_T{horizon}"
     data = {"store": store_url, "dataset": DATASET, "setting": SETTING, "horizon": horizon}
-    budget = QUICK_BUDGET if config.quick else TRAIN_BUDGET
+    budget = config.train_overrides
+    if budget is None:
+        budget = QUICK_BUDGET if config.quick else TRAIN_BUDGET
     overrides = ("train.device='cpu'", *budget, *MODELS[name])
     run = build_config(
-        TRAIN_PRESET, overrides=overrides, base={"data": data, "out_dir": str(run_dir)}
+        config.preset, overrides=overrides, base={"data": data, "out_dir": str(run_dir)}
     )
     say(f"-- {name} T={horizon} -> {run_dir}")
     result = train(run, report=say)
