@@ -59,8 +59,11 @@ class VAE(nn.Module):
     def set_normalization(self, norm: Normalization) -> None:
         low = _select(self.cfg, norm.obs_min, norm.text_min)
         high = _select(self.cfg, norm.obs_max, norm.text_max)
+        span = high - low
         self.shift.copy_(low)
-        self.scale.copy_(1.0 / (high - low).clamp(min=1e-6))
+        # a dimension constant on the train split says nothing: it maps to 0 whatever its value,
+        # where 1 / 1e-6 would push a rounding-size difference at test time to 0 or 1
+        self.scale.copy_(torch.where(span > 1e-6, 1.0 / span.clamp(min=1e-6), 0.0))
 
     def inputs(self, obs: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
         """obs [B, 2, O], text [B, 2, Dt] -> x [B, 2, D_in] in [0, 1]."""

@@ -32,6 +32,18 @@ def test_inputs_are_scaled_by_the_store_statistics_and_clipped():
     assert x[1, 0, OBS].item() == pytest.approx(0.25)
 
 
+def test_a_dimension_constant_on_the_train_split_maps_to_zero():
+    norm = _norm()
+    norm.obs_min[1] = norm.obs_max[1] = 0.3  # e.g. a ReLU feature that never fired in train
+    vae = VAE(VAEConfig(hidden=16, latent=4), OBS, DT)
+    vae.set_normalization(norm)
+    obs = torch.zeros(3, 2, OBS)
+    obs[:, :, 1] = torch.tensor([0.3, 0.3 + 1e-5, 0.3 - 1e-5])[:, None]
+    x = vae.inputs(obs, torch.zeros(3, 2, DT))
+    assert torch.equal(x[:, :, 1], torch.zeros(3, 2))  # not blown up to 1 by a rounding error
+    assert x[0, 0, 0].item() == pytest.approx(0.5)  # the other dimensions scale as before
+
+
 @pytest.mark.parametrize(("inputs", "dim"), [("both", OBS + DT), ("visual", OBS), ("language", DT)])
 def test_ablation_inputs(inputs, dim):
     cfg = VAEConfig(inputs=inputs, hidden=16, latent=4)
@@ -71,3 +83,42 @@ def test_paper_size_at_input_2048():
     with torch.device("meta"):
         vae = VAE(preset("paper").model.vae, 1536, 512)
     assert sum(p.numel() for p in vae.parameters()) / 1e6 == pytest.approx(2.30, abs=0.01)
+
+
+def test_small_preset_draws_name_the_state_after_a_short_stage():
+    """The constraint only helps when the *reparameterised* z of training identifies the state.
+
+    Simulated-like data: 40 states, a text that is the state's look plus noise, frames that are
+    mostly noise. With KL weight 1, 150 steps left the draws right ~15 % of the time.
+    """
+    g = torch.Generator().manual_seed(0)
+
+    def unit(*shape):
+        return torch.nn.functional.normalize(torch.randn(*shape, generator=g), dim=-1)
+
+    n_states, obs_dim, text_dim, n = 40, 1536, 512, 700
+    look = unit(n_states, text_dim)
+    state = torch.randint(0, n_states, (n, 2), generator=g)
+    text = (look + 0.6 * unit(n_states, text_dim))[state]
+    obs = look[state].repeat(1, 1, obs_dim // text_dim) + 6 * unit(n, 2, obs_dim)
+    small = preset("small")
+    vae = VAE(small.model.vae, obs_dim, text_dim)
+    vae.set_normalization(
+        Normalization(obs.amin((0, 1)), obs.amax((0, 1)), text.amin((0, 1)), text.amax((0, 1)))
+    )
+    torch.manual_seed(0)
+    opt = torch.optim.AdamW(vae.parameters(), lr=small.train.vae.lr)
+    for _ in range(150):  # fewer than any budget the demo or the preset trains
+        rows = torch.randint(0, n, (64,), generator=g)
+        loss = vae(obs[rows], text[rows]).loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        means = vae.latents(obs, text, sample=False).flatten(0, 1)
+        draws = vae.latents(obs, text, sample=True).flatten(0, 1)
+    labels = state.flatten()
+    counts = torch.bincount(labels, minlength=n_states).clamp(min=1)[:, None]
+    centroids = torch.zeros(n_states, means.shape[1]).index_add_(0, labels, means) / counts
+    accuracy = (torch.cdist(draws, centroids).argmin(1) == labels).float().mean().item()
+    assert accuracy > 0.9
