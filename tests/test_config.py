@@ -27,12 +27,12 @@ def test_overrides_are_typed():
     config = build_config(
         "small",
         overrides=["train.diffusion.steps=12", "train.diffusion.lr=1", "model.vae.inputs=visual",
-                   "model.unet.dim_mults=[1, 2]", "train.amp=false", "data.dataset=sim"],
+                   "model.unet.dim_mults=[1, 2, 4]", "train.amp=false", "data.dataset=sim"],
     )  # fmt: skip
     assert config.train.diffusion.steps == 12
     assert config.train.diffusion.lr == 1.0 and isinstance(config.train.diffusion.lr, float)
     assert config.model.vae.inputs == "visual"
-    assert config.model.unet.dim_mults == (1, 2)
+    assert config.model.unet.dim_mults == (1, 2, 4)  # small has (1, 2)
     assert config.train.amp is False
     assert config.data.dataset == "sim"
 
