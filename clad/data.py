@@ -165,7 +165,13 @@ class WindowStore:
         fs, root = _fs(self.store_url)
         path = f"{root.rstrip('/')}/{self.dataset}/{layout.MANIFEST}"
         stage = f"materialise:{layout.windows_name(self.setting, self.horizon)}"
-        stages = json.loads(fs.cat_file(path))["stages"] if fs.exists(path) else {}
+        if not fs.exists(root):
+            raise StoreError(
+                self.store_url, "no store here (a relative path is read from the current directory)"
+            )
+        if not fs.exists(path):
+            raise StoreError(path, f"dataset {self.dataset!r} is not in this store", "dataset")
+        stages = json.loads(fs.cat_file(path))["stages"]
         if stage not in stages:
             hint = (
                 f"run clad-data windows --dataset {self.dataset} --setting {self.setting} "

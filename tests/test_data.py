@@ -143,6 +143,14 @@ def test_missing_windows_say_what_to_run(tmp_path):
         WindowStore.open(toy.store.url, DATASET, "kepp", 3)
 
 
+def test_a_missing_store_or_dataset_is_named(tmp_path):
+    with pytest.raises(StoreError, match="no store here"):
+        WindowStore.open(str(tmp_path / "absent.zarr"), DATASET, "kepp", 3)
+    toy = toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
+    with pytest.raises(StoreError, match="dataset 'other' is not in this store"):
+        WindowStore.open(toy.store.url, "other", "kepp", 3)
+
+
 def test_no_text_gives_empty_text_and_memory_store_works(tmp_path):
     toy = toy_store("memory://data-no-text/s.zarr", tmp_path, per_video=5, text=False)
     materialise_windows(toy.store, DATASET, "kepp", 3)
