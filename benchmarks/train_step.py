@@ -42,7 +42,12 @@ def build_store(root: Path, n_videos: int = 40, per_video: int = 40) -> str:
     return str(root / "bench.zarr")
 
 
-def time_preset(name: str, url: str, steps: int) -> tuple[float, float]:
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)  # CUDA calls return before the work is done
+
+
+def time_preset(name: str, url: str, steps: int, device: torch.device) -> tuple[float, float]:
     """(seconds per step, fraction of the step spent getting the batch)."""
     from clad import ddp
     from clad.config import build_config
@@ -51,23 +56,27 @@ def time_preset(name: str, url: str, steps: int) -> tuple[float, float]:
 
     config = build_config(name, base={"data": {"store": url, "dataset": "toy"}, "out_dir": "x"})
     ws = open_windows(config.data)
-    ctx = ddp.DistContext(0, 1, 0, torch.device("cpu"))
+    ctx = ddp.DistContext(0, 1, 0, device)
     batches = StepBatches(ws, carve_splits(ws, config.data, 0).train, config, ctx)
     from clad.checkpoint import build_modules
 
     model, _ = build_modules(config, data_dims(ws))
+    model.to(device)
     model.freeze_vae()
     model.train()
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     data_time = step_time = 0.0
     for step in range(steps + 1):  # step 0 warms up
+        _sync(device)
         t0 = time.perf_counter()
-        batch = batches("diffusion", step)
+        batch = batches("diffusion", step).to(device)
+        _sync(device)
         t1 = time.perf_counter()
         loss = model(batch.obs, batch.text, batch.task, batch.actions).loss
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
+        _sync(device)
         t2 = time.perf_counter()
         if step:
             data_time += t1 - t0
@@ -79,16 +88,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--presets", default="tiny,small,pdpp")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (a GPU's steps/s)")
     args = parser.parse_args()
+    device = torch.device(args.device)
     names = args.presets.split(",")
     if "pdpp" not in names:
         names.append("pdpp")
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
         url = build_store(Path(tmp))
-        rows = {name: time_preset(name, url, args.steps) for name in names}
+        rows = {name: time_preset(name, url, args.steps, device) for name in names}
     base = rows["pdpp"][0]
-    print(f"\ntrain step (diffusion stage, CPU, {torch.get_num_threads()} threads, "
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
+    print(f"\ntrain step (diffusion stage, {where}, {torch.get_num_threads()} threads, "
           f"CrossTask sizes, preset batch sizes)")  # fmt: skip
     print(f"{'preset':<8} {'s/step':>9} {'vs pdpp':>8} {'data share':>11}")
     for name, (seconds, share) in rows.items():
