@@ -58,7 +58,7 @@ def run_ingest(store: Store, config: IngestConfig) -> IngestResult:
     record = StageRecord(
         STAGE,
         inputs=input_hashes(ingested.input_files, Path(config.raw)),
-        params=config.to_json(),
+        params=_params(config),
         outputs=tuple(tables),
         report={"raw": str(Path(config.raw).resolve())},  # where from; not in the digest
     )
@@ -103,6 +103,15 @@ def check_ingested(ingested: Ingested, dataset: str) -> None:
         raise SchemaError(f"{dataset} steps table", "steps of a video not in videos", "video_id")
 
 
+def _params(config: IngestConfig) -> dict:
+    """The config as recorded: a split file by name (its content is hashed with the inputs), so
+    the same inputs in another directory are still up to date."""
+    params = config.to_json()
+    if Path(config.split).is_file():
+        params["split"] = f"file:{Path(config.split).name}"
+    return params
+
+
 def input_hashes(files: Iterable[Path], raw: Path) -> dict[str, str]:
     """Content hashes keyed by path relative to ``--raw``; shipped lists as ``package:<name>``."""
     root = raw if raw.is_dir() else raw.parent
@@ -116,5 +125,6 @@ def input_hashes(files: Iterable[Path], raw: Path) -> dict[str, str]:
             groups["external"].append(path)
     hashes = hash_files(groups["raw"], root=root)
     hashes |= {f"package:{k}": v for k, v in hash_files(groups["package"], DATA_DIR).items()}
-    hashes |= {f"external:{k}": v for k, v in hash_files(groups["external"]).items()}
+    external = {Path(k).name: v for k, v in hash_files(groups["external"]).items()}
+    hashes |= {f"external:{k}": v for k, v in external.items()}
     return hashes

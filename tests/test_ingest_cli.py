@@ -71,6 +71,34 @@ def test_rerun_is_up_to_date_and_changes_are_redone(raw, tmp_path):
     assert digest != json.loads(before["crosstask/manifest.json"])["stages"]["ingest"]["digest"]
 
 
+def test_a_split_file_is_recorded_by_name_and_content(raw, tmp_path):
+    ids = ["vidA", "vidC"]  # two of the tiny release's annotated videos
+    store_dir = tmp_path / "s.zarr"
+    first, second = tmp_path / "a" / "split.txt", tmp_path / "b" / "split.txt"
+    for path in (first, second):
+        path.parent.mkdir()
+        path.write_text(f"{ids[0]},test\n")
+    assert (
+        ingest(
+            "crosstask", "--raw", str(raw), "--store", str(store_dir), "--split", str(first)
+        ).exit_code
+        == 0
+    )
+    record = Store(store_dir).manifest("crosstask")["ingest"]
+    assert (
+        record["params"]["split"] == "file:split.txt" and "external:split.txt" in record["inputs"]
+    )
+    moved = ingest(
+        "crosstask", "--raw", str(raw), "--store", str(store_dir), "--split", str(second)
+    )
+    assert "up to date" in moved.output  # same content elsewhere: nothing to redo
+    second.write_text(f"{ids[1]},test\n")
+    changed = ingest(
+        "crosstask", "--raw", str(raw), "--store", str(store_dir), "--split", str(second)
+    )
+    assert "ingested" in changed.output
+
+
 @pytest.mark.parametrize(
     ("dataset", "corrupt", "pattern"),
     [
