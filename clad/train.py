@@ -294,7 +294,7 @@ def _sizes_line(state: RunState) -> str:
     model = state.model
     diffusion = parameter_count(model.unet) + parameter_count(model.constraint)
     parts = [
-        f"VAE {_count(parameter_count(model.vae))}",
+        f"VAE {_count(parameter_count(model.vae)) if model.vae is not None else 'none'}",
         f"classifier {_count(parameter_count(state.classifier))}",
         f"diffusion model {_count(diffusion)} (U-Net {_count(parameter_count(model.unet))})",
     ]
@@ -378,5 +378,6 @@ def _finish(tr: Trainer) -> TrainResult:
             "device": str(tr.ctx.device),
         }
         (tr.run_dir / "run.json").write_text(json.dumps(summary, indent=2) + "\n")
-        tr.report(f"done: {result.selected} checkpoint, best val SR {result.best_val_sr}")
+        best = "" if result.best_val_sr is None else f", best val SR {result.best_val_sr:.1f}"
+        tr.report(f"done: {result.selected} checkpoint{best}")
     return result

@@ -129,9 +129,7 @@ def _train(
         config.preset, overrides=overrides, base={"data": data, "out_dir": str(run_dir)}
     )
     say(f"-- {name} T={horizon} -> {run_dir}")
-    result = train(run, report=say)
-    if result.best_val_sr is not None:
-        say(f"   validation SR {result.best_val_sr:.1f} ({result.selected} checkpoint)")
+    train(run, report=say)  # reports the sizes, progress and the selected checkpoint
     return run_dir
 
 
