@@ -17,7 +17,11 @@ from pipeline.commands.common import user_errors
     show_default=True,
     help="Directory for the release, the store and the results.",
 )
-@click.option("--quick", is_flag=True, help="A small world and a short training: a smoke run in about a minute.")
+@click.option(
+    "--quick",
+    is_flag=True,
+    help="A small world and a short training: a smoke run in about a minute.",
+)
 @click.option("--seeds", default=3, show_default=True, help="Evaluation seeds.")
 @user_errors
 def demo(out: Path, quick: bool, seeds: int) -> None:
