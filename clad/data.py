@@ -89,7 +89,8 @@ def _fs(store_url: str) -> tuple[Any, str]:
     return fsspec.core.url_to_fs(str(store_url))
 
 
-def _zarr_group(store_url: str, path: str):
+def open_zarr_group(store_url: str, path: str):
+    """The Zarr group at ``path`` under ``store_url``, read-only (local or any fsspec URL)."""
     fs, root = _fs(store_url)
     if "file" in fs.protocol:
         store = zarr.storage.LocalStore(root, read_only=True)
@@ -184,7 +185,7 @@ class WindowStore:
         """Zarr handles of this process (a forked or unpickled copy opens its own)."""
         if self._pid != os.getpid():
             try:
-                group = _zarr_group(self.store_url, self.group_path)
+                group = open_zarr_group(self.store_url, self.group_path)
             except FileNotFoundError as exc:  # zarr's GroupNotFoundError is one
                 raise StoreError(
                     self._where(), "no window arrays: rerun clad-data windows"

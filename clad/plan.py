@@ -55,19 +55,6 @@ class PlanResult:
         }
 
 
-def _open_array_group(store_url: str, path: str):
-    import fsspec
-    import zarr
-    import zarr.storage
-
-    fs, root = fsspec.core.url_to_fs(store_url)
-    if "file" in fs.protocol:
-        store = zarr.storage.LocalStore(root, read_only=True)
-    else:
-        store = zarr.storage.FsspecStore.from_url(store_url, read_only=True)
-    return zarr.open_group(store, mode="r", path=path)
-
-
 @dataclass(frozen=True)
 class StoredText:
     """The store's action text embeddings and the encoder that made them."""
@@ -79,9 +66,11 @@ class StoredText:
     @classmethod
     def read(cls, store_url: str, dataset: str, array: str) -> StoredText:
         """From ``<store>/<dataset>/text/<array>``; the array name alone when it is missing."""
+        from clad.data import open_zarr_group
+
         where = f"{store_url.rstrip('/')}/{dataset}/{layout.text_array(array)}"
         try:
-            group = _open_array_group(store_url, dataset)
+            group = open_zarr_group(store_url, dataset)
             stored = group[layout.text_array(array)]
         except (FileNotFoundError, KeyError, ValueError, OSError):
             return cls(encoder=array, embeddings=None, where=where)
