@@ -131,6 +131,16 @@ class Store:
     def table_path(self, dataset: str, table: str) -> str:
         return self.path(layout.table_path(dataset, table))
 
+    def tables(self, dataset: str) -> list[str]:
+        """Names of the tables present in the dataset's tables folder, sorted."""
+        folder = self.path(dataset, layout.TABLES_DIR)
+        if not self.fs.exists(folder):
+            return []
+        found = self.fs.ls(folder, detail=False)
+        return sorted(
+            p.rsplit("/", 1)[-1].removesuffix(".parquet") for p in found if p.endswith(".parquet")
+        )
+
     def has_table(self, dataset: str, table: str) -> bool:
         return self.fs.exists(self.table_path(dataset, table))
 
@@ -208,6 +218,17 @@ class Store:
         """Record a stage as done (the last write of every stage)."""
         stages = self.manifest(dataset)
         stages[record.stage] = record.to_json()
+        self._write_manifest(dataset, stages)
+
+    def uncommit(self, dataset: str, stage: str) -> None:
+        """Forget a stage before rewriting its outputs, so a crash mid-way reads as not done."""
+        stages = self.manifest(dataset)
+        if stage in stages:
+            del stages[stage]
+            self._write_manifest(dataset, stages)
+
+    def _write_manifest(self, dataset: str, stages: Mapping[str, Any]) -> None:
+        """Replace the manifest whole (written to a temporary name, then renamed)."""
         body = json.dumps({"schema_version": SCHEMA_VERSION, "stages": stages}, indent=2)
         path = self.path(dataset, layout.MANIFEST)
         self.fs.makedirs(self.path(dataset), exist_ok=True)
@@ -215,18 +236,6 @@ class Store:
         with self.fs.open(tmp, "w") as f:
             f.write(body)
         self._replace(tmp, path)
-
-    def uncommit(self, dataset: str, stage: str) -> None:
-        """Forget a stage before rewriting its outputs, so a crash mid-way reads as not done."""
-        stages = self.manifest(dataset)
-        if stage in stages:
-            del stages[stage]
-            body = json.dumps({"schema_version": SCHEMA_VERSION, "stages": stages}, indent=2)
-            path = self.path(dataset, layout.MANIFEST)
-            tmp = f"{path}.tmp-{uuid.uuid4().hex}"
-            with self.fs.open(tmp, "w") as f:
-                f.write(body)
-            self._replace(tmp, path)
 
     # -- arrays --------------------------------------------------------------------------
     def zarr_store(self):

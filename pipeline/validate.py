@@ -13,8 +13,9 @@ video's ``n_frames``; and manifest stages whose upstream digest is no longer the
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -28,6 +29,7 @@ from schemas.validate import check_dense_index, check_references, validate_table
 WINDOWS_RE = re.compile(r"^windows_(?P<name>[a-z]+_T(?P<T>\d+))$")
 WINDOW_TABLE_RE = re.compile(r"^windows_(?P<name>[a-z]+_T\d+)(_drops)?$")
 FRAME_COLUMNS = ("step_start", "step_end", "obs_start_frames", "obs_goal_frames")
+Manifest = Mapping[str, Mapping[str, Any]]  # stage -> record, as ``Store.manifest`` reads it
 
 
 @dataclass(frozen=True)
@@ -62,13 +64,13 @@ def _dataset_problems(store: Store, dataset: str) -> Iterator[Problem]:
     yield from _check(lambda: _check_indices(store, dataset, tables))
     yield from _check_window_frames(store, dataset, tables)
     try:
-        store.manifest(dataset)
-    except CladDataError as exc:  # the checks below all read it
+        committed = store.manifest(dataset)  # read once: the checks below all need it
+    except CladDataError as exc:
         yield Problem(exc.path, exc.problem, exc.field)
         return
-    yield from _check_committed_tables(store, dataset, tables)
-    yield from _check_arrays(store, dataset, tables)
-    yield from _check_manifest(store, dataset)
+    yield from _check_committed_tables(store, dataset, tables, committed)
+    yield from _check_arrays(store, dataset, tables, committed)
+    yield from _check_manifest(store, dataset, committed)
 
 
 def _check(func) -> Iterator[Problem]:
@@ -81,11 +83,7 @@ def _check(func) -> Iterator[Problem]:
 
 def _read_tables(store: Store, dataset: str):
     """Read and validate every table; yields problems, returns the tables that passed."""
-    tables_dir = store.path(dataset, layout.TABLES_DIR)
-    found = store.fs.ls(tables_dir, detail=False) if store.fs.exists(tables_dir) else []
-    names = sorted(
-        p.rsplit("/", 1)[-1][: -len(".parquet")] for p in found if p.endswith(".parquet")
-    )
+    names = store.tables(dataset)
     for missing in sorted(set(BASE_TABLES) - set(names)):
         yield Problem(store.table_path(dataset, missing), "missing table")
     tables: dict[str, pa.Table] = {}
@@ -149,10 +147,9 @@ def _uncommitted(path: str, command: str) -> Problem:
 
 
 def _check_committed_tables(
-    store: Store, dataset: str, tables: dict[str, pa.Table]
+    store: Store, dataset: str, tables: dict[str, pa.Table], committed: Manifest
 ) -> Iterator[Problem]:
     """Every table belongs to a committed stage (a crash mid-stage leaves it uncommitted)."""
-    committed = store.manifest(dataset)
     for name in sorted(tables):
         match = WINDOW_TABLE_RE.match(name)
         stage = f"windows:{match['name']}" if match else "ingest"
@@ -190,12 +187,13 @@ def _check_window_frames(
                 )
 
 
-def _check_arrays(store: Store, dataset: str, tables: dict[str, pa.Table]) -> Iterator[Problem]:
+def _check_arrays(
+    store: Store, dataset: str, tables: dict[str, pa.Table], committed: Manifest
+) -> Iterator[Problem]:
     try:
         group = store.group(dataset, mode="r")
     except (CladDataError, FileNotFoundError):  # zarr's GroupNotFoundError is one
         return  # no arrays yet (tables only, before features import): nothing to check
-    committed = store.manifest(dataset)
     if layout.FEATURES in group or layout.OFFSETS in group:
         if "features" not in committed:
             yield Problem(
@@ -204,8 +202,8 @@ def _check_arrays(store: Store, dataset: str, tables: dict[str, pa.Table]) -> It
                 "manifest (an interrupted import?): re-run features import",
             )
         yield from _check_offsets(store, dataset, group, tables.get("videos"))
-    yield from _check_windows(store, dataset, group, tables)
-    yield from _check_text(store, dataset, group, tables.get("actions"))
+    yield from _check_windows(store, dataset, group, tables, committed)
+    yield from _check_text(store, dataset, group, tables.get("actions"), committed)
 
 
 def _check_offsets(store: Store, dataset: str, group, videos: pa.Table | None) -> Iterator[Problem]:
@@ -247,7 +245,7 @@ def _check_offsets(store: Store, dataset: str, group, videos: pa.Table | None) -
 
 
 def _check_windows(
-    store: Store, dataset: str, group, tables: dict[str, pa.Table]
+    store: Store, dataset: str, group, tables: dict[str, pa.Table], committed: Manifest
 ) -> Iterator[Problem]:
     if layout.WINDOWS_GROUP not in group:
         return
@@ -258,7 +256,7 @@ def _check_windows(
             yield Problem(where, f"no valid table {table_name!r} for these window arrays")
             continue
         windows = group[layout.WINDOWS_GROUP][name]
-        yield from _check_materialised(store, dataset, name, windows)
+        yield from _check_materialised(store, dataset, name, windows, committed)
         rows = tables[table_name].num_rows
         with_text = windows.attrs.get("text_encoder") is not None
         for array in layout.WINDOW_ARRAYS:
@@ -277,20 +275,23 @@ def _check_windows(
             )
 
 
-def _check_materialised(store: Store, dataset: str, name: str, windows) -> Iterator[Problem]:
+def _check_materialised(
+    store: Store, dataset: str, name: str, windows, committed: Manifest
+) -> Iterator[Problem]:
     """Window arrays are those of their committed materialise stage (the digest written last)."""
     where = store.path(dataset, layout.WINDOWS_GROUP, name)
-    record = store.manifest(dataset).get(f"materialise:{name}")
+    record = committed.get(f"materialise:{name}")
     if record is None:
         yield _uncommitted(where, "clad-data windows")
     elif windows.attrs.get("digest") != record["digest"]:
         yield Problem(where, "arrays do not match their manifest entry: re-run clad-data windows")
 
 
-def _check_text(store: Store, dataset: str, group, actions: pa.Table | None) -> Iterator[Problem]:
+def _check_text(
+    store: Store, dataset: str, group, actions: pa.Table | None, committed: Manifest
+) -> Iterator[Problem]:
     if layout.TEXT_GROUP not in group or actions is None:
         return
-    committed = store.manifest(dataset)
     for name in sorted(group[layout.TEXT_GROUP].array_keys()):
         if f"text:{name}" not in committed:
             yield _uncommitted(store.path(dataset, layout.text_array(name)), "clad-data text")
@@ -302,14 +303,9 @@ def _check_text(store: Store, dataset: str, group, actions: pa.Table | None) -> 
             )
 
 
-def _check_manifest(store: Store, dataset: str) -> Iterator[Problem]:
+def _check_manifest(store: Store, dataset: str, stages: Manifest) -> Iterator[Problem]:
     """Stages built from an upstream digest that is no longer the committed one (stale)."""
     where = store.path(dataset, layout.MANIFEST)
-    try:
-        stages = store.manifest(dataset)
-    except CladDataError as exc:
-        yield Problem(exc.path, exc.problem, exc.field)
-        return
     for stage, record in sorted(stages.items()):
         for upstream, digest in sorted(record.get("upstream", {}).items()):
             current = stages.get(upstream, {}).get("digest")

@@ -62,14 +62,8 @@ def summarize(store) -> list[DatasetSummary]:
 def _summarize_dataset(store, dataset: str) -> DatasetSummary:
     import pyarrow.parquet as pq
 
-    from schemas import layout
-
     manifest = store.manifest(dataset)
-    folder = store.path(dataset, layout.TABLES_DIR)
-    files = store.fs.ls(folder, detail=False) if store.fs.exists(folder) else []
-    names = sorted(
-        f.rsplit("/", 1)[-1].removesuffix(".parquet") for f in files if f.endswith(".parquet")
-    )
+    names = store.tables(dataset)
     tables = []
     for name in names:
         meta = store.table_metadata(dataset, name)
