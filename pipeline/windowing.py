@@ -104,7 +104,8 @@ def build_windows(store: Store, config: WindowsConfig) -> WindowsResult:
         and all(store.has_table(ds, n) for n in names)
     ):
         meta = store.table_metadata(ds, names[0])
-        return _result(store, ds, names, int(meta["n_clamped_ends"]), up_to_date=True)
+        tables = [store.read_table(ds, t) for t in ("videos", *names)]
+        return _result(*tables, names, int(meta["n_clamped_ends"]), up_to_date=True)
     videos = store.read_table(ds, "videos")
     steps = store.read_table(ds, "steps")
     n_frames = _n_frames(store, config, videos)
@@ -113,13 +114,12 @@ def build_windows(store: Store, config: WindowsConfig) -> WindowsResult:
     n_clamped = int(windows.end_clamped.sum())
     meta = {**config.to_json(), "drop_rule": rule, "n_clamped_ends": n_clamped}
     meta = {k: str(v) for k, v in meta.items() if k != "frames"}
+    table, drops = _windows_table(videos, windows), _drops_table(videos, windows)
     store.uncommit(ds, config.stage)
     store.write_tables(
-        ds,
-        {names[0]: _windows_table(videos, windows), names[1]: _drops_table(videos, windows)},
-        extra_metadata={names[0]: meta, names[1]: meta},
+        ds, {names[0]: table, names[1]: drops}, extra_metadata={names[0]: meta, names[1]: meta}
     )
-    result = _result(store, ds, names, n_clamped, up_to_date=False)
+    result = _result(videos, table, drops, names, n_clamped, up_to_date=False)
     store.commit(ds, replace(record, report=_report(result)))
     return result
 
@@ -264,20 +264,23 @@ def _drops_table(videos: pa.Table, windows: Windows) -> pa.Table:
 
 
 def _result(
-    store: Store, dataset: str, names: tuple[str, str], n_clamped: int, up_to_date: bool
+    videos: pa.Table,
+    windows: pa.Table,
+    drops: pa.Table,
+    names: tuple[str, str],
+    n_clamped: int,
+    up_to_date: bool,
 ) -> WindowsResult:
-    """Summarise per split from what is on disk, so a skipped run reports the same numbers."""
-    per_video = _counts(store.read_table(dataset, "videos").column("split"))
-    windows = store.read_table(dataset, names[0]).column("split")
-    per_window = _counts(windows)
-    drops = store.read_table(dataset, names[1])
+    """Summarise per split from the tables: a skipped run reads them, so it reports the same."""
+    per_video = _counts(videos.column("split"))
+    per_window = _counts(windows.column("split"))
     splits = {}
     for split in (s for s in SPLITS if s in per_video):
         mine = drops.filter(pc.equal(drops.column("split"), split)).column("reason")
         dropped = _counts(mine)
         kept = per_video[split] - sum(dropped.values())
         splits[split] = SplitSummary(per_video[split], kept, per_window.get(split, 0), dropped)
-    return WindowsResult(names[0], names[1], len(windows), n_clamped, splits, up_to_date)
+    return WindowsResult(names[0], names[1], windows.num_rows, n_clamped, splits, up_to_date)
 
 
 def _report(result: WindowsResult) -> dict[str, Any]:
