@@ -46,6 +46,26 @@ def read_json(path: Path) -> Any:
         raise InputError(path, f"invalid JSON: {exc.msg}", f"line {exc.lineno}") from exc
 
 
+def csv_files(folder: Path, expected: str) -> list[Path]:
+    """The ``*.csv`` files of ``folder``, sorted; ``InputError`` when there are none.
+
+    ``expected`` says what the folder should be, for the error when it is missing.
+    """
+    if not folder.is_dir():
+        raise InputError(folder, f"directory not found (expected {expected})")
+    files = sorted(p for p in folder.iterdir() if p.suffix == ".csv")
+    if not files:
+        raise InputError(folder, "no annotation csvs")
+    return files
+
+
+def check_options(reader: str, options: Mapping[str, Any], known: Sequence[str] = ()) -> None:
+    """``InputError`` naming the first of ``options`` that ``reader`` does not take."""
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise InputError("--option", f"{reader} has no option {unknown[0]!r}")
+
+
 def csv_rows(path: Path, width: int) -> Iterator[tuple[int, list[str]]]:
     """(line number, fields) of each non-blank row, which must have exactly ``width`` fields."""
     for number, row in enumerate(csv.reader(read_text(path).splitlines()), start=1):

@@ -148,8 +148,7 @@ class CoinSource:
     drop_rule = "last_end_beyond"
 
     def read(self, config: IngestConfig) -> Ingested:
-        if config.options:
-            raise InputError("--option", f"coin has no option {sorted(config.options)[0]!r}")
+        _parse.check_options("coin", config.options)
         raw = Path(config.raw)
         root = raw if raw.is_dir() else raw.parent
         pdpp = config.split == "pdpp"

@@ -140,9 +140,7 @@ class CrossTaskSource:
 
     @staticmethod
     def _vocabulary(config: IngestConfig) -> str:
-        unknown = set(config.options) - {"vocabulary"}
-        if unknown:
-            raise InputError("--option", f"crosstask has no option {sorted(unknown)[0]!r}")
+        _parse.check_options("crosstask", config.options, known=("vocabulary",))
         vocabulary = config.options.get("vocabulary", "merged")
         if vocabulary not in VOCABULARIES:
             raise InputError("--vocabulary", f"{vocabulary!r}; expected one of {VOCABULARIES}")
@@ -150,12 +148,7 @@ class CrossTaskSource:
 
     @staticmethod
     def _annotation_files(raw: Path) -> list[Path]:
-        folder = raw / "annotations"
-        if not folder.is_dir():
-            raise InputError(folder, "directory not found (expected a crosstask_release)")
-        files = sorted(p for p in folder.iterdir() if p.suffix == ".csv")
-        if not files:
-            raise InputError(folder, "no annotation csvs")
+        files = _parse.csv_files(raw / "annotations", "a crosstask_release")
         for path in files:
             if not _ANNOTATION_NAME.match(path.name):
                 raise InputError(path, "name is not <task id>_<video id>.csv", "file name")

@@ -71,8 +71,7 @@ class NivSource:
     drop_rule = "none"
 
     def read(self, config: IngestConfig) -> Ingested:
-        if config.options:
-            raise InputError("--option", f"niv has no option {sorted(config.options)[0]!r}")
+        _parse.check_options("niv", config.options)
         raw = Path(config.raw)
         task_file = raw / "niv_task.json"
         tasks = read_task_steps(task_file)
@@ -94,12 +93,7 @@ class NivSource:
 
     @staticmethod
     def _csv_files(raw: Path) -> list[Path]:
-        folder = raw / "csvs"
-        if not folder.is_dir():
-            raise InputError(folder, "directory not found (expected NIV's csvs/)")
-        files = sorted(p for p in folder.iterdir() if p.suffix == ".csv")
-        if not files:
-            raise InputError(folder, "no annotation csvs")
+        files = _parse.csv_files(raw / "csvs", "NIV's csvs/")
         for path in files:
             match = _CSV_NAME.match(path.name)
             if not match or match.group(1) not in TASK_PREFIXES:
