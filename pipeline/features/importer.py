@@ -177,23 +177,21 @@ def _upstream(store: Store, dataset: str) -> dict[str, str]:
 class FileScan:
     """What the scan learns of one file (small, travels back from workers)."""
 
-    sha256: str
+    sha256: str | None = None  # the hashing pass only
     n_frames: int = 0
     dim: int = 0
     steps: Any = None  # safe_load.FileSteps or None
 
 
 def _scan_batch(paths: list[str], parse: bool) -> list[FileScan]:
-    """Hash (and with ``parse``, load and check) each file, reading it once."""
+    """Hash each file or, with ``parse`` (the files already hashed), load and check it."""
     scans = []
     for path in paths:
-        data = Path(path).read_bytes()
-        digest = hashlib.sha256(data).hexdigest()
         if not parse:
-            scans.append(FileScan(digest))
+            scans.append(FileScan(hashlib.sha256(Path(path).read_bytes()).hexdigest()))
             continue
-        loaded = load_feature_file(path, data)
-        scans.append(FileScan(digest, loaded.n_frames, loaded.dim, loaded.steps))
+        loaded = load_feature_file(path)
+        scans.append(FileScan(None, loaded.n_frames, loaded.dim, loaded.steps))
     return scans
 
 
