@@ -13,7 +13,6 @@ encoder is built, never when the CLI starts.
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
+from pipeline.store import hash_files
 from schemas import InputError
 
 EncoderKind = Literal["image", "video"]
@@ -118,8 +118,5 @@ def to_float_pixels(pixels: np.ndarray, device: str, size: int):
 
 def file_sha256(path: Path) -> str:
     """sha256 of a weights file (recorded with the features it made)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    (digest,) = hash_files([path]).values()
+    return digest
