@@ -61,12 +61,12 @@ def materialise_windows(
     rows = frame_rows(store, dataset, windows, path)
     store.uncommit(dataset, record.stage)
     out = group.require_group(layout.window_group(setting, horizon))
-    obs_dim = _write_obs(out, group[layout.FEATURES], rows, _split_codes(windows))
-    _write_labels(out, windows, horizon, path)
+    split = _split_codes(windows)
+    obs_dim = _write_obs(out, group[layout.FEATURES], rows, split)
+    actions = _write_labels(out, windows, horizon, split, path)
     text_dim = None
     if encoder:
-        emb = group[layout.text_array(encoder)][:]
-        text_dim = _write_text(out, emb, out["actions"][:], out["split"][:])
+        text_dim = _write_text(out, group[layout.text_array(encoder)][:], actions, split)
     else:  # an earlier run's text would not match these windows
         for stale in ("text", "text_min", "text_max"):
             if stale in out:
@@ -225,11 +225,13 @@ def _write_norm(out, prefix: str, lo: np.ndarray, hi: np.ndarray) -> None:
         array[:] = values
 
 
-def _write_labels(out, windows: pa.Table, horizon: int, path: str) -> None:
+def _write_labels(out, windows: pa.Table, horizon: int, split: np.ndarray, path: str) -> np.ndarray:
+    """Write ``actions`` [W, T], ``task`` [W] and ``split`` [W]; returns the actions."""
     actions = _fixed_lists(windows, "actions", horizon, path).astype(np.int32)
     task = windows.column("task_index").to_numpy().astype(np.int32)
-    for name, values in (("actions", actions), ("task", task), ("split", _split_codes(windows))):
+    for name, values in (("actions", actions), ("task", task), ("split", split)):
         _create(out, name, values.shape, str(values.dtype))[:] = values
+    return actions
 
 
 def _write_text(out, emb: np.ndarray, actions: np.ndarray, split: np.ndarray) -> int:
