@@ -52,6 +52,9 @@ class CLAD(nn.Module):
         self.layout = PlanLayout(dims.n_tasks, dims.n_actions, dims.obs_dim)
         self.unet = TemporalUNet(self.layout.width, cfg.unet)
         self.schedule = NoiseSchedule(cfg.diffusion.n_steps, cfg.diffusion.cosine_s)
+        # built once and moved with the model, not rebuilt and copied to the device every step
+        weights = self.layout.action_weights(dims.horizon, cfg.diffusion.end_action_weight)
+        self.register_buffer("loss_weights", weights, persistent=False)
         self.vae: VAE | None = None
         self.constraint: ConstraintMLP | None = None
         if cfg.constraint:
@@ -91,9 +94,14 @@ class CLAD(nn.Module):
         pred = self.layout.project(
             self.unet(x_t, t, self.constraint_code(obs, text, sample=True)), condition
         )
-        weights = self.layout.action_weights(actions.shape[1], self.cfg.diffusion.end_action_weight)
         error = (pred.float() - x0.float()) ** 2
-        loss = (error * weights.to(error.device)).sum(dim=(1, 2)).mean()
+        weights = self.loss_weights
+        if actions.shape[1] != weights.shape[0]:  # a horizon other than the model's
+            weights = self.layout.action_weights(
+                actions.shape[1], self.cfg.diffusion.end_action_weight
+            )
+            weights = weights.to(error.device)
+        loss = (error * weights).sum(dim=(1, 2)).mean()
         action_error = self.layout.action_scores(error).sum(dim=(1, 2)).mean().detach()
         return LossOutput(loss, action_error)
 

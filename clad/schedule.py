@@ -28,12 +28,6 @@ def cosine_betas(n_steps: int, s: float = 0.008) -> torch.Tensor:
     return betas.clamp(0, 0.999)
 
 
-def _gather(values: torch.Tensor, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    """values[t] shaped to broadcast over ``like`` [B, ...]."""
-    out = values.to(like.device)[t].to(like.dtype)
-    return out.reshape(-1, *([1] * (like.dim() - 1)))
-
-
 class NoiseSchedule:
     """Cosine-β DDPM schedule: ``add_noise``, ``ddpm_step``, ``ddim_step``, ``timesteps``."""
 
@@ -51,10 +45,16 @@ class NoiseSchedule:
         self.posterior_log_variance = torch.log(self.posterior_variance.clamp(min=1e-20))
         self.posterior_coef_x0 = self.betas * prev.sqrt() / (1 - self.alphas_cumprod)
         self.posterior_coef_xt = (1 - prev) * alphas.sqrt() / (1 - self.alphas_cumprod)
+        # alphas_cumprod per (device, dtype) of add_noise's input: copied there once, since a
+        # copy from the CPU every training step waits for the GPU
+        self._alphas_cumprod_as: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}
 
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """q(x_t | x0): x0, noise [B, ...], t [B] int64 -> x_t [B, ...]."""
-        a = _gather(self.alphas_cumprod, t, x0)
+        key = (x0.device, x0.dtype)
+        if key not in self._alphas_cumprod_as:
+            self._alphas_cumprod_as[key] = self.alphas_cumprod.to(x0.device, x0.dtype)
+        a = self._alphas_cumprod_as[key][t].reshape(-1, *([1] * (x0.dim() - 1)))
         return a.sqrt() * x0 + (1 - a).sqrt() * noise
 
     def timesteps(self, sampler: Literal["ddpm", "ddim"], steps: int | None = None) -> list[int]:
