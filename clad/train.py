@@ -61,20 +61,25 @@ class RunState:
     resume: dict[str, Any] = field(default_factory=dict)  # optimiser state of a stage under way
 
 
-def vae_loss(module: nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+# Each loss also returns detached scalar tensors to log. They become floats on logging steps
+# only: a float() every step would wait for the GPU between the forward and the backward pass.
+Extras = dict[str, torch.Tensor]
+
+
+def vae_loss(module: nn.Module, batch: Any) -> tuple[torch.Tensor, Extras]:
     out = module(batch.obs, batch.text)
-    return out.loss, {"reconstruction": float(out.reconstruction), "kl": float(out.kl)}
+    return out.loss, {"reconstruction": out.reconstruction, "kl": out.kl}
 
 
-def classifier_loss(module: nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+def classifier_loss(module: nn.Module, batch: Any) -> tuple[torch.Tensor, Extras]:
     logits = module(batch.obs)
     accuracy = (logits.argmax(-1) == batch.task).float().mean()
-    return F.cross_entropy(logits.float(), batch.task), {"accuracy": float(accuracy)}
+    return F.cross_entropy(logits.float(), batch.task), {"accuracy": accuracy}
 
 
-def diffusion_loss(module: nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+def diffusion_loss(module: nn.Module, batch: Any) -> tuple[torch.Tensor, Extras]:
     out = module(batch.obs, batch.text, batch.task, batch.actions)
-    return out.loss, {"action_error": float(out.action_error)}
+    return out.loss, {"action_error": out.action_error}
 
 
 LOSSES = {"vae": vae_loss, "classifier": classifier_loss, "diffusion": diffusion_loss}
@@ -193,7 +198,7 @@ def run_stage(tr: Trainer, stage: str) -> None:
     module.eval()
 
 
-def _train_step(tr, stage, step, forward, params, optimizer) -> tuple[float, dict[str, float]]:
+def _train_step(tr, stage, step, forward, params, optimizer) -> tuple[float, Extras]:
     batch = tr.batches(stage, step)
     with autocast(tr.config, tr.ctx):
         loss, extra = LOSSES[stage](forward, batch)
@@ -214,7 +219,8 @@ def _after_step(tr, stage, step, loss, extra, optimizer, scheduler, bar) -> None
     if stage == "diffusion" and tr.state.ema is not None:
         tr.state.ema.update(tr.state.model, step)
     if step % train_cfg.log_every == 0 or step == total:
-        values = {"loss": ddp.mean_across(loss, tr.ctx), "lr": scheduler.get_last_lr()[0], **extra}
+        values = {"loss": ddp.mean_across(loss, tr.ctx), "lr": scheduler.get_last_lr()[0]}
+        values |= {key: float(value) for key, value in extra.items()}
         tr.log.write(stage, step, values)
         bar.set_postfix(loss=f"{values['loss']:.4g}")
     if stage == "diffusion" and (step % train_cfg.eval_every == 0 or step == total):
