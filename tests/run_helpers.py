@@ -7,12 +7,9 @@ with ``model.constraint = false``, PDPP. A few optimiser steps each: seconds on 
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
 from materialise_helpers import DATASET, toy_store, write_windows
 
 from clad.config import build_config
@@ -22,17 +19,6 @@ from pipeline.materialise import materialise_windows
 LENGTHS = [20, 25, 30, 35, 40, 45]
 SPLITS = ["train", "train", "val", "train", "test", "train"]
 PER_VIDEO = 12  # windows per video: 12 test windows per horizon
-
-
-@contextlib.contextmanager
-def one_thread() -> Iterator[None]:
-    """Tiny convolutions on a shared 2-core machine run many times faster on one thread."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from train_helpers import one_thread  # noqa: F401 (autouse fixture)
 
 from clad.checkpoint import RunMeta, build_modules, load_checkpoint, save_checkpoint
 from clad.config import DataDims, build_config

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 
-import pytest
-
 from pipeline.demo import DemoConfig, run_demo
 from pipeline.simulate import SimulateConfig
 
@@ -14,16 +12,6 @@ TINY_TRAINING = (
     "train.classifier.steps=4",
     "train.diffusion.steps=6",
 )
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny convolutions are slower with threads on a busy machine
-    yield
-    torch.set_num_threads(before)
 
 
 def test_demo_trains_and_evaluates_clad_pdpp_and_baselines(tmp_path):

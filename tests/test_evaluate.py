@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from run_helpers import one_thread, tiny_runs
+from run_helpers import tiny_runs
 
 from clad.baselines import random_plans, with_gt_ends
 from clad.commands.evaluate import evaluate as eval_command
@@ -17,14 +17,8 @@ from clad.evaluate import EvalConfig, EvalWindows, SamplerSpec, evaluate
 from clad.metrics import success_rate
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    with one_thread():
-        yield
-
-
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory, _one_thread):
+def tiny(tmp_path_factory):
     return tiny_runs(tmp_path_factory.mktemp("eval"))
 
 

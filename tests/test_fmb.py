@@ -175,8 +175,6 @@ def test_fmb_windows_take_the_first_and_last_frame(tmp_path, raw):
 def test_generated_fmb_goes_through_ingest_encode_windows_train_eval(tmp_path):
     pytest.importorskip("efficientnet_lite_pytorch")
     pytest.importorskip("sentence_transformers")
-    from run_helpers import one_thread
-
     from clad.commands.evaluate import evaluate
     from clad.config import build_config
     from clad.train import train
@@ -202,12 +200,11 @@ def test_generated_fmb_goes_through_ingest_encode_windows_train_eval(tmp_path):
         "out_dir": str(tmp_path / "run"),
         "train": {"device": "cpu"},
     }
-    with one_thread():
-        train(build_config("tiny", None, (), base), report=lambda _: None)
-        result = CliRunner().invoke(
-            evaluate, ["--run", str(tmp_path / "run"), "--seeds", "1", "--device", "cpu",
-                       "--out", str(tmp_path / "eval")],
-        )  # fmt: skip
+    train(build_config("tiny", None, (), base), report=lambda _: None)
+    result = CliRunner().invoke(
+        evaluate, ["--run", str(tmp_path / "run"), "--seeds", "1", "--device", "cpu",
+                   "--out", str(tmp_path / "eval")],
+    )  # fmt: skip
     assert result.exit_code == 0, result.output
     report = json.loads((tmp_path / "eval" / "report.json").read_text())
     assert "fmb" in json.dumps(report)

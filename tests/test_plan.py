@@ -10,7 +10,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 from matplotlib.image import imsave
-from run_helpers import build_store, one_thread, train_tiny
+from run_helpers import build_store, train_tiny
 
 from clad.commands.plan import plan as plan_command
 from clad.plan import EncoderSpec, Planner, StoredText, TextEmbedder, load_features
@@ -19,14 +19,8 @@ from schemas import InputError
 OBS_DIM, M, D = 24, 3, 8  # the toy store: M = 3 frames of D = 8
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    with one_thread():
-        yield
-
-
 @pytest.fixture(scope="module")
-def run(tmp_path_factory, _one_thread):
+def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("plan")
     return train_tiny(build_store(tmp, (3,)), tmp / "clad_T3", 3)
 

@@ -6,7 +6,6 @@ import math
 
 import pytest
 import torch
-from train_helpers import one_thread  # noqa: F401 (autouse fixture)
 
 from clad.schedule import NoiseSchedule, cosine_betas
 

@@ -14,7 +14,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 from materialise_helpers import DATASET
-from train_helpers import one_thread, windows_store  # noqa: F401 (autouse fixture)
+from train_helpers import windows_store
 
 from clad.checkpoint import load_checkpoint
 from clad.commands.train import train as train_command

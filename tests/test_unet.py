@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from train_helpers import one_thread  # noqa: F401 (autouse fixture)
 
 from clad.config import UNetConfig, preset
 from clad.unet import TemporalUNet

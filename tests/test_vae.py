@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from train_helpers import one_thread  # noqa: F401 (autouse fixture)
 
 from clad.config import VAEConfig, preset
 from clad.vae import VAE, Normalization, vae_input_dim

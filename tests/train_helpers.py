@@ -1,15 +1,9 @@
-"""Shared by the clad model/training tests: one CPU thread, and a tiny real windows store.
-
-On a small shared machine, torch's intra-op threads spin against other processes and make tiny
-convolutions 20x slower; the tests pin one thread (restored afterwards).
-"""
+"""Shared by the clad model/training tests: a tiny real windows store."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
-import torch
 from materialise_helpers import (
     DATASET,
     write_base,
@@ -23,14 +17,6 @@ from pipeline.store import Store
 
 LENGTHS = [20, 25, 30, 35, 40, 45]
 WITH_VAL = ["train", "train", "val", "train", "test", "train"]
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def windows_store(
