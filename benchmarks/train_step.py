@@ -69,7 +69,7 @@ def time_preset(name: str, url: str, steps: int, device: torch.device) -> tuple[
     for step in range(steps + 1):  # step 0 warms up
         _sync(device)
         t0 = time.perf_counter()
-        batch = batches("diffusion", step).to(device)
+        batch = batches("diffusion", step)  # on ctx.device already
         _sync(device)
         t1 = time.perf_counter()
         loss = model(batch.obs, batch.text, batch.task, batch.actions).loss
