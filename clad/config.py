@@ -107,7 +107,6 @@ class TrainConfig:
     eval_every: int = 2000  # validation SR of the EMA weights; picks best.pt
     val_windows: int = 512  # validation subset sampled for model selection (0: all)
     log_every: int = 50
-    num_workers: int = 0
     seed: int = 0
     device: Device = "auto"
     amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)

@@ -270,8 +270,13 @@ class Parsed:
     notes: Sequence[str] = field(default_factory=tuple)
 
 
-def assemble(parsed: Parsed, assignment: SplitAssignment, drop_rule: str) -> Ingested:
-    """The four base tables; videos sorted by (task, id), steps in file order per video."""
+def assemble(
+    parsed: Parsed, assignment: SplitAssignment, drop_rule: str, fps: float = FPS
+) -> Ingested:
+    """The four base tables; videos sorted by (task, id), steps in file order per video.
+
+    ``fps`` is the feature frame rate (S3D's one per second by default).
+    """
     videos = sorted(parsed.videos, key=lambda v: (v.task_index, v.video_id))
     _check_unique(videos)
     tasks = pa.table(
@@ -294,7 +299,7 @@ def assemble(parsed: Parsed, assignment: SplitAssignment, drop_rule: str) -> Ing
     return Ingested(
         tasks=tasks,
         actions=actions,
-        videos=_videos_table(videos, assignment),
+        videos=_videos_table(videos, assignment, fps),
         steps=_steps_table(videos),
         input_files=tuple(dict.fromkeys([*parsed.input_files, *assignment.files])),
         notes=(*parsed.notes, *assignment.notes),
@@ -312,14 +317,14 @@ def _check_unique(videos: Sequence[Video]) -> None:
         seen[video.video_id] = video.source
 
 
-def _videos_table(videos: Sequence[Video], assignment: SplitAssignment) -> pa.Table:
+def _videos_table(videos: Sequence[Video], assignment: SplitAssignment, fps: float) -> pa.Table:
     return pa.table(
         {
             "video_id": [v.video_id for v in videos],
             "task_index": [v.task_index for v in videos],
             "split": [assignment.splits[v.video_id] for v in videos],
             "n_frames": pa.nulls(len(videos), pa.int32()),
-            "fps": [FPS] * len(videos),
+            "fps": [fps] * len(videos),
             "duration_s": [v.duration_s for v in videos],
             "source": [v.source for v in videos],
             "feature_stem": [v.feature_stem for v in videos],

@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 
 from pipeline.sources import _parse
 from pipeline.sources._parse import Action, Parsed, Step, Task, Video
@@ -222,8 +221,7 @@ class FmbSource:
             input_files=paths,
             notes=(f"{len(episodes)} episodes, {sum(e.n_steps for e in episodes)} timesteps",),
         )
-        ingested = _parse.assemble(parsed, assignment, self.drop_rule)
-        return _with_fps(ingested, HZ)
+        return _parse.assemble(parsed, assignment, self.drop_rule, fps=HZ)
 
 
 def _vocabulary(options: dict[str, Any]) -> str:
@@ -240,14 +238,3 @@ def _progress(paths: list[Path]):
     from tqdm import tqdm
 
     return tqdm(paths, desc="reading episodes", unit="ep", disable=None)
-
-
-def _with_fps(ingested: Ingested, fps: float) -> Ingested:
-    """The videos table with ``fps`` (the shared assembler writes the S3D rate, 1)."""
-    videos = ingested.videos
-    column = pa.array([fps] * videos.num_rows, pa.float32())
-    videos = videos.set_column(videos.schema.get_field_index("fps"), "fps", column)
-    return Ingested(
-        ingested.tasks, ingested.actions, videos, ingested.steps, ingested.input_files,
-        ingested.notes, ingested.drop_rule,
-    )  # fmt: skip
