@@ -11,6 +11,8 @@ import importlib
 
 import click
 
+from schemas.cli import CONTEXT_SETTINGS, GuardedGroup
+
 # command name -> "module:attribute"; modules are imported only when the command runs
 COMMANDS = {
     "ingest": "pipeline.commands.ingest:ingest",
@@ -25,7 +27,7 @@ COMMANDS = {
 }
 
 
-class LazyGroup(click.Group):
+class LazyGroup(GuardedGroup):
     """A group whose subcommands are imported on first use."""
 
     def list_commands(self, ctx: click.Context) -> list[str]:
@@ -43,7 +45,7 @@ def _available(name: str) -> bool:
     return importlib.util.find_spec(module_name) is not None
 
 
-@click.group(cls=LazyGroup)
+@click.group(cls=LazyGroup, context_settings=CONTEXT_SETTINGS)
 @click.version_option(package_name="clad")
 def main() -> None:
     """Turn procedure-planning datasets into a versioned feature store.

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
+
 from schemas.layout import SETTINGS
 
 
@@ -19,7 +21,7 @@ def parse_horizons(values: tuple[str, ...]) -> tuple[int, ...]:
     return tuple(sorted(horizons))
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
 @click.option(
     "--run",
     "runs",

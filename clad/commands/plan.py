@@ -6,8 +6,10 @@ import json
 
 import click
 
+from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+
+@click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
 @click.option(
     "--run",
     "run_path",

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import click
 
+from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
+
 from schemas.layout import DEFAULT_STORE, SETTINGS
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
 @click.option(
     "--store",
     "store_url",

@@ -1,0 +1,83 @@
+"""The command-line boundary shared by ``clad-data`` and ``clad-train/-eval/-plan``.
+
+Every command class here turns what a user can cause into one line on stderr and exit 1:
+data errors (``CladDataError``), OS errors (a read-only store, a full disk, a path that is a
+file), memory errors (an absurd shape) and, as a last resort, any other exception, which
+prints its type and message plus a hint to re-run with ``--debug`` (or ``CLAD_DEBUG=1``) for
+the traceback. ``--debug`` is accepted anywhere on the command line.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import click
+
+from schemas.errors import CladDataError
+
+DEBUG_FLAG = "--debug"
+DEBUG_ENV = "CLAD_DEBUG"
+HINT = f"run with {DEBUG_FLAG} for the traceback"
+CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
+
+# Click's own control flow: never rewrap these
+_PASS_THROUGH = (click.exceptions.ClickException, click.exceptions.Abort, click.exceptions.Exit)
+
+
+def one_line_error(exc: BaseException) -> str:
+    """The one line a user sees for ``exc`` (no traceback)."""
+    if isinstance(exc, CladDataError):
+        return str(exc)
+    if isinstance(exc, OSError):
+        return _os_error_line(exc)
+    if isinstance(exc, MemoryError):
+        return f"out of memory ({exc or 'an array larger than this machine holds'}); {HINT}"
+    text = " ".join(str(exc).split()) or "no message"
+    return f"unexpected {type(exc).__name__}: {text}; {HINT}"
+
+
+def _os_error_line(exc: OSError) -> str:
+    where = exc.filename if exc.filename is not None else "?"
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if exc.errno == errno.ENOSPC:
+        return f"{where}: no space left on device; free space, then re-run (the stage resumes)"
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return f"{where}: not writable ({reason})"
+    return f"{where}: {reason}"
+
+
+class _Guarded:
+    """Mixin: strip ``--debug`` from the arguments and turn errors into one line."""
+
+    debug_traceback = False
+
+    def main(self, args: Sequence[str] | None = None, *a: Any, **kw: Any) -> Any:
+        arguments = list(sys.argv[1:] if args is None else args)
+        self.debug_traceback = DEBUG_FLAG in arguments or bool(os.environ.get(DEBUG_ENV))
+        arguments = [arg for arg in arguments if arg != DEBUG_FLAG]
+        return super().main(arguments, *a, **kw)  # type: ignore[misc]
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)  # type: ignore[misc]
+        except _PASS_THROUGH:
+            raise
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as exc:
+            root = ctx.find_root().command
+            if getattr(root, "debug_traceback", False):
+                raise
+            raise click.ClickException(one_line_error(exc)) from exc
+
+
+class GuardedCommand(_Guarded, click.Command):
+    """A ``click.Command`` whose failures are one line (see the module docstring)."""
+
+
+class GuardedGroup(_Guarded, click.Group):
+    """A ``click.Group`` whose subcommands' failures are one line."""
