@@ -5,7 +5,6 @@ from __future__ import annotations
 import click
 
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
-
 from schemas.layout import DEFAULT_STORE, SETTINGS
 
 
