@@ -9,6 +9,7 @@ field's type. Sizes that depend on the data (C, A, O, Dt) are not here: they com
 from __future__ import annotations
 
 import dataclasses
+import sys
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -16,11 +17,15 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
-import tomllib
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # the same parser, before it joined the standard library
+    import tomli as tomllib
 
 
 class ConfigError(ValueError):
-    """A config file or override names an unknown field or gives a value of the wrong type."""
+    """A config file or override names an unknown field or gives a value of the wrong type
+    or out of its range (the message names the field)."""
 
 
 VAEInputs = Literal["both", "visual", "language"]
@@ -37,9 +42,12 @@ class UNetConfig:
     n_groups: int = 32  # GroupNorm groups
 
     def __post_init__(self) -> None:
-        _require(self.updown_kernel in (1, 2), "unet.updown_kernel", "must be 1 or 2")
+        _at_least(self, 1, "dim", "kernel_size", "n_groups")
+        _require(len(self.dim_mults) > 0, "dim_mults", "needs at least one level")
+        _require(all(m >= 1 for m in self.dim_mults), "dim_mults", "must all be >= 1")
+        _require(self.updown_kernel in (1, 2), "updown_kernel", "must be 1 or 2")
         for width in (self.dim * m for m in self.dim_mults):
-            _require(width % self.n_groups == 0, "unet.n_groups", f"must divide width {width}")
+            _require(width % self.n_groups == 0, "n_groups", f"must divide width {width}")
 
     @property
     def mid_dim(self) -> int:
@@ -53,11 +61,18 @@ class VAEConfig:
     latent: int = 128
     kl_weight: float = 1.0
 
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "hidden", "latent")
+        _at_least(self, 0, "kl_weight")
+
 
 @dataclass(frozen=True)
 class ClassifierConfig:
     hidden: int = 0  # first layer width; 0: O // 3 (PDPP's head)
     wide: int = 0  # middle layer width; 0: 4 * O
+
+    def __post_init__(self) -> None:
+        _at_least(self, 0, "hidden", "wide")
 
 
 @dataclass(frozen=True)
@@ -68,6 +83,12 @@ class DiffusionConfig:
     sampler: Sampler = "ddim"  # used for validation
     sample_steps: int = 10  # DDIM steps (DDPM always takes all N)
 
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "n_steps", "sample_steps")
+        _at_least(self, 0, "end_action_weight", "cosine_s")
+        n, k = self.n_steps, self.sample_steps
+        _require(k <= n, "sample_steps", f"must be <= n_steps ({n}), got {k}")
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -77,6 +98,9 @@ class ModelConfig:
     vae: VAEConfig = field(default_factory=VAEConfig)
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "constraint_hidden")
 
 
 @dataclass(frozen=True)
@@ -89,6 +113,14 @@ class StageConfig:
     warmup_steps: int = 100  # linear warm-up from lr / 100
     decay_every: int = 0  # multiply lr by decay_gamma every this many steps; 0: never
     decay_gamma: float = 0.5
+
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "steps")
+        _at_least(self, 0, "weight_decay", "warmup_steps", "decay_every")
+        _require(self.lr > 0, "lr", f"must be > 0, got {self.lr!r}")
+        _require(
+            0 < self.decay_gamma <= 1, "decay_gamma", f"must be in (0, 1], got {self.decay_gamma!r}"
+        )
 
 
 @dataclass(frozen=True)
@@ -112,6 +144,13 @@ class TrainConfig:
     amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)
     compile: bool = False  # torch.compile the networks
 
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "batch_size", "ema_every", "checkpoint_every", "eval_every", "log_every")
+        _at_least(self, 0, "grad_clip", "ema_start", "val_windows")
+        _require(
+            0 <= self.ema_decay <= 1, "ema_decay", f"must be in [0, 1], got {self.ema_decay!r}"
+        )
+
 
 @dataclass(frozen=True)
 class DataConfig:
@@ -126,11 +165,14 @@ class DataConfig:
     val_fraction: float = 0.1  # of the train videos, when carving
     val_seed: int = 0
     memory_limit_bytes: int = 0  # 0: the reader's default
+    # train on windows whose upstream stages changed since they were built (validate: stale)
+    allow_stale: bool = False
 
     def __post_init__(self) -> None:
-        _require(0.0 < self.val_fraction < 1.0, "data.val_fraction", "must be in (0, 1)")
-        _require(self.horizon >= 1, "data.horizon", "must be >= 1")
-        _require(self.val_source in ("carve", "store"), "data.val_source", "carve or store")
+        _require(0.0 < self.val_fraction < 1.0, "val_fraction", "must be in (0, 1)")
+        _at_least(self, 1, "horizon")
+        _at_least(self, 0, "memory_limit_bytes")
+        _require(self.val_source in ("carve", "store"), "val_source", "carve or store")
 
 
 @dataclass(frozen=True)
@@ -154,8 +196,15 @@ class DataDims:
 
 
 def _require(ok: bool, name: str, problem: str) -> None:
+    """``name`` is the field's name in its dataclass; ``_merge`` prefixes the section."""
     if not ok:
         raise ConfigError(f"{name}: {problem}")
+
+
+def _at_least(config: Any, low: int, *names: str) -> None:
+    for name in names:
+        value = getattr(config, name)
+        _require(value >= low, name, f"must be >= {low}, got {value!r}")
 
 
 def _small() -> RunConfig:
@@ -267,8 +316,8 @@ def _merge(base: Any, data: Mapping[str, Any], where: str) -> Any:
             changes[key] = _coerce(value, hints[key], name)
     try:
         return replace(base, **changes)
-    except ConfigError:
-        raise
+    except ConfigError as exc:  # from this level's __post_init__: name the section
+        raise ConfigError(f"{where}{exc}") from exc
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where.rstrip('.') or 'config'}: {exc}") from exc
 

@@ -54,6 +54,39 @@ def test_bad_overrides_name_the_field(override, message):
         build_config("small", overrides=[override])
 
 
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("train.batch_size=0", "train.batch_size: must be >= 1, got 0"),
+        ("train.log_every=0", "train.log_every: must be >= 1, got 0"),
+        ("train.checkpoint_every=0", "train.checkpoint_every: must be >= 1"),
+        ("train.eval_every=-3", "train.eval_every: must be >= 1, got -3"),
+        ("train.ema_every=0", "train.ema_every: must be >= 1"),
+        ("train.vae.steps=0", "train.vae.steps: must be >= 1, got 0"),
+        ("train.diffusion.lr=0", "train.diffusion.lr: must be > 0, got 0.0"),
+        ("train.classifier.warmup_steps=-1", "train.classifier.warmup_steps: must be >= 0"),
+        ("train.diffusion.decay_gamma=0", "train.diffusion.decay_gamma: must be in (0, 1]"),
+        ("train.ema_decay=1.5", "train.ema_decay: must be in [0, 1], got 1.5"),
+        ("model.unet.n_groups=0", "model.unet.n_groups: must be >= 1, got 0"),
+        ("model.unet.dim_mults=[]", "model.unet.dim_mults: needs at least one level"),
+        ("model.vae.latent=0", "model.vae.latent: must be >= 1"),
+        ("model.diffusion.sample_steps=500", "model.diffusion.sample_steps: must be <= n_steps"),
+        ("data.horizon=0", "data.horizon: must be >= 1, got 0"),
+    ],
+)
+def test_out_of_range_values_are_config_errors_naming_the_field(override, message):
+    with pytest.raises(ConfigError) as caught:
+        build_config("tiny", overrides=[override])
+    assert str(caught.value).startswith(message), caught.value
+
+
+def test_a_range_error_in_a_file_names_the_file_and_field(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_text("[train]\nlog_every = 0\n")
+    with pytest.raises(ConfigError, match=r"run\.toml: train\.log_every: must be >= 1, got 0"):
+        build_config("tiny", path)
+
+
 def test_toml_file_then_overrides(tmp_path):
     path = tmp_path / "run.toml"
     path.write_text(
