@@ -19,7 +19,7 @@ import torch
 
 from clad import __version__
 from clad.classifier import TaskClassifier
-from clad.config import DataDims, RunConfig, from_dict, to_dict
+from clad.config import ConfigError, DataDims, RunConfig, from_dict, to_dict
 from clad.model import CLAD
 from clad.vae import VAE, Normalization
 from schemas import StoreError, layout
@@ -136,29 +136,18 @@ def save_checkpoint(
 def load_checkpoint(
     path: str | Path, map_location: str | torch.device = "cpu", weights: str = "ema"
 ) -> LoadedRun:
-    """Rebuild the run from a checkpoint alone; ``weights="raw"`` skips the EMA weights."""
+    """Rebuild the run from a checkpoint alone; ``weights="raw"`` skips the EMA weights.
+
+    Anything missing or of the wrong shape is a ``StoreError`` naming the file and the key.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise StoreError(path, "no such checkpoint")
-    try:
-        payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is one user error
-        raise StoreError(path, f"not a readable checkpoint ({type(exc).__name__})") from exc
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise StoreError(path, "not a clad checkpoint", field="format")
-    if payload["format_version"] != FORMAT_VERSION:
-        raise StoreError(path, f"format version {payload['format_version']}", "format_version")
-    config = from_dict(RunConfig, payload["config"])
-    dims = DataDims(**payload["dims"])
-    meta_raw = payload["meta"]
-    meta = RunMeta(
-        **{
-            **meta_raw,
-            "action_descriptions": tuple(meta_raw["action_descriptions"]),
-            "task_names": tuple(meta_raw["task_names"]),
-        }
-    )
+    payload = _read_payload(path, map_location)
+    config, dims, meta = _run_facts(path, payload)
     model, classifier = build_modules(config, dims)
+    for key in ("model", "ema"):
+        if key == "model" or payload[key] is not None:
+            check_state(path, key, payload[key], model)
+    check_state(path, "classifier", payload["classifier"], classifier)
     use_ema = weights == "ema" and payload["ema"] is not None
     model.load_state_dict(payload["ema"] if use_ema else payload["model"])
     classifier.load_state_dict(payload["classifier"])
@@ -170,9 +159,98 @@ def load_checkpoint(
         meta=meta,
         model=model,
         classifier=classifier,
-        progress=dict(payload["progress"]),
+        progress=payload["progress"],
         weights="ema" if use_ema else "raw",
         training=payload["training"],
         raw_state=payload["model"],
         ema_state=payload["ema"],
     )
+
+
+_KEYS = ("format_version", "config", "dims", "meta", "progress", "model", "ema", "classifier")
+
+
+def _read_payload(path: Path, map_location: str | torch.device) -> dict[str, Any]:
+    if not path.is_file():
+        raise StoreError(path, "no such checkpoint")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is one user error
+        raise StoreError(path, f"not a readable checkpoint ({type(exc).__name__})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise StoreError(path, "not a clad checkpoint", field="format")
+    for key in _KEYS:
+        if key not in payload:
+            raise StoreError(path, "missing from the checkpoint", key)
+    if payload["format_version"] != FORMAT_VERSION:
+        raise StoreError(path, f"format version {payload['format_version']}", "format_version")
+    progress = payload["progress"]
+    if not isinstance(progress, dict) or not all(isinstance(v, int) for v in progress.values()):
+        raise StoreError(path, f"expected steps per stage, got {progress!r}", "progress")
+    payload.setdefault("training", {})
+    return payload
+
+
+def _run_facts(path: Path, payload: dict[str, Any]) -> tuple[RunConfig, DataDims, RunMeta]:
+    """The config, data sizes and store facts of a checkpoint, each checked."""
+    try:
+        config = from_dict(RunConfig, _table(path, payload, "config"))
+    except ConfigError as exc:
+        raise StoreError(path, str(exc), "config") from exc
+    raw_dims, raw_meta = _table(path, payload, "dims"), _table(path, payload, "meta")
+    dims = _build(path, "dims", DataDims, raw_dims)
+    for name in ("action_descriptions", "task_names"):
+        if not isinstance(raw_meta.get(name), list):
+            raise StoreError(path, "expected a list", f"meta.{name}")
+    meta = _build(
+        path,
+        "meta",
+        RunMeta,
+        {
+            **raw_meta,
+            "action_descriptions": tuple(raw_meta["action_descriptions"]),
+            "task_names": tuple(raw_meta["task_names"]),
+        },
+    )
+    for name, value in asdict(dims).items():
+        if not isinstance(value, int) or value < 0:
+            raise StoreError(path, f"expected a size, got {value!r}", f"dims.{name}")
+    return config, dims, meta
+
+
+def _build(path: Path, key: str, cls: type, fields: dict[str, Any]) -> Any:
+    try:
+        return cls(**fields)
+    except TypeError as exc:  # a missing or an unknown field
+        raise StoreError(path, f"fields do not match ({exc})", key) from exc
+
+
+def _table(path: Path, payload: dict[str, Any], key: str) -> dict[str, Any]:
+    value = payload[key]
+    if not isinstance(value, dict):
+        raise StoreError(path, f"expected a table, got {type(value).__name__}", key)
+    return value
+
+
+def check_state(path: Path, key: str, state: Any, module: torch.nn.Module) -> None:
+    """``state`` has exactly ``module``'s tensors, at its shapes (else a StoreError naming one)."""
+    if not isinstance(state, dict):
+        raise StoreError(path, f"expected a state dict, got {type(state).__name__}", key)
+    expected = module.state_dict()
+    missing = [name for name in expected if name not in state]
+    if missing:
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        raise StoreError(path, f"missing tensor{more}", f"{key}.{missing[0]}")
+    for name, want in expected.items():
+        got = state[name]
+        if not isinstance(got, torch.Tensor) or got.shape != want.shape:
+            shape = list(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
+            raise StoreError(
+                path, f"shape {shape}, the run's config builds {list(want.shape)}", f"{key}.{name}"
+            )
+    extra = sorted(set(state) - set(expected))
+    if extra:
+        more = f" (and {len(extra) - 1} more)" if len(extra) > 1 else ""
+        raise StoreError(
+            path, f"a tensor the run's config does not build{more}", f"{key}.{extra[0]}"
+        )

@@ -70,3 +70,62 @@ def test_bad_files_are_one_line_errors(tmp_path):
     torch.save({"weights": torch.zeros(1)}, other)
     with pytest.raises(StoreError, match=r"other.pt \[format\]: not a clad checkpoint"):
         load_checkpoint(other)
+
+
+def _saved(tmp_path):
+    config = build_config("tiny")
+    model, classifier = build_modules(config, DIMS)
+    return save_checkpoint(tmp_path / "last.pt", config=config, dims=DIMS, meta=_meta(),
+                           model=model, classifier=classifier, progress={"vae": 1})  # fmt: skip
+
+
+def _edited(tmp_path, edit) -> str:
+    payload = torch.load(_saved(tmp_path), weights_only=True)
+    edit(payload)
+    path = tmp_path / "edited.pt"
+    torch.save(payload, path)
+    return str(path)
+
+
+def _drop_tensor(payload):
+    del payload["model"]["unet.final.1.weight"]
+
+
+def _reshape_tensor(payload):
+    payload["classifier"]["body.0.weight"] = torch.zeros(3, 3)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (_drop_tensor, r"edited.pt \[model.unet.final.1.weight\]: missing tensor"),
+        (
+            _reshape_tensor,
+            r"edited.pt \[classifier.body.0.weight\]: shape \[3, 3\], the run's "
+            r"config builds \[16, 12\]",
+        ),  # fmt: skip
+        (
+            lambda p: p["model"].update(extra=torch.zeros(1)),
+            r"edited.pt \[model.extra\]: a tensor the run's config does not build",
+        ),  # fmt: skip
+        (lambda p: p.pop("classifier"), r"edited.pt \[classifier\]: missing from the checkpoint"),
+        (lambda p: p["dims"].pop("n_tasks"), r"edited.pt \[dims\]: fields do not match"),
+        (lambda p: p["dims"].update(n_tasks="3"), r"edited.pt \[dims.n_tasks\]: expected a size"),
+        (lambda p: p["meta"].pop("task_names"), r"edited.pt \[meta.task_names\]: expected a list"),
+        (
+            lambda p: p["config"]["train"].update(batch_size=0),
+            r"edited.pt \[config\]: train.batch_size: must be >= 1",
+        ),  # fmt: skip
+        (lambda p: p.update(progress=[1]), r"edited.pt \[progress\]: expected steps per stage"),
+    ],
+)
+def test_missing_keys_and_wrong_shapes_name_the_file_and_key(tmp_path, edit, message):
+    with pytest.raises(StoreError, match=message):
+        load_checkpoint(_edited(tmp_path, edit))
+
+
+def test_a_truncated_checkpoint_is_one_error(tmp_path):
+    path = _saved(tmp_path)
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(StoreError, match=r"last.pt: not a readable checkpoint"):
+        load_checkpoint(path)
