@@ -103,11 +103,11 @@ def _reshape_tensor(payload):
             _reshape_tensor,
             r"edited.pt \[classifier.body.0.weight\]: shape \[3, 3\], the run's "
             r"config builds \[16, 12\]",
-        ),  # fmt: skip
+        ),
         (
             lambda p: p["model"].update(extra=torch.zeros(1)),
             r"edited.pt \[model.extra\]: a tensor the run's config does not build",
-        ),  # fmt: skip
+        ),
         (lambda p: p.pop("classifier"), r"edited.pt \[classifier\]: missing from the checkpoint"),
         (lambda p: p["dims"].pop("n_tasks"), r"edited.pt \[dims\]: fields do not match"),
         (lambda p: p["dims"].update(n_tasks="3"), r"edited.pt \[dims.n_tasks\]: expected a size"),
@@ -115,7 +115,7 @@ def _reshape_tensor(payload):
         (
             lambda p: p["config"]["train"].update(batch_size=0),
             r"edited.pt \[config\]: train.batch_size: must be >= 1",
-        ),  # fmt: skip
+        ),
         (lambda p: p.update(progress=[1]), r"edited.pt \[progress\]: expected steps per stage"),
     ],
 )
