@@ -7,7 +7,9 @@ against the contract and each other; (3) if the manifest already holds an ``inge
 the same digest (content hash of every input file, the config, code and schema versions), stop:
 up to date; (4) otherwise the ``ingest`` entry is removed, the tables are written (staged, then
 renamed into place) and the entry is committed last. A run interrupted in (4) leaves no entry,
-so the next run redoes it, and every later stage reads as out of date.
+so the next run redoes it, and every later stage reads as out of date. Steps (3) and (4) hold
+the dataset's writer lock (``Store.writing``), which also refuses a store that is a file or
+read-only before anything is written.
 """
 
 from __future__ import annotations
@@ -70,13 +72,14 @@ def run_ingest(store: Store, config: IngestConfig) -> IngestResult:
         notes=ingested.notes,
         digest=record.digest,
     )
-    written = all(store.has_table(config.dataset, name) for name in tables)
-    if written and store.is_current(config.dataset, record):
-        return replace(result, up_to_date=True)
-    metadata = {DROP_RULE_KEY: ingested.drop_rule, NOTES_KEY: json.dumps(list(ingested.notes))}
-    store.uncommit(config.dataset, STAGE)
-    store.write_tables(config.dataset, tables, extra_metadata={"videos": metadata})
-    store.commit(config.dataset, record)
+    with store.writing(config.dataset, STAGE):
+        written = all(store.has_table(config.dataset, name) for name in tables)
+        if written and store.is_current(config.dataset, record):
+            return replace(result, up_to_date=True)
+        metadata = {DROP_RULE_KEY: ingested.drop_rule, NOTES_KEY: json.dumps(list(ingested.notes))}
+        store.uncommit(config.dataset, STAGE)
+        store.write_tables(config.dataset, tables, extra_metadata={"videos": metadata})
+        store.commit(config.dataset, record)
     return result
 
 

@@ -13,7 +13,7 @@ random batches alike. Features are gathered in blocks of whole chunks, one read 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pyarrow as pa
@@ -46,47 +46,103 @@ def materialise_stage(setting: str, horizon: int) -> str:
 
 
 def materialise_windows(
-    store: Store, dataset: str, setting: str, horizon: int, text_encoder: str | None = None
+    store: Store,
+    dataset: str,
+    setting: str,
+    horizon: int,
+    text_encoder: str | None = None,
+    force: bool = False,
 ) -> MaterialiseResult:
-    """Write the window tensors of ``windows_<setting>_T<horizon>`` into the store."""
+    """Write the window tensors of ``windows_<setting>_T<horizon>`` into the store (``force``:
+    even when up to date). Every precondition (``check_materialisable``) is checked before the
+    first write."""
     name = layout.windows_name(setting, horizon)
-    encoder = pick_text_encoder(store, dataset, text_encoder)
-    record = _stage_record(store, dataset, setting, horizon, encoder)
-    notes = () if encoder else (f"no text stage in {dataset!r}: wrote {name} without text",)
-    group = store.group(dataset)
-    if store.is_current(dataset, record):
-        return _result(group[layout.window_group(setting, horizon)].attrs, notes, skipped=True)
-    table = layout.windows_table(setting, horizon)
-    windows, path = store.read_table(dataset, table), store.table_path(dataset, table)
+    with store.writing(dataset, materialise_stage(setting, horizon)):
+        encoder = pick_text_encoder(store, dataset, text_encoder)
+        record = _stage_record(store, dataset, setting, horizon, encoder)
+        notes = () if encoder else (f"no text stage in {dataset!r}: wrote {name} without text",)
+        if not force and store.is_current(dataset, record):
+            attrs = store.group(dataset, mode="r")[layout.window_group(setting, horizon)].attrs
+            return _result(attrs, notes, skipped=True)
+        table = layout.windows_table(setting, horizon)
+        windows = store.read_table(dataset, table)
+        checked = check_materialisable(store, dataset, setting, horizon, windows, encoder)
+        store.uncommit(dataset, record.stage)
+        out = store.group(dataset).require_group(layout.window_group(setting, horizon))
+        attrs = _write_arrays(out, store.group(dataset, mode="r"), checked, windows, encoder)
+        out.attrs.update({"dataset": dataset, "setting": setting, "horizon": horizon, **attrs})
+        out.attrs["digest"] = record.digest
+        where = layout.window_group(setting, horizon)
+        checksums = {
+            f"{where}/{array}": store.checksum(dataset, f"{where}/{array}")
+            for array in sorted(out.array_keys())
+        }
+        store.commit(dataset, replace(record, checksums=checksums))
+    return _result(out.attrs, notes, skipped=False)
+
+
+@dataclass(frozen=True)
+class Checked:
+    """What ``check_materialisable`` computed on the way (so it is not computed twice)."""
+
+    rows: np.ndarray  # int64 [W, 2, M] rows of ``features``
+    split: np.ndarray  # int8 [W] index into SPLITS
+    actions: np.ndarray  # int32 [W, T]
+
+
+def check_materialisable(
+    store: Store,
+    dataset: str,
+    setting: str,
+    horizon: int,
+    windows: pa.Table,
+    encoder: str | None,
+) -> Checked:
+    """Raise ``StoreError`` unless ``windows`` can be materialised: features (and the text
+    stage, when one is used) committed and of the current ingest, every frame row inside its
+    video, every action with an embedding, and train windows to fit the min-max scaling on."""
+    path = store.table_path(dataset, layout.windows_table(setting, horizon))
+    store.require_fresh(dataset, "features", "clad-data features import")
+    if encoder:
+        store.require_fresh(dataset, f"text:{encoder}", "clad-data text")
     rows = frame_rows(store, dataset, windows, path)
-    store.uncommit(dataset, record.stage)
-    out = group.require_group(layout.window_group(setting, horizon))
     split = _split_codes(windows)
-    obs_dim = _write_obs(out, group[layout.FEATURES], rows, split)
-    actions = _write_labels(out, windows, horizon, split, path)
+    if not (split == SPLITS.index("train")).any():
+        raise StoreError(path, "no train windows to fit the min-max scaling on", "split")
+    actions = _fixed_lists(windows, "actions", horizon, path).astype(np.int32)
+    if encoder:
+        n_emb = store.group(dataset, mode="r")[layout.text_array(encoder)].shape[0]
+        if actions.size and actions.max() >= n_emb:
+            where = store.path(dataset, layout.text_array(encoder))
+            raise StoreError(where, f"action {actions.max()} has no embedding (A={n_emb})", "text")
+    return Checked(rows, split, actions)
+
+
+def _write_arrays(out, group, checked: Checked, windows: pa.Table, encoder: str | None) -> dict:
+    """Write every window array of ``out``; returns the attrs describing them."""
+    obs_dim = _write_obs(out, group[layout.FEATURES], checked.rows, checked.split)
+    for name, values in (
+        ("actions", checked.actions),
+        ("task", windows.column("task_index").to_numpy().astype(np.int32)),
+        ("split", checked.split),
+    ):
+        _create(out, name, values.shape, str(values.dtype))[:] = values
     text_dim = None
     if encoder:
-        text_dim = _write_text(out, group[layout.text_array(encoder)][:], actions, split)
+        emb = group[layout.text_array(encoder)][:]
+        text_dim = _write_text(out, emb, checked.actions, checked.split)
     else:  # an earlier run's text would not match these windows
         for stale in ("text", "text_min", "text_max"):
             if stale in out:
                 del out[stale]
-    out.attrs.update(
-        {
-            "dataset": dataset,
-            "setting": setting,
-            "horizon": horizon,
-            "m_frames": layout.M_FRAMES,
-            "n_windows": len(rows),
-            "obs_dim": obs_dim,
-            "text_encoder": encoder,
-            "text_dim": text_dim,
-            "schema_version": SCHEMA_VERSION,
-            "digest": record.digest,
-        }
-    )
-    store.commit(dataset, record)
-    return _result(out.attrs, notes, skipped=False)
+    return {
+        "m_frames": layout.M_FRAMES,
+        "n_windows": len(checked.rows),
+        "obs_dim": obs_dim,
+        "text_encoder": encoder,
+        "text_dim": text_dim,
+        "schema_version": SCHEMA_VERSION,
+    }
 
 
 def _result(attrs, notes: tuple[str, ...], skipped: bool) -> MaterialiseResult:
@@ -225,21 +281,8 @@ def _write_norm(out, prefix: str, lo: np.ndarray, hi: np.ndarray) -> None:
         array[:] = values
 
 
-def _write_labels(out, windows: pa.Table, horizon: int, split: np.ndarray, path: str) -> np.ndarray:
-    """Write ``actions`` [W, T], ``task`` [W] and ``split`` [W]; returns the actions."""
-    actions = _fixed_lists(windows, "actions", horizon, path).astype(np.int32)
-    task = windows.column("task_index").to_numpy().astype(np.int32)
-    for name, values in (("actions", actions), ("task", task), ("split", split)):
-        _create(out, name, values.shape, str(values.dtype))[:] = values
-    return actions
-
-
 def _write_text(out, emb: np.ndarray, actions: np.ndarray, split: np.ndarray) -> int:
     """N_s, N_g = embeddings of each window's first and last action -> ``text`` [W, 2, Dt]."""
-    if actions.size and actions.max() >= len(emb):
-        raise StoreError(
-            out.path, f"action {actions.max()} has no embedding (A={len(emb)})", "text"
-        )
     text = emb[actions[:, [0, -1]]].astype(np.float32)
     _create(out, "text", text.shape, "float32")[:] = text
     train = text[split == SPLITS.index("train")]  # not empty: the obs min-max checked it

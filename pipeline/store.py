@@ -8,6 +8,27 @@ Each manifest entry carries a ``digest``: a hash of the stage's input file conte
 parameters, the code and schema versions, and the digests of the stages it reads. A stage whose
 recomputed digest equals the recorded one is up to date; when an upstream stage changes, its
 digest changes, and every stage below it is out of date without any bookkeeping.
+
+Writers take the dataset's writer lock (``Store.writing``): an OS-level ``filelock`` lock that
+dies with its process, held around a stage's checks, writes and manifest update, so two writers
+never interleave and a manifest read-modify-write never loses another's entry. Readers never
+take it: they trust only what the manifest commits, and the manifest is replaced whole. A
+second writer waits up to ``Store.wait`` seconds, then refuses with ``StoreLocked`` naming the
+holder (pid, host, stage, since when: a small JSON file beside the lock). What is guaranteed
+where:
+
+- a local directory: the lock file is ``<dataset>/.writer.lock``; it excludes writers of every
+  process on this machine and, on a network filesystem whose ``flock`` is honoured (NFSv4,
+  Lustre), of other machines too;
+- an fsspec remote (``s3://``, ``gs://``, ...): object stores have no lock, so the lock file is
+  local (a temp-dir file keyed by the URL and dataset). It guards writers **on one machine
+  only**; two machines writing one remote dataset at once are not excluded (their stage
+  outputs are still each whole, but one manifest entry can be lost): run writers of one
+  remote dataset from one machine. Reads are always safe;
+- ``memory://``: one process; the lock excludes its threads. The CLI refuses it.
+
+When the lock is first taken, temporaries a killed writer left (zarr's ``*.partial`` files,
+``tables/.staging-*``, ``manifest.json.tmp-*``) are removed: no other writer can own them.
 """
 
 from __future__ import annotations
@@ -15,9 +36,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
+import tempfile
 import time
 import uuid
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +51,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import __version__
+from pipeline.lock import LockTimeout, WriterLock
 from schemas import SCHEMA_VERSION, StoreError, layout
 from schemas.tables import with_metadata
 from schemas.validate import validate_table
@@ -62,6 +87,8 @@ class StageRecord:
     outputs: tuple[str, ...] = ()  # tables and arrays written
     # what the run found (counts, skipped items); recorded, but not part of the digest
     report: Mapping[str, Any] = field(default_factory=dict)
+    # sha256 of each stored output object (``Store.checksum``), checked by ``validate``
+    checksums: Mapping[str, str | None] = field(default_factory=dict)
 
     @property
     def digest(self) -> str:
@@ -84,19 +111,29 @@ class StageRecord:
             "upstream": dict(self.upstream),
             "outputs": list(self.outputs),
             "report": dict(self.report),
+            "checksums": dict(self.checksums),
             "code_version": __version__,
             "schema_version": SCHEMA_VERSION,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
 
 
-class Store:
-    """A store rooted at a local directory or an fsspec URL (``file://``, ``memory://``, ``s3://``)."""
+class StoreLocked(StoreError):
+    """Another writer holds the dataset's writer lock."""
 
-    def __init__(self, root: str | os.PathLike[str] = layout.DEFAULT_STORE):
+
+class Store:
+    """A store rooted at a local directory or an fsspec URL (``file://``, ``memory://``, ``s3://``).
+
+    ``wait``: seconds a writer waits for another writer's lock before refusing (0: refuse at once).
+    """
+
+    def __init__(self, root: str | os.PathLike[str] = layout.DEFAULT_STORE, wait: float = 0.0):
         self.url = str(root)
         self.fs, self.root = fsspec.core.url_to_fs(self.url)
         self.local = self.fs.protocol in ("file", ("file", "local")) or "file" in self.fs.protocol
+        self.wait = wait
+        self._locks: dict[str, WriterLock] = {}
 
     def __repr__(self) -> str:
         return f"Store({self.url!r})"
@@ -145,18 +182,20 @@ class Store:
         return self.fs.exists(self.table_path(dataset, table))
 
     def read_table(self, dataset: str, table: str, validate: bool = True) -> pa.Table:
-        """Read a table; raise ``StoreError`` if it is missing, ``SchemaError`` if malformed."""
+        """Read a table; raise ``StoreError`` if it is missing or unreadable, ``SchemaError`` if
+        malformed."""
         path = self.table_path(dataset, table)
         if not self.fs.exists(path):
             raise StoreError(path, f"no table {table!r}: run the stage that writes it first")
-        result = pq.read_table(path, filesystem=self.fs)
+        result = _parquet(path, lambda: pq.read_table(path, filesystem=self.fs))
         if validate:
             validate_table(result, table, path, dataset)
         return result
 
     def table_metadata(self, dataset: str, table: str) -> dict[str, str]:
         """The ``clad.*`` metadata of a table, keys without the prefix."""
-        schema = pq.read_schema(self.table_path(dataset, table), filesystem=self.fs)
+        path = self.table_path(dataset, table)
+        schema = _parquet(path, lambda: pq.read_schema(path, filesystem=self.fs))
         meta = schema.metadata or {}
         return {k.decode()[5:]: v.decode() for k, v in meta.items() if k.startswith(b"clad.")}
 
@@ -194,6 +233,80 @@ class Store:
                 self.fs.rm(dst)
             self.fs.mv(src, dst)
 
+    # -- the writer lock -----------------------------------------------------------------
+    @contextmanager
+    def writing(self, dataset: str, stage: str) -> Iterator[None]:
+        """Hold ``dataset``'s writer lock while ``stage`` checks, writes and commits.
+
+        Reentrant within this ``Store`` and thread. Waits up to ``self.wait`` seconds, then
+        raises ``StoreLocked`` naming the holder; a store that is a file or not writable is a
+        ``StoreError`` before anything is written.
+        """
+        lock = self._locks.get(dataset)
+        if lock is None or not lock.held:
+            self._check_writable(dataset)
+            lock = self._locks.setdefault(dataset, WriterLock(self._lock_file(dataset)))
+        try:
+            outermost = lock.acquire(stage, self.wait)
+        except LockTimeout as exc:
+            waited = f"after waiting {self.wait:g} s" if self.wait else "--wait SECONDS to wait"
+            raise StoreLocked(
+                self.path(dataset),
+                f"another writer holds the lock: {exc.holder}; {waited}",
+                "lock",
+            ) from None
+        except OSError as exc:
+            raise StoreError(lock.lock_file, f"not writable ({exc.strerror})", "--store") from exc
+        try:
+            if outermost:
+                self._clean_temporaries(dataset)
+            yield
+        finally:
+            lock.release()
+
+    def _lock_file(self, dataset: str) -> str:
+        if self.local:
+            return self.path(dataset, layout.WRITER_LOCK)
+        # no lock on an object store: a local file keyed by the URL (one machine only)
+        key = hashlib.sha256(f"{self.url}\n{dataset}".encode()).hexdigest()[:24]
+        return str(Path(tempfile.gettempdir()) / "clad-locks" / f"{key}.lock")
+
+    def _check_writable(self, dataset: str) -> None:
+        """A local store must be a directory this process can write (checked before writing)."""
+        if not self.local:
+            return
+        tables, folder = Path(self.path(dataset, layout.TABLES_DIR)), Path(self.path(dataset))
+        for path in (Path(self.root), folder, tables):
+            if path.exists() and not path.is_dir():
+                raise StoreError(path, "is a file, not a store directory", "--store")
+        nearest = folder
+        while not nearest.exists() and nearest.parent != nearest:
+            nearest = nearest.parent
+        for path in (nearest, tables):
+            if path.exists() and not os.access(path, os.W_OK):
+                raise StoreError(path, "not writable (a read-only store?)", "--store")
+
+    def _clean_temporaries(self, dataset: str) -> None:
+        """Remove what a killed writer left: only a lock holder may, and no one else writes."""
+        base = self.path(dataset)
+        if self.local:
+            for folder, dirs, files in os.walk(base):
+                for name in files:
+                    if name.endswith(".partial") or name.startswith(f"{layout.MANIFEST}.tmp-"):
+                        with suppress(FileNotFoundError):
+                            os.unlink(os.path.join(folder, name))
+                for name in [d for d in dirs if d.startswith(".staging-")]:
+                    shutil.rmtree(os.path.join(folder, name), ignore_errors=True)
+                    dirs.remove(name)
+            return
+        for folder in (base, self.path(dataset, layout.TABLES_DIR)):
+            if not self.fs.exists(folder):
+                continue
+            for entry in self.fs.ls(folder, detail=False):
+                name = entry.rstrip("/").rsplit("/", 1)[-1]
+                if name.startswith((".staging-", f"{layout.MANIFEST}.tmp-")):
+                    self.fs.rm(entry, recursive=True)
+
     # -- manifest ------------------------------------------------------------------------
     def manifest(self, dataset: str) -> dict[str, dict[str, Any]]:
         """The stage records of a dataset (empty when the dataset has none)."""
@@ -214,18 +327,39 @@ class Store:
         """True when the stage is committed with exactly these inputs, params and upstream."""
         return self.stage_digest(dataset, record.stage) == record.digest
 
-    def commit(self, dataset: str, record: StageRecord) -> None:
-        """Record a stage as done (the last write of every stage)."""
+    def require_fresh(self, dataset: str, stage: str, command: str) -> str:
+        """The digest of committed ``stage``; ``StoreError`` when it is not committed or is stale
+        (built from an upstream stage that has changed since), naming ``command`` to re-run."""
         stages = self.manifest(dataset)
-        stages[record.stage] = record.to_json()
-        self._write_manifest(dataset, stages)
+        where = self.path(dataset, layout.MANIFEST)
+        record = stages.get(stage)
+        if record is None:
+            raise StoreError(where, f"no {stage} stage: run {command} first", stage)
+        for upstream, digest in sorted(record.get("upstream", {}).items()):
+            current = stages.get(upstream, {}).get("digest")
+            if current != digest:
+                since = "has changed since" if current else "is no longer committed"
+                raise StoreError(
+                    where,
+                    f"{stage} is stale: its {upstream} stage {since}; re-run {command}",
+                    stage,
+                )
+        return record["digest"]
+
+    def commit(self, dataset: str, record: StageRecord) -> None:
+        """Record a stage as done (the last write of every stage), under the writer lock."""
+        with self.writing(dataset, record.stage):
+            stages = self.manifest(dataset)
+            stages[record.stage] = record.to_json()
+            self._write_manifest(dataset, stages)
 
     def uncommit(self, dataset: str, stage: str) -> None:
         """Forget a stage before rewriting its outputs, so a crash mid-way reads as not done."""
-        stages = self.manifest(dataset)
-        if stage in stages:
-            del stages[stage]
-            self._write_manifest(dataset, stages)
+        with self.writing(dataset, stage):
+            stages = self.manifest(dataset)
+            if stage in stages:
+                del stages[stage]
+                self._write_manifest(dataset, stages)
 
     def _write_manifest(self, dataset: str, stages: Mapping[str, Any]) -> None:
         """Replace the manifest whole (written to a temporary name, then renamed)."""
@@ -257,3 +391,40 @@ class Store:
                 raise StoreError(self.path(dataset), "no array group for this dataset")
             return root[dataset]
         return root.require_group(dataset)
+
+    # -- integrity -----------------------------------------------------------------------
+    def checksum(self, dataset: str, path: str) -> str | None:
+        """sha256 of the stored objects at ``path`` in the dataset (one object, or every object
+        under a folder, names and bytes, metadata ``zarr.json`` and temporaries left out);
+        None when nothing is stored there (zarr omits chunks that are all fill value)."""
+        base = self.path(dataset, path)
+        if self.fs.isfile(base):
+            files = [base]
+        elif self.fs.isdir(base):
+            files = sorted(
+                f
+                for f in self.fs.find(base)
+                if not f.endswith(".partial") and f.rsplit("/", 1)[-1] != "zarr.json"
+            )
+        else:
+            return None
+        if not files:
+            return None
+        h = hashlib.sha256()
+        for file in files:
+            h.update(file[len(base) :].encode())
+            with self.fs.open(file, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+        return h.hexdigest()
+
+
+def _parquet(path: str, read: Callable[[], Any]) -> Any:
+    """Run a Parquet read; a truncated or foreign file is a one-line ``StoreError``."""
+    try:
+        return read()
+    except (pa.ArrowException, OSError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise StoreError(
+            path, f"unreadable Parquet file ({reason}): re-run the stage that writes it"
+        ) from exc

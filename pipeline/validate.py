@@ -7,7 +7,9 @@ videos, tasks and actions); ``offsets`` monotone, aligned with the videos table 
 rows equal to its table's; text embeddings one per action; arrays present but not committed in
 the manifest; tables, text and window arrays whose stage is not committed (an interrupted run),
 window arrays whose digest is not their committed stage's; window frame indices outside their
-video's ``n_frames``; and manifest stages whose upstream digest is no longer the current one.
+video's ``n_frames``; manifest stages whose upstream digest is no longer the current one; and
+(unless ``quick``) every stored object whose checksum the manifest records (each feature shard,
+each materialised window array): a truncated or altered one is reported.
 """
 
 from __future__ import annotations
@@ -44,8 +46,10 @@ class Problem:
         return f"{self.path}" + (f" [{self.field}]" if self.field else "") + f": {self.problem}"
 
 
-def validate_store(store: Store, datasets: list[str] | None = None) -> list[Problem]:
-    """Every problem in ``store`` (empty: the store is consistent)."""
+def validate_store(
+    store: Store, datasets: list[str] | None = None, quick: bool = False
+) -> list[Problem]:
+    """Every problem in ``store`` (empty: the store is consistent); ``quick`` skips checksums."""
     names = datasets if datasets is not None else store.datasets()
     if not names:
         return [Problem(store.url, "no datasets (no manifest.json under the store root)")]
@@ -55,11 +59,11 @@ def validate_store(store: Store, datasets: list[str] | None = None) -> list[Prob
             present = ", ".join(store.datasets()) or "none"
             problems.append(Problem(store.path(dataset), f"no such dataset (present: {present})"))
             continue
-        problems.extend(_dataset_problems(store, dataset))
+        problems.extend(_dataset_problems(store, dataset, quick))
     return problems
 
 
-def _dataset_problems(store: Store, dataset: str) -> Iterator[Problem]:
+def _dataset_problems(store: Store, dataset: str, quick: bool) -> Iterator[Problem]:
     tables = yield from _read_tables(store, dataset)
     yield from _check(lambda: _check_indices(store, dataset, tables))
     yield from _check_window_frames(store, dataset, tables)
@@ -71,6 +75,8 @@ def _dataset_problems(store: Store, dataset: str) -> Iterator[Problem]:
     yield from _check_committed_tables(store, dataset, tables, committed)
     yield from _check_arrays(store, dataset, tables, committed)
     yield from _check_manifest(store, dataset, committed)
+    if not quick:
+        yield from _check_checksums(store, dataset, committed)
 
 
 def _check(func) -> Iterator[Problem]:
@@ -316,3 +322,27 @@ def _check_manifest(store: Store, dataset: str, stages: Manifest) -> Iterator[Pr
                     f"stage {stage!r} was built from {upstream} {digest[:12]}, {now}: re-run {stage}",
                     f"stages.{stage}.upstream.{upstream}",
                 )
+
+
+def _check_checksums(store: Store, dataset: str, stages: Manifest) -> Iterator[Problem]:
+    """Each stored object is what its stage wrote (a truncated or altered file differs)."""
+    for stage, record in sorted(stages.items()):
+        for path, expected in sorted(record.get("checksums", {}).items()):
+            try:
+                found = store.checksum(dataset, path)
+            except OSError as exc:
+                yield Problem(store.path(dataset, path), f"unreadable ({exc})")
+                continue
+            if found != expected:
+                what = "missing" if found is None else "truncated or altered"
+                yield Problem(
+                    store.path(dataset, path),
+                    f"{what}: its checksum differs from the manifest's; re-run {_rerun(stage)}",
+                    f"stages.{stage}.checksums",
+                )
+
+
+def _rerun(stage: str) -> str:
+    if stage.startswith("materialise:"):
+        return "clad-data windows --force"
+    return "clad-data features import --force (or features encode)"

@@ -4,7 +4,9 @@ It writes ``windows_<setting>_T<N>`` (one row per window, ``schemas.tables.WINDO
 sidecar ``windows_<setting>_T<N>_drops`` (every video that gave no windows, with its reason), then
 commits the manifest stage ``windows:<setting>_T<N>``. Feature lengths come from the videos
 table's ``n_frames`` (filled by the features stage) or, for a dry run, from a JSON file mapping
-video id to n_frames, where a video absent from the mapping has no features.
+video id to n_frames, where a video absent from the mapping has no features. Without
+``--frames`` the features stage must be committed and of the current ingest (else the lengths
+would be an earlier ingest's): that is checked before anything is written.
 """
 
 from __future__ import annotations
@@ -94,8 +96,61 @@ class WindowsResult:
     up_to_date: bool  # nothing was rewritten
 
 
+@dataclass(frozen=True)
+class PlannedWindows:
+    """A windows run computed in memory, not yet written (``write_windows`` writes it)."""
+
+    config: WindowsConfig
+    record: StageRecord
+    result: WindowsResult
+    tables: dict[str, pa.Table]  # windows and drops tables; empty when up to date
+    metadata: dict[str, str]
+
+
 def build_windows(store: Store, config: WindowsConfig) -> WindowsResult:
     """Build (or find up to date) the windows and drops tables of one setting and horizon."""
+    with store.writing(config.dataset, config.stage):
+        return write_windows(store, plan_windows(store, config))
+
+
+def run_windows(
+    store: Store, configs: list[WindowsConfig], text_encoder: str | None = None
+) -> list[tuple[WindowsResult, Any]]:
+    """The ``windows`` command: every horizon's tables, then (with imported features, no
+    ``--frames``) its materialised arrays; returns (windows result, materialise result or None).
+
+    Under one writer lock, every horizon is planned and every precondition checked (fresh
+    features and text, frame rows, train windows for the min-max) before the first write, so a
+    failing run leaves the store as it was.
+    """
+    from pipeline.materialise import check_materialisable, materialise_windows, pick_text_encoder
+
+    dataset, materialise = configs[0].dataset, configs[0].frames is None
+    with store.writing(dataset, "windows:" + ",".join(c.name for c in configs)):
+        encoder = pick_text_encoder(store, dataset, text_encoder) if materialise else None
+        planned = [plan_windows(store, config) for config in configs]
+        if materialise:
+            for plan in planned:
+                name = plan.config.tables[0]
+                table = plan.tables.get(name) or store.read_table(dataset, name)
+                check_materialisable(
+                    store, dataset, plan.config.setting, plan.config.horizon, table, encoder
+                )
+        done = []
+        for plan in planned:
+            result = write_windows(store, plan)
+            arrays = None
+            if materialise:
+                config = plan.config
+                arrays = materialise_windows(
+                    store, dataset, config.setting, config.horizon, encoder, config.force
+                )
+            done.append((result, arrays))
+        return done
+
+
+def plan_windows(store: Store, config: WindowsConfig) -> PlannedWindows:
+    """Read, check and compute a windows run in memory; nothing is written."""
     record = _stage_record(store, config)
     names, ds = config.tables, config.dataset
     if (
@@ -105,23 +160,33 @@ def build_windows(store: Store, config: WindowsConfig) -> WindowsResult:
     ):
         meta = store.table_metadata(ds, names[0])
         tables = [store.read_table(ds, t) for t in ("videos", *names)]
-        return _result(*tables, names, int(meta["n_clamped_ends"]), up_to_date=True)
+        result = _result(*tables, names, int(meta["n_clamped_ends"]), up_to_date=True)
+        return PlannedWindows(config, record, result, {}, {})
     videos = store.read_table(ds, "videos")
     steps = store.read_table(ds, "steps")
-    n_frames = _n_frames(store, config, videos)
+    n_frames = _n_frames(config, videos)
     rule = _drop_rule(store, ds)
     windows = _apply_rules(store, ds, videos, steps, n_frames, rule, config)
     n_clamped = int(windows.end_clamped.sum())
     meta = {**config.to_json(), "drop_rule": rule, "n_clamped_ends": n_clamped}
     meta = {k: str(v) for k, v in meta.items() if k != "frames"}
     table, drops = _windows_table(videos, windows), _drops_table(videos, windows)
-    store.uncommit(ds, config.stage)
-    store.write_tables(
-        ds, {names[0]: table, names[1]: drops}, extra_metadata={names[0]: meta, names[1]: meta}
-    )
     result = _result(videos, table, drops, names, n_clamped, up_to_date=False)
-    store.commit(ds, replace(record, report=_report(result)))
-    return result
+    return PlannedWindows(config, record, result, {names[0]: table, names[1]: drops}, meta)
+
+
+def write_windows(store: Store, plan: PlannedWindows) -> WindowsResult:
+    """Write a planned run's tables and commit its stage (nothing to do when up to date)."""
+    if plan.result.up_to_date:
+        return plan.result
+    ds, stage = plan.config.dataset, plan.config.stage
+    with store.writing(ds, stage):
+        store.uncommit(ds, stage)
+        store.write_tables(
+            ds, plan.tables, extra_metadata=dict.fromkeys(plan.tables, plan.metadata)
+        )
+        store.commit(ds, replace(plan.record, report=_report(plan.result)))
+    return plan.result
 
 
 def _stage_record(store: Store, config: WindowsConfig) -> StageRecord:
@@ -137,8 +202,12 @@ def _stage_record(store: Store, config: WindowsConfig) -> StageRecord:
         inputs = {
             f"frames:{k}": v for k, v in hash_files([config.frames], config.frames.parent).items()
         }
-    # Upstream even with --frames: the features stage may rewrite the steps table (NIV).
-    features = store.stage_digest(config.dataset, "features")
+        # Upstream even with --frames: the features stage may rewrite the steps table (NIV).
+        features = store.stage_digest(config.dataset, "features")
+    else:  # the lengths come from the features stage: it must be of this ingest
+        features = store.require_fresh(
+            config.dataset, "features", "clad-data features import (or pass --frames FILE)"
+        )
     return StageRecord(
         config.stage,
         inputs=inputs,
@@ -158,18 +227,12 @@ def _drop_rule(store: Store, dataset: str) -> str:
     return rule
 
 
-def _n_frames(store: Store, config: WindowsConfig, videos: pa.Table) -> np.ndarray:
+def _n_frames(config: WindowsConfig, videos: pa.Table) -> np.ndarray:
     """int64 [V] feature length of every video, 0 where it has no features."""
     if config.frames is not None:
         mapping = read_frames_file(config.frames)
         ids = videos.column("video_id").to_pylist()
         return np.array([mapping.get(v, 0) for v in ids], dtype=np.int64)
-    if store.stage_digest(config.dataset, "features") is None:
-        raise StoreError(
-            store.path(config.dataset),
-            "no features imported: run `clad-data features import` or pass --frames FILE",
-            "features",
-        )
     return videos.column("n_frames").fill_null(0).to_numpy().astype(np.int64)
 
 

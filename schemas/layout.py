@@ -26,6 +26,7 @@ from __future__ import annotations
 
 DEFAULT_STORE = "features.zarr"
 MANIFEST = "manifest.json"
+WRITER_LOCK = ".writer.lock"  # in the dataset directory: writers hold it (pipeline.store)
 TABLES_DIR = "tables"
 
 FEATURES = "features"

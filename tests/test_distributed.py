@@ -19,7 +19,9 @@ LENGTHS = [50, 0, 33, 70, 5, 41, 12]
 
 
 def _build(store: Store, source, scheduler: SchedulerConfig) -> tuple[np.ndarray, np.ndarray]:
-    config = ImportConfig("toy", source, chunk_frames=8, shard_frames=32, scheduler=scheduler)
+    config = ImportConfig(
+        "toy", source, chunk_frames=8, shard_frames=32, scheduler=scheduler, allow_missing=True
+    )
     import_features(store, config)
     group = store.group("toy", mode="r")
     return group["features"][:], group["offsets"][:]

@@ -26,8 +26,12 @@ SMALL = {"chunk_frames": 8, "shard_frames": 32}  # 7 shards for 199 frames
 
 
 def _config(source: Path, workers: int = 2, **kw) -> ImportConfig:
+    """LENGTHS leaves video 1 without a file: allowed here, an error by default."""
     return ImportConfig(
-        "toy", source, scheduler=SchedulerConfig("threads", workers=workers), **{**SMALL, **kw}
+        "toy",
+        source,
+        scheduler=SchedulerConfig("threads", workers=workers),
+        **{**SMALL, "allow_missing": True, **kw},
     )
 
 
@@ -163,7 +167,7 @@ from pipeline.distributed import SchedulerConfig
 from pipeline.features.importer import ImportConfig, import_features
 from pipeline.store import Store
 config = ImportConfig("toy", Path(sys.argv[2]), chunk_frames=8, shard_frames=32,
-                      scheduler=SchedulerConfig("threads", workers=2))
+                      scheduler=SchedulerConfig("threads", workers=2), allow_missing=True)
 import_features(Store(sys.argv[1]), config)
 """
 
@@ -206,6 +210,11 @@ def test_cli_import_writes_the_store_and_reports_errors_in_one_line(tmp_path):
         "--store",
         store.root,
     ]
+    refused = CliRunner().invoke(main, args)
+    assert refused.exit_code == 1 and len(refused.output.strip().splitlines()) == 1
+    assert "1 of 6 videos have no feature file, e.g. t0_v001.npy" in refused.output
+    assert "features" not in store.manifest("toy")
+    args.append("--allow-missing")
     result = CliRunner().invoke(
         main, [*args, "--shard-frames", "64", "--chunk-frames", "16", "--workers", "2"]
     )

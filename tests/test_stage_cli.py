@@ -49,14 +49,43 @@ def build(sim: Path, store_url: str, stages=("ingest", "features", "text", "wind
         assert result.exit_code == 0, (stage, result.output)
 
 
-def test_memory_url_through_every_stage_validate_and_info(sim):
-    url = f"memory://{uuid.uuid4().hex}/s.zarr"
+def test_file_url_through_every_stage_validate_and_info(sim, tmp_path):
+    url = (tmp_path / "s.zarr").as_uri()
     build(sim, url)
     assert run(["validate"], url).output.strip().endswith("ok (crosstask)")
     info = run(["info"], url).output
     assert f"store {url}: 1 dataset(s)" in info and "windows/pdpp_T3/obs" in info
     again = run(stage_args(sim)["ingest"], url)
     assert again.exit_code == 0 and again.output.startswith("crosstask: up to date")
+
+
+@pytest.mark.parametrize("command", ["ingest", "features", "text", "windows", "validate", "info"])
+def test_the_cli_refuses_a_memory_store_in_one_line(sim, command):
+    args = stage_args(sim).get(command, [command])
+    result = run(args, f"memory://{uuid.uuid4().hex}/s.zarr")
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and "[--store]: an in-memory store lives only as long as" in lines[0]
+
+
+def test_a_memory_store_works_through_the_python_api(sim):
+    from pipeline.features.importer import ImportConfig, import_features
+    from pipeline.ingest import run_ingest
+    from pipeline.sources.base import IngestConfig
+    from pipeline.text import TextConfig, embed_actions
+    from pipeline.windowing import WindowsConfig, run_windows
+
+    store = Store(f"memory://{uuid.uuid4().hex}/s.zarr")
+    raw, split = sim / "crosstask_release", str(sim / "split.txt")
+    run_ingest(store, IngestConfig(dataset="crosstask", raw=raw, split=split))
+    import_features(store, ImportConfig("crosstask", sim / "processed_data"))
+    embeddings = sim / "act_lang_emb.npz"
+    embed_actions(
+        store, TextConfig(dataset="crosstask", encoder="import", name="sim", embeddings=embeddings)
+    )
+    [(windows, arrays)] = run_windows(store, [WindowsConfig("crosstask", "pdpp", 3)])
+    assert windows.n_windows > 0 and arrays.n_windows == windows.n_windows
+    assert validate_store(store) == []
 
 
 @pytest.mark.parametrize("stage", ["features", "text", "windows", "validate"])

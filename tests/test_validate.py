@@ -32,6 +32,7 @@ def store(tmp_path) -> Store:
         chunk_frames=4,
         shard_frames=16,
         scheduler=SchedulerConfig(workers=1),
+        allow_missing=True,
     )
     import_features(store, config)
     return store

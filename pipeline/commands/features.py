@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors
+from pipeline.commands.common import store_option, user_errors, wait_option
 from pipeline.distributed import SCHEDULERS
 
 SHOW_MISSING = 10  # missing videos named on the terminal; the manifest lists them all
@@ -34,6 +34,7 @@ def features() -> None:
     help="Directory of released feature files, <feature_stem>.npy or .npz per video.",
 )
 @store_option
+@wait_option
 @click.option(
     "--dim", type=int, default=None, help="Expected feature dim (default: the first file's)."
 )
@@ -44,24 +45,36 @@ def features() -> None:
 @click.option("--scheduler", type=click.Choice(SCHEDULERS), default="threads", show_default=True)
 @click.option("--address", default=None, help="tcp://host:port of a dask scheduler (distributed).")
 @click.option("--workers", type=int, default=None, help="Local workers (default: one per core).")
+@click.option(
+    "--allow-missing",
+    is_flag=True,
+    help="Import although some videos have no feature file (they get no frames; counted).",
+)
+@click.option(
+    "--force", is_flag=True, help="Rewrite even when up to date (validate found a bad shard)."
+)
 @user_errors
 def import_(
     dataset: str,
     source: Path,
     store_url: str,
+    wait: float,
     dim: int | None,
     chunk_frames: int,
     shard_frames: int,
     scheduler: str,
     address: str | None,
     workers: int | None,
+    allow_missing: bool,
+    force: bool,
 ) -> None:
     """Import released per-video feature files (S3D pickled dicts, .npy, .npz).
 
     Files are matched to videos by the videos table's feature_stem, checked (shape, dtype,
     dim, no NaN/inf), and written to one concatenated float32 array with offsets. Pickled
     files are read with a restricted unpickler: numpy arrays and plain containers only.
-    Re-running an unchanged import does nothing; an interrupted one resumes.
+    Re-running an unchanged import does nothing; an interrupted one resumes. A video without a
+    file is an error unless --allow-missing. Only one writer per dataset at a time (--wait).
 
     \b
     Example:
@@ -81,10 +94,12 @@ def import_(
             chunk_frames=chunk_frames,
             shard_frames=shard_frames,
             scheduler=sched,
+            allow_missing=allow_missing,
+            force=force,
         )
     except ValueError as exc:
         raise click.UsageError(str(exc)) from exc
-    result = import_features(Store(store_url), config)
+    result = import_features(Store(store_url, wait=wait), config)
     if result.skipped:
         click.echo(f"{dataset}: features are up to date (nothing written)")
         return

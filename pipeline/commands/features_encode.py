@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors
+from pipeline.commands.common import store_option, user_errors, wait_option
 from pipeline.distributed import SCHEDULERS
 
 ENCODER_NAMES = ("efficientnet-lite0", "s3d")  # pipeline.encoders.base.ENCODERS (lazy here)
@@ -23,6 +23,7 @@ ENCODER_NAMES = ("efficientnet-lite0", "s3d")  # pipeline.encoders.base.ENCODERS
     "or FMB episodes (the raw directory given to ingest).",
 )
 @store_option
+@wait_option
 @click.option(
     "--encoder",
     type=click.Choice(ENCODER_NAMES),
@@ -54,11 +55,15 @@ ENCODER_NAMES = ("efficientnet-lite0", "s3d")  # pipeline.encoders.base.ENCODERS
 @click.option("--scheduler", type=click.Choice(SCHEDULERS), default="threads", show_default=True)
 @click.option("--address", default=None, help="tcp://host:port of a dask scheduler (distributed).")
 @click.option("--workers", type=int, default=None, help="Local workers (default: one per core).")
+@click.option(
+    "--allow-missing", is_flag=True, help="Encode although some videos have no media (counted)."
+)
 @user_errors
 def encode(
     dataset: str,
     source: Path,
     store_url: str,
+    wait: float,
     encoder: str,
     weights: Path | None,
     camera: str,
@@ -70,6 +75,7 @@ def encode(
     scheduler: str,
     address: str | None,
     workers: int | None,
+    allow_missing: bool,
 ) -> None:
     """Compute per-video visual features and store them as 'features import' does.
 
@@ -100,10 +106,11 @@ def encode(
             videos_per_task=videos_per_task,
             work_dir=work_dir,
             scheduler=SchedulerConfig(scheduler, address=address, workers=workers),
+            allow_missing=allow_missing,
         )
     except ValueError as exc:
         raise click.UsageError(str(exc)) from exc
-    result = encode_features(Store(store_url), config)
+    result = encode_features(Store(store_url, wait=wait), config)
     if result.skipped:
         click.echo(f"{dataset}: {encoder} features are up to date (nothing written)")
         return

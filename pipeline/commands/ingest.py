@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors
+from pipeline.commands.common import store_option, user_errors, wait_option
 
 
 @click.command()
@@ -18,6 +18,7 @@ from pipeline.commands.common import store_option, user_errors
     help="The downloaded release: a directory (or, for COIN, COIN.json).",
 )
 @store_option
+@wait_option
 @click.option(
     "--split",
     default="pdpp",
@@ -31,7 +32,9 @@ from pipeline.commands.common import store_option, user_errors
     help="CrossTask only: merge steps by name (105 actions, the default) or keep 133.",
 )
 @user_errors
-def ingest(dataset: str, raw: Path, store_url: str, split: str, vocabulary: str | None) -> None:
+def ingest(
+    dataset: str, raw: Path, store_url: str, wait: float, split: str, vocabulary: str | None
+) -> None:
     """Parse DATASET's raw annotations (crosstask, coin, niv, fmb) into the store's tables.
 
     Writes tasks, actions, videos and steps atomically; re-running with unchanged inputs only
@@ -51,7 +54,7 @@ def ingest(dataset: str, raw: Path, store_url: str, split: str, vocabulary: str 
 
     options = {"vocabulary": vocabulary} if vocabulary else {}
     config = IngestConfig(dataset=dataset, raw=raw, split=split, options=options)
-    result = run_ingest(Store(store_url), config)
+    result = run_ingest(Store(store_url, wait=wait), config)
     counts = ", ".join(f"{n} {name}" for name, n in result.counts.items())
     splits = ", ".join(f"{name} {n}" for name, n in result.splits.items())
     if result.up_to_date:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors
+from pipeline.commands.common import store_option, user_errors, wait_option
 
 ENCODERS = ("minilm", "s3d", "import")
 existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
@@ -30,6 +30,7 @@ existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 @click.option("--batch-size", default=64, show_default=True, help="Descriptions per call.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device.")
 @store_option
+@wait_option
 @user_errors
 def text(
     dataset: str,
@@ -41,6 +42,7 @@ def text(
     batch_size: int,
     device: str,
     store_url: str,
+    wait: float,
 ) -> None:
     """Embed the action descriptions of DATASET: one row per action in text/<name>.
 
@@ -65,7 +67,7 @@ def text(
         batch_size=batch_size,
         device=device,
     )
-    result = embed_actions(Store(store_url), config)
+    result = embed_actions(Store(store_url, wait=wait), config)
     state = "up to date" if result.skipped else "written"
     click.echo(
         f"text/{result.name}: {result.n_actions} actions x {result.dim} ({result.source}; {state})"

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors
+from pipeline.commands.common import store_option, user_errors, wait_option
 from schemas.layout import HORIZONS, SETTINGS
 
 
@@ -57,6 +57,7 @@ class HorizonsType(click.ParamType):
 @click.option("--text-encoder", help="Text encoder of the materialised N_s/N_g arrays.")
 @click.option("--force", is_flag=True, help="Rebuild even when the stage is up to date.")
 @store_option
+@wait_option
 @user_errors
 def windows(
     dataset: str,
@@ -66,12 +67,14 @@ def windows(
     text_encoder: str | None,
     force: bool,
     store_url: str,
+    wait: float,
 ) -> None:
     """Build the windows of DATASET for one setting and one or more horizons.
 
     Writes tables/windows_<setting>_T<N>.parquet and its _drops sidecar (every video that gave
-    no windows, with the reason), prints a summary per split, and, when the dataset has imported
-    features, materialises the window arrays.
+    no windows, with the reason), prints a summary per split, and, without --frames,
+    materialises the window arrays. Every horizon is checked (features of the current ingest,
+    train windows for the min-max) before anything is written; a failing run changes nothing.
 
     \b
     Example:
@@ -79,20 +82,16 @@ def windows(
       clad-data windows --dataset coin --setting pdpp --T 3 --T 4 --frames n_frames.json
     """
     from pipeline.store import Store
-    from pipeline.windowing import WindowsConfig, build_windows
+    from pipeline.windowing import WindowsConfig, run_windows
 
-    store = Store(store_url)
-    materialise = frames is None and store.stage_digest(dataset, "features") is not None
-    if materialise:  # a bad --text-encoder fails before any table is written
-        from pipeline.materialise import pick_text_encoder
-
-        pick_text_encoder(store, dataset, text_encoder)
-    for horizon in sorted({h for group in horizons for h in group}):
-        config = WindowsConfig(dataset, setting, horizon, frames=frames, force=force)
-        result = build_windows(store, config)
+    configs = [
+        WindowsConfig(dataset, setting, horizon, frames=frames, force=force)
+        for horizon in sorted({h for group in horizons for h in group})
+    ]
+    for result, arrays in run_windows(Store(store_url, wait=wait), configs, text_encoder):
         _report(result)
-        if materialise:
-            _materialise(store, dataset, setting, horizon, text_encoder)
+        if arrays is not None:
+            _report_arrays(arrays)
 
 
 def _report(result) -> None:
@@ -113,15 +112,7 @@ def _report(result) -> None:
         click.echo(f"  dropped videos are listed in {result.drops}")
 
 
-def _materialise(store, dataset: str, setting: str, horizon: int, text_encoder: str | None):
-    try:
-        from pipeline.materialise import materialise_windows
-    except ModuleNotFoundError as exc:
-        if exc.name != "pipeline.materialise":
-            raise
-        click.echo("  note: pipeline.materialise is not installed; window arrays not written")
-        return
-    done = materialise_windows(store, dataset, setting, horizon, text_encoder=text_encoder)
+def _report_arrays(done) -> None:
     state = "up to date" if done.skipped else "written"
     text = f", text {done.text_encoder} ({done.text_dim}-d)" if done.text_encoder else ""
     click.echo(f"  arrays windows/{done.name}: obs {done.obs_dim}-d{text} ({state})")

@@ -57,6 +57,7 @@ class EncodeConfig:
     shard_frames: int = 16384
     work_dir: Path | None = None  # staged per-video features; None: inside a local store
     scheduler: SchedulerConfig = field(default_factory=SchedulerConfig)
+    allow_missing: bool = False  # encode although some videos have no media (else an error)
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.videos_per_task < 1:
@@ -104,9 +105,15 @@ class Job:
 
 def encode_features(store: Store, config: EncodeConfig) -> EncodeResult:
     """Encode the media under ``config.source`` into ``store`` (see the module docstring)."""
+    with store.writing(config.dataset, STAGE):
+        return _encode_features(store, config)
+
+
+def _encode_features(store: Store, config: EncodeConfig) -> EncodeResult:
     videos = store.read_table(config.dataset, "videos")
     stems = videos.column("feature_stem").to_pylist()
     media = match_media(Path(config.source), stems, videos.column("source").to_pylist())
+    _check_missing(config, stems, media)
     encoder = _encoder(config.encoder, config.options)
     _check_kinds(encoder, media, videos.column("fps").to_pylist(), config)
     with runner(config.scheduler) as run:
@@ -132,15 +139,28 @@ def encode_features(store: Store, config: EncodeConfig) -> EncodeResult:
             chunk_frames=config.chunk_frames,
             shard_frames=config.shard_frames,
             scheduler=config.scheduler,
+            allow_missing=config.allow_missing,
         ),
     )
-    report = {**store.manifest(config.dataset)[STAGE]["report"], "encoded_from": "media"}
+    entry = store.manifest(config.dataset)[STAGE]
+    report = {**entry["report"], "encoded_from": "media"}
     report["hash"] = "sha256 of each whole media file"
-    store.commit(config.dataset, replace(record, report=report))
+    store.commit(config.dataset, replace(record, report=report, checksums=entry["checksums"]))
     shutil.rmtree(work, ignore_errors=True)
     with contextlib.suppress(OSError):  # the staging parent, when nothing else waits there
         work.parent.rmdir()
     return _result(config, report, encoded=encoded, skipped=False, dim=imported.dim)
+
+
+def _check_missing(config: EncodeConfig, stems: list[str], media: list) -> None:
+    missing = [stem for stem, m in zip(stems, media, strict=True) if m is None]
+    if missing and not config.allow_missing:
+        raise InputError(
+            config.source,
+            f"{len(missing)} of {len(stems)} videos have no video, image folder or episode, "
+            f"e.g. {missing[0]}: pass --allow-missing to encode the others",
+            "--from",
+        )
 
 
 # -- matching ------------------------------------------------------------------------------

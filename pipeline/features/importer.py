@@ -7,6 +7,8 @@ the order of the videos table and ``offsets`` int64 [V + 1] says where each vide
 
 The run, in order:
 
+0. match: every video needs a file ``<stem>.npy`` or ``.npz`` (a missing one is an error unless
+   ``allow_missing``; the missing are listed and counted in the report).
 1. scan: hash every matched file (sha256 of the whole file; ~3 s per 1.7 GB per core); if the
    manifest's ``features`` entry has the same digest, stop (a no-op re-run). Else load every
    file once to check shape, dtype, dim and finiteness and to learn its length; nothing is
@@ -14,10 +16,14 @@ The run, in order:
 2. plan: offsets from the lengths; one work unit per shard, listing the file slices that land
    in it. A unit is written by exactly one task, so no two writers ever share a shard.
 3. write: units run on the scheduler; after each, the driver records it in the ``features``
-   array's ``clad.import`` attribute (the progress marker). A re-run after ``kill -9`` finds
-   the marker with the same plan digest and writes only the missing units.
+   array's ``clad.import`` attribute (the progress marker), with the sha256 of the shard it
+   wrote. A re-run after ``kill -9`` finds the marker with the same plan digest and writes
+   only the missing units.
 4. commit: ``offsets``, then the videos table (``n_frames``) and, for files that carry steps
-   (NIV), the steps table; the manifest entry last. Readers trust only committed stages.
+   (NIV), the steps table; the manifest entry last, with every shard's checksum (``validate``
+   verifies them). Readers trust only committed stages.
+
+The whole run holds the dataset's writer lock (``Store.writing``).
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from __future__ import annotations
 import hashlib
 import os
 import signal
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +63,8 @@ class ImportConfig:
     shard_frames: int = 16384  # rows per shard object (32 MiB at D=512); a multiple of the chunk
     files_per_task: int = 64  # files per scan task
     scheduler: SchedulerConfig = field(default_factory=SchedulerConfig)
+    allow_missing: bool = False  # import although some videos have no file (else an error)
+    force: bool = False  # rewrite even when up to date (e.g. after validate found a bad shard)
 
     def __post_init__(self) -> None:
         if self.chunk_frames < 1 or self.shard_frames % self.chunk_frames:
@@ -112,46 +120,44 @@ class Unit:
 
 def import_features(store: Store, config: ImportConfig) -> ImportResult:
     """Import the feature files of ``config.source`` into ``store`` (see the module docstring)."""
-    if (
-        not config.scheduler.shares_memory
-        and not store.local
-        and store.fs.protocol
-        in (
-            "memory",
-            ("memory",),
-        )
-    ):
+    if not config.scheduler.shares_memory and store.fs.protocol in ("memory", ("memory",)):
         raise StoreError(store.url, "an in-memory store needs --scheduler threads", "scheduler")
-    store.require_dataset(config.dataset)
-    videos = store.read_table(config.dataset, "videos")
-    files = _match_files(Path(config.source), videos.column("feature_stem").to_pylist())
-    with runner(config.scheduler) as run:
-        hashes = _run_scan(run, files, config, parse=False)
-        record = StageRecord(
-            STAGE,
-            inputs={Path(p).name: h for p, h in zip(files, hashes, strict=True) if p is not None},
-            params=config.params(),
-            upstream=_upstream(store, config.dataset),
-            outputs=(layout.FEATURES, layout.OFFSETS, "videos", "steps"),
-        )
-        if store.is_current(config.dataset, record):
-            return _result(config.dataset, store.manifest(config.dataset)[STAGE]["report"], True)
-        scans = _run_scan(run, files, config, parse=True)
-        lengths, dim = _check_lengths(files, scans, config)
-        steps = merge_file_steps(store, config.dataset, videos, files, scans)
-        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-        store.uncommit(config.dataset, STAGE)
-        resumed, written = _write_features(store, config, run, files, offsets, dim, record)
-    _write_offsets(store, config.dataset, offsets)
-    _rewrite_tables(store, config.dataset, videos, lengths, steps)
-    report = _report(videos, files, offsets, dim, steps.report)
-    report["source"] = str(Path(config.source).resolve())  # where from (not in the digest)
-    store.commit(config.dataset, _with_report(record, report))
-    return _result(config.dataset, report, False, resumed, written)
+    with store.writing(config.dataset, STAGE):
+        store.require_dataset(config.dataset)
+        videos = store.read_table(config.dataset, "videos")
+        stems = videos.column("feature_stem").to_pylist()
+        files = _match_files(Path(config.source), stems, config.allow_missing)
+        with runner(config.scheduler) as run:
+            hashes = _run_scan(run, files, config, parse=False)
+            record = StageRecord(
+                STAGE,
+                inputs={Path(p).name: h for p, h in zip(files, hashes, strict=True) if p},
+                params=config.params(),
+                upstream=_upstream(store, config.dataset),
+                outputs=(layout.FEATURES, layout.OFFSETS, "videos", "steps"),
+            )
+            if not config.force and store.is_current(config.dataset, record):
+                report = store.manifest(config.dataset)[STAGE]["report"]
+                return _result(config.dataset, report, True)
+            scans = _run_scan(run, files, config, parse=True)
+            lengths, dim = _check_lengths(files, scans, config)
+            steps = merge_file_steps(store, config.dataset, videos, files, scans)
+            offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+            store.uncommit(config.dataset, STAGE)
+            written = _write_features(store, config, run, files, offsets, dim, record)
+        _write_offsets(store, config.dataset, offsets)
+        _rewrite_tables(store, config.dataset, videos, lengths, steps)
+        report = _report(videos, files, offsets, dim, steps.report)
+        report["source"] = str(Path(config.source).resolve())  # where from (not in the digest)
+        report["allow_missing"] = config.allow_missing
+        record = replace(record, report=report, checksums=written.checksums)
+        store.commit(config.dataset, record)
+    return _result(config.dataset, report, False, written.resumed, written.written)
 
 
-def _match_files(source: Path, stems: list[str]) -> list[str | None]:
-    """Per video row: ``<source>/<stem>.npy`` (or ``.npz``), or None when there is none."""
+def _match_files(source: Path, stems: list[str], allow_missing: bool) -> list[str | None]:
+    """Per video row: ``<source>/<stem>.npy`` (or ``.npz``), or None when there is none (an
+    error unless ``allow_missing``)."""
     if not source.is_dir():
         raise InputError(source, "not a directory of feature files", "--from")
     matched: list[str | None] = []
@@ -163,6 +169,14 @@ def _match_files(source: Path, stems: list[str]) -> list[str | None]:
     if not any(matched):
         raise InputError(
             source, "no file matches any video's feature_stem (.npy or .npz)", "--from"
+        )
+    missing = [stem for stem, path in zip(stems, matched, strict=True) if path is None]
+    if missing and not allow_missing:
+        raise InputError(
+            source,
+            f"{len(missing)} of {len(stems)} videos have no feature file, e.g. {missing[0]}.npy: "
+            "pass --allow-missing to import the others (the missing are listed in the manifest)",
+            "--from",
         )
     return matched
 
@@ -248,8 +262,11 @@ def plan_units(files: list[str | None], offsets: np.ndarray, shard_frames: int) 
     return units
 
 
-def write_unit(unit: Unit, store_url: str, dataset: str, dim: int) -> int:
-    """Load the unit's file slices and write its rows in one call (runs on a worker)."""
+def write_unit(unit: Unit, store_url: str, dataset: str, dim: int) -> tuple[int, str, str | None]:
+    """Load the unit's file slices and write its rows in one call (runs on a worker).
+
+    Returns the unit's index, its shard's path in the dataset and the shard's checksum.
+    """
     import zarr
 
     buffer = np.empty((unit.stop - unit.start, dim), dtype=np.float32)
@@ -260,11 +277,20 @@ def write_unit(unit: Unit, store_url: str, dataset: str, dim: int) -> int:
                 seg.path, f"changed during import: {frames.shape[0]} frames, was {seg.n_frames}"
             )
         buffer[seg.dst_lo : seg.dst_lo + seg.src_hi - seg.src_lo] = frames[seg.src_lo : seg.src_hi]
-    array = zarr.open_array(
-        Store(store_url).zarr_store(), path=f"{dataset}/{layout.FEATURES}", mode="r+"
-    )
+    store = Store(store_url)
+    array = zarr.open_array(store.zarr_store(), path=f"{dataset}/{layout.FEATURES}", mode="r+")
     array[unit.start : unit.stop] = buffer
-    return unit.index
+    shard = f"{layout.FEATURES}/{array.metadata.encode_chunk_key((unit.index, 0))}"
+    return unit.index, shard, store.checksum(dataset, shard)
+
+
+@dataclass(frozen=True)
+class Written:
+    """What ``_write_features`` did: units found done, units written, every shard's checksum."""
+
+    resumed: int
+    written: int
+    checksums: dict[str, str | None]
 
 
 def _write_features(
@@ -275,31 +301,35 @@ def _write_features(
     offsets: np.ndarray,
     dim: int,
     record: StageRecord,
-) -> tuple[int, int]:
-    """Write every unit not already recorded as done; returns (resumed, written) counts."""
+) -> Written:
+    """Write every unit not already recorded as done (the record keeps their checksums)."""
     units = plan_units(files, offsets, config.shard_frames)
     plan = digest_of({"record": record.digest, "offsets": offsets.tolist(), "dim": dim})
     array = _open_or_create(store, config, (int(offsets[-1]), dim), plan)
-    done = set(array.attrs[PROGRESS_ATTR]["done"])
-    todo = [u for u in units if u.index not in done]
+    marker = array.attrs[PROGRESS_ATTR]
+    done, checksums = set(marker["done"]), dict(marker.get("checksums", {}))
+    todo = [u for u in units if u.index not in done or str(u.index) not in checksums]
     kill_after = int(os.environ.get(KILL_AFTER_ENV, "0"))
     url = store.root if store.local else store.url
     with tqdm(total=len(units), initial=len(done), desc="writing shards", disable=None) as bar:
-        for count, index in enumerate(
+        for count, (index, shard, checksum) in enumerate(
             run.map_unordered(write_unit, todo, url, config.dataset, dim), 1
         ):
             done.add(index)
-            array.update_attributes({PROGRESS_ATTR: {"plan": plan, "done": sorted(done)}})
+            checksums[str(index)] = [shard, checksum]
+            progress = {"plan": plan, "done": sorted(done), "checksums": checksums}
+            array.update_attributes({PROGRESS_ATTR: progress})
             bar.update(1)
             if kill_after and count >= kill_after:
                 os.kill(os.getpid(), signal.SIGKILL)
-    return len(units) - len(todo), len(todo)
+    by_shard = dict(sorted(tuple(v) for v in checksums.values()))
+    return Written(len(units) - len(todo), len(todo), by_shard)
 
 
 def _open_or_create(store: Store, config: ImportConfig, shape: tuple[int, int], plan: str):
     """The ``features`` array: the existing one when its progress marker is for this plan."""
     group = store.group(config.dataset)
-    if layout.FEATURES in group:
+    if layout.FEATURES in group and not config.force:
         existing = group[layout.FEATURES]
         marker = existing.attrs.get(PROGRESS_ATTR) or {}
         if marker.get("plan") == plan and existing.shape == shape:
@@ -354,15 +384,10 @@ def _report(videos: pa.Table, files, offsets: np.ndarray, dim: int, steps: Steps
         "total_frames": int(offsets[-1]),
         "dim": dim,
         "missing": [v for v, p in zip(ids, files, strict=True) if p is None],
+        "n_missing": sum(p is None for p in files),
         "steps": steps.to_json(),
         "hash": "sha256 of each whole file",
     }
-
-
-def _with_report(record: StageRecord, report: dict) -> StageRecord:
-    return StageRecord(
-        record.stage, record.inputs, record.params, record.upstream, record.outputs, report=report
-    )
 
 
 def _result(

@@ -2,7 +2,8 @@
 
 The array is float32 [A, Dt], row a = action index a of the ``actions`` table, with attrs
 naming the encoder, its dimension and where its weights came from. The stage reads the
-``ingest`` stage, so a re-ingest makes it out of date.
+``ingest`` stage, so a re-ingest makes it out of date. The stage runs under the dataset's
+writer lock.
 """
 
 from __future__ import annotations
@@ -37,34 +38,37 @@ def text_stage(name: str) -> str:
 
 def embed_actions(store: Store, config: TextConfig) -> TextResult:
     """Encode every action description of ``config.dataset`` and store the embeddings."""
-    ingest = store.stage_digest(config.dataset, INGEST_STAGE)
-    if ingest is None:
-        raise StoreError(
-            store.path(config.dataset, layout.MANIFEST),
-            f"no ingest stage: run clad-data ingest for {config.dataset!r} first",
-            INGEST_STAGE,
+    stage = text_stage(config.array_name)
+    with store.writing(config.dataset, stage):
+        ingest = store.stage_digest(config.dataset, INGEST_STAGE)
+        if ingest is None:
+            raise StoreError(
+                store.path(config.dataset, layout.MANIFEST),
+                f"no ingest stage: run clad-data ingest for {config.dataset!r} first",
+                INGEST_STAGE,
+            )
+        actions = store.read_table(config.dataset, "actions")
+        descriptions = actions.column("description").to_pylist()
+        encoder = build_encoder(config)
+        record = StageRecord(
+            stage=stage,
+            inputs=encoder.inputs(),
+            params=config.to_json(),
+            upstream={INGEST_STAGE: ingest},
+            outputs=(layout.text_array(config.array_name),),
         )
-    descriptions = store.read_table(config.dataset, "actions").column("description").to_pylist()
-    encoder = build_encoder(config)
-    record = StageRecord(
-        stage=text_stage(config.array_name),
-        inputs=encoder.inputs(),
-        params=config.to_json(),
-        upstream={INGEST_STAGE: ingest},
-        outputs=(layout.text_array(config.array_name),),
-    )
-    if store.is_current(config.dataset, record):
-        return _result(config, encoder, len(descriptions), skipped=True)
-    emb = np.asarray(encoder.encode(descriptions), dtype=np.float32)
-    if emb.shape != (len(descriptions), encoder.dim):
-        raise InputError(
-            config.encoder,
-            f"encoder gave {emb.shape}, expected ({len(descriptions)}, {encoder.dim})",
-            "dim",
-        )
-    store.uncommit(config.dataset, record.stage)
-    _write(store, config, encoder, emb)
-    store.commit(config.dataset, record)
+        if store.is_current(config.dataset, record):
+            return _result(config, encoder, len(descriptions), skipped=True)
+        emb = np.asarray(encoder.encode(descriptions), dtype=np.float32)
+        if emb.shape != (len(descriptions), encoder.dim):
+            raise InputError(
+                config.encoder,
+                f"encoder gave {emb.shape}, expected ({len(descriptions)}, {encoder.dim})",
+                "dim",
+            )
+        store.uncommit(config.dataset, record.stage)
+        _write(store, config, encoder, emb)
+        store.commit(config.dataset, record)
     return _result(config, encoder, len(descriptions), skipped=False)
 
 
