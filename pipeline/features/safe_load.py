@@ -1,77 +1,58 @@
-"""Load released per-video feature files without running code from them.
+"""Load the array files a user hands us without running code from them.
 
-Released S3D features (PDPP, P3IV, ActionDiffusion) are pickled dicts saved under a ``.npy``
-name: ``np.load(path, allow_pickle=True)`` would execute whatever the pickle asks for. Here a
-pickle is read with ``RestrictedUnpickler``, which admits only numpy arrays, dtypes and scalars
-and plain containers; any other global is refused with an ``InputError`` naming the file and the
-global. Three formats are accepted:
+Released S3D features (PDPP, P3IV, ActionDiffusion), FMB episodes and the S3D word dictionary
+are pickles saved under a ``.npy`` name: ``np.load(path, allow_pickle=True)`` would execute
+whatever the pickle asks for. Here a pickle is read by ``safe_pickle.RestrictedUnpickler`` (an
+exact allow-list of numpy's array reconstruction, dtypes, scalars and plain containers); any
+other global is refused with an ``InputError`` naming the file and the global. Plain arrays are
+read by this module, which checks each ``.npy`` header's shape x itemsize against the bytes the
+file holds before allocating. Three formats are accepted:
 
-- a pickled dict (raw pickle or a 0-d object ``.npy``) with ``frames_features`` [n, D] and, for
-  NIV, ``num_steps``, ``steps_ids``, ``steps_starts``, ``steps_ends``;
-- a plain ``.npy`` float array [n, D] (read without pickle);
-- an ``.npz`` with ``frames_features`` (or a single array), plus the optional step arrays.
+- a pickle (raw, or an object ``.npy``, whose 0-d array is unwrapped), for feature files a dict
+  with ``frames_features`` [n, D] and, for NIV, ``num_steps``, ``steps_ids``, ``steps_starts``,
+  ``steps_ends``;
+- a plain ``.npy`` array (read without pickle), for feature files float [n, D];
+- an ``.npz`` of plain arrays (an object array inside one is refused), for feature files with
+  ``frames_features`` (or a single array) plus the optional step arrays.
+
+Every failure (truncated, absurd header, garbage, refused content) is one ``InputError`` naming
+the file and the field or ``.npz`` member.
 """
 
 from __future__ import annotations
 
 import io
-import pickle
+import math
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pipeline.features.safe_pickle import RestrictedUnpickler, unpickle
 from schemas import InputError
+
+__all__ = [
+    "FeatureFile",
+    "FileSteps",
+    "RestrictedUnpickler",
+    "check_frames",
+    "load_feature_file",
+    "load_object",
+]
 
 FRAMES_KEY = "frames_features"
 STEP_KEYS = ("steps_ids", "steps_starts", "steps_ends")
 
-# (module, name) pairs a feature pickle may reference: array reconstruction and dtypes.
-# numpy 2 spells its core ``numpy._core``; files written by numpy 1 say ``numpy.core``.
-_NUMPY_GLOBALS = {"_reconstruct", "scalar", "_frombuffer", "ndarray", "dtype"}
-_ALLOWED = {
-    *(
-        (f"{core}.{sub}", name)
-        for core in ("numpy.core", "numpy._core")
-        for sub in ("multiarray", "numeric")
-        for name in _NUMPY_GLOBALS
-    ),
-    ("numpy", "ndarray"),
-    ("numpy", "dtype"),
-    ("collections", "OrderedDict"),
-    ("builtins", "dict"),
-    ("builtins", "list"),
-    ("builtins", "tuple"),
-    ("builtins", "set"),
-    ("builtins", "frozenset"),
-    ("builtins", "bytearray"),
-    ("builtins", "complex"),
-    ("builtins", "slice"),
-    ("_codecs", "encode"),  # how protocol-2 pickles spell bytes
-}
-_ALLOWED_PREFIXES = ("numpy.dtypes",)  # numpy 2 dtype classes (Float32DType, ...)
-
 _NPY_MAGIC = b"\x93NUMPY"
 _ZIP_MAGIC = b"PK\x03\x04"
-
-
-class RestrictedUnpickler(pickle.Unpickler):
-    """An unpickler that builds numpy arrays and plain containers, and nothing else."""
-
-    def __init__(self, file: io.BufferedIOBase, path: str):
-        super().__init__(file, encoding="latin1")  # latin1: py2-era numpy pickles
-        self._path = path
-
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) in _ALLOWED or module.startswith(_ALLOWED_PREFIXES):
-            return super().find_class(module, name)
-        raise InputError(
-            self._path,
-            f"refused to unpickle global {module}.{name}: a feature file may hold only numpy "
-            "arrays and plain containers",
-            "pickle",
-        )
+_MAX_RATIO = {zipfile.ZIP_STORED: 1, zipfile.ZIP_DEFLATED: 1032}  # deflate's ceiling is 1032:1
+_HEADER_READERS = {
+    (1, 0): np.lib.format.read_array_header_1_0,
+    (2, 0): np.lib.format.read_array_header_2_0,
+}
 
 
 @dataclass(frozen=True)
@@ -103,42 +84,102 @@ def load_feature_file(path: str | Path, data: bytes | None = None) -> FeatureFil
     """Load and check a feature file (``data``: its bytes, when the caller already read them)."""
     path = str(path)
     if data is None:
-        data = Path(path).read_bytes()
-    obj = _parse(path, data)
+        data = _read_bytes(path)
+    obj = _parse(path, data, unpickle_ok=True)
     frames, steps = _split(path, obj)
     return FeatureFile(frames=check_frames(path, frames), steps=steps)
 
 
-def _parse(path: str, data: bytes) -> Any:
-    if data.startswith(_ZIP_MAGIC):
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            return {key: npz[key] for key in npz.files}
-    f = io.BytesIO(data)
-    if not data.startswith(_NPY_MAGIC):
-        return _unpickle(path, f)
-    version = np.lib.format.read_magic(f)
-    read_header = (
-        np.lib.format.read_array_header_1_0
-        if version == (1, 0)
-        else np.lib.format.read_array_header_2_0
-    )
-    _, _, dtype = read_header(f)
-    if dtype.hasobject:  # an object array is a pickle after the header
-        obj = _unpickle(path, f)
-        return obj.item() if isinstance(obj, np.ndarray) and obj.shape == () else obj
-    f.seek(0)
-    return np.lib.format.read_array(f, allow_pickle=False)
+def load_object(path: str | Path, data: bytes | None = None, *, unpickle_ok: bool = True) -> Any:
+    """The parsed content of a ``.npy`` / ``.npz`` / pickle file: an array, a dict of arrays
+    (``.npz``) or the unpickled object (raw FMB episodes are pickled dicts of arrays, strings
+    and dicts). ``unpickle_ok=False`` refuses pickles: plain ``.npy`` and ``.npz`` only."""
+    path = str(path)
+    return _parse(path, _read_bytes(path) if data is None else data, unpickle_ok=unpickle_ok)
 
 
-def _unpickle(path: str, f: io.BytesIO) -> Any:
+def _read_bytes(path: str) -> bytes:
     try:
-        return RestrictedUnpickler(f, path).load()
-    except InputError:
-        raise
-    except Exception as exc:  # a truncated or foreign file: say so, naming the file
+        return Path(path).read_bytes()
+    except OSError as exc:
+        raise InputError(path, f"cannot read ({exc.strerror or type(exc).__name__})") from exc
+
+
+def _parse(path: str, data: bytes, unpickle_ok: bool) -> Any:
+    if data.startswith(_ZIP_MAGIC):
+        return _read_npz(path, data)
+    if data.startswith(_NPY_MAGIC):
+        return _read_npy(path, io.BytesIO(data), len(data), None, unpickle_ok)
+    if not unpickle_ok:
+        raise InputError(path, "not a .npy or .npz file (pickles are not accepted here)")
+    return unpickle(path, io.BytesIO(data), len(data))
+
+
+def _read_npy(path: str, f: Any, size: int, member: str | None, unpickle_ok: bool) -> Any:
+    """The array in the ``.npy`` stream ``f`` of ``size`` bytes; ``member``: its ``.npz`` name.
+
+    The header's shape x itemsize must fit in the bytes that follow it before anything is
+    allocated; an object array is a pickle after the header (refused unless ``unpickle_ok``).
+    """
+    field = member or "header"
+    try:
+        version = np.lib.format.read_magic(f)
+        if version not in _HEADER_READERS:
+            raise InputError(path, f".npy format version {version} is not supported", field)
+        shape, fortran, dtype = _HEADER_READERS[version](f)
+    except (ValueError, TypeError, SyntaxError, EOFError) as exc:
+        raise InputError(path, f"unreadable .npy header ({_one_line(exc)})", field) from exc
+    if dtype.hasobject:
+        if not unpickle_ok:
+            where = "inside an .npz" if member else "here"
+            raise InputError(path, f"an object array (a pickle) is refused {where}", field)
+        obj = unpickle(path, f, size)
+        return obj.item() if isinstance(obj, np.ndarray) and obj.shape == () else obj
+    count = math.prod(shape)
+    expected, available = count * dtype.itemsize, size - f.tell()
+    if expected > available:
         raise InputError(
-            path, f"not a readable feature file ({type(exc).__name__}: {exc})"
-        ) from exc
+            path,
+            f"header says shape {shape} of {dtype} ({expected} bytes) but {available} bytes "
+            "follow it: truncated or corrupt",
+            field,
+        )
+    try:
+        buffer = bytearray(expected)
+    except MemoryError:
+        raise InputError(path, f"{expected} bytes of data do not fit in memory", field) from None
+    if f.readinto(buffer) != expected:
+        raise InputError(path, f"truncated: fewer than {expected} bytes of data", field)
+    try:
+        array = np.frombuffer(buffer, dtype=dtype, count=count) if expected else np.empty(0, dtype)
+        return array.reshape(shape[::-1]).transpose() if fortran else array.reshape(shape)
+    except (ValueError, TypeError) as exc:
+        raise InputError(path, f"unreadable array ({_one_line(exc)})", field) from exc
+
+
+def _read_npz(path: str, data: bytes) -> dict[str, np.ndarray]:
+    """The ``.npy`` members of an ``.npz``, by name without ``.npy``; plain arrays only."""
+    arrays, member = {}, "zip"
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            for info in archive.infolist():
+                member = info.filename
+                if not member.endswith(".npy"):
+                    raise InputError(path, "not an .npy member", member)
+                ratio = _MAX_RATIO.get(info.compress_type)
+                if ratio and info.file_size > ratio * info.compress_size + 1024:
+                    raise InputError(
+                        path, f"declares {info.file_size} bytes from {info.compress_size}", member
+                    )
+                with archive.open(info) as f:
+                    arrays[member[:-4]] = _read_npy(path, f, info.file_size, member, False)
+    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError) as exc:
+        raise InputError(path, f"not a readable .npz ({_one_line(exc)})", member) from exc
+    return arrays
+
+
+def _one_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
 
 
 def _split(path: str, obj: Any) -> tuple[np.ndarray, FileSteps | None]:
@@ -153,7 +194,7 @@ def _split(path: str, obj: Any) -> tuple[np.ndarray, FileSteps | None]:
         frames = next(iter(obj.values()))
     else:
         raise InputError(path, f"no {FRAMES_KEY!r} among keys {sorted(map(str, obj))}", FRAMES_KEY)
-    return np.asarray(frames) if isinstance(frames, np.ndarray) else frames, _steps(path, obj)
+    return frames, _steps(path, obj)
 
 
 def _steps(path: str, obj: dict) -> FileSteps | None:
@@ -163,18 +204,39 @@ def _steps(path: str, obj: dict) -> FileSteps | None:
     if len(present) != len(STEP_KEYS):
         missing = sorted(set(STEP_KEYS) - set(present))
         raise InputError(path, f"step arrays incomplete: missing {missing}", missing[0])
-    ids, starts, ends = (np.asarray(obj[key]).reshape(-1) for key in STEP_KEYS)
+    ids, starts, ends = (_numbers(path, obj[key], key) for key in STEP_KEYS)
     if not (len(ids) == len(starts) == len(ends)):
         raise InputError(path, "steps_ids, steps_starts, steps_ends differ in length", "steps_ids")
-    if "num_steps" in obj and int(np.asarray(obj["num_steps"])) != len(ids):
-        raise InputError(
-            path, f"num_steps {int(obj['num_steps'])} but {len(ids)} steps", "num_steps"
-        )
-    if not np.issubdtype(ids.dtype, np.integer) and not np.all(np.mod(ids, 1) == 0):
+    if "num_steps" in obj:
+        num_steps = _numbers(path, obj["num_steps"], "num_steps")
+        if num_steps.size != 1 or num_steps[0] != len(ids):
+            raise InputError(
+                path, f"num_steps {num_steps.tolist()} but {len(ids)} steps", "num_steps"
+            )
+    if not np.all(np.mod(ids, 1) == 0):
         raise InputError(path, "non-integer step ids", "steps_ids")
     return FileSteps(
         ids=ids.astype(np.int64), starts=starts.astype(np.float64), ends=ends.astype(np.float64)
     )
+
+
+def _numbers(path: str, value: Any, key: str) -> np.ndarray:
+    """``value`` as a 1-d array of finite real numbers (bool and object arrays refused)."""
+    array = None
+    if isinstance(value, (np.ndarray, np.generic, int, float, list, tuple)):
+        try:
+            array = np.asarray(value)
+        except (ValueError, TypeError):
+            array = None
+    if array is None or not (
+        np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)
+    ):
+        kind = array.dtype if array is not None else type(value).__name__
+        raise InputError(path, f"expected numbers, found {kind}", key)
+    array = array.reshape(-1)
+    if not np.isfinite(array).all():
+        raise InputError(path, "non-finite values", key)
+    return array
 
 
 def check_frames(path: str, frames: Any) -> np.ndarray:
@@ -194,10 +256,3 @@ def check_frames(path: str, frames: Any) -> np.ndarray:
         value = frames[frame, dim]
         raise InputError(path, f"non-finite value {value} at frame {frame} (dim {dim})", FRAMES_KEY)
     return frames
-
-
-def load_object(path: str | Path, data: bytes | None = None) -> Any:
-    """The parsed content of a ``.npy`` / ``.npz`` / pickle file, unpickled as restrictedly as
-    feature files are (raw FMB episodes are pickled dicts of arrays, strings and dicts)."""
-    path = str(path)
-    return _parse(path, Path(path).read_bytes() if data is None else data)

@@ -243,19 +243,17 @@ def _read_embeddings(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(ids [A] int64, emb [A, Dt] float32) from an .npz (ids, emb) or an .npy (emb)."""
     if not path.is_file():
         raise InputError(path, "no such embeddings file", "embeddings")
-    try:
-        data = np.load(path, allow_pickle=False)
-    except ValueError as exc:
-        raise InputError(path, f"not a numpy .npz/.npy file ({exc})", "embeddings") from exc
-    if isinstance(data, np.lib.npyio.NpzFile):
-        with data:
-            for key in ("ids", "emb"):
-                if key not in data.files:
-                    raise InputError(path, f"missing array (has {', '.join(data.files)})", key)
-            ids, emb = data["ids"], data["emb"]
+    from pipeline.features.safe_load import load_object
+
+    data = load_object(path, unpickle_ok=False)  # plain arrays only, sizes checked
+    if isinstance(data, dict):
+        for key in ("ids", "emb"):
+            if key not in data:
+                raise InputError(path, f"missing array (has {', '.join(data)})", key)
+        ids, emb = data["ids"], data["emb"]
     else:
         emb = data
-        ids = np.arange(1, len(emb) + 1)
+        ids = np.arange(1, (len(emb) if emb.ndim else 0) + 1)
     if emb.ndim != 2 or not np.issubdtype(emb.dtype, np.floating):
         raise InputError(path, f"expected float [A, Dt], got {emb.dtype} {emb.shape}", "emb")
     if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):

@@ -65,18 +65,21 @@ class S3DText(nn.Module):
 def load_vocabulary(path: Path) -> list[str]:
     """The word list of ``s3d_dict.npy`` (a 1-d array of strings).
 
-    The released file may be an object array, which numpy stores pickled: it is unpickled
-    only because the user named this file on the command line.
+    The released file may be an object array, which numpy stores pickled: it is read by the
+    restricted loader of ``features.safe_load`` (arrays and plain values only, no code run).
     """
+    from pipeline.features.safe_load import load_object
+
     if not Path(path).is_file():
         raise InputError(path, "no such dictionary file", "dictionary")
-    try:
-        words = np.load(path, allow_pickle=False)
-    except ValueError:
-        words = np.load(path, allow_pickle=True)
+    words = load_object(path)
+    if not isinstance(words, np.ndarray):
+        raise InputError(path, f"expected an array of words, found {type(words).__name__}", "words")
     if words.ndim != 1 or len(words) == 0:
         raise InputError(path, f"expected a 1-d list of words, got shape {words.shape}", "words")
-    return [str(w) for w in words.tolist()]
+    if words.dtype.kind not in "UO" or not all(isinstance(w, str) for w in words.tolist()):
+        raise InputError(path, f"expected strings, found {words.dtype} values", "words")
+    return words.tolist()
 
 
 def text_state_dict(state: dict[str, torch.Tensor], path: Path) -> dict[str, torch.Tensor]:

@@ -1,0 +1,218 @@
+"""A pickle reader that builds numpy arrays and plain containers, and nothing else.
+
+A pickle is a program: its ``GLOBAL``/``STACK_GLOBAL`` opcodes name any importable object and
+``REDUCE`` calls it. ``RestrictedUnpickler`` resolves a global only from ``ALLOWED``, an exact
+table of ``(module, name)`` pairs: what ``np.save(..., allow_pickle=True)`` of a dict of arrays
+really references (numpy's array reconstruction, dtypes and scalars, under numpy 1's
+``numpy.core`` and numpy 2's ``numpy._core`` spellings) and the containers pickle spells as
+calls (``set``, ``frozenset``, ``bytearray``, ``complex``, ``OrderedDict``; ``_codecs.encode``
+for protocol-2 bytes). No module is imported and no attribute path is followed: a dotted name
+such as ``core.multiarray.__builtins__.eval`` is refused, as is any other pair.
+
+It is the pure-Python unpickler with the opcodes that build other objects removed (``INST``,
+``OBJ``, ``NEWOBJ``, ``NEWOBJ_EX``, persistent ids, the extension registry) and ``BUILD``
+allowed on numpy arrays, dtypes and scalars only, after checking that an array's state holds
+exactly the data its shape claims (no allocation from a shape header). The loaded object is
+then walked: every node must be one of the plain types, and the walk is bounded by the
+pickle's size, so shared-reference bombs are refused too.
+"""
+
+from __future__ import annotations
+
+import collections
+import importlib
+import io
+import math
+import pickle
+from typing import Any
+
+import numpy as np
+
+from schemas import InputError
+
+FIELD = "pickle"
+
+
+def _numpy_core(module: str, name: str) -> Any:
+    """``numpy._core.<module>.<name>`` (numpy 2) or ``numpy.core.<module>.<name>`` (numpy 1)."""
+    for core in ("numpy._core", "numpy.core"):
+        try:
+            return getattr(importlib.import_module(f"{core}.{module}"), name)
+        except (ImportError, AttributeError):
+            continue
+    raise ImportError(f"numpy has no {module}.{name}")
+
+
+class _NdarrayClass:
+    """Stands in for ``numpy.ndarray`` in a pickle: only ``_reconstruct`` may use it."""
+
+    def __repr__(self) -> str:
+        return "numpy.ndarray"
+
+
+NDARRAY = _NdarrayClass()
+_real_reconstruct = _numpy_core("multiarray", "_reconstruct")
+
+
+def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
+    """numpy's ``_reconstruct(ndarray, (0,), b'b')``: an empty array that ``BUILD`` fills."""
+    if subtype is not NDARRAY:
+        raise TypeError(f"_reconstruct of {subtype!r}, expected numpy.ndarray")
+    if not isinstance(shape, tuple) or math.prod(_dims(shape)) != 0:
+        raise TypeError(f"_reconstruct shape {shape!r}: numpy writes an empty placeholder")
+    return _real_reconstruct(np.ndarray, shape, dtype)
+
+
+def _encode(text: Any, encoding: Any = "utf-8") -> bytes:
+    """``_codecs.encode(str, 'latin1')``: how protocols 0-2 spell a ``bytes`` object."""
+    if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
+        raise TypeError(f"_codecs.encode({type(text).__name__}, {encoding!r}) is not bytes")
+    return text.encode("latin1")
+
+
+def _bytearray(*args: Any) -> bytearray:
+    """``bytearray(bytes)`` or ``bytearray(str, encoding)``; never ``bytearray(size)``."""
+    if not args or not isinstance(args[0], (bytes, str)):
+        raise TypeError("bytearray of something other than bytes")
+    return bytearray(*args)
+
+
+def _builtins(name: str, value: Any) -> dict[tuple[str, str], Any]:
+    return {("builtins", name): value, ("__builtin__", name): value}  # protocols 0-2: __builtin__
+
+
+ALLOWED: dict[tuple[str, str], Any] = {
+    **{
+        (f"{core}.{module}", name): value
+        for core in ("numpy.core", "numpy._core")
+        for module, name, value in (
+            ("multiarray", "_reconstruct", _reconstruct),
+            ("multiarray", "scalar", _numpy_core("multiarray", "scalar")),
+            ("numeric", "_frombuffer", _numpy_core("numeric", "_frombuffer")),  # protocol 5
+        )
+    },
+    ("numpy", "ndarray"): NDARRAY,
+    ("numpy", "dtype"): np.dtype,
+    ("collections", "OrderedDict"): collections.OrderedDict,
+    ("_codecs", "encode"): _encode,
+    **_builtins("set", set),
+    **_builtins("frozenset", frozenset),
+    **_builtins("bytearray", _bytearray),
+    **_builtins("complex", complex),
+}
+
+_REFUSED_OPCODES = {
+    "INST": pickle.INST,
+    "OBJ": pickle.OBJ,
+    "NEWOBJ": pickle.NEWOBJ,
+    "NEWOBJ_EX": pickle.NEWOBJ_EX,
+    "PERSID": pickle.PERSID,
+    "BINPERSID": pickle.BINPERSID,
+    "EXT1": pickle.EXT1,
+    "EXT2": pickle.EXT2,
+    "EXT4": pickle.EXT4,
+}
+_LEAVES = (str, bytes, bytearray, int, float, complex, bool, type(None), np.generic, np.dtype)
+_CONTAINERS = (dict, list, tuple, set, frozenset)
+
+
+def _dims(shape: tuple) -> tuple[int, ...]:
+    if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
+        raise TypeError(f"shape {shape!r} is not a tuple of sizes")
+    return shape
+
+
+def _check_array_state(state: Any) -> None:
+    """``ndarray.__setstate__``'s argument must carry exactly the data its shape claims."""
+    if not isinstance(state, tuple) or len(state) not in (4, 5):
+        raise TypeError("array state is not (version, shape, dtype, fortran, data)")
+    shape, dtype, _fortran, data = state[-4:]
+    if not isinstance(shape, tuple) or not isinstance(dtype, np.dtype):
+        raise TypeError("array state has no shape tuple and dtype")
+    count = math.prod(_dims(shape))
+    if dtype.hasobject:
+        if dtype != np.dtype(object) or not isinstance(data, list) or len(data) != count:
+            raise TypeError(f"object array of shape {shape} without {count} listed items")
+    elif not isinstance(data, (bytes, bytearray, str)) or len(data) != count * dtype.itemsize:
+        raise TypeError(f"array data does not hold shape {shape} of {dtype}")
+
+
+class RestrictedUnpickler(pickle._Unpickler):
+    """Unpickle ``file`` (read from ``path``) admitting only ``ALLOWED`` (module docstring)."""
+
+    dispatch = dict(pickle._Unpickler.dispatch)
+
+    def __init__(self, file: io.BufferedIOBase, path: str):
+        super().__init__(file, encoding="latin1")  # latin1: py2-era numpy pickles
+        self._path = path
+
+    def find_class(self, module: str, name: str) -> Any:
+        if "." in name:
+            raise self._refuse(
+                f"refused to unpickle global {module}.{name}: a dotted name is never followed"
+            )
+        if (module, name) not in ALLOWED:
+            raise self._refuse(
+                f"refused to unpickle global {module}.{name}: a file handed to clad may hold "
+                "only numpy arrays and plain containers"
+            )
+        return ALLOWED[module, name]
+
+    def _refuse(self, problem: str) -> InputError:
+        return InputError(self._path, problem, FIELD)
+
+    def load_build(self) -> None:
+        state, inst = self.stack[-1], self.stack[-2]
+        if isinstance(inst, np.ndarray) and type(inst) is np.ndarray:
+            _check_array_state(state)
+        elif not isinstance(inst, (np.dtype, np.generic)):
+            raise self._refuse(f"refused BUILD of a {type(inst).__name__}")
+        super().load_build()
+
+    dispatch[pickle.BUILD[0]] = load_build
+
+    def _refused_opcode(self) -> None:
+        raise self._refuse("refused pickle opcode that builds arbitrary objects")
+
+    for _name, _code in _REFUSED_OPCODES.items():
+        dispatch[_code[0]] = _refused_opcode
+    del _name, _code
+
+
+def check_plain(path: str, obj: Any, budget: int) -> None:
+    """Every node of ``obj`` is a plain value, container or numpy array; at most ``budget``
+    nodes are visited (a pickle of ``budget`` bytes cannot hold more distinct objects)."""
+    stack, visited = [obj], 0
+    while stack:
+        node = stack.pop()
+        visited += 1
+        if visited > budget:
+            raise InputError(path, "more objects than the file can hold (shared references)", FIELD)
+        if type(node) is np.ndarray:
+            if node.dtype.hasobject:
+                stack.extend(node.ravel().tolist())
+        elif isinstance(node, dict):
+            stack.extend(node.keys())
+            stack.extend(node.values())
+        elif isinstance(node, _CONTAINERS):
+            stack.extend(node)
+        elif isinstance(node, type) or not isinstance(node, _LEAVES):
+            raise InputError(path, f"refused a {type(node).__name__} in a pickle", FIELD)
+
+
+def unpickle(path: str, file: io.BufferedIOBase, size: int) -> Any:
+    """The checked content of the pickle in ``file`` (``size`` bytes); one ``InputError`` for
+    anything refused, truncated or malformed."""
+    try:
+        obj = RestrictedUnpickler(file, path).load()
+    except InputError:
+        raise
+    except MemoryError:
+        raise InputError(
+            path, "pickle asks for more memory than this machine holds", FIELD
+        ) from None
+    except Exception as exc:  # a truncated or foreign file: many types, one line
+        text = " ".join(str(exc).split())[:200]
+        raise InputError(path, f"not a readable pickle ({type(exc).__name__}: {text})") from exc
+    check_plain(path, obj, size + 16)
+    return obj
