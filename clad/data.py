@@ -13,7 +13,6 @@ module reads the store through ``schemas`` only; it does not import ``pipeline``
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ import zarr.storage
 from clad.loader import BUFFER_CHUNKS, cut_batches, plan_buffers
 from clad.loader import make_loader as make_loader  # re-exported: callers import it from here
 from schemas import SCHEMA_VERSION, SPLITS, StoreError, layout
+from schemas.staleness import parse_manifest, stale_links
 from schemas.validate import validate_table
 
 
@@ -117,6 +117,7 @@ class WindowStore:
         self._arrays: dict[str, Any] = {}
         self._memory: dict[str, np.ndarray] = {}
         self._tables: dict[str, Any] = {}
+        self.stale: tuple[str, ...] = ()  # broken upstream links of these windows (when allowed)
 
     @classmethod
     def open(
@@ -126,10 +127,15 @@ class WindowStore:
         setting: str,
         horizon: int,
         memory_limit_bytes: int | None = None,
+        allow_stale: bool = False,
     ) -> WindowStore:
-        """Open (and load into memory when obs + text fit under ``memory_limit_bytes``)."""
+        """Open (and load into memory when obs + text fit under ``memory_limit_bytes``).
+
+        Windows built from upstream stages that changed since (``schemas.staleness``) are a
+        ``StoreError`` unless ``allow_stale``; ``ws.stale`` lists what is stale either way.
+        """
         ws = cls(str(store_url), dataset, setting, horizon)
-        digest = ws._committed_digest()
+        digest = ws._committed_digest(allow_stale)
         group = ws._handles()["group"]
         if group.attrs.get("digest") != digest:
             raise StoreError(
@@ -162,7 +168,7 @@ class WindowStore:
     def _where(self) -> str:
         return f"{self.store_url}/{self.group_path}"
 
-    def _committed_digest(self) -> str:
+    def _committed_digest(self, allow_stale: bool) -> str:
         fs, root = _fs(self.store_url)
         path = f"{root.rstrip('/')}/{self.dataset}/{layout.MANIFEST}"
         stage = f"materialise:{layout.windows_name(self.setting, self.horizon)}"
@@ -172,13 +178,23 @@ class WindowStore:
             )
         if not fs.exists(path):
             raise StoreError(path, f"dataset {self.dataset!r} is not in this store", "dataset")
-        stages = json.loads(fs.cat_file(path))["stages"]
+        stages = parse_manifest(fs.cat_file(path), path)
         if stage not in stages:
             hint = (
                 f"run clad-data windows --dataset {self.dataset} --setting {self.setting} "
                 f"--T {self.horizon} after features import"
             )
             raise StoreError(path, f"no materialised windows: {hint}", stage)
+        links = stale_links(stages, stage)
+        self.stale = tuple(str(link) for link in links)
+        if links and not allow_stale:
+            more = f" (and {len(links) - 1} more)" if len(links) > 1 else ""
+            raise StoreError(
+                path,
+                f"stale: {links[0]}{more}: re-run the stages clad-data validate names, "
+                "or train anyway with --allow-stale",
+                links[0].field,
+            )
         return stages[stage]["digest"]
 
     def _handles(self) -> dict[str, Any]:

@@ -174,7 +174,8 @@ class EvalWindows:
     def open(cls, store_url: str, dataset: str, setting: str, horizon: int, split: str):
         from clad.data import WindowStore
 
-        ws = WindowStore.open(store_url, dataset, setting, horizon)
+        # staleness is clad-train's gate (the checkpoint's store digest is checked against these)
+        ws = WindowStore.open(store_url, dataset, setting, horizon, allow_stale=True)
         indices = ws.split(split)
         if len(indices) == 0:
             raise StoreError(
@@ -305,6 +306,7 @@ def evaluate(config: EvalConfig, report: Callable[[str], None] = print) -> EvalR
     for horizon in horizons:
         windows = EvalWindows.open(store_url, dataset, setting, horizon, config.split)
         digests[horizon] = windows.store.meta.digest
+        notes += [f"T={horizon} windows are stale: {link}." for link in windows.store.stale]
         for run in (r for r in runs if r.horizon == horizon):
             notes += _check_fits(run, windows)
             results.append(run_result(run, windows, config, device))

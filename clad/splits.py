@@ -36,6 +36,7 @@ def open_windows(data: DataConfig) -> Any:
         data.setting,
         data.horizon,
         memory_limit_bytes=data.memory_limit_bytes or None,
+        allow_stale=data.allow_stale,
     )
 
 
