@@ -5,7 +5,10 @@ step decay, gradient clipping, bfloat16 autocast on CUDA, DDP under torchrun. Th
 also keeps an EMA of the weights, checks the EMA's validation SR (DDIM sampling on a fixed
 subset) and keeps the best as ``best.pt``. ``last.pt`` is written every ``checkpoint_every``
 steps and at each stage's end; a run started again on the same directory resumes from it.
-Batches are a pure function of (seed, stage, step), so a resumed run sees the data it would have.
+Batches are a pure function of (seed, stage, step), so a resumed run sees the data it would have;
+``last.pt`` keeps every rank's RNG state, so it draws the noise it would have too (``clad.ddp``),
+and ``metrics.jsonl`` is cut back to the checkpoint (``clad.resume``). A run directory holds one
+run: resuming with another config is refused unless forced (``clad.resume.check_resume``).
 
 Run directory: ``config.json``, ``metrics.jsonl``, ``checkpoints/{last,best}.pt``, ``run.json``.
 """
@@ -31,6 +34,7 @@ from clad.classifier import TaskClassifier
 from clad.config import ConfigError, DataDims, RunConfig, StageConfig, to_dict
 from clad.metrics import mean_accuracy, success_rate
 from clad.model import CLAD, parameter_count
+from clad.resume import check_resume, trim_metrics
 from clad.splits import TrainSplits, carve_splits, data_dims, open_windows
 from clad.train_parts import EMA, STAGES, MetricsLog, StepBatches, autocast, lr_factor
 from schemas import StoreError
@@ -59,6 +63,7 @@ class RunState:
     progress: dict[str, int]
     best: dict[str, float] = field(default_factory=dict)  # {"val_sr", "step"} of best.pt
     resume: dict[str, Any] = field(default_factory=dict)  # optimiser state of a stage under way
+    forced: list[str] = field(default_factory=list)  # what --force-resume let differ, so far
 
 
 # Each loss also returns detached scalar tensors to log. They become floats on logging steps
@@ -125,7 +130,7 @@ class Trainer:
             classifier=state.classifier,
             progress=state.progress,
             ema=state.ema.model if state.ema is not None else None,
-            training={**(training or {}), "best": dict(state.best)},
+            training={**(training or {}), "best": dict(state.best), "forced": state.forced},
         )
 
     def validate(self) -> dict[str, float]:
@@ -227,7 +232,8 @@ def _after_step(tr, stage, step, loss, extra, optimizer, scheduler, bar) -> None
         _validate_and_keep_best(tr, step)
     if step % train_cfg.checkpoint_every == 0 or step == total:
         # the optimiser state is kept at a stage's end too, so a run can be extended
-        tr.save(LAST, _training_state(stage, optimizer, scheduler))
+        rng = ddp.gather_rng_states(tr.ctx)  # every rank takes part
+        tr.save(LAST, _training_state(stage, optimizer, scheduler, rng))
         ddp.barrier(tr.ctx)
 
 
@@ -242,22 +248,29 @@ def _validate_and_keep_best(tr: Trainer, step: int) -> None:
         tr.save(BEST)
 
 
-def _training_state(stage: str, optimizer, scheduler) -> dict[str, Any]:
+def _training_state(stage: str, optimizer, scheduler, rng) -> dict[str, Any]:
     return {
         "stage": stage,
         "optimizer": optimizer.state_dict(),
         "scheduler": scheduler.state_dict(),
-        "rng_cpu": torch.get_rng_state(),
+        "rng": rng,  # one state per rank, in rank order
     }
 
 
 def train(
-    config: RunConfig, *, resume: bool = True, report: Callable[[str], None] = print
+    config: RunConfig,
+    *,
+    resume: bool = True,
+    force_resume: bool = False,
+    report: Callable[[str], None] = print,
 ) -> TrainResult:
-    """Train all stages of ``config`` into ``config.out_dir`` (resuming from ``last.pt``)."""
+    """Train all stages of ``config`` into ``config.out_dir`` (resuming from ``last.pt``).
+
+    ``force_resume`` resumes although training fields differ from the saved run's (recorded).
+    """
     ctx = ddp.setup(config.train.device)
     try:
-        tr = prepare(config, ctx, resume, report)
+        tr = prepare(config, ctx, resume, report, force_resume)
         for stage in STAGES:
             if stage == "vae" and tr.state.model.vae is None:
                 continue
@@ -270,7 +283,11 @@ def train(
 
 
 def prepare(
-    config: RunConfig, ctx: ddp.DistContext, resume: bool, report: Callable[[str], None]
+    config: RunConfig,
+    ctx: ddp.DistContext,
+    resume: bool,
+    report: Callable[[str], None],
+    force_resume: bool = False,
 ) -> Trainer:
     """Open the data, build or restore the modules, write ``config.json``, print the sizes."""
     torch.manual_seed(config.train.seed)
@@ -280,12 +297,15 @@ def prepare(
     if not config.out_dir:
         raise ConfigError("out_dir: a run needs a directory")
     run_dir = Path(config.out_dir)
-    state = _initial_state(config, dims, meta, run_dir / "checkpoints" / LAST, ctx, resume)
-    if "rng_cpu" not in state.resume or ctx.distributed:
-        torch.manual_seed(config.train.seed + 7919 * ctx.rank + sum(state.progress.values()))
+    state = _initial_state(config, dims, meta, run_dir, ctx, resume, force_resume)
+    if not _restore_rng(state.resume, ctx):  # a fresh run, or another number of ranks
+        ddp.seed_everything(config.train.seed + 7919 * ctx.rank + sum(state.progress.values()))
     if ctx.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(json.dumps(to_dict(config), indent=2) + "\n")
+        trim_metrics(run_dir / "metrics.jsonl", state.progress)
+        for line in ws.stale:
+            report(f"warning: training on a stale store (--allow-stale): {line}")
         report(
             _sizes_line(state) + f" | train {len(splits.train)} val {len(splits.val)} "
             f"windows ({splits.val_source} val)"
@@ -315,10 +335,12 @@ def _initial_state(
     config: RunConfig,
     dims: DataDims,
     meta: RunMeta,
-    last: Path,
+    run_dir: Path,
     ctx: ddp.DistContext,
     resume: bool,
+    force_resume: bool,
 ) -> RunState:
+    last = run_dir / "checkpoints" / LAST
     if last.is_file() and not resume:
         raise StoreError(
             last, "the run directory already has a checkpoint (resume it or pick --out)"
@@ -330,9 +352,7 @@ def _initial_state(
         model.to(ctx.device), classifier.to(ctx.device)
         return RunState(model, classifier, None, {})
     loaded = load_checkpoint(last, map_location=ctx.device, weights="raw")
-    for part in ("model", "data"):
-        if getattr(loaded.config, part) != getattr(config, part):
-            raise StoreError(last, f"was trained with another {part} config", field=part)
+    forced = check_resume(run_dir, last, loaded.config, config, force=force_resume)
     if loaded.meta.store_digest != meta.store_digest:
         raise StoreError(last, "was trained on another version of the store", "store_digest")
     ema = None
@@ -342,10 +362,17 @@ def _initial_state(
         )
         ema.model.load_state_dict(loaded.ema_state)
     training = loaded.training
-    if "rng_cpu" in training and not ctx.distributed:
-        torch.set_rng_state(training["rng_cpu"])
     best = training.get("best", {})
-    return RunState(loaded.model, loaded.classifier, ema, loaded.progress, best, training)
+    forced = [*training.get("forced", []), *forced]
+    return RunState(loaded.model, loaded.classifier, ema, loaded.progress, best, training, forced)
+
+
+def _restore_rng(training: dict[str, Any], ctx: ddp.DistContext) -> bool:
+    """Every rank takes back its RNG state from the checkpoint; False when it has none."""
+    if "rng_cpu" in training and not ctx.distributed:  # single-process, before per-rank states
+        torch.set_rng_state(training["rng_cpu"].cpu())
+        return True
+    return ddp.restore_rng_state(training.get("rng"), ctx)
 
 
 def _start_diffusion(tr: Trainer) -> None:
@@ -379,7 +406,12 @@ def _finish(tr: Trainer) -> TrainResult:
                 "val_subset": len(tr.splits.val_subset),
                 "val_source": tr.splits.val_source,
             },
-            "store": {"digest": tr.meta.store_digest, "schema_version": tr.meta.schema_version},
+            "store": {
+                "digest": tr.meta.store_digest,
+                "schema_version": tr.meta.schema_version,
+                "stale": list(tr.splits.ws.stale),  # trained anyway: data.allow_stale
+            },
+            "forced_resume": tr.state.forced,  # fields --force-resume let differ
             "world_size": tr.ctx.world_size,
             "device": str(tr.ctx.device),
         }

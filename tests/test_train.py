@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,12 +17,14 @@ from click.testing import CliRunner
 from materialise_helpers import DATASET
 from train_helpers import windows_store
 
+import clad.train
 from clad.checkpoint import load_checkpoint
 from clad.commands.train import train as train_command
 from clad.config import build_config
 from clad.data import WindowStore
 from clad.splits import carve_splits
 from clad.train import train
+from schemas import StoreError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,10 +97,127 @@ def test_interrupted_run_resumes_to_the_same_weights(store, tmp_path):
     assert steps == [2, 3, 4, 6]  # logged every 2 and at each stage end, never twice
 
 
+def _metrics(run: Path) -> list[dict]:
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in row.items() if k != "time"} for row in rows]
+
+
+class Crash(Exception):
+    pass
+
+
+def test_a_crash_mid_stage_resumes_with_the_log_of_an_uninterrupted_run(
+    store, tmp_path, monkeypatch
+):
+    whole = train(_config(store, tmp_path / "whole"), report=lambda _: None)
+    after_step = clad.train._after_step
+
+    def crash_after_diffusion_step_5(tr, stage, step, *args):
+        after_step(tr, stage, step, *args)
+        if (stage, step) == ("diffusion", 5):  # step 4 is logged, the checkpoint is at 3
+            raise Crash
+
+    monkeypatch.setattr(clad.train, "_after_step", crash_after_diffusion_step_5)
+    with pytest.raises(Crash):
+        train(_config(store, tmp_path / "cut"), report=lambda _: None)
+    monkeypatch.undo()
+    resumed = train(_config(store, tmp_path / "cut"), report=lambda _: None)
+    assert _metrics(tmp_path / "cut") == _metrics(tmp_path / "whole")
+    a = load_checkpoint(whole.last_checkpoint, weights="raw")
+    b = load_checkpoint(resumed.last_checkpoint, weights="raw")
+    for key, value in a.raw_state.items():
+        assert torch.equal(value, b.raw_state[key]), key
+
+
 def test_resume_refuses_another_model(store, tmp_path):
     train(_config(store, tmp_path / "r"), report=lambda _: None)
-    with pytest.raises(Exception, match=r"last.pt \[model\]: was trained with another model"):
+    with pytest.raises(
+        StoreError,
+        match=r"last.pt \[model\]: was trained with another model config: model.vae.latent "
+        r"\(8 → 4\); pick another --out",
+    ):
         train(_config(store, tmp_path / "r", "model.vae.latent=4"), report=lambda _: None)
+
+
+def test_resume_refuses_other_training_fields_unless_forced(store, tmp_path):
+    out = tmp_path / "r"
+    args = ["--store", store, "--dataset", DATASET, "--preset", "tiny", "--out", str(out),
+            "--device", "cpu", "--set", "train.diffusion.steps=3"]  # fmt: skip
+    assert CliRunner().invoke(train_command, [*args, "--seed", "1"]).exit_code == 0
+    saved = (out / "config.json").read_text()
+    result = CliRunner().invoke(train_command, [*args, "--seed", "2", "--set", "train.lr=x"])
+    assert result.exit_code == 1 and "train.lr: unknown field" in result.output
+    result = CliRunner().invoke(train_command, [*args, "--seed", "2", "--set", "train.vae.lr=0.01"])
+    assert result.exit_code == 1
+    assert result.output == (
+        f"Error: {out}/config.json: differs from the requested run in train.vae.lr (0.001 → "
+        "0.01), train.seed (1 → 2); use --force-resume or another --out\n"
+    )
+    assert (out / "config.json").read_text() == saved  # nothing rewritten
+    extended = CliRunner().invoke(train_command, [*args[:-2], "--seed", "1"])  # more steps: ok
+    assert extended.exit_code == 0, extended.output
+    forced = CliRunner().invoke(train_command, [*args[:-2], "--seed", "2", "--force-resume"])
+    assert forced.exit_code == 0, forced.output
+    assert json.loads((out / "config.json").read_text())["train"]["seed"] == 2
+    assert json.loads((out / "run.json").read_text())["forced_resume"] == ["train.seed (1 → 2)"]
+
+
+def _stale_copy(store: str, tmp_path: Path) -> Path:
+    """The store, with its features stage re-run since the windows were materialised."""
+    copy = tmp_path / "stale.zarr"
+    shutil.copytree(store, copy)
+    manifest = copy / DATASET / "manifest.json"
+    data = json.loads(manifest.read_text())
+    data["stages"]["features"]["digest"] = "f" * 64
+    manifest.write_text(json.dumps(data))
+    return copy
+
+
+def test_a_stale_store_is_refused_unless_allowed_and_then_recorded(store, tmp_path):
+    stale = _stale_copy(store, tmp_path)
+    out = tmp_path / "run"
+    args = ["--store", str(stale), "--dataset", DATASET, "--preset", "tiny", "--out", str(out),
+            "--device", "cpu"]  # fmt: skip
+    built_from = json.loads((Path(store) / DATASET / "manifest.json").read_text())["stages"]
+    result = CliRunner().invoke(train_command, args)
+    assert result.exit_code == 1 and not out.exists()
+    assert result.output == (
+        f"Error: {stale}/{DATASET}/manifest.json [stages.materialise:kepp_T3.upstream.features]: "
+        f"stale: stage 'materialise:kepp_T3' was built from features "
+        f"{built_from['features']['digest'][:12]}, now ffffffffffff: re-run the stages "
+        "clad-data validate names, or train anyway with --allow-stale\n"
+    )
+    result = CliRunner().invoke(train_command, [*args, "--allow-stale"])
+    assert result.exit_code == 0, result.output
+    assert "warning: training on a stale store" in result.output
+    assert json.loads((out / "config.json").read_text())["data"]["allow_stale"] is True
+    stale_links = json.loads((out / "run.json").read_text())["store"]["stale"]
+    assert len(stale_links) == 1 and "now ffffffffffff" in stale_links[0]
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [("train.batch_size=0", "train.batch_size: must be >= 1, got 0"),
+     ("train.log_every=0", "train.log_every: must be >= 1, got 0")],
+)  # fmt: skip
+def test_out_of_range_settings_are_one_line(store, tmp_path, setting, message):
+    args = ["--store", store, "--dataset", DATASET, "--preset", "tiny", "--out",
+            str(tmp_path / "run"), "--device", "cpu", "--set", setting]  # fmt: skip
+    result = CliRunner().invoke(train_command, args)
+    assert (result.exit_code, result.output) == (1, f"Error: {message}\n")
+
+
+def test_a_truncated_manifest_is_one_line(store, tmp_path):
+    copy = tmp_path / "cut.zarr"
+    shutil.copytree(store, copy)
+    manifest = copy / DATASET / "manifest.json"
+    manifest.write_text(manifest.read_text()[:100])
+    args = ["--store", str(copy), "--dataset", DATASET, "--preset", "tiny", "--out",
+            str(tmp_path / "run"), "--device", "cpu"]  # fmt: skip
+    result = CliRunner().invoke(train_command, args)
+    assert result.exit_code == 1
+    assert result.output.startswith(f"Error: {manifest} [stages]: unreadable manifest (")
+    assert len(result.output.splitlines()) == 1
 
 
 def test_store_val_is_used_only_when_asked(tmp_path):

@@ -67,6 +67,18 @@ from schemas.layout import DEFAULT_STORE, SETTINGS
     show_default=True,
     help="Continue from RUN_DIR/checkpoints/last.pt when it exists.",
 )
+@click.option(
+    "--force-resume",
+    is_flag=True,
+    help="Resume although training fields (seed, lr, ...) differ from the saved run's; "
+    "the differences are recorded in run.json.",
+)
+@click.option(
+    "--allow-stale",
+    is_flag=True,
+    help="Train on windows whose upstream stages changed since (clad-data validate: stale); "
+    "recorded as data.allow_stale and in run.json.",
+)
 def train(
     store_url: str,
     dataset: str,
@@ -80,6 +92,8 @@ def train(
     compile_: bool | None,
     seed: int | None,
     resume: bool,
+    force_resume: bool,
+    allow_stale: bool,
 ) -> None:
     """Train the VAE, the task classifier and the diffusion planner on a store's windows.
 
@@ -89,6 +103,8 @@ def train(
     (CLAD on visual observations only) or =language (the VAE on language only); --preset
     pdpp is the PDPP baseline. Multi-GPU: launch with torchrun (only rank 0 writes and
     prints). Writes RUN_DIR/{config.json, metrics.jsonl, run.json, checkpoints/{last,best}.pt}.
+    Run again on RUN_DIR, it resumes (more steps extend it; other changes need --force-resume);
+    a store that clad-data validate reports stale is refused unless --allow-stale.
 
     \b
     Example:
@@ -106,6 +122,8 @@ def train(
     base: dict = {
         "data": {"store": store_url, "dataset": dataset, "setting": setting, "horizon": horizon}
     }
+    if allow_stale:
+        base["data"]["allow_stale"] = True
     if out_dir:
         base["out_dir"] = out_dir
     train_options = {"device": device, "compile": compile_, "seed": seed}
@@ -116,7 +134,7 @@ def train(
             config = replace(config, out_dir=f"runs/{dataset}_{setting}_T{horizon}_{preset}")
         from clad.train import train as run_training
 
-        result = run_training(config, resume=resume, report=click.echo)
+        result = run_training(config, resume=resume, force_resume=force_resume, report=click.echo)
     except (ConfigError, CladDataError) as exc:
         raise click.ClickException(str(exc)) from exc
     if result.is_main:  # under torchrun only rank 0 reports

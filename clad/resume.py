@@ -1,0 +1,127 @@
+"""What a resumed run must match, and what it trims: the saved config and ``metrics.jsonl``.
+
+A run directory holds one run. Started again, it resumes from ``checkpoints/last.pt`` only when
+the requested config equals the saved one field by field, apart from the fields that do not change
+what was computed up to the checkpoint (``RESUMABLE``: more steps extend a run; the device, the
+store's location). Model and data fields never differ (the weights and the splits follow them);
+any other training field (seed, lr, batch size, ...) differs only with ``force``, and the
+differences are then recorded in the checkpoints and ``run.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from clad.config import ConfigError, RunConfig, from_dict, to_dict
+from schemas import StoreError
+
+RESUMABLE = frozenset(
+    {
+        "out_dir",
+        "train.device",
+        "train.compile",
+        "train.vae.steps",
+        "train.classifier.steps",
+        "train.diffusion.steps",
+        "data.store",
+        "data.memory_limit_bytes",
+        "data.allow_stale",  # the store's staleness is checked again on every start
+    }
+)
+FIXED = ("model.", "data.")  # never forced: the checkpoint's weights and splits depend on them
+
+
+@dataclass(frozen=True)
+class Difference:
+    field: str  # dotted, as in --set
+    saved: Any
+    requested: Any
+
+    def __str__(self) -> str:
+        return f"{self.field} ({json.dumps(self.saved)} → {json.dumps(self.requested)})"
+
+
+def differences(saved: RunConfig, requested: RunConfig) -> list[Difference]:
+    """The fields (outside ``RESUMABLE``) whose values differ, in config order."""
+    old, new = _flat(to_dict(saved)), _flat(to_dict(requested))
+    return [
+        Difference(key, old.get(key), new.get(key))
+        for key in dict.fromkeys([*old, *new])
+        if key not in RESUMABLE and old.get(key) != new.get(key)
+    ]
+
+
+def _flat(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def _listing(found: list[Difference]) -> str:
+    return ", ".join(str(d) for d in found)
+
+
+def check_resume(
+    run_dir: Path, last: Path, trained: RunConfig, requested: RunConfig, force: bool
+) -> list[str]:
+    """Refuse to resume ``last`` (trained with ``trained``) as ``requested``; with ``force``,
+    return the training fields that differ from the saved ``config.json``."""
+    fixed = [d for d in differences(trained, requested) if d.field.startswith(FIXED)]
+    if fixed:
+        part = fixed[0].field.split(".")[0]
+        raise StoreError(
+            last,
+            f"was trained with another {part} config: {_listing(fixed)}; pick another --out",
+            field=part,
+        )
+    where, saved = _saved_config(run_dir / "config.json", last, trained)
+    found = [d for d in differences(saved, requested) if not d.field.startswith(FIXED)]
+    if found and not force:
+        raise StoreError(
+            where,
+            f"differs from the requested run in {_listing(found)}; "
+            "use --force-resume or another --out",
+        )
+    return [str(d) for d in found]
+
+
+def _saved_config(path: Path, last: Path, trained: RunConfig) -> tuple[Path, RunConfig]:
+    """``config.json`` when it reads as a config, else the checkpoint's own."""
+    try:
+        return path, from_dict(RunConfig, json.loads(path.read_text()))
+    except (OSError, ValueError, ConfigError, AttributeError):
+        return last, trained
+
+
+def trim_metrics(path: Path, progress: Mapping[str, int]) -> None:
+    """Keep the records up to ``progress`` (the checkpoint resumed from), so the log reads as
+    the uninterrupted run's: a killed run's rows past its checkpoint are logged again.
+
+    Validation rows count as diffusion steps; with no progress the log starts empty.
+    """
+    if not path.is_file():
+        return
+    kept = [line for line in path.read_text().splitlines() if _before(line, progress)]
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(f"{line}\n" for line in kept))
+    os.replace(tmp, path)
+
+
+def _before(line: str, progress: Mapping[str, int]) -> bool:
+    try:
+        record = json.loads(line)
+    except ValueError:  # a line cut short by the kill
+        return False
+    if not isinstance(record, dict) or not isinstance(record.get("step"), int):
+        return False
+    stage = "diffusion" if record.get("stage") == "val" else record.get("stage")
+    return record["step"] <= progress.get(stage, 0)
