@@ -6,6 +6,12 @@ item (that is what makes ``kill -9`` resumable). Local threads and processes use
 ``concurrent.futures`` (what dask's own local schedulers use underneath); ``distributed`` uses a
 ``dask.distributed.Client``, on the cluster at ``address`` or on a ``LocalCluster`` it starts.
 Every work item must own whole output regions: the runner never splits or merges items.
+
+Faults: a task whose worker dies is retried, ``MAX_RETRIES`` times (dask.distributed does this
+itself, ``distributed.scheduler.allowed-failures``; for ``processes``, a killed pool child
+breaks the whole pool, so the runner starts a new pool and resubmits the tasks not yet done).
+Beyond that, or when the dask scheduler is lost, ``SchedulerError`` says in one line what
+failed and that a re-run resumes (stages record progress after every item).
 """
 
 from __future__ import annotations
@@ -13,12 +19,28 @@ from __future__ import annotations
 import multiprocessing
 import os
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures import (
+    CancelledError,
+    Executor,
+    Future,
+    ProcessPoolExecutor,
+    ThreadPoolExecutor,
+    as_completed,
+)
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from schemas import CladDataError
+
 SCHEDULERS = ("threads", "processes", "distributed")
+MAX_RETRIES = 3  # times a lost task is resubmitted (distributed's allowed-failures default)
+RESUMES = "re-run the command: it resumes from the last recorded item"
+
+
+class SchedulerError(CladDataError):
+    """Tasks could not run: the dask scheduler was lost, or workers kept dying."""
 
 
 @dataclass(frozen=True)
@@ -48,33 +70,95 @@ class SchedulerConfig:
 
 
 class Runner:
-    """Runs ``fn`` over work items and yields results in completion order."""
+    """Runs ``fn`` over work items and yields results in completion order.
 
-    def __init__(self, executor: Executor | None = None, client: Any = None):
-        self._executor = executor
+    ``make_executor`` (processes) builds a fresh pool when a dead child has broken the current
+    one; ``client`` is a ``dask.distributed.Client`` at ``address``.
+    """
+
+    def __init__(
+        self,
+        executor: Executor | None = None,
+        client: Any = None,
+        make_executor: Callable[[], Executor] | None = None,
+        address: str = "dask scheduler",
+    ):
+        self._make_executor = make_executor
+        self._executor = executor if executor is not None or not make_executor else make_executor()
         self._client = client
+        self._address = address
+        self.restarts = 0  # pools rebuilt after a child died
 
     def map_unordered(self, fn: Callable[..., Any], items: Sequence[Any], *args: Any) -> Iterator:
         """``fn(item, *args)`` for every item; yields each result as soon as it is ready."""
         if not items:
             return
         if self._client is not None:
-            from distributed import as_completed as dask_completed
+            yield from self._map_client(fn, items, args)
+        else:
+            yield from self._map_pool(fn, items, args)
 
-            futures = self._client.map(fn, items, *[[a] * len(items) for a in args], pure=False)
+    def _map_pool(self, fn: Callable[..., Any], items: Sequence[Any], args: tuple) -> Iterator:
+        pending = dict(enumerate(items))
+        for attempt in range(MAX_RETRIES + 1):
+            futures = {self._executor.submit(fn, item, *args): i for i, item in pending.items()}
             try:
-                for future in dask_completed(futures):
-                    yield future.result()
+                for future in as_completed(futures):
+                    result = future.result()
+                    del pending[futures[future]]
+                    yield result
+                return
+            except BrokenProcessPool:
+                yield from _harvest(futures, pending)  # tasks that finished before the break
+                if self._make_executor is None or attempt == MAX_RETRIES:
+                    raise SchedulerError(
+                        "--scheduler processes",
+                        f"a worker process died {attempt + 1} times (killed, or out of "
+                        f"memory); {len(pending)} tasks not done; {RESUMES}",
+                    ) from None
+                self._restart_pool()
             finally:
-                self._client.cancel(futures)
-            return
-        futures = [self._executor.submit(fn, item, *args) for item in items]
+                for future in futures:
+                    future.cancel()
+
+    def _restart_pool(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
+        self._executor = self._make_executor()
+        self.restarts += 1
+
+    def _map_client(self, fn: Callable[..., Any], items: Sequence[Any], args: tuple) -> Iterator:
+        from distributed import as_completed as dask_completed
+        from distributed.comm.core import CommClosedError
+        from distributed.scheduler import KilledWorker
+
+        futures = self._client.map(fn, items, *[[a] * len(items) for a in args], pure=False)
         try:
-            for future in as_completed(futures):
+            for future in dask_completed(futures):
                 yield future.result()
+        except KilledWorker as exc:
+            raise SchedulerError(
+                self._address, f"a task lost its worker too often ({exc}); {RESUMES}"
+            ) from None
+        except (CommClosedError, CancelledError, TimeoutError) as exc:
+            raise SchedulerError(
+                self._address,
+                f"lost the dask scheduler ({type(exc).__name__}); start it again, then {RESUMES}",
+            ) from None
         finally:
-            for future in futures:
-                future.cancel()
+            self._client.cancel(futures)
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _harvest(futures: dict[Future, int], pending: dict[int, Any]) -> Iterator:
+    """Results of the futures that completed before the pool broke (dropped from pending)."""
+    for future, index in futures.items():
+        finished = future.done() and not future.cancelled() and future.exception() is None
+        if finished and index in pending:
+            del pending[index]
+            yield future.result()
 
 
 @contextmanager
@@ -86,11 +170,16 @@ def runner(config: SchedulerConfig) -> Iterator[Runner]:
     elif config.kind == "processes":
         # spawn, not fork: the parent holds zarr's event-loop thread, which fork would copy
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(config.n_workers, mp_context=context) as pool:
-            yield Runner(executor=pool)
+        pool = Runner(
+            make_executor=lambda: ProcessPoolExecutor(config.n_workers, mp_context=context)
+        )
+        try:
+            yield pool
+        finally:
+            pool.close()
     else:
         with _client(config) as client:
-            yield Runner(client=client)
+            yield Runner(client=client, address=config.address or "local dask cluster")
 
 
 @contextmanager

@@ -6,6 +6,8 @@ real files through its real writers.
 
 from __future__ import annotations
 
+import hashlib
+import os
 import uuid
 from pathlib import Path
 
@@ -160,3 +162,112 @@ def test_an_unknown_text_encoder_fails_before_any_window_is_written(sim, tmp_pat
     assert result.exit_code == 1
     assert result.output.strip().endswith("[text]: no text:nope stage (present: sim)")
     assert not Store(url).has_table("crosstask", "windows_pdpp_T3")
+
+
+def snapshot(root: Path) -> dict[str, str]:
+    """sha256 of every file under the store."""
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def one_line_failure(result) -> str:
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+def test_windows_after_a_changed_reingest_says_features_are_stale_and_touches_nothing(
+    sim, tmp_path
+):
+    url = str(tmp_path / "s.zarr")
+    build(sim, url)
+    reingest = [*stage_args(sim)["ingest"][:4], "--split", "random:0.6:3"]
+    assert run(reingest, url).exit_code == 0
+    before = snapshot(tmp_path / "s.zarr")
+    line = one_line_failure(run(stage_args(sim)["windows"], url))
+    assert "[features]: features is stale: its ingest stage has changed since" in line
+    assert "re-run clad-data features import" in line
+    assert snapshot(tmp_path / "s.zarr") == before
+
+
+def test_no_train_windows_fails_before_any_window_is_written(sim, tmp_path):
+    all_test = tmp_path / "all_test.txt"
+    lines = (sim / "split.txt").read_text().splitlines()
+    all_test.write_text("\n".join(line.replace(",train", ",test") for line in lines) + "\n")
+    url = str(tmp_path / "s.zarr")
+    ingest = [*stage_args(sim)["ingest"][:4], "--split", str(all_test)]
+    assert run(ingest, url).exit_code == 0
+    build(sim, url, stages=("features", "text"))
+    before = snapshot(tmp_path / "s.zarr")
+    line = one_line_failure(run(stage_args(sim)["windows"], url))
+    assert line.endswith(
+        "windows_pdpp_T3.parquet [split]: no train windows to fit the min-max scaling on"
+    )
+    assert snapshot(tmp_path / "s.zarr") == before
+
+
+def test_a_truncated_steps_table_is_one_line_in_validate_and_windows(sim, tmp_path):
+    url = str(tmp_path / "s.zarr")
+    build(sim, url, stages=("ingest", "features"))
+    steps = tmp_path / "s.zarr/crosstask/tables/steps.parquet"
+    steps.write_bytes(steps.read_bytes()[: steps.stat().st_size // 2])
+    line = one_line_failure(run(stage_args(sim)["windows"], url))
+    assert "steps.parquet: unreadable Parquet file" in line
+    checked = run(["validate"], url)
+    assert checked.exit_code == 1 and "Traceback" not in checked.output
+    assert "steps.parquet: unreadable Parquet file" in checked.output
+
+
+def test_a_store_path_that_is_a_file_is_one_line(sim, tmp_path):
+    path = tmp_path / "s.zarr"
+    path.write_text("a file")
+    line = one_line_failure(run(stage_args(sim)["ingest"], str(path)))
+    assert line.endswith("s.zarr [--store]: is a file, not a store directory")
+    assert path.read_text() == "a file"
+
+
+@pytest.mark.parametrize("command", ["ingest", "features", "windows"])
+def test_a_read_only_store_is_one_line_and_untouched(sim, tmp_path, monkeypatch, command):
+    """``os.access`` says read-only (as on a read-only mount; root ignores chmod)."""
+    root = tmp_path / "s.zarr"
+    root.mkdir()
+    build(sim, str(root), stages=() if command == "ingest" else ("ingest", "features", "text"))
+    if command == "features":  # a changed import, so the stage has work to do
+        run([*stage_args(sim)["features"], "--chunk-frames", "4", "--shard-frames", "8"], str(root))
+    before = snapshot(root)
+    real_access = os.access
+
+    def access(path, mode, **kwargs):
+        inside = Path(path).resolve().is_relative_to(root.resolve())
+        return not (inside and mode & os.W_OK) and real_access(path, mode, **kwargs)
+
+    monkeypatch.setattr(os, "access", access)
+    line = one_line_failure(run(stage_args(sim)[command], str(root)))
+    assert "[--store]: not writable (a read-only store?)" in line
+    assert snapshot(root) == before
+
+
+def test_an_os_error_while_writing_is_one_line(sim, tmp_path, monkeypatch):
+    import pyarrow.parquet as pq
+
+    def denied(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "s.zarr/x.parquet"))
+
+    monkeypatch.setattr(pq, "write_table", denied)
+    line = one_line_failure(run(stage_args(sim)["ingest"], str(tmp_path / "s.zarr")))
+    assert line.endswith("x.parquet: not writable (Permission denied)")
+
+
+def test_a_second_writer_refuses_in_one_line_and_wait_is_accepted(sim, tmp_path):
+    url = str(tmp_path / "s.zarr")
+    build(sim, url)
+    with Store(url).writing("crosstask", "text:sim"):
+        line = one_line_failure(run(stage_args(sim)["windows"], url))
+        assert "[lock]: another writer holds the lock: pid" in line and "stage text:sim" in line
+        waited = run([*stage_args(sim)["windows"], "--wait", "0.2"], url)
+        assert "after waiting 0.2 s" in one_line_failure(waited)
+    assert run([*stage_args(sim)["windows"], "--wait", "5"], url).exit_code == 0
