@@ -130,8 +130,11 @@ def load_features(value: np.ndarray | str | os.PathLike[str], m_frames: int, obs
             raise InputError(path, "no such file", "observation")
         try:
             loaded = np.load(path, allow_pickle=False)  # never unpickle a file handed to us
-        except ValueError as exc:
-            raise InputError(path, f"not a plain .npy/.npz array ({exc})", "observation") from exc
+        except (ValueError, EOFError, OSError, MemoryError) as exc:  # cut short, absurd shape
+            reason = str(exc) or type(exc).__name__
+            raise InputError(
+                path, f"not a plain .npy/.npz array ({reason})", "observation"
+            ) from exc
         if isinstance(loaded, np.lib.npyio.NpzFile):
             with loaded:
                 if len(loaded.files) != 1:
@@ -146,6 +149,17 @@ def load_features(value: np.ndarray | str | os.PathLike[str], m_frames: int, obs
         where, f"shape {array.shape}: expected [{obs_dim}] or [{m_frames}, {obs_dim // m_frames}]",
         "observation",
     )  # fmt: skip
+
+
+def check_finite(obs: np.ndarray, where: object, which: str) -> np.ndarray:
+    """``obs`` when every value is finite; a NaN or inf would still give a plan, a wrong one."""
+    bad = ~np.isfinite(obs)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise InputError(
+            where, f"{int(bad.sum())} of {obs.size} values are NaN or inf (first: {first})", which
+        )
+    return obs
 
 
 @dataclass(frozen=True)
@@ -302,7 +316,9 @@ class Planner:
         if not isinstance(value, np.ndarray) and paths is None:
             paths = [Path(v) for v in value]
         if paths is None or (len(paths) == 1 and paths[0].suffix.lower() in FEATURE_SUFFIXES):
-            return load_features(value if paths is None else paths[0], self.m_frames, dims.obs_dim)
+            source = value if paths is None else paths[0]
+            obs = load_features(source, self.m_frames, dims.obs_dim)
+            return check_finite(obs, "array" if paths is None else paths[0], which)
         if self._encoder is None:
             self._encoder = build_encoder(
                 self.visual_encoder, self.encoder_weights, self.device, paths[0]
@@ -313,7 +329,7 @@ class Planner:
             raise InputError(
                 paths[0], f"encoded to {obs.shape[0]} dims, the model reads {dims.obs_dim}", which
             )
-        return obs
+        return check_finite(obs, paths[0], which)
 
     @torch.no_grad()
     def plan(

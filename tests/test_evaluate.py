@@ -101,6 +101,20 @@ def test_user_errors_are_one_line(tiny, tmp_path):
     assert "Traceback" not in result.output and not (tmp_path / "eval").exists()
 
 
+def test_a_checkpoint_missing_a_tensor_is_one_line(tiny, tmp_path):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    source = tiny.runs["CLAD", 3] / "checkpoints" / "best.pt"
+    payload = torch.load(source, weights_only=True)
+    del payload["classifier"]["head.weight"]
+    torch.save(payload, run / "checkpoints" / "best.pt")
+    result = CliRunner().invoke(eval_command, ["--run", str(run), "--device", "cpu"])
+    assert result.exit_code == 1
+    assert result.output == (
+        f"Error: {run / 'checkpoints' / 'best.pt'} [classifier.head.weight]: missing tensor\n"
+    )
+
+
 def test_parse_horizons_and_sampler():
     assert parse_horizons(("3", "5-6")) == (3, 5, 6) and parse_horizons(("3,4",)) == (3, 4)
     assert SamplerSpec.parse("ddpm").label(200) == "ddpm:200"

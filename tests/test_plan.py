@@ -141,3 +141,44 @@ def test_a_store_without_the_text_array_is_named(run, obs_files, tmp_path):
     result = CliRunner().invoke(plan_command, args)
     assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
     assert "x.zarr/" in result.output and "no such text array" in result.output
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_nan_or_inf_observations_are_refused_naming_the_input(run, obs_files, tmp_path, bad):
+    goal = np.load(obs_files[1])
+    goal[1, 2] = bad
+    np.save(tmp_path / "goal_bad.npy", goal)
+    args = ["--run", str(run), "--start", str(obs_files[0]), "--goal", str(tmp_path / "goal_bad.npy"),
+            "--start-text", "step 1", "--goal-text", "step 3", "--device", "cpu"]  # fmt: skip
+    result = CliRunner().invoke(plan_command, args)
+    assert result.exit_code == 1
+    assert result.output == (
+        f"Error: {tmp_path / 'goal_bad.npy'} [goal]: 1 of 24 values are NaN or inf (first: 10)\n"
+    )
+    planner = Planner.from_checkpoint(run, device="cpu")
+    with pytest.raises(InputError, match=r"array \[start\]: 1 of 24 values are NaN or inf"):
+        planner.plan(goal, np.load(obs_files[0]), "step 1", "step 3")
+
+
+def test_a_truncated_npy_is_one_line(run, obs_files, tmp_path):
+    cut = tmp_path / "cut.npy"
+    cut.write_bytes(obs_files[0].read_bytes()[:-7])
+    args = ["--run", str(run), "--start", str(cut), "--goal", str(obs_files[1]),
+            "--start-text", "step 1", "--goal-text", "step 3", "--device", "cpu"]  # fmt: skip
+    result = CliRunner().invoke(plan_command, args)
+    assert result.exit_code == 1 and len(result.output.splitlines()) == 1
+    assert result.output.startswith(f"Error: {cut} [observation]: not a plain .npy/.npz array (")
+
+
+def test_a_checkpoint_with_a_wrong_shape_is_one_line(run, obs_files, tmp_path):
+    payload = torch.load(run / "checkpoints" / "best.pt", weights_only=True)
+    payload["ema"]["unet.final.1.weight"] = torch.zeros(2, 2, 2)
+    torch.save(payload, tmp_path / "edited.pt")
+    args = ["--run", str(tmp_path / "edited.pt"), "--start", str(obs_files[0]),
+            "--goal", str(obs_files[1]), "--start-text", "step 1", "--goal-text", "step 3",
+            "--device", "cpu"]  # fmt: skip
+    result = CliRunner().invoke(plan_command, args)
+    assert result.exit_code == 1
+    assert result.output.startswith(
+        f"Error: {tmp_path / 'edited.pt'} [ema.unet.final.1.weight]: shape [2, 2, 2], the run's "
+    )
