@@ -187,7 +187,13 @@ def _client(config: SchedulerConfig) -> Iterator[Any]:
     from distributed import Client, LocalCluster
 
     if config.address is not None:
-        with Client(config.address) as client:
+        try:
+            client = Client(config.address)
+        except (OSError, TimeoutError) as exc:
+            raise SchedulerError(
+                config.address, f"cannot reach the dask scheduler ({exc}); start it, then re-run"
+            ) from None
+        with client:
             yield client
         return
     cluster = LocalCluster(
