@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+from pathlib import Path
+
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -261,3 +264,56 @@ def test_each_window_check_fires_on_its_break(store, case):
     breaks(store)
     messages = _messages(store)
     assert any(expected in m for m in messages), messages
+
+
+def _shard_files(store: Store) -> list:
+    return sorted(p for p in Path(store.root, "toy", "features", "c").rglob("*") if p.is_file())
+
+
+def test_the_manifest_records_every_shards_checksum(store):
+    checksums = store.manifest("toy")["features"]["checksums"]
+    assert sorted(checksums) == [f"features/c/{i}/0" for i in range(3)]  # 44 rows, 16 a shard
+    assert len(_shard_files(store)) == 3 and all(len(v) == 64 for v in checksums.values())
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip"])
+def test_a_truncated_or_altered_shard_is_reported_and_quick_skips_it(store, damage):
+    shard = _shard_files(store)[1]
+    data = shard.read_bytes()
+    if damage == "truncate":
+        shard.write_bytes(data[: len(data) // 2])
+    else:
+        shard.write_bytes(data[:10] + bytes([data[10] ^ 1]) + data[11:])
+    (message,) = _messages(store)
+    assert message == (
+        f"{store.path('toy', 'features/c/1/0')} [stages.features.checksums]: truncated or "
+        "altered: its checksum differs from the manifest's; re-run clad-data features import "
+        "--force (or features encode)"
+    )
+    assert validate_store(store, quick=True) == []
+    cli = CliRunner().invoke(main, ["validate", "--store", store.root])
+    assert cli.exit_code == 1 and "features/c/1/0" in cli.output
+    assert CliRunner().invoke(main, ["validate", "--quick", "--store", store.root]).exit_code == 0
+
+
+def test_import_force_rewrites_a_damaged_shard(store, tmp_path):
+    shard = _shard_files(store)[0]
+    shard.write_bytes(shard.read_bytes()[:100])
+    config = ImportConfig(
+        "toy", tmp_path / "feat", chunk_frames=4, shard_frames=16, allow_missing=True
+    )
+    assert import_features(store, config).skipped  # up to date by its digest
+    assert _messages(store)
+    assert not import_features(store, replace(config, force=True)).skipped
+    assert _messages(store) == []
+
+
+def test_an_altered_materialised_array_is_reported(store):
+    where = _with_windows(store)
+    stage = store.manifest("toy")["materialise:pdpp_T3"]
+    assert {f"windows/pdpp_T3/{a}" for a in ("obs", "split", "obs_min")} <= set(stage["checksums"])
+    obs = store.group("toy")[layout.window_group("pdpp", 3)]["obs"]
+    obs[0] = obs[0] + 1
+    (message,) = _messages(store)
+    assert message.startswith(f"{where}/obs [stages.materialise:pdpp_T3.checksums]: truncated")
+    assert message.endswith("re-run clad-data windows --force")
