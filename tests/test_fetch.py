@@ -132,6 +132,20 @@ def test_checksum_mismatch_names_the_artifact_and_both_hashes(tmp_path, served):
     assert not (other / "toy" / "toy_release").exists()
 
 
+def test_a_zip_slip_archive_is_refused_and_not_recorded(tmp_path, served):
+    server, registry = served
+    server.files["toy.zip"] = make_zip({"fine.txt": b"ok", "../../evil.txt": b"pwned"})
+    result = _cli("toy", "--to", str(tmp_path / "raw"), "--registry", str(registry))
+    assert result.exit_code == 1
+    assert result.output.strip().splitlines()[-1] == (
+        "Error: toy/release: member '../../evil.txt' points outside the target (zip-slip)"
+    )
+    assert not (tmp_path / "evil.txt").exists() and not (tmp_path / "raw" / "evil.txt").exists()
+    assert not (tmp_path / "raw" / "toy" / "fine.txt").exists()
+    assert not (tmp_path / "raw" / "clad-sources.lock").exists()
+    assert not (tmp_path / "raw" / "downloads" / "toy.zip").exists()
+
+
 def test_404_on_every_url_is_one_line_naming_the_artifact(tmp_path, loopback):
     server = loopback
     registry = toy_registry(tmp_path, {"toy.zip": [server.url("gone.zip")]})

@@ -97,15 +97,27 @@ def _fetch_one(artifact: Artifact, config: FetchConfig, lock: LockFile, say) -> 
     if done is not None and (expected is None or done == expected):
         return ArtifactResult(artifact.key, "up to date", "", done, False)
     path, origin, state = _obtain(artifact, config, say)
-    sha256, recorded = _verify(artifact, path, origin, lock, state == "downloaded")
+    downloaded = state == "downloaded"
+    sha256, first = _verify(artifact, path, origin, lock, downloaded)
+    try:
+        _unpack(artifact, path, config, say)
+    except Exception:
+        if downloaded:  # refused bytes must not be reused by a re-run
+            path.unlink(missing_ok=True)
+        raise
+    if first is not None:  # recorded only once the artifact was verified and unpacked
+        lock.record(artifact.key, first)
+    _write_marker(config.dataset_dir, artifact.name, sha256)
+    return ArtifactResult(artifact.key, state, origin, sha256, first is not None)
+
+
+def _unpack(artifact: Artifact, path: Path, config: FetchConfig, say) -> None:
     if artifact.kind == "file":
         _place_file(path, config.dataset_dir / artifact.file)
-    else:
-        _check_magic(artifact, path)
-        say(f"{artifact.key}: extracting {path.name} into {config.dataset_dir}")
-        extract(path, artifact.kind, config.dataset_dir, artifact.key, config.limits)
-    _write_marker(config.dataset_dir, artifact.name, sha256)
-    return ArtifactResult(artifact.key, state, origin, sha256, recorded)
+        return
+    _check_magic(artifact, path)
+    say(f"{artifact.key}: extracting {path.name} into {config.dataset_dir}")
+    extract(path, artifact.kind, config.dataset_dir, artifact.key, config.limits)
 
 
 def _obtain(artifact: Artifact, config: FetchConfig, say) -> tuple[Path, str, str]:
@@ -143,8 +155,8 @@ def find_local(name: str, sources: Sequence[Path]) -> Path | None:
 
 def _verify(
     artifact: Artifact, path: Path, origin: str, lock: LockFile, downloaded: bool
-) -> tuple[str, bool]:
-    """Check size and sha256 against the registry, else the lock; record a first sighting."""
+) -> tuple[str, LockEntry | None]:
+    """Check size and sha256 against the registry, else the lock; the entry of a first sighting."""
     import pooch
 
     entry = lock.get(artifact.key)
@@ -161,11 +173,10 @@ def _verify(
         if downloaded:  # untrusted bytes: do not keep them where a re-run would reuse them
             path.unlink(missing_ok=True)
         raise
-    if entry is None:
-        url = origin if downloaded else f"file:{path.name}"
-        lock.record(artifact.key, LockEntry(artifact.file, path.stat().st_size, actual, url))
-        return actual, True
-    return actual, False
+    if entry is not None:
+        return actual, None
+    url = origin if downloaded else f"file:{path.name}"
+    return actual, LockEntry(artifact.file, path.stat().st_size, actual, url)
 
 
 def _check_magic(artifact: Artifact, path: Path) -> None:
