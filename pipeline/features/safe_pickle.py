@@ -50,6 +50,10 @@ class _NdarrayClass:
         return "numpy.ndarray"
 
 
+class Refused(TypeError):
+    """A call or state that no array file needs (raised inside the unpickler)."""
+
+
 NDARRAY = _NdarrayClass()
 _real_reconstruct = _numpy_core("multiarray", "_reconstruct")
 
@@ -57,23 +61,23 @@ _real_reconstruct = _numpy_core("multiarray", "_reconstruct")
 def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
     """numpy's ``_reconstruct(ndarray, (0,), b'b')``: an empty array that ``BUILD`` fills."""
     if subtype is not NDARRAY:
-        raise TypeError(f"_reconstruct of {subtype!r}, expected numpy.ndarray")
+        raise Refused(f"_reconstruct of {subtype!r}, expected numpy.ndarray")
     if not isinstance(shape, tuple) or math.prod(_dims(shape)) != 0:
-        raise TypeError(f"_reconstruct shape {shape!r}: numpy writes an empty placeholder")
+        raise Refused(f"_reconstruct shape {shape!r}: numpy writes an empty placeholder")
     return _real_reconstruct(np.ndarray, shape, dtype)
 
 
 def _encode(text: Any, encoding: Any = "utf-8") -> bytes:
     """``_codecs.encode(str, 'latin1')``: how protocols 0-2 spell a ``bytes`` object."""
     if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
-        raise TypeError(f"_codecs.encode({type(text).__name__}, {encoding!r}) is not bytes")
+        raise Refused(f"_codecs.encode({type(text).__name__}, {encoding!r}): not a bytes object")
     return text.encode("latin1")
 
 
 def _bytearray(*args: Any) -> bytearray:
     """``bytearray(bytes)`` or ``bytearray(str, encoding)``; never ``bytearray(size)``."""
     if not args or not isinstance(args[0], (bytes, str)):
-        raise TypeError("bytearray of something other than bytes")
+        raise Refused("bytearray of something other than bytes (a size?)")
     return bytearray(*args)
 
 
@@ -118,23 +122,23 @@ _CONTAINERS = (dict, list, tuple, set, frozenset)
 
 def _dims(shape: tuple) -> tuple[int, ...]:
     if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
-        raise TypeError(f"shape {shape!r} is not a tuple of sizes")
+        raise Refused(f"shape {shape!r} is not a tuple of sizes")
     return shape
 
 
 def _check_array_state(state: Any) -> None:
     """``ndarray.__setstate__``'s argument must carry exactly the data its shape claims."""
     if not isinstance(state, tuple) or len(state) not in (4, 5):
-        raise TypeError("array state is not (version, shape, dtype, fortran, data)")
+        raise Refused("array state is not (version, shape, dtype, fortran, data)")
     shape, dtype, _fortran, data = state[-4:]
     if not isinstance(shape, tuple) or not isinstance(dtype, np.dtype):
-        raise TypeError("array state has no shape tuple and dtype")
+        raise Refused("array state has no shape tuple and dtype")
     count = math.prod(_dims(shape))
     if dtype.hasobject:
         if dtype != np.dtype(object) or not isinstance(data, list) or len(data) != count:
-            raise TypeError(f"object array of shape {shape} without {count} listed items")
+            raise Refused(f"object array state of shape {shape} without {count} listed items")
     elif not isinstance(data, (bytes, bytearray, str)) or len(data) != count * dtype.itemsize:
-        raise TypeError(f"array data does not hold shape {shape} of {dtype}")
+        raise Refused(f"array state data does not hold shape {shape} of {dtype}")
 
 
 class RestrictedUnpickler(pickle._Unpickler):
@@ -166,17 +170,17 @@ class RestrictedUnpickler(pickle._Unpickler):
         if isinstance(inst, np.ndarray) and type(inst) is np.ndarray:
             _check_array_state(state)
         elif not isinstance(inst, (np.dtype, np.generic)):
-            raise self._refuse(f"refused BUILD of a {type(inst).__name__}")
+            raise self._refuse(f"refused BUILD (setting state) on a {type(inst).__name__}")
         super().load_build()
 
     dispatch[pickle.BUILD[0]] = load_build
 
-    def _refused_opcode(self) -> None:
-        raise self._refuse("refused pickle opcode that builds arbitrary objects")
-
     for _name, _code in _REFUSED_OPCODES.items():
-        dispatch[_code[0]] = _refused_opcode
+        dispatch[_code[0]] = lambda self, _name=_name: self._refuse_opcode(_name)
     del _name, _code
+
+    def _refuse_opcode(self, name: str) -> None:
+        raise self._refuse(f"refused pickle opcode {name}: no array file needs it")
 
 
 def check_plain(path: str, obj: Any, budget: int) -> None:
@@ -197,7 +201,8 @@ def check_plain(path: str, obj: Any, budget: int) -> None:
         elif isinstance(node, _CONTAINERS):
             stack.extend(node)
         elif isinstance(node, type) or not isinstance(node, _LEAVES):
-            raise InputError(path, f"refused a {type(node).__name__} in a pickle", FIELD)
+            what = f"the class {node.__name__}" if isinstance(node, type) else type(node).__name__
+            raise InputError(path, f"refused {what} as a value", FIELD)
 
 
 def unpickle(path: str, file: io.BufferedIOBase, size: int) -> Any:
@@ -207,12 +212,16 @@ def unpickle(path: str, file: io.BufferedIOBase, size: int) -> Any:
         obj = RestrictedUnpickler(file, path).load()
     except InputError:
         raise
+    except Refused as exc:
+        raise InputError(path, f"refused {exc}", FIELD) from None
     except MemoryError:
         raise InputError(
             path, "pickle asks for more memory than this machine holds", FIELD
         ) from None
     except Exception as exc:  # a truncated or foreign file: many types, one line
         text = " ".join(str(exc).split())[:200]
-        raise InputError(path, f"not a readable pickle ({type(exc).__name__}: {text})") from exc
+        raise InputError(
+            path, f"not a readable pickle, .npy or .npz ({type(exc).__name__}: {text})"
+        ) from exc
     check_plain(path, obj, size + 16)
     return obj

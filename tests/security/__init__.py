@@ -1,0 +1,1 @@
+"""Hostile inputs: hand-built pickles, array files and checkpoints through the real CLIs."""
