@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -141,3 +142,17 @@ def test_a_remote_store_locks_a_local_file_keyed_by_its_url(tmp_path):
     with first.writing("toy", "ingest"), pytest.raises(StoreLocked):
         second.commit("toy", StageRecord("ingest", inputs={}, params={}))
     assert not first.fs.exists(first.path("toy", layout.WRITER_LOCK))  # nothing in the store
+
+
+@pytest.mark.slow
+def test_concurrent_windows_writers_each_succeed_or_refuse_in_one_line(tmp_path):
+    """Four trials of benchmarks/concurrent_writers.py (the done-when check runs 20)."""
+    script = Path(__file__).parents[1] / "benchmarks" / "concurrent_writers.py"
+    proc = subprocess.run(
+        [sys.executable, str(script), "--trials", "4", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
+    assert "4/4 trials passed" in proc.stdout and "refused" in proc.stdout
