@@ -19,6 +19,7 @@ from pipeline.cli import main
 from pipeline.distributed import SchedulerConfig
 from pipeline.features.importer import KILL_AFTER_ENV, ImportConfig, import_features
 from pipeline.store import StageRecord, Store
+from pipeline.validate import validate_store
 from schemas import InputError
 
 LENGTHS = [50, 0, 33, 70, 5, 41]  # video 1 has no file
@@ -63,7 +64,7 @@ def test_import_concatenates_in_video_order_and_fills_n_frames(store, tmp_path):
     entry = store.manifest("toy")["features"]
     assert entry["upstream"] == {"ingest": store.stage_digest("toy", "ingest")}
     assert sorted(entry["inputs"]) == sorted(f"{stem}.npy" for stem in files)
-    assert entry["report"]["missing"] == [ids[1]]
+    assert entry["report"]["missing"] == [ids[1]] and entry["report"]["n_missing"] == 1
     assert store.group("toy", mode="r")["features"].shards == (32, 8)
 
 
@@ -188,8 +189,14 @@ def test_kill_9_mid_import_then_rerun_resumes_and_equals_a_clean_run(tmp_path):
     assert "features" not in crashed.manifest("toy")  # readers see no committed features
     marker = json.loads((tmp_path / "crashed.zarr/toy/features/zarr.json").read_text())
     assert len(marker["attributes"]["clad.import"]["done"]) >= 3
+    # a temporary as kill -9 can leave one mid-write: the re-run removes it
+    partial = tmp_path / "crashed.zarr/toy/features/c/6/0.5e1f.partial"
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    partial.write_bytes(b"half a shard")
     resumed = import_features(crashed, _config(tmp_path / "feat"))
     assert resumed.resumed_units >= 3 and resumed.resumed_units + resumed.written_units == 7
+    assert not list((tmp_path / "crashed.zarr").rglob("*.partial"))
+    assert validate_store(crashed) == []  # every shard checksum, resumed ones included
     import_features(clean, _config(tmp_path / "feat", workers=1))
     for got, want in zip(_read(crashed), _read(clean), strict=True):
         assert np.array_equal(got, want)
