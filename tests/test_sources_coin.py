@@ -123,12 +123,61 @@ def _edit(path: Path, change) -> None:
             r"\[key 'tea2.subset'\]: subset 'dev'",
         ),
         (lambda d: d.update(database=[1, 2]), r"\[key 'database'\]: expected dict, got list"),
+        (
+            lambda d: d["database"]["tea2"]["annotation"][1].update(id="99999"),
+            r"COIN.json \[key 'tea2.annotation\[1\].id'\]: step id 99999 is outside COIN's 778",
+        ),
+        (
+            lambda d: d["database"]["tea2"]["annotation"][1].update(id="9" * 5000),
+            r"\[key 'tea2.annotation\[1\].id'\]: step id '9999",
+        ),
+        (
+            lambda d: d["database"]["tea2"]["annotation"][1].update(id="\u00b2"),
+            r"\[key 'tea2.annotation\[1\].id'\]: step id '\u00b2' is not an integer",
+        ),
+        (
+            lambda d: d["database"]["bike2"].update(recipe_type=180),
+            r"\[key 'bike2.recipe_type'\]: recipe_type 180 is outside COIN's 0..179",
+        ),
+        (
+            lambda d: d["database"]["tea1"]["annotation"][0].update(segment=["1_0", 12]),
+            r"\[key 'tea1.annotation\[0\].segment'\]: start '1_0' is not a number",
+        ),
+        (
+            lambda d: d["database"]["tea1"]["annotation"][0].update(segment=[True, 12]),
+            r"\[key 'tea1.annotation\[0\].segment'\]: start True is not a number",
+        ),
     ],
 )
 def test_bad_records_name_the_key(tiny, change, pattern):
     _edit(tiny / "COIN.json", change)
     with pytest.raises(InputError, match=pattern):
         read(tiny, "official")
+
+
+def test_the_largest_coin_id_is_accepted_and_a_bom_is_dropped(tiny):
+    _edit(tiny / "COIN.json", lambda d: d["database"]["tea1"]["annotation"][0].update(id=778))
+    path = tiny / "COIN.json"
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    ingested = read(tiny, "official")
+    assert ingested.actions.num_rows == 778
+
+
+def test_an_out_of_vocabulary_id_leaves_the_store_as_it_was(tiny, tmp_path):
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+
+    args = ["ingest", "coin", "--raw", str(tiny), "--split", "official"]
+    args += ["--store", str(tmp_path / "s.zarr")]
+    assert CliRunner().invoke(main, args).exit_code == 0
+    before = {p: p.read_bytes() for p in sorted((tmp_path / "s.zarr").rglob("*")) if p.is_file()}
+    _edit(tiny / "COIN.json", lambda d: d["database"]["tea1"]["annotation"][0].update(id="99999"))
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+    assert "[key 'tea1.annotation[0].id']: step id 99999 is outside" in result.output
+    after = {p: p.read_bytes() for p in sorted((tmp_path / "s.zarr").rglob("*")) if p.is_file()}
+    assert after == before
 
 
 def test_wrong_json_shapes_and_syntax(tiny):

@@ -165,6 +165,16 @@ def test_pdpp_split_on_another_release_fails_clearly(tiny):
         ),
         ("annotations/100_vidA.csv", "1,5.0,4.0\n", r"\[line 1\]: end 4 is before start 5"),
         ("annotations/100_vidA.csv", "1,abc,4.0\n", r"\[line 1\]: start 'abc' is not a number"),
+        ("annotations/100_vidA.csv", "1,1_0,14\n", r"\[line 1\]: start '1_0' is not a number"),
+        ("annotations/100_vidA.csv", "1,0,nan\n", r"\[line 1\]: end 'nan' is not a number"),
+        ("annotations/100_vidA.csv", "1,0,inf\n", r"\[line 1\]: end 'inf' is not a number"),
+        ("annotations/100_vidA.csv", "1,0,0x10\n", r"\[line 1\]: end '0x10' is not a number"),
+        ("annotations/100_vidA.csv", "1,0,\u0661\n", r"\[line 1\]: end '\u0661' is not a number"),
+        (
+            "tasks_primary.txt",
+            "100\nMake Tea\nurl\n\u00b2\na,b\n",
+            r"\[line 1\]: step count '\u00b2'",
+        ),
         ("annotations/100_vidA.csv", "\n", r"100_vidA.csv: no annotated steps"),
         ("annotations/999_vidZ.csv", "1,0,1\n", r"999_vidZ.csv \[file name\]: task 999 is not in"),
         ("annotations/novideo.csv", "1,0,1\n", r"novideo.csv \[file name\]: name is not"),
@@ -176,6 +186,21 @@ def test_bad_input_names_file_and_line(tiny, file, text, pattern):
     (tiny / file).write_text(text)
     with pytest.raises(InputError, match=pattern):
         read(tiny, "official")
+
+
+def test_a_utf8_bom_is_not_part_of_the_first_step(tiny):
+    plain = read(tiny, "official")
+    for path in [tiny / "tasks_primary.txt", *sorted((tiny / "annotations").glob("*.csv"))]:
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    bom = read(tiny, "official")
+    assert bom.steps.equals(plain.steps) and bom.actions.equals(plain.actions)
+
+
+def test_plain_decimals_and_exponents_are_times(tiny):
+    (tiny / "annotations/100_vidA.csv").write_text("1, .5 ,4.\n2,+3,6.5e0\n")
+    steps = read(tiny, "official").steps.to_pylist()
+    times = [(s["start_s"], s["end_s"]) for s in steps if s["video_id"] == "vidA"]
+    assert times == [(0.5, 4.0), (3.0, 6.5)]
 
 
 def test_missing_files_and_empty_directory(tiny):

@@ -89,6 +89,8 @@ def test_unsorted_rows_stay_in_file_order(tiny):
         ("csvs/coffee_0002.csv", "JACK UP,1,3\n", r"\[line 1\]: unknown step 'JACK UP' for task"),
         ("csvs/coffee_0002.csv", "FILL WATER,4,3\n", r"\[line 1\]: end 3 is before start 4"),
         ("csvs/coffee_0002.csv", "FILL WATER;4;3\n", r"\[line 1\]: 1 fields, expected 3"),
+        ("csvs/coffee_0002.csv", "FILL WATER,1_5,3\n", r"\[line 1\]: start '1_5' is not a"),
+        ("csvs/coffee_0002.csv", "FILL WATER,1,Infinity\n", r"\[line 1\]: end 'Infinity' is not"),
         ("csvs/baking_0001.csv", "X,1,2\n", r"baking_0001.csv \[file name\]"),
         ("niv_task.json", '{"a": ["x"]}', r"niv_task.json: 1 tasks, expected 5"),
     ],
@@ -97,6 +99,14 @@ def test_bad_input_names_file_and_line(tiny, file, text, pattern):
     (tiny / file).write_text(text)
     with pytest.raises(InputError, match=pattern):
         read(tiny)
+
+
+def test_a_utf8_bom_in_the_csvs_and_the_task_list_is_dropped(tiny):
+    plain = read(tiny)
+    for path in [tiny / "niv_task.json", *sorted((tiny / "csvs").glob("*.csv"))]:
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    bom = read(tiny)
+    assert bom.steps.equals(plain.steps) and bom.actions.equals(plain.actions)
 
 
 def test_split_list_must_agree_and_fit(tiny):

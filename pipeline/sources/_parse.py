@@ -12,6 +12,7 @@ import csv
 import json
 import math
 import random
+import re
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,17 +26,22 @@ from schemas.tables import ACTIONS, STEPS, TASKS, VIDEOS
 
 DATA_DIR = Path(__file__).parent / "data"  # PDPP split lists shipped with the package
 FPS = 1.0  # the released S3D features are one frame per second
+# a plain decimal: digits, one optional point, an optional exponent; no "1_0", "nan", "inf"
+_DECIMAL = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_INTEGER = re.compile(r"[0-9]{1,9}")
 
 
 # -- reading files ------------------------------------------------------------------------
 def read_text(path: Path) -> str:
-    """A file's text; ``InputError`` when it is missing or not UTF-8."""
+    """A file's text, a leading UTF-8 BOM dropped; ``InputError`` when missing or not UTF-8."""
     if not path.is_file():
         raise InputError(path, "file not found")
     try:
-        return path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as exc:
         raise InputError(path, f"not UTF-8 text (byte {exc.start})") from exc
+    except OSError as exc:
+        raise InputError(path, f"cannot read ({exc.strerror or type(exc).__name__})") from exc
 
 
 def read_json(path: Path) -> Any:
@@ -77,14 +83,20 @@ def csv_rows(path: Path, width: int) -> Iterator[tuple[int, list[str]]]:
 
 
 def parse_number(text: object, path: Path, where: str, what: str) -> float:
-    """A finite, non-negative number (a time in seconds)."""
-    try:
-        value = float(text)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise InputError(path, f"{what} {text!r} is not a number", where) from None
+    """A finite, non-negative number (a time in seconds): a JSON number or a plain decimal
+    string (``float`` alone would also take ``"1_0"`` as 10, ``"nan"`` and ``"inf"``)."""
+    plain = isinstance(text, str) and _DECIMAL.fullmatch(text.strip()) is not None
+    if not plain and (isinstance(text, bool) or not isinstance(text, (int, float))):
+        raise InputError(path, f"{what} {text!r} is not a number (a plain decimal)", where)
+    value = float(text)  # type: ignore[arg-type]
     if not math.isfinite(value) or value < 0:
         raise InputError(path, f"{what} {text!r} must be a finite number >= 0", where)
     return value
+
+
+def is_count(text: str) -> bool:
+    """``text`` is 1 to 9 ASCII digits (``str.isdigit`` also takes "²" and other scripts)."""
+    return _INTEGER.fullmatch(text) is not None
 
 
 def parse_segment(start: object, end: object, path: Path, where: str) -> tuple[float, float]:

@@ -15,6 +15,8 @@ Splits other than ``pdpp`` read ``COIN.json`` when present, else the PDPP files.
 Task and action indices stay COIN's own (0..C-1 and 0..A-1 with C, A one past the largest
 index seen). Indices no video uses (the PDPP files lack tasks 46 and 77 and their ten steps)
 get a row with an empty name/description, and a note lists them, so one-hot sizes match peers.
+An index outside COIN's taxonomy (``recipe_type`` beyond 0..179, a step ``id`` beyond 1..778)
+is an error naming the file, the video and the key: one stray id must not make 99,999 actions.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ from pipeline.sources.base import IngestConfig, Ingested, register
 from schemas import InputError
 
 PDPP_FILES = {"train": "coin_train_70.json", "test": "coin_test_30.json"}
+N_TASKS = 180  # COIN's taxonomy: 180 tasks (recipe_type 0..179) ...
+N_ACTIONS = 778  # ... and 778 steps (id 1..778)
 SUBSETS = {"training": "train", "testing": "test"}
 
 
@@ -51,8 +55,12 @@ def parse_record(vid: str, record: Any, path: Path, source: str) -> Record:
         if name not in record:
             raise InputError(path, "missing key", f"key '{vid}.{name}'")
     task = _parse.expect(record["recipe_type"], int, path, f"{vid}.recipe_type")
-    if task < 0:
-        raise InputError(path, f"recipe_type {task} is negative", f"key '{vid}.recipe_type'")
+    if not 0 <= task < N_TASKS:
+        raise InputError(
+            path,
+            f"recipe_type {task} is outside COIN's 0..{N_TASKS - 1}",
+            f"key '{vid}.recipe_type'",
+        )
     name = _parse.expect(record["class"], str, path, f"{vid}.class")
     annotation = _parse.expect(record["annotation"], list, path, f"{vid}.annotation")
     if not annotation:
@@ -76,9 +84,15 @@ def _parse_segment(segment: Any, path: Path, key: str) -> tuple[int, str, float,
         if name not in segment:
             raise InputError(path, "missing key", f"key '{key}.{name}'")
     text = str(segment["id"])
-    if not text.isdigit() or int(text) < 1:
+    if isinstance(segment["id"], bool) or not _parse.is_count(text) or int(text) < 1:
         raise InputError(
             path, f"step id {segment['id']!r} is not an integer >= 1", f"key '{key}.id'"
+        )
+    if int(text) > N_ACTIONS:
+        raise InputError(
+            path,
+            f"step id {text} is outside COIN's {N_ACTIONS} steps (1..{N_ACTIONS})",
+            f"key '{key}.id'",
         )
     times = _parse.expect(segment["segment"], list, path, f"{key}.segment")
     if len(times) != 2:

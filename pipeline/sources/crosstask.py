@@ -58,7 +58,7 @@ def read_tasks(path: Path) -> list[tuple[Task, list[str]]]:
             raise InputError(path, f"task record has {len(record)} lines, expected 5", where)
         key, name, _url, count, step_text = record
         steps = [s.strip() for s in step_text.split(",")]
-        if not count.isdigit() or int(count) != len(steps):
+        if not _parse.is_count(count) or int(count) != len(steps):
             raise InputError(path, f"step count {count!r} but {len(steps)} steps listed", where)
         if key in seen:
             raise InputError(path, f"task {key!r} listed twice", where)
