@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from clad import ddp
-from clad.config import RunConfig, StageConfig
+from clad.config import ConfigError, RunConfig, StageConfig
 
 STAGES = ("vae", "classifier", "diffusion")
 
@@ -90,6 +90,10 @@ class StepBatches:
     def __init__(self, ws: Any, indices: np.ndarray, config: RunConfig, ctx: ddp.DistContext):
         self.ws, self.indices, self.ctx = ws, np.asarray(indices), ctx
         self.batch_size = min(config.train.batch_size, len(self.indices))
+        if self.batch_size < ctx.world_size:  # a rank with no windows has no loss to reduce
+            raise ConfigError(
+                f"train.batch_size: {self.batch_size} windows a step for {ctx.world_size} ranks"
+            )
         self.per_epoch = max(1, len(self.indices) // self.batch_size)
         self.seed = config.train.seed
         self._perm: tuple[tuple[int, int], np.ndarray] | None = None

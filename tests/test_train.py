@@ -20,7 +20,7 @@ from train_helpers import windows_store
 import clad.train
 from clad.checkpoint import load_checkpoint
 from clad.commands.train import train as train_command
-from clad.config import build_config
+from clad.config import ConfigError, build_config
 from clad.data import WindowStore
 from clad.splits import carve_splits
 from clad.train import train
@@ -261,3 +261,13 @@ def test_ddp_with_two_gloo_processes(store, tmp_path):
     assert summary["world_size"] == 2
     assert summary["progress"] == {"vae": 4, "classifier": 4, "diffusion": 6}
     assert load_checkpoint(out / "checkpoints" / "last.pt").progress["diffusion"] == 6
+
+
+def test_a_batch_smaller_than_the_ranks_is_a_config_error(store, tmp_path):
+    from clad.ddp import DistContext
+    from clad.train_parts import StepBatches
+
+    ctx = DistContext(rank=0, world_size=16, local_rank=0, device=torch.device("cpu"))
+    config = _config(store, tmp_path / "run")  # tiny: 8 windows a step
+    with pytest.raises(ConfigError, match="train.batch_size: 8 windows a step for 16 ranks"):
+        StepBatches(None, np.arange(100), config, ctx)
