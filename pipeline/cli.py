@@ -24,6 +24,8 @@ COMMANDS = {
     "validate": "pipeline.commands.validate:validate",
     "info": "pipeline.commands.info:info",
     "demo": "pipeline.commands.demo:demo",
+    "fetch": "pipeline.commands.fetch:fetch",
+    "prepare": "pipeline.commands.prepare:prepare",
 }
 
 

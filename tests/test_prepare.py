@@ -1,0 +1,188 @@
+"""``clad-data prepare`` on archives built from the real fixtures, against the manual stages.
+
+CrossTask: the official release (../shared/fixtures) zipped as ``crosstask_release.zip`` and
+simulated S3D-format features for its 2750 videos zipped as ``CrossTask_s3d.zip``
+(``processed_data/<task>_<vid>.npy``; some videos without a file, some too short, so the
+windows' drop rules are exercised), served on loopback through ``--mirror`` with the packaged
+registry. NIV: the fixture csvs zipped and its features, both given with ``--from`` (no network).
+"""
+
+from __future__ import annotations
+
+import math
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from features_helpers import frames_for, write_s3d
+from test_fetch_server import Loopback
+
+from pipeline.cli import main
+from pipeline.fetch.download import DownloadOptions
+from pipeline.fetch.prepare import PrepareConfig, prepare_dataset
+from pipeline.store import Store
+
+FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+RELEASE = FIXTURES / "crosstask" / "crosstask_release"
+EMB = FIXTURES / "crosstask" / "act_lang_emb.npz"
+NIV = FIXTURES / "niv"
+DIM = 4  # feature dim: small, since the rules and counts do not depend on it
+MANUAL_WINDOWS = (("kepp", 3), ("pdpp", 6))
+FAST = DownloadOptions(retries=1, backoff=0.0, timeout=10.0, progress=False)
+pytestmark = [
+    pytest.mark.skipif(not RELEASE.is_dir(), reason="no shared fixtures"),
+    pytest.mark.slow,
+]
+
+
+def simulated_features(out: Path, annotations: list[Path]) -> Path:
+    """One S3D-format file per annotated video, as long as its steps need, with exceptions."""
+    out.mkdir(parents=True)
+    for i, csv in enumerate(sorted(annotations)):
+        rows = [line.split(",") for line in csv.read_text().split("\n") if line.strip()]
+        if i % 41 == 0:
+            continue  # no feature file: dropped as missing_features
+        n = math.ceil(max(float(r[2]) for r in rows)) + 3
+        if i % 53 == 0:
+            n = max(math.floor(float(rows[0][1])), 3)  # the first step starts past the end
+        write_s3d(out / f"{csv.stem}.npy", frames_for(i, n, DIM))
+    return out
+
+
+def zip_dir(archive: Path, root: Path, arc_root: str, compress: int) -> Path:
+    with zipfile.ZipFile(archive, "w", compress) as zf:
+        for path in sorted(root.rglob("*")):
+            if path.is_file():
+                zf.write(path, f"{arc_root}/{path.relative_to(root)}")
+    return archive
+
+
+@pytest.fixture(scope="module")
+def crosstask(tmp_path_factory):
+    """The two CrossTask archives on a loopback server, and the simulated features."""
+    work = tmp_path_factory.mktemp("crosstask")
+    annotations = sorted((RELEASE / "annotations").glob("*.csv"))
+    features = simulated_features(work / "processed_data", annotations)
+    with Loopback() as server:
+        for name, root, arc, method in (
+            ("crosstask_release.zip", RELEASE, "crosstask_release", zipfile.ZIP_DEFLATED),
+            ("CrossTask_s3d.zip", features, "processed_data", zipfile.ZIP_STORED),
+        ):
+            server.files[name] = zip_dir(work / name, root, arc, method).read_bytes()
+        yield server, features, work
+
+
+@pytest.fixture(scope="module")
+def prepared(crosstask):
+    server, _, work = crosstask
+    lines: list[str] = []
+    config = PrepareConfig(
+        "crosstask", raw_dir=work / "raw", store=str(work / "prepared.zarr"),
+        text_encoder="import", text_embeddings=EMB, mirrors=(server.base,), download=FAST,
+        workers=2,
+    )  # fmt: skip
+    return prepare_dataset(config, say=lines.append), lines
+
+
+@pytest.fixture(scope="module")
+def manual(crosstask):
+    """The same store built by hand, stage by stage, from the unzipped inputs."""
+    from pipeline.distributed import SchedulerConfig
+    from pipeline.features.importer import ImportConfig, import_features
+    from pipeline.ingest import run_ingest
+    from pipeline.materialise import materialise_windows
+    from pipeline.sources.base import IngestConfig
+    from pipeline.text import TextConfig, embed_actions
+    from pipeline.windowing import WindowsConfig, build_windows
+
+    _, features, work = crosstask
+    store = Store(work / "manual.zarr")
+    run_ingest(store, IngestConfig(dataset="crosstask", raw=RELEASE, split="pdpp"))
+    scheduler = SchedulerConfig("threads", workers=2)
+    options = ImportConfig("crosstask", features, scheduler=scheduler, allow_missing=True)
+    import_features(store, options)
+    embed_actions(store, TextConfig("crosstask", encoder="import", embeddings=EMB))
+    counts = {}
+    for setting, horizon in MANUAL_WINDOWS:  # two of the eight, to keep the test short
+        result = build_windows(store, WindowsConfig("crosstask", setting, horizon))
+        materialise_windows(store, "crosstask", setting, horizon, text_encoder="import")
+        counts[result.table] = result.n_windows
+    return store, counts
+
+
+def test_prepare_gives_the_manual_stages_tables_and_windows(prepared, manual, crosstask):
+    result, _ = prepared
+    store, counts = manual
+    ours = Store(result.store)
+    assert set(store.tables("crosstask")) < set(ours.tables("crosstask"))
+    for table in store.tables("crosstask"):
+        assert ours.read_table("crosstask", table).equals(store.read_table("crosstask", table))
+    assert {t: result.windows[t] for t in counts} == counts
+    assert len(result.windows) == 8 and len(ours.tables("crosstask")) == 4 + 2 * 8
+    for name in ("kepp_T3", "pdpp_T6"):
+        for array in ("obs", "text", "actions", "task", "split"):
+            path = f"windows/{name}/{array}"
+            mine, theirs = ours.group("crosstask")[path][:], store.group("crosstask")[path][:]
+            np.testing.assert_array_equal(mine, theirs)
+    drops = store.read_table("crosstask", "windows_kepp_T3_drops").column("reason").to_pylist()
+    assert {"missing_features", "any_start_beyond"} <= set(drops)
+
+
+def test_prepare_ingest_counts_are_the_readmes(prepared):
+    result, lines = prepared
+    store = Store(result.store)
+    counts = {t: store.read_table("crosstask", t).num_rows for t in ("tasks", "actions", "videos")}
+    assert counts == {"tasks": 18, "actions": 105, "videos": 2750}
+    assert store.read_table("crosstask", "steps").num_rows == 20919
+    splits = store.read_table("crosstask", "videos").column("split").to_pylist()
+    assert (splits.count("train"), splits.count("test"), splits.count("val")) == (1943, 805, 2)
+    assert [s.name for s in result.stages][:4] == ["fetch", "ingest", "features import", "text"]
+    assert all(s.written for s in result.stages) and not result.up_to_date
+    assert any(line.startswith("[windows kepp T=6] windows_kepp_T6: ") for line in lines)
+
+
+def test_a_rerun_is_a_no_op_that_says_so(prepared, crosstask):
+    result, _ = prepared
+    server, _, work = crosstask
+    store = Store(result.store)
+    manifest, before = store.manifest("crosstask"), len(server.requests)
+    args = [
+        "prepare", "crosstask", "--raw-dir", str(work / "raw"), "--store", result.store,
+        "--text-encoder", "import", "--text-embeddings", str(EMB), "--mirror", server.base,
+        "--no-progress",
+    ]  # fmt: skip
+    out = CliRunner().invoke(main, args)
+    assert out.exit_code == 0, out.output
+    assert "crosstask: nothing to do, every stage is up to date in" in out.output
+    assert out.output.strip().splitlines()[-1] == (
+        f"next: clad-train --store {result.store} --dataset crosstask --setting kepp --T 3 "
+        "--preset paper --out runs/crosstask_clad_kepp_T3"
+    )
+    assert len(server.requests) == before and store.manifest("crosstask") == manifest
+    assert (work / "raw" / "clad-sources.lock").is_file()
+
+
+def test_prepare_niv_offline_from_archives_on_disk(tmp_path):
+    offline = tmp_path / "offline"
+    offline.mkdir()
+    with zipfile.ZipFile(offline / "niv_annotations.zip", "w") as zf:
+        zf.write(NIV / "niv_task.json", "niv/niv_task.json")
+        for csv in sorted((NIV / "csvs").glob("*.csv")):
+            zf.write(csv, f"niv/csvs/{csv.name}")
+    features = simulated_features(tmp_path / "processed_data", list((NIV / "csvs").glob("*.csv")))
+    zip_dir(offline / "NIV_s3d.zip", features, "processed_data", zipfile.ZIP_STORED)
+    emb = tmp_path / "emb.npz"
+    np.savez(emb, ids=np.arange(1, 49), emb=np.random.default_rng(0).random((48, 8)))
+    config = PrepareConfig(
+        "niv", raw_dir=tmp_path / "raw", store=str(tmp_path / "s.zarr"), text_encoder="import",
+        text_embeddings=emb, sources=(offline,), download=FAST, workers=1,
+    )  # fmt: skip
+    result = prepare_dataset(config, say=lambda _: None)
+    assert sorted(result.windows) == [
+        "windows_kepp_T3", "windows_kepp_T4", "windows_pdpp_T3", "windows_pdpp_T4",
+    ]  # fmt: skip
+    assert result.next_command.endswith("--set model.diffusion.n_steps=50")
+    videos = Store(result.store).read_table("niv", "videos")
+    assert videos.num_rows == 148
