@@ -123,6 +123,8 @@ def _edit(path: Path, change) -> None:
             r"\[key 'tea2.subset'\]: subset 'dev'",
         ),
         (lambda d: d.update(database=[1, 2]), r"\[key 'database'\]: expected dict, got list"),
+        (lambda d: d.update(database={}), r"COIN.json: no video records"),
+        (lambda d: d["database"]["tea2"].update(subset=[]), r"\[key 'tea2.subset'\]: subset \[\]"),
         (
             lambda d: d["database"]["tea2"]["annotation"][1].update(id="99999"),
             r"COIN.json \[key 'tea2.annotation\[1\].id'\]: step id 99999 is outside COIN's 778",

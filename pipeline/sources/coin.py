@@ -168,6 +168,8 @@ class CoinSource:
         pdpp = config.split == "pdpp"
         files = self._pdpp_files(raw) if pdpp else self._database_files(raw)
         records = [record for path in files for record in read_database(path, root)]
+        if not records:
+            raise InputError(files[0] if len(files) == 1 else root, "no video records")
         tasks, actions, notes = build_catalog(records)
         subsets = {r.video.video_id: r for r in records}
         named = {
@@ -214,7 +216,7 @@ class CoinSource:
         splits = {}
         for video in videos:
             record = records[video.video_id]
-            if record.subset not in SUBSETS:
+            if not isinstance(record.subset, str) or record.subset not in SUBSETS:
                 key = f"key '{video.video_id}.subset'"
                 raise InputError(
                     record.path, f"subset {record.subset!r}, expected {tuple(SUBSETS)}", key
