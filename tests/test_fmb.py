@@ -130,6 +130,13 @@ def test_bad_episodes_name_the_file_and_field(tmp_path, raw):
     (tmp_path / "bad" / rel).write_bytes(pickle.dumps({"primitive": Counter()}))
     with pytest.raises(InputError, match="refused to unpickle global collections.Counter"):
         run_ingest(Store(tmp_path / "s.zarr"), IngestConfig("fmb", tmp_path / "bad"))
+    (tmp_path / "bad" / rel).write_bytes(pickle.dumps({"primitive": [b"\xff\xfe"]}))
+    with pytest.raises(InputError, match=r"\[primitive\]: b'\\xff\\xfe' is not UTF-8 text"):
+        run_ingest(Store(tmp_path / "s.zarr"), IngestConfig("fmb", tmp_path / "bad"))
+    episode["primitive"] = episode["primitive"][:-1]
+    episode["object_info"] = {"shape": np.array([], dtype=str)}  # no object: not an error
+    np.save(tmp_path / "bad" / rel, np.array(episode, dtype=object), allow_pickle=True)
+    assert run_ingest(Store(tmp_path / "ok.zarr"), IngestConfig("fmb", tmp_path / "bad"))
     assert not Store(tmp_path / "s.zarr").has_table("fmb", "videos")
 
 

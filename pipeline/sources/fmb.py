@@ -95,7 +95,7 @@ def read_episode(path: Path, raw: Path, meta: dict[str, Any]) -> Episode:
         raise InputError(
             path, f"no 'primitive' among keys {sorted(map(str, data))[:8]}", "primitive"
         )
-    primitives = [_text(p) for p in np.asarray(data["primitive"]).reshape(-1)]
+    primitives = [_text(p, path, "primitive") for p in _flat(data["primitive"])]
     known = meta["all_primitive_strings_seen_by_builder"]
     for t, name in enumerate(primitives):
         if name not in known:
@@ -104,19 +104,34 @@ def read_episode(path: Path, raw: Path, meta: dict[str, Any]) -> Episode:
         raise InputError(path, "no timesteps", "primitive")
     rel = path.relative_to(raw)
     kind = episode_type(rel, raw)
-    obj = object_name(data.get("object_info"), kind, meta)
+    obj = object_name(data.get("object_info"), kind, meta, path)
     return Episode(rel, kind, tuple(primitive_runs(primitives)), len(primitives), obj)
 
 
-def _text(value: Any) -> str:
-    return value.decode() if isinstance(value, bytes) else str(value).strip()
+def _flat(value: Any) -> list[Any]:
+    """A stream or scalar as a flat list (a dict or other non-array value is one item)."""
+    if isinstance(value, (list, tuple, np.ndarray)):
+        try:
+            return np.asarray(value).reshape(-1).tolist()
+        except ValueError:  # ragged nested lists
+            return list(value)
+    return [value]
 
 
-def object_name(info: Any, kind: str, meta: dict[str, Any]) -> str | None:
+def _text(value: Any, path: Path, field: str) -> str:
+    if isinstance(value, bytes):
+        try:
+            return value.decode()
+        except UnicodeDecodeError:
+            raise InputError(path, f"{value[:20]!r} is not UTF-8 text", field) from None
+    return str(value).strip()
+
+
+def object_name(info: Any, kind: str, meta: dict[str, Any], path: Path) -> str | None:
     """The object's name from ``object_info["shape"]``: board episodes use their board's ids."""
-    if not isinstance(info, dict) or "shape" not in info:
+    if not isinstance(info, dict) or "shape" not in info or not _flat(info["shape"]):
         return None
-    shape = _text(np.asarray(info["shape"]).reshape(-1)[0])
+    shape = _text(_flat(info["shape"])[0], path, "object_info")
     board = _BOARD.search(kind)
     table = meta.get(f"board{board.group(1)}_object_ids", {}) if board else {}
     table = table or meta["object_ids_single_object"]
