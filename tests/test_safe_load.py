@@ -106,7 +106,9 @@ def test_bad_arrays_are_refused(tmp_path, frames, message):
 def test_truncated_and_keyless_files(tmp_path):
     path = write_s3d(tmp_path / "t.npy", frames_for(0, 50, 8))
     path.write_bytes(path.read_bytes()[:-100])
-    with pytest.raises(InputError, match=r"t\.npy: not a readable pickle, \.npy or \.npz \(UnpicklingError"):
+    with pytest.raises(
+        InputError, match=r"t\.npy: not a readable pickle, \.npy or \.npz \(UnpicklingError"
+    ):
         load_feature_file(path)
     np.savez(tmp_path / "k.npz", a=np.zeros((2, 2)), b=np.zeros((2, 2)))
     with pytest.raises(InputError, match="no 'frames_features' among keys"):
