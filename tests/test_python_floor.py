@@ -1,8 +1,9 @@
-"""The package stays importable on Python 3.10, the oldest ``requires-python`` declares.
+"""The package stays importable on Python 3.11, the oldest ``requires-python`` declares.
 
-CI runs on a newer Python, so this parses every module as 3.10 would (``feature_version``:
-``except*``, PEP 695 generics, 3.12 f-strings are refused) and looks for standard-library names
-added in 3.11 or later, which parse anywhere but fail at import or call time on 3.10.
+3.11 is the floor because zarr v3, the store format, requires it (zarr 3.x refuses 3.10). CI may
+run a newer Python, so this parses every module as 3.11 would (``feature_version``: PEP 695
+generics and 3.12 f-strings are refused) and looks for standard-library names added in 3.12 or
+later, which parse anywhere but fail at import or call time on 3.11.
 """
 
 from __future__ import annotations
@@ -16,23 +17,17 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("clad", "schemas", "pipeline")
 FILES = sorted(p for package in PACKAGES for p in (ROOT / package).rglob("*.py"))
 
-# standard-library names added in 3.11+ (module -> names); "*": the module itself
+# standard-library names added in 3.12+ (module -> names); "*": the module itself
 NEWER = {
-    "tomllib": {"*"},
-    "wsgiref.types": {"*"},
-    "typing": {"Self", "LiteralString", "Never", "assert_never", "assert_type", "reveal_type",
-               "Required", "NotRequired", "dataclass_transform", "TypeVarTuple", "Unpack",
-               "override", "TypeAliasType", "get_overloads", "clear_overloads"},
-    "enum": {"StrEnum", "ReprEnum", "EnumCheck", "FlagBoundary", "verify", "member",
-             "nonmember", "global_enum", "show_flag_values"},
-    "datetime": {"UTC"},
-    "hashlib": {"file_digest"},
+    "typing": {"override", "TypeAliasType", "get_protocol_members", "is_protocol", "ReadOnly",
+               "TypeIs", "NoDefault"},
     "itertools": {"batched"},
-    "asyncio": {"TaskGroup", "Runner", "timeout", "timeout_at", "Timeout"},
-    "contextlib": {"chdir"},
-    "operator": {"call"},
+    "pathlib": {"UnsupportedOperation"},
+    "calendar": {"Month", "Day"},
+    "warnings": {"deprecated"},
+    "copy": {"replace"},
 }  # fmt: skip
-BUILTINS = {"ExceptionGroup", "BaseExceptionGroup"}
+BUILTINS: set[str] = {"PythonFinalizationError"}
 
 
 def _version_guarded(tree: ast.Module) -> set[int]:
@@ -46,7 +41,7 @@ def _version_guarded(tree: ast.Module) -> set[int]:
 
 
 def newer_names(source: str) -> list[str]:
-    """``line: name`` for every use of a 3.11+ standard-library name outside a version guard."""
+    """``line: name`` for every use of a 3.12+ standard-library name outside a version guard."""
     tree = ast.parse(source)
     guarded, found = _version_guarded(tree), []
     aliases = {}  # local name -> module, from ``import x`` / ``import x as y``
@@ -70,23 +65,27 @@ def newer_names(source: str) -> list[str]:
 
 
 @pytest.mark.parametrize("path", FILES, ids=lambda p: str(p.relative_to(ROOT)))
-def test_module_parses_and_imports_as_python_310(path):
+def test_module_parses_and_imports_as_python_311(path):
     source = path.read_text()
-    ast.parse(source, filename=str(path), feature_version=(3, 10))
+    ast.parse(source, filename=str(path), feature_version=(3, 11))
     assert newer_names(source) == []
 
 
-def test_the_checks_catch_what_310_lacks():
+def test_the_checks_catch_what_311_lacks():
     with pytest.raises(SyntaxError):
-        ast.parse("try:\n    pass\nexcept* ValueError:\n    pass\n", feature_version=(3, 10))
-    assert newer_names("import tomllib\nfrom typing import Self\n") == [
-        "1: import tomllib",
-        "2: typing.Self",
+        ast.parse("type Plan = list[int]\n", feature_version=(3, 11))
+    assert newer_names(
+        "import itertools\nfrom typing import override\nitertools.batched([], 2)\n"
+    ) == [
+        "2: typing.override",
+        "3: itertools.batched",
     ]
-    assert newer_names("import datetime as dt\nx = dt.UTC\nraise ExceptionGroup('', [])\n") == [
-        "2: datetime.UTC",
-        "3: ExceptionGroup",
-    ]
-    guarded = "import sys\nif sys.version_info >= (3, 11):\n    import tomllib\nelse:\n    import tomli as tomllib\n"
+    guarded = "import sys\nif sys.version_info >= (3, 12):\n    from typing import override\n"
     assert newer_names(guarded) == []
     assert len(FILES) > 50  # the packages were found
+
+
+def test_the_floor_is_what_pyproject_declares():
+    text = (ROOT / "pyproject.toml").read_text()
+    assert 'requires-python = ">=3.11"' in text
+    assert 'target-version = "py311"' in text
