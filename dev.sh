@@ -39,6 +39,6 @@ cmd="${1:-}"
 case "$cmd" in
     setup) setup ;;
     test) setup; exec "$VENV/bin/python" -m pytest "$@" ;;
-    demo) setup; exec "$VENV/bin/clad-data" demo "$@" ;;
+    demo) setup; exec "$VENV/bin/clad-demo" "$@" ;;
     *) echo "usage: ./dev.sh demo|test|setup [ARGS]" >&2; exit 2 ;;
 esac

@@ -37,7 +37,7 @@ def clad_data(*args: str) -> list[str]:
 
 def prepare(out: Path) -> str:
     """Simulate a release and build every stage below ``windows``; returns the store path."""
-    from pipeline.simulate import SimulateConfig, simulate
+    from pipeline.simulate.crosstask import SimulateConfig, simulate
 
     sim = out / "sim"
     simulate(SimulateConfig(out=sim, tasks=2, videos_per_task=6, dim=16))

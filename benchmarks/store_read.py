@@ -35,10 +35,10 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.distributed import SchedulerConfig
-from pipeline.features.importer import ImportConfig, import_features
-from pipeline.materialise import materialise_windows
+from pipeline.stages.features_import import ImportConfig, import_features
+from pipeline.stages.materialise import materialise_windows
+from pipeline.stages.windows import WindowsConfig, build_windows
 from pipeline.store import StageRecord, Store
-from pipeline.windowing import WindowsConfig, build_windows
 from schemas import layout
 from schemas.tables import ACTIONS, DROP_RULE_KEY, STEPS, TASKS, VIDEOS
 

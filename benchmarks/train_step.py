@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 def build_store(root: Path, n_videos: int = 40, per_video: int = 40) -> str:
     import materialise_helpers as mh  # tiny real writers, here at CrossTask's sizes
 
-    from pipeline.materialise import materialise_windows
+    from pipeline.stages.materialise import materialise_windows
     from pipeline.store import Store
 
     mh.DIM, mh.N_ACTIONS, mh.TEXT_DIM = 512, 105, 512

@@ -5,7 +5,7 @@ Usage: python benchmarks/windows.py [--videos 10070] [--repeat 3]
 The dataset is synthetic but COIN-shaped (10,070 videos, about 3.9 steps each, lengths in
 seconds with some videos too short, so drops and clamps happen). The baseline is the per-video
 Python loop the peer loaders run, measured in the same process; the vectorised rows are
-``pipeline.windows.make_windows`` and the whole stage (``build_windows``: tables read, rules,
+``pipeline.curation.make_windows`` and the whole stage (``build_windows``: tables read, rules,
 Parquet written, manifest committed). Medians of ``--repeat`` runs.
 """
 
@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from pipeline.curation import make_windows
+from pipeline.stages.windows import WindowsConfig, build_windows
 from pipeline.store import StageRecord, Store
-from pipeline.windowing import WindowsConfig, build_windows
-from pipeline.windows import make_windows
 from schemas.tables import DROP_RULE_KEY, STEPS, VIDEOS
 
 HORIZONS = (3, 4, 5, 6)

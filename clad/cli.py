@@ -1,4 +1,4 @@
-"""Entry points of ``clad-train``, ``clad-eval`` and ``clad-plan``.
+"""Entry points of ``clad-train``, ``clad-eval``, ``clad-plan`` and ``clad-demo``.
 
 Each command lives in its own module so torch loads only when a command runs.
 """
@@ -22,3 +22,9 @@ def plan_main() -> None:
     from clad.commands.plan import plan
 
     plan()
+
+
+def demo_main() -> None:
+    from clad.commands.demo import demo
+
+    demo()

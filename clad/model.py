@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from clad.config import DataDims, ModelConfig
-from clad.layout import PlanLayout
+from clad.plan_layout import PlanLayout
 from clad.schedule import NoiseSchedule
 from clad.unet import TemporalUNet
 from clad.vae import VAE

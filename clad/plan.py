@@ -4,14 +4,14 @@ Observations are feature vectors as the store holds them: ``[O]`` or ``[M, D]`` 
 concatenated), from arrays or ``.npy``/``.npz`` files. Images (M files, or one held for M
 frames as in the ``fmb`` setting) and video clips (the first M seconds for the start, the last
 M for the goal; in the ``fmb`` setting the first or the last second held for M frames) go
-through a visual encoder of ``pipeline.encoders`` named by the caller or by the store's
+through a visual encoder of ``pipeline.encoders.visual`` named by the caller or by the store's
 features stage (with the input size and weights it recorded). M is the run's (its checkpoint
 records the windows' M).
 
 Descriptions are encoded the way the store encoded its action texts (the checkpoint names the
 text array; the array records its encoder). A description equal to a known action description
 takes that action's stored embedding. Other text needs an encoder that can read it: ``minilm``
-is loaded from ``pipeline.text`` on first use; imported embeddings have no text model, so new
+is loaded from ``pipeline.encoders.text`` on first use; imported embeddings have no text model, so new
 text is an error there. ``pipeline`` is imported only inside the functions that need it.
 """
 
@@ -110,7 +110,7 @@ class TextEmbedder:
             )
         if self._encoder is None:
             try:
-                from pipeline.text.encoders import MiniLMEncoder, TextConfig
+                from pipeline.encoders.text.base import MiniLMEncoder, TextConfig
             except ImportError as exc:
                 raise InputError(
                     text, "encoding new text needs the pipeline package", "text"
@@ -201,14 +201,14 @@ def store_encoder(store_url: str, dataset: str) -> EncoderSpec | None:
 
 
 def build_encoder(spec: EncoderSpec | None, weights: Path | None, device: str, where: Path):
-    """A ``pipeline.encoders`` encoder for ``spec``; refuses weights other than the store's."""
+    """A ``pipeline.encoders.visual`` encoder for ``spec``; refuses weights other than the store's."""
     if spec is None:
         raise InputError(
             where, "images and videos need a visual encoder: pass one (--encoder NAME) or "
             "give features (.npy)", "encoder",
         )  # fmt: skip
     try:
-        from pipeline.encoders.base import EncoderOptions, get_encoder
+        from pipeline.encoders.visual.base import EncoderOptions, get_encoder
     except ImportError as exc:
         raise InputError(where, "encoding pixels needs the pipeline package", "encoder") from exc
     options = EncoderOptions(weights=weights, device=device, image_size=spec.image_size)
@@ -230,7 +230,7 @@ def encode_media(
     ``hold`` (the ``fmb`` setting): a clip gives its first (start) or last (goal) second,
     held for M frames, as the windows of that setting hold one frame.
     """
-    from pipeline.encoders import media
+    from pipeline.encoders.visual import media
 
     if len(paths) == 1 and paths[0].suffix.lower() in media.VIDEO_SUFFIXES:
         seconds = list(media.video_seconds(paths[0], encoder.clip_len, encoder.image_size))

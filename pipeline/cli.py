@@ -23,7 +23,6 @@ COMMANDS = {
     "simulate-fmb": "pipeline.commands.fmb:simulate_fmb",
     "validate": "pipeline.commands.validate:validate",
     "info": "pipeline.commands.info:info",
-    "demo": "pipeline.commands.demo:demo",
     "fetch": "pipeline.commands.fetch:fetch",
     "prepare": "pipeline.commands.prepare:prepare",
 }

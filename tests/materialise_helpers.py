@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from pipeline.encoders.text import TextConfig
+from pipeline.stages.text import embed_actions
 from pipeline.store import StageRecord, Store
-from pipeline.text import TextConfig, embed_actions
 from schemas import layout
 from schemas.tables import ACTIONS, STEPS, TASKS, VIDEOS, WINDOWS
 

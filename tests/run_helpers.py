@@ -1,7 +1,7 @@
 """Tiny trained runs for the evaluation and planning tests, made by the real writers and trainer.
 
 A toy store (``materialise_helpers.toy_store``) with windows at T = 3 and T = 4, materialised by
-``pipeline.materialise``, and ``tiny``-preset runs trained on it by ``clad.train.train``: CLAD and,
+``pipeline.stages.materialise``, and ``tiny``-preset runs trained on it by ``clad.train.train``: CLAD and,
 with ``model.constraint = false``, PDPP. A few optimiser steps each: seconds on a CPU.
 """
 
@@ -14,7 +14,7 @@ from materialise_helpers import DATASET, toy_store, write_windows
 
 from clad.config import build_config
 from clad.train import train
-from pipeline.materialise import materialise_windows
+from pipeline.stages.materialise import materialise_windows
 
 LENGTHS = [20, 25, 30, 35, 40, 45]
 SPLITS = ["train", "train", "val", "train", "test", "train"]

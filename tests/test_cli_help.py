@@ -34,7 +34,7 @@ def test_clad_data_command_help_has_an_example(path):
     assert "clad-data" in result.output, f"{' '.join(path)} --help shows no example"
 
 
-@pytest.mark.parametrize("module", ["train", "evaluate", "plan"])
+@pytest.mark.parametrize("module", ["train", "evaluate", "plan", "demo"])
 def test_clad_command_help_has_an_example(module):
     import importlib
 

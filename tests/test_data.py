@@ -10,7 +10,7 @@ import torch
 from materialise_helpers import DATASET, N_ACTIONS, toy_store
 
 from clad.data import WindowStore, make_loader, plan_buffers
-from pipeline.materialise import materialise_stage, materialise_windows
+from pipeline.stages.materialise import materialise_stage, materialise_windows
 from pipeline.store import StageRecord
 from schemas import SPLITS, StoreError, layout
 

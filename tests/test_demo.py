@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from pipeline.demo import DemoConfig, run_demo
-from pipeline.simulate import SimulateConfig
+from clad.demo import DemoConfig, run_demo
+from pipeline.simulate.crosstask import SimulateConfig
 
 TINY_TRAINING = (
     "train.vae.steps=4",

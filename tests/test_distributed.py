@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from pipeline.cli import main
 from pipeline.distributed import MAX_RETRIES, SchedulerConfig, SchedulerError, runner
-from pipeline.features.importer import ImportConfig, import_features, plan_units
+from pipeline.stages.features_import import ImportConfig, import_features, plan_units
 from pipeline.store import Store
 from schemas import StoreError
 
@@ -143,7 +143,7 @@ def test_an_unreachable_scheduler_is_one_line(tmp_path):
 def test_disk_full_while_writing_shards_is_one_line_and_a_rerun_resumes(tmp_path, monkeypatch):
     import errno
 
-    from pipeline.features import importer
+    from pipeline.stages import features_import as importer
 
     write_files(tmp_path / "feat", [40, 30])
     store = Store(tmp_path / "s.zarr")

@@ -10,9 +10,9 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("efficientnet_lite_pytorch")
 
-from pipeline.encoders import EncoderOptions, get_encoder, known_encoders  # noqa: E402
-from pipeline.encoders.media import read_image, video_seconds, write_video  # noqa: E402
-from pipeline.encoders.s3d_video import S3DVideo  # noqa: E402
+from pipeline.encoders.visual import EncoderOptions, get_encoder, known_encoders  # noqa: E402
+from pipeline.encoders.visual.media import read_image, video_seconds, write_video  # noqa: E402
+from pipeline.encoders.visual.s3d import S3DVideo  # noqa: E402
 from schemas import InputError  # noqa: E402
 
 MILITARY_UNIFORM = 652  # the ImageNet class of the Grace Hopper portrait

@@ -15,14 +15,14 @@ pytest.importorskip("av")
 from features_helpers import write_tables  # noqa: E402
 
 from pipeline.cli import main  # noqa: E402
-from pipeline.encoders.base import EncoderOptions  # noqa: E402
-from pipeline.encoders.media import write_video  # noqa: E402
-from pipeline.encoders.s3d_video import S3DVideo  # noqa: E402
-from pipeline.features import encode as encode_module  # noqa: E402
-from pipeline.features.encode import EncodeConfig, encode_features  # noqa: E402
-from pipeline.fmb_generate import FmbGenerateConfig, generate_fmb  # noqa: E402
-from pipeline.ingest import run_ingest  # noqa: E402
+from pipeline.encoders.visual.base import EncoderOptions  # noqa: E402
+from pipeline.encoders.visual.media import write_video  # noqa: E402
+from pipeline.encoders.visual.s3d import S3DVideo  # noqa: E402
+from pipeline.simulate.fmb import FmbGenerateConfig, generate_fmb  # noqa: E402
 from pipeline.sources.base import IngestConfig  # noqa: E402
+from pipeline.stages import features_encode as encode_module  # noqa: E402
+from pipeline.stages.features_encode import EncodeConfig, encode_features  # noqa: E402
+from pipeline.stages.ingest import run_ingest  # noqa: E402
 from pipeline.store import Store  # noqa: E402
 from schemas import InputError  # noqa: E402
 

@@ -17,7 +17,7 @@ from features_helpers import frames_for, write_files, write_malicious, write_s3d
 
 from pipeline.cli import main
 from pipeline.distributed import SchedulerConfig
-from pipeline.features.importer import KILL_AFTER_ENV, ImportConfig, import_features
+from pipeline.stages.features_import import KILL_AFTER_ENV, ImportConfig, import_features
 from pipeline.store import StageRecord, Store
 from pipeline.validate import validate_store
 from schemas import InputError
@@ -165,7 +165,7 @@ _CRASHING_RUN = """
 import sys
 from pathlib import Path
 from pipeline.distributed import SchedulerConfig
-from pipeline.features.importer import ImportConfig, import_features
+from pipeline.stages.features_import import ImportConfig, import_features
 from pipeline.store import Store
 config = ImportConfig("toy", Path(sys.argv[2]), chunk_frames=8, shard_frames=32,
                       scheduler=SchedulerConfig("threads", workers=2), allow_missing=True)

@@ -12,10 +12,10 @@ import pytest
 from click.testing import CliRunner
 
 from pipeline.cli import main
-from pipeline.fmb_generate import FmbGenerateConfig, generate_fmb
-from pipeline.ingest import run_ingest
+from pipeline.simulate.fmb import FmbGenerateConfig, generate_fmb
 from pipeline.sources.base import IngestConfig
 from pipeline.sources.fmb import Run, primitive_runs, read_metadata
+from pipeline.stages.ingest import run_ingest
 from pipeline.store import Store
 from schemas import InputError
 
@@ -155,7 +155,7 @@ def test_simulate_fmb_command(tmp_path):
 
 
 def test_fmb_windows_take_the_first_and_last_frame(tmp_path, raw):
-    from pipeline.windowing import WindowsConfig, build_windows, seconds_to_frames
+    from pipeline.stages.windows import WindowsConfig, build_windows, seconds_to_frames
 
     frames = seconds_to_frames(np.array([0.7, 2.3]), np.array([10.0, 10.0]))
     assert np.ceil(frames).tolist() == [7, 23]  # 0.7 * 10 is 7.000000000000001 in floating point
@@ -235,7 +235,7 @@ def _plan_from_images(store: Store, tmp_path: Path) -> None:
     stored = store.group("fmb", mode="r")["features"][0]  # frame 0 of video 0
     obs = planner.observation(tmp_path / "first.png")  # one image held for M = 3 frames
     np.testing.assert_allclose(obs, np.tile(stored, 3), rtol=1e-4, atol=1e-4)
-    from pipeline.encoders.media import write_video
+    from pipeline.encoders.visual.media import write_video
 
     write_video(tmp_path / "clip.mp4", np.concatenate([frames["obs/side_1"]] * 2), fps=10)
     held = planner.observation(tmp_path / "clip.mp4", "goal").reshape(3, -1)

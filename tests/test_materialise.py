@@ -9,7 +9,7 @@ import pyarrow as pa
 import pytest
 from materialise_helpers import DATASET, expected_obs, toy_store, write_text
 
-from pipeline.materialise import materialise_stage, materialise_windows
+from pipeline.stages.materialise import materialise_stage, materialise_windows
 from schemas import SPLITS, StoreError, layout
 
 

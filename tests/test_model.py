@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from clad.config import DataDims, preset
-from clad.layout import PlanLayout
 from clad.model import CLAD, parameter_count
+from clad.plan_layout import PlanLayout
 
 C, A, OBS, DT = 3, 7, 12, 6
 

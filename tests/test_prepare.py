@@ -90,12 +90,13 @@ def prepared(crosstask):
 def manual(crosstask):
     """The same store built by hand, stage by stage, from the unzipped inputs."""
     from pipeline.distributed import SchedulerConfig
-    from pipeline.features.importer import ImportConfig, import_features
-    from pipeline.ingest import run_ingest
-    from pipeline.materialise import materialise_windows
+    from pipeline.encoders.text import TextConfig
     from pipeline.sources.base import IngestConfig
-    from pipeline.text import TextConfig, embed_actions
-    from pipeline.windowing import WindowsConfig, build_windows
+    from pipeline.stages.features_import import ImportConfig, import_features
+    from pipeline.stages.ingest import run_ingest
+    from pipeline.stages.materialise import materialise_windows
+    from pipeline.stages.text import embed_actions
+    from pipeline.stages.windows import WindowsConfig, build_windows
 
     _, features, work = crosstask
     store = Store(work / "manual.zarr")

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from features_helpers import RunsCode, frames_for, write_s3d
 
-from pipeline.features.safe_load import load_feature_file, load_object
+from pipeline.files.safe_load import load_feature_file, load_object
 from schemas import InputError
 
 # every kind of value numpy and pickle write for a dict of arrays, strings and containers

@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from pipeline.cli import main
-from pipeline.simulate import SimulateConfig, simulate
+from pipeline.simulate.crosstask import SimulateConfig, simulate
 from schemas import InputError
 
 TINY = {"tasks": 2, "videos_per_task": 3, "dim": 16}

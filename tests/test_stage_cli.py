@@ -16,7 +16,7 @@ import pytest
 from click.testing import CliRunner
 
 from pipeline.cli import main
-from pipeline.simulate import SimulateConfig, simulate
+from pipeline.simulate.crosstask import SimulateConfig, simulate
 from pipeline.store import Store
 from pipeline.validate import validate_store
 from schemas import StoreError
@@ -71,11 +71,12 @@ def test_the_cli_refuses_a_memory_store_in_one_line(sim, command):
 
 
 def test_a_memory_store_works_through_the_python_api(sim):
-    from pipeline.features.importer import ImportConfig, import_features
-    from pipeline.ingest import run_ingest
+    from pipeline.encoders.text import TextConfig
     from pipeline.sources.base import IngestConfig
-    from pipeline.text import TextConfig, embed_actions
-    from pipeline.windowing import WindowsConfig, run_windows
+    from pipeline.stages.features_import import ImportConfig, import_features
+    from pipeline.stages.ingest import run_ingest
+    from pipeline.stages.text import embed_actions
+    from pipeline.stages.windows import WindowsConfig, run_windows
 
     store = Store(f"memory://{uuid.uuid4().hex}/s.zarr")
     raw, split = sim / "crosstask_release", str(sim / "split.txt")

@@ -12,9 +12,10 @@ from click.testing import CliRunner
 from materialise_helpers import write_base
 
 from pipeline.cli import main
+from pipeline.encoders.text import TextConfig, build_encoder
+from pipeline.encoders.text.s3d import load_s3d_text
+from pipeline.stages.text import embed_actions
 from pipeline.store import Store
-from pipeline.text import TextConfig, build_encoder, embed_actions
-from pipeline.text.s3d_text import load_s3d_text
 from schemas import InputError, layout
 
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"

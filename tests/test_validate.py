@@ -13,11 +13,11 @@ from features_helpers import write_files, write_tables
 
 from pipeline.cli import main
 from pipeline.distributed import SchedulerConfig
-from pipeline.features.importer import ImportConfig, import_features
-from pipeline.materialise import materialise_windows
+from pipeline.stages.features_import import ImportConfig, import_features
+from pipeline.stages.materialise import materialise_windows
+from pipeline.stages.windows import WindowsConfig, build_windows
 from pipeline.store import StageRecord, Store
 from pipeline.validate import validate_store
-from pipeline.windowing import WindowsConfig, build_windows
 from schemas import layout
 from schemas.tables import WINDOWS
 

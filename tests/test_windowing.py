@@ -19,8 +19,8 @@ import pytest
 from click.testing import CliRunner
 
 from pipeline.cli import main
+from pipeline.stages.windows import WindowsConfig, build_windows
 from pipeline.store import StageRecord, Store
-from pipeline.windowing import WindowsConfig, build_windows
 from schemas import InputError, SchemaError, StoreError
 from schemas.tables import DROP_RULE_KEY, STEPS, VIDEOS
 
@@ -163,8 +163,8 @@ RAW = {"crosstask": "crosstask/crosstask_release", "coin": "coin", "niv": "niv"}
 @pytest.mark.parametrize("dataset", ["crosstask", "coin", "niv"])
 def test_windows_of_the_ingest_stage(tmp_path, dataset):
     """The same counts on the tables the real readers write (``clad-data ingest``)."""
-    from pipeline.ingest import run_ingest
     from pipeline.sources.base import IngestConfig
+    from pipeline.stages.ingest import run_ingest
 
     store = Store(tmp_path / "s.zarr")
     run_ingest(store, IngestConfig(dataset=dataset, raw=FIXTURES / RAW[dataset], split="pdpp"))

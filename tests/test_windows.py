@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.windows import (
+from pipeline.curation import (
     KEPT,
     MISSING_FEATURES,
     NO_STEPS,

@@ -12,7 +12,7 @@ from materialise_helpers import (
     write_windows,
 )
 
-from pipeline.materialise import materialise_windows
+from pipeline.stages.materialise import materialise_windows
 from pipeline.store import Store
 
 LENGTHS = [20, 25, 30, 35, 40, 45]

@@ -82,7 +82,7 @@ def import_(
           --store features.zarr --scheduler processes --workers 2
     """
     from pipeline.distributed import SchedulerConfig
-    from pipeline.features.importer import ImportConfig, import_features
+    from pipeline.stages.features_import import ImportConfig, import_features
     from pipeline.store import Store
 
     try:

@@ -9,7 +9,7 @@ import click
 from pipeline.commands.common import store_option, user_errors, wait_option
 from pipeline.distributed import SCHEDULERS
 
-ENCODER_NAMES = ("efficientnet-lite0", "s3d")  # pipeline.encoders.base.ENCODERS (lazy here)
+ENCODER_NAMES = ("efficientnet-lite0", "s3d")  # pipeline.encoders.visual.base.ENCODERS (lazy here)
 
 
 @click.command("encode")
@@ -91,8 +91,8 @@ def encode(
           --weights s3d_howto100m.pth --scheduler distributed --workers 2
     """
     from pipeline.distributed import SchedulerConfig
-    from pipeline.encoders.base import EncoderOptions
-    from pipeline.features.encode import EncodeConfig, encode_features
+    from pipeline.encoders.visual.base import EncoderOptions
+    from pipeline.stages.features_encode import EncodeConfig, encode_features
     from pipeline.store import Store
 
     try:

@@ -54,7 +54,7 @@ def simulate_fmb(
       clad-data ingest fmb --raw fmb_raw --store features.zarr
       clad-data features encode --dataset fmb --from fmb_raw --camera side_1
     """
-    from pipeline.fmb_generate import CAMERAS, FmbGenerateConfig, generate_fmb
+    from pipeline.simulate.fmb import CAMERAS, FmbGenerateConfig, generate_fmb
 
     try:
         config = FmbGenerateConfig(

@@ -48,8 +48,8 @@ def ingest(
       clad-data ingest crosstask --raw crosstask_release --store features.zarr
       clad-data ingest coin --raw coin --split official
     """
-    from pipeline.ingest import run_ingest
     from pipeline.sources.base import IngestConfig
+    from pipeline.stages.ingest import run_ingest
     from pipeline.store import Store
 
     options = {"vocabulary": vocabulary} if vocabulary else {}

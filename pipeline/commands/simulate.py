@@ -8,8 +8,8 @@ from pathlib import Path
 import click
 
 from pipeline.commands.common import user_errors
-from pipeline.simulate import SimulateConfig
-from pipeline.simulate import simulate as run_simulate
+from pipeline.simulate.crosstask import SimulateConfig
+from pipeline.simulate.crosstask import simulate as run_simulate
 
 _DEFAULTS = {f.name: f.default for f in fields(SimulateConfig) if f.name != "out"}
 

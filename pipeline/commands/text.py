@@ -54,8 +54,9 @@ def text(
       clad-data text --dataset crosstask --encoder import --name s3d \\
           --embeddings act_lang_emb.npz
     """
+    from pipeline.encoders.text import TextConfig
+    from pipeline.stages.text import embed_actions
     from pipeline.store import Store
-    from pipeline.text import TextConfig, embed_actions
 
     config = TextConfig(
         dataset=dataset,

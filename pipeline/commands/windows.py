@@ -16,7 +16,7 @@ class HorizonsType(click.ParamType):
     name = "N|A-B"
 
     def convert(self, value, param, ctx) -> tuple[int, ...]:
-        from pipeline.windowing import horizon_message
+        from pipeline.stages.windows import horizon_message
 
         text = str(value).strip()
         try:
@@ -81,8 +81,8 @@ def windows(
       clad-data windows --dataset crosstask --setting kepp --T 3-6
       clad-data windows --dataset coin --setting pdpp --T 3 --T 4 --frames n_frames.json
     """
+    from pipeline.stages.windows import WindowsConfig, run_windows
     from pipeline.store import Store
-    from pipeline.windowing import WindowsConfig, run_windows
 
     configs = [
         WindowsConfig(dataset, setting, horizon, frames=frames, force=force)

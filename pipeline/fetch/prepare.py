@@ -131,8 +131,8 @@ def _fetch(config: PrepareConfig, out: dict, say) -> tuple[bool, str]:
 
 
 def _ingest(store, dataset: str, raw: Path, say) -> tuple[bool, str]:
-    from pipeline.ingest import run_ingest
     from pipeline.sources.base import IngestConfig
+    from pipeline.stages.ingest import run_ingest
 
     result = run_ingest(store, IngestConfig(dataset=dataset, raw=raw, split="pdpp"))
     if not result.up_to_date:
@@ -145,7 +145,7 @@ def _ingest(store, dataset: str, raw: Path, say) -> tuple[bool, str]:
 
 def _import(store, config: PrepareConfig, features: Path) -> tuple[bool, str]:
     from pipeline.distributed import SchedulerConfig
-    from pipeline.features.importer import ImportConfig, import_features
+    from pipeline.stages.features_import import ImportConfig, import_features
 
     scheduler = SchedulerConfig("threads", workers=config.workers)
     # the releases lack a few videos' files; the windows stage drops them (missing_features)
@@ -160,7 +160,8 @@ def _import(store, config: PrepareConfig, features: Path) -> tuple[bool, str]:
 
 
 def _text(store, config: PrepareConfig, name_out: list, say) -> tuple[bool, str]:
-    from pipeline.text import TextConfig, embed_actions
+    from pipeline.encoders.text import TextConfig
+    from pipeline.stages.text import embed_actions
 
     extra = {}
     if config.text_encoder == "import":
@@ -175,8 +176,8 @@ def _text(store, config: PrepareConfig, name_out: list, say) -> tuple[bool, str]
 
 
 def _windows(store, config: PrepareConfig, setting: str, horizon: int, text: str, out: dict):
-    from pipeline.materialise import materialise_windows
-    from pipeline.windowing import WindowsConfig, build_windows
+    from pipeline.stages.materialise import materialise_windows
+    from pipeline.stages.windows import WindowsConfig, build_windows
 
     result = build_windows(store, WindowsConfig(config.dataset, setting, horizon))
     arrays = materialise_windows(store, config.dataset, setting, horizon, text_encoder=text)

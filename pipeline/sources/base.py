@@ -2,7 +2,7 @@
 
 A reader parses raw annotations into the four base tables (``schemas.tables``) entirely in
 memory, raising ``schemas.InputError`` (naming file, line or key, and the problem) on bad
-input; nothing is written until every file has parsed. ``pipeline.ingest`` then writes.
+input; nothing is written until every file has parsed. ``pipeline.stages.ingest`` then writes.
 """
 
 from __future__ import annotations

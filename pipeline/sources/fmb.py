@@ -86,7 +86,7 @@ def episode_type(rel: Path, raw: Path) -> str:
 
 def read_episode(path: Path, raw: Path, meta: dict[str, Any]) -> Episode:
     """Parse one episode's ``primitive`` stream and ``object_info``."""
-    from pipeline.features.safe_load import load_object
+    from pipeline.files.safe_load import load_object
 
     data = load_object(path)
     if not isinstance(data, dict):

@@ -15,9 +15,9 @@ import torch
 from features_helpers import write_files, write_tables
 from materialise_helpers import write_base
 
-from pipeline.fmb_generate import FmbGenerateConfig, generate_fmb
-from pipeline.ingest import run_ingest
+from pipeline.simulate.fmb import FmbGenerateConfig, generate_fmb
 from pipeline.sources.base import IngestConfig
+from pipeline.stages.ingest import run_ingest
 from pipeline.store import Store
 from security.cases import LENGTHS, Case, copy_template
 

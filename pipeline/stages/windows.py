@@ -1,4 +1,4 @@
-"""The windows stage: read a dataset's steps and videos, apply ``pipeline.windows``, write tables.
+"""The windows stage: read a dataset's steps and videos, apply ``pipeline.curation``, write tables.
 
 It writes ``windows_<setting>_T<N>`` (one row per window, ``schemas.tables.WINDOWS``) and the
 sidecar ``windows_<setting>_T<N>_drops`` (every video that gave no windows, with its reason), then
@@ -20,8 +20,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from pipeline.curation import KEPT, RULES_VERSION, Windows, make_windows
 from pipeline.store import StageRecord, Store, hash_files
-from pipeline.windows import KEPT, RULES_VERSION, Windows, make_windows
 from schemas import SPLITS, InputError, SchemaError, StoreError
 from schemas.layout import HORIZONS, M_FRAMES, SETTINGS, drops_table, windows_name, windows_table
 from schemas.tables import DROP_RULE_KEY, DROP_RULES, WINDOW_DROPS, WINDOWS
@@ -123,7 +123,11 @@ def run_windows(
     features and text, frame rows, train windows for the min-max) before the first write, so a
     failing run leaves the store as it was.
     """
-    from pipeline.materialise import check_materialisable, materialise_windows, pick_text_encoder
+    from pipeline.stages.materialise import (
+        check_materialisable,
+        materialise_windows,
+        pick_text_encoder,
+    )
 
     dataset, materialise = configs[0].dataset, configs[0].frames is None
     with store.writing(dataset, "windows:" + ",".join(c.name for c in configs)):

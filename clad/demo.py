@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from pipeline.simulate import SimulateConfig, simulate
+from pipeline.simulate.crosstask import SimulateConfig, simulate
 
 DATASET = "crosstask"  # the simulated release is in CrossTask's layout
 TEXT_NAME = "sim"  # the imported text embeddings' array name
@@ -151,8 +151,8 @@ def _evaluate(
 
 
 def _ingest(store, raw: Path, split: Path, say: Callable[[str], None]) -> None:
-    from pipeline.ingest import run_ingest
     from pipeline.sources.base import IngestConfig
+    from pipeline.stages.ingest import run_ingest
 
     result = run_ingest(store, IngestConfig(dataset=DATASET, raw=raw, split=str(split)))
     splits = ", ".join(f"{k} {v}" for k, v in sorted(result.splits.items()))
@@ -162,7 +162,7 @@ def _ingest(store, raw: Path, split: Path, say: Callable[[str], None]) -> None:
 
 def _features(store, source: Path, say: Callable[[str], None]) -> None:
     from pipeline.distributed import SchedulerConfig
-    from pipeline.features.importer import ImportConfig, import_features
+    from pipeline.stages.features_import import ImportConfig, import_features
 
     sched = SchedulerConfig("threads", workers=2)
     result = import_features(store, ImportConfig(dataset=DATASET, source=source, scheduler=sched))
@@ -172,8 +172,8 @@ def _features(store, source: Path, say: Callable[[str], None]) -> None:
 
 
 def _text(store, embeddings: Path, say: Callable[[str], None]) -> None:
-    from pipeline.text.encoders import TextConfig
-    from pipeline.text.stage import embed_actions
+    from pipeline.encoders.text.base import TextConfig
+    from pipeline.stages.text import embed_actions
 
     config = TextConfig(dataset=DATASET, encoder="import", name=TEXT_NAME, embeddings=embeddings)
     result = embed_actions(store, config)
@@ -181,8 +181,8 @@ def _text(store, embeddings: Path, say: Callable[[str], None]) -> None:
 
 
 def _windows(store, horizon: int, say: Callable[[str], None]) -> int:
-    from pipeline.materialise import materialise_windows
-    from pipeline.windowing import WindowsConfig, build_windows
+    from pipeline.stages.materialise import materialise_windows
+    from pipeline.stages.windows import WindowsConfig, build_windows
 
     result = build_windows(store, WindowsConfig(DATASET, SETTING, horizon))
     parts = ", ".join(f"{s} {v.windows}" for s, v in result.splits.items())

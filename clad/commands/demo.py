@@ -1,4 +1,4 @@
-"""``clad-data demo``: the whole job on the simulated default dataset (what ``./dev.sh demo`` runs)."""
+"""``clad-demo``: the whole job on the simulated default dataset (what ``./dev.sh demo`` runs)."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import user_errors
+from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
 
 
-@click.command()
+@click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
 @click.option(
     "--out",
     type=click.Path(file_okay=False, path_type=Path),
@@ -23,7 +23,6 @@ from pipeline.commands.common import user_errors
     help="A small world and a short training: a smoke run in about a minute.",
 )
 @click.option("--seeds", default=3, show_default=True, help="Evaluation seeds.")
-@user_errors
 def demo(out: Path, quick: bool, seeds: int) -> None:
     """Simulate a dataset, build its store, train CLAD and PDPP, evaluate against baselines.
 
@@ -33,10 +32,10 @@ def demo(out: Path, quick: bool, seeds: int) -> None:
 
     \b
     Example:
-      clad-data demo --out demo
-      clad-data demo --quick
+      clad-demo --out demo
+      clad-demo --quick
     """
-    from pipeline.demo import DemoConfig, run_demo
+    from clad.demo import DemoConfig, run_demo
 
     try:
         config = DemoConfig(out=out, quick=quick, seeds=seeds)

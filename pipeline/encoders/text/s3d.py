@@ -68,7 +68,7 @@ def load_vocabulary(path: Path) -> list[str]:
     The released file may be an object array, which numpy stores pickled: it is read by the
     restricted loader of ``features.safe_load`` (arrays and plain values only, no code run).
     """
-    from pipeline.features.safe_load import load_object
+    from pipeline.files.safe_load import load_object
 
     if not Path(path).is_file():
         raise InputError(path, "no such dictionary file", "dictionary")

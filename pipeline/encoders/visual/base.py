@@ -59,8 +59,8 @@ class VisualEncoder(Protocol):
 
 # name -> "module:factory"; a factory takes ``EncoderOptions`` and returns a VisualEncoder
 ENCODERS: dict[str, str] = {
-    "efficientnet-lite0": "pipeline.encoders.efficientnet:EfficientNetLite0",
-    "s3d": "pipeline.encoders.s3d_video:S3DVideoEncoder",
+    "efficientnet-lite0": "pipeline.encoders.visual.efficientnet:EfficientNetLite0",
+    "s3d": "pipeline.encoders.visual.s3d:S3DVideoEncoder",
 }
 
 

@@ -40,8 +40,8 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from pipeline.distributed import Runner, SchedulerConfig, runner
-from pipeline.features.safe_load import load_feature_file
-from pipeline.features.steps import StepsReport, merge_file_steps
+from pipeline.files.feature_steps import StepsReport, merge_file_steps
+from pipeline.files.safe_load import load_feature_file
 from pipeline.store import StageRecord, Store, digest_of
 from schemas import InputError, StoreError, layout
 

@@ -186,7 +186,7 @@ class S3DEncoder:
     name = "s3d"
 
     def __init__(self, config: TextConfig):
-        from pipeline.text.s3d_text import load_s3d_text
+        from pipeline.encoders.text.s3d import load_s3d_text
 
         assert config.weights is not None and config.dictionary is not None  # __post_init__
         self.files = (Path(config.weights), Path(config.dictionary))
@@ -243,7 +243,7 @@ def _read_embeddings(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(ids [A] int64, emb [A, Dt] float32) from an .npz (ids, emb) or an .npy (emb)."""
     if not path.is_file():
         raise InputError(path, "no such embeddings file", "embeddings")
-    from pipeline.features.safe_load import load_object
+    from pipeline.files.safe_load import load_object
 
     data = load_object(path, unpickle_ok=False)  # plain arrays only, sizes checked
     if isinstance(data, dict):

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.encoders.text.base import TextConfig, build_encoder
 from pipeline.store import StageRecord, Store
-from pipeline.text.encoders import TextConfig, build_encoder
 from schemas import InputError, StoreError, layout
 
 INGEST_STAGE = "ingest"

@@ -13,7 +13,12 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.encoders.base import EncoderOptions, file_sha256, resolve_device, to_float_pixels
+from pipeline.encoders.visual.base import (
+    EncoderOptions,
+    file_sha256,
+    resolve_device,
+    to_float_pixels,
+)
 from schemas import InputError
 
 NATIVE_SIZE = 224

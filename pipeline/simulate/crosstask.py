@@ -1,6 +1,6 @@
 """A simulated CrossTask-like release: the default dataset of the demo and of tests.
 
-How the world is made (grammars, vocabulary, features, texts) is ``pipeline.simulate_world``;
+How the world is made (grammars, vocabulary, features, texts) is ``pipeline.simulate.world``;
 this module holds the settings, seeds the world and writes the files.
 
 Everything comes from one ``numpy`` ``SeedSequence``: the world from its first child, each video
@@ -24,15 +24,13 @@ import uuid
 import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from pipeline import __version__
-from pipeline.simulate_world import (
-    SHARED_NAMES,
-    TASK_NAMES,
+from pipeline.simulate.world import (
+    SimulateConfig,
     Video,
     World,
     build_world,
@@ -47,69 +45,6 @@ TEXT_FILE = "act_lang_emb.npz"
 RECORD_FILE = "simulation.json"
 SPLIT_FILE = "split.txt"
 ID_ALPHABET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789"
-
-
-@dataclass(frozen=True)
-class SimulateConfig:
-    """Settings of one simulated release; the defaults are the demo's dataset."""
-
-    out: Path  # directory to create (not recorded: the files do not depend on it)
-    seed: int = 0  # the one seed of everything
-    tasks: int = 6  # number of tasks C (at most len(TASK_NAMES))
-    videos_per_task: int = 40
-    steps_per_task: tuple[int, int] = (6, 9)  # grammar length range, inclusive
-    steps_per_video: tuple[int, int] = (4, 9)  # annotated segments per video, inclusive
-    shared_steps: int = 4  # step names used by two tasks (merged into one action)
-    p_optional: float = 0.35  # chance that a grammar step is optional
-    p_skip: float = 0.5  # chance that a video leaves an optional step out
-    p_swap: float = 0.08  # chance that two adjacent steps trade places
-    p_repeat: float = 0.08  # chance that a step is done again right after itself
-    step_seconds: tuple[float, float] = (6.0, 20.0)  # range of a task-step's typical duration
-    gap_seconds: float = 4.0  # mean pause between steps, and before the first / after the last
-    dim: int = 512  # feature and text dimension (S3D's 512)
-    step_weight: float = 1.0  # appearance of the step in progress
-    state_weight: float = 0.8  # cumulative state of the completed actions
-    scene_weight: float = 0.6  # the task's scene
-    video_weight: float = 0.8  # the video's nuisance (lighting, camera, person)
-    frame_noise: float = 6.0  # per-second noise; the main difficulty knob
-    text_noise: float = 0.6  # noise of a text embedding around its step appearance
-    val_fraction: float = 0.15  # share of each task's videos listed in videos_val.csv
-    test_fraction: float = 0.3  # share of each task's videos marked test in split.txt
-    overwrite: bool = False  # replace an existing, non-empty ``out``
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "out", Path(self.out))
-        _check_range("steps_per_task", self.steps_per_task, 1)
-        _check_range("steps_per_video", self.steps_per_video, 1)
-        _check_range("step_seconds", self.step_seconds, 1.0)
-        if not 1 <= self.tasks <= len(TASK_NAMES):
-            raise ValueError(f"tasks: must be 1..{len(TASK_NAMES)}, got {self.tasks}")
-        if self.videos_per_task < 1 or self.dim < 2:
-            raise ValueError("videos_per_task and dim: must be >= 1 and >= 2")
-        # at most the shortest grammar's length, so every task has room for every shared name
-        most = 0 if self.tasks == 1 else min(len(SHARED_NAMES), self.steps_per_task[0])
-        if not 0 <= self.shared_steps <= most:
-            raise ValueError(f"shared_steps: must be 0..{most} for these tasks and grammars")
-        if self.steps_per_video[0] > self.steps_per_task[1]:
-            raise ValueError("steps_per_video: its minimum exceeds the longest grammar")
-        for name in ("p_optional", "p_skip", "p_swap", "p_repeat", "val_fraction", "test_fraction"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"{name}: must be in [0, 1), got {getattr(self, name)}")
-        for name in ("gap_seconds", "step_weight", "state_weight", "scene_weight",
-                     "video_weight", "frame_noise", "text_noise"):  # fmt: skip
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
-
-    def to_json(self) -> dict[str, Any]:
-        """The settings that determine the files (everything but ``out`` and ``overwrite``)."""
-        record = asdict(self)
-        del record["out"], record["overwrite"]
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in record.items()}
-
-
-def _check_range(name: str, value: tuple[float, float], low: float) -> None:
-    if len(value) != 2 or not low <= value[0] <= value[1]:
-        raise ValueError(f"{name}: must be (min, max) with {low} <= min <= max, got {value}")
 
 
 @dataclass(frozen=True)
@@ -282,7 +217,7 @@ def _write_record(path: Path, config: SimulateConfig, world: World, result: Simu
     """simulation.json: what made the files, the grammars (the ground truth) and statistics."""
     stats = {k: v for k, v in asdict(result).items() if not isinstance(v, Path)}
     record = {
-        "generator": "pipeline.simulate",
+        "generator": "pipeline.simulate.crosstask",
         "version": __version__,
         "numpy": np.__version__,
         "config": config.to_json(),

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.features.safe_pickle import RestrictedUnpickler, unpickle
+from pipeline.files.safe_pickle import RestrictedUnpickler, unpickle
 from schemas import InputError
 
 __all__ = [

@@ -33,9 +33,9 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.distributed import SchedulerConfig, runner
-from pipeline.encoders.base import EncoderOptions, VisualEncoder, get_encoder
-from pipeline.encoders.media import VIDEO_SUFFIXES, image_files, read_image
-from pipeline.features.importer import STAGE, ImportConfig, import_features
+from pipeline.encoders.visual.base import EncoderOptions, VisualEncoder, get_encoder
+from pipeline.encoders.visual.media import VIDEO_SUFFIXES, image_files, read_image
+from pipeline.stages.features_import import STAGE, ImportConfig, import_features
 from pipeline.store import StageRecord, Store
 from schemas import InputError, layout
 
@@ -290,7 +290,7 @@ def encode_job(job: Job) -> int:
 def _pixel_batches(media: Media, encoder: VisualEncoder, job: Job):
     """uint8 batches for ``encoder.encode``: frames [B, H, W, 3] or clips [B, L, H, W, 3]."""
     if media.kind == "video":
-        from pipeline.encoders.media import video_seconds
+        from pipeline.encoders.visual.media import video_seconds
 
         per_second = encoder.clip_len if encoder.kind == "video" else 1
         seconds = video_seconds(Path(media.path), per_second, encoder.image_size)
@@ -326,7 +326,7 @@ def _stack(arrays: list[np.ndarray]) -> np.ndarray:
 
 def episode_frames(path: Path, camera: str) -> np.ndarray:
     """uint8 [T, H, W, 3] of ``obs/<camera>`` in an FMB episode."""
-    from pipeline.features.safe_load import load_object
+    from pipeline.files.safe_load import load_object
 
     episode = load_object(path)
     if not isinstance(episode, dict):

@@ -16,7 +16,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from pipeline.encoders.base import EncoderOptions, file_sha256, resolve_device, to_float_pixels
+from pipeline.encoders.visual.base import (
+    EncoderOptions,
+    file_sha256,
+    resolve_device,
+    to_float_pixels,
+)
 from schemas import InputError
 
 CLIP_LEN = 16

@@ -1,1 +1,0 @@
-"""Per-video features into the store: import released files (``importer``), safely (``safe_load``)."""

@@ -1,0 +1,1 @@
+"""Simulated datasets: the world (``world``), its CrossTask-format release (``crosstask``), FMB episodes (``fmb``)."""
