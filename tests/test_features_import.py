@@ -17,7 +17,7 @@ from features_helpers import frames_for, write_files, write_malicious, write_s3d
 
 from pipeline.cli import main
 from pipeline.distributed import SchedulerConfig
-from pipeline.stages.features_import import KILL_AFTER_ENV, ImportConfig, import_features
+from pipeline.stages.features_import import ImportConfig, import_features
 from pipeline.store import StageRecord, Store
 from pipeline.validate import validate_store
 from schemas import InputError
@@ -161,12 +161,30 @@ def test_niv_file_steps_replace_the_csv_steps_and_disagreements_are_reported(tmp
     assert store.manifest("toy")["features"]["report"]["steps"]["n_disagreements"] == 2
 
 
+# The import in a child process whose Runner kills it (SIGKILL) once the driver has recorded
+# KILL_AFTER written units: the point a real kill -9 can land between two shards.
 _CRASHING_RUN = """
-import sys
+import os, signal, sys
 from pathlib import Path
-from pipeline.distributed import SchedulerConfig
+from pipeline.distributed import Runner, SchedulerConfig
+from pipeline.stages import features_import
 from pipeline.stages.features_import import ImportConfig, import_features
 from pipeline.store import Store
+
+KILL_AFTER = int(sys.argv[3])
+map_unordered = Runner.map_unordered
+
+def map_then_kill(self, fn, items, *args):
+    results = map_unordered(self, fn, items, *args)
+    if fn is not features_import.write_unit:
+        yield from results
+        return
+    for count, result in enumerate(results, 1):
+        yield result  # resumed when the driver asks for the next: this one is recorded
+        if count == KILL_AFTER:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+Runner.map_unordered = map_then_kill
 config = ImportConfig("toy", Path(sys.argv[2]), chunk_frames=8, shard_frames=32,
                       scheduler=SchedulerConfig("threads", workers=2), allow_missing=True)
 import_features(Store(sys.argv[1]), config)
@@ -178,23 +196,21 @@ def test_kill_9_mid_import_then_rerun_resumes_and_equals_a_clean_run(tmp_path):
     for store in (crashed, clean):
         write_tables(store, "toy", LENGTHS)
     write_files(tmp_path / "feat", LENGTHS)
-    env = {**os.environ, KILL_AFTER_ENV: "3"}
     proc = subprocess.run(
-        [sys.executable, "-c", _CRASHING_RUN, crashed.root, str(tmp_path / "feat")],
-        env=env,
+        [sys.executable, "-c", _CRASHING_RUN, crashed.root, str(tmp_path / "feat"), "3"],
         capture_output=True,
         timeout=120,
     )
     assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
     assert "features" not in crashed.manifest("toy")  # readers see no committed features
     marker = json.loads((tmp_path / "crashed.zarr/toy/features/zarr.json").read_text())
-    assert len(marker["attributes"]["clad.import"]["done"]) >= 3
+    assert len(marker["attributes"]["clad.import"]["done"]) == 3  # killed right after the third
     # a temporary as kill -9 can leave one mid-write: the re-run removes it
     partial = tmp_path / "crashed.zarr/toy/features/c/6/0.5e1f.partial"
     partial.parent.mkdir(parents=True, exist_ok=True)
     partial.write_bytes(b"half a shard")
     resumed = import_features(crashed, _config(tmp_path / "feat"))
-    assert resumed.resumed_units >= 3 and resumed.resumed_units + resumed.written_units == 7
+    assert (resumed.resumed_units, resumed.written_units) == (3, 4)  # of 7 shards
     assert not list((tmp_path / "crashed.zarr").rglob("*.partial"))
     assert validate_store(crashed) == []  # every shard checksum, resumed ones included
     import_features(clean, _config(tmp_path / "feat", workers=1))

@@ -29,8 +29,6 @@ The whole run holds the dataset's writer lock (``Store.writing``).
 from __future__ import annotations
 
 import hashlib
-import os
-import signal
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -48,8 +46,6 @@ from schemas import InputError, StoreError, layout
 STAGE = "features"
 PROGRESS_ATTR = "clad.import"
 EXTENSIONS = (".npy", ".npz")
-# test hook: SIGKILL this process after that many units are recorded (crash-and-resume tests)
-KILL_AFTER_ENV = "CLAD_IMPORT_KILL_AFTER_UNITS"
 
 
 @dataclass(frozen=True)
@@ -309,19 +305,14 @@ def _write_features(
     marker = array.attrs[PROGRESS_ATTR]
     done, checksums = set(marker["done"]), dict(marker.get("checksums", {}))
     todo = [u for u in units if u.index not in done or str(u.index) not in checksums]
-    kill_after = int(os.environ.get(KILL_AFTER_ENV, "0"))
     url = store.root if store.local else store.url
     with tqdm(total=len(units), initial=len(done), desc="writing shards", disable=None) as bar:
-        for count, (index, shard, checksum) in enumerate(
-            run.map_unordered(write_unit, todo, url, config.dataset, dim), 1
-        ):
+        for index, shard, checksum in run.map_unordered(write_unit, todo, url, config.dataset, dim):
             done.add(index)
             checksums[str(index)] = [shard, checksum]
             progress = {"plan": plan, "done": sorted(done), "checksums": checksums}
             array.update_attributes({PROGRESS_ATTR: progress})
             bar.update(1)
-            if kill_after and count >= kill_after:
-                os.kill(os.getpid(), signal.SIGKILL)
     by_shard = dict(sorted(tuple(v) for v in checksums.values()))
     return Written(len(units) - len(todo), len(todo), by_shard)
 
