@@ -3,16 +3,14 @@
 It calls each stage's library function (no subprocesses) on the simulated default dataset, under
 one output directory: ``<out>/sim`` (the release), ``<out>/features.zarr`` (the store),
 ``<out>/runs/<model>_T<N>`` (CLAD and the PDPP baseline, one run per horizon) and ``<out>/eval``
-(the results table and plots). Every stage resumes or is a no-op on a re-run. Where ``clad`` is
-not installed the demo stops after the store is built and says so. Numbers on the simulated data
-are not comparable with the paper's.
+(the results table and plots). Every stage resumes or is a no-op on a re-run. Numbers on the
+simulated data are not comparable with the paper's.
 """
 
 from __future__ import annotations
 
-import importlib.util
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pipeline.simulate.crosstask import SimulateConfig, simulate
@@ -70,13 +68,12 @@ class DemoConfig:
 
 @dataclass(frozen=True)
 class DemoResult:
-    """What the demo built, and how far it got."""
+    """What the demo built."""
 
     release: Path
     store: str
-    windows: dict[int, int] = field(default_factory=dict)  # T -> windows
-    report: Path | None = None  # the results table (Markdown), when evaluation ran
-    stopped: str | None = None  # why the demo stopped before training, if it did
+    windows: dict[int, int]  # T -> windows
+    report: Path  # the results table (Markdown)
 
 
 def banner(stage: int, total: int, title: str, say: Callable[[str], None]) -> None:
@@ -84,7 +81,7 @@ def banner(stage: int, total: int, title: str, say: Callable[[str], None]) -> No
 
 
 def run_demo(config: DemoConfig, say: Callable[[str], None] = print) -> DemoResult:
-    """Build the store from a simulated release, then evaluate what the installed parts allow."""
+    """Build the store from a simulated release, train CLAD and PDPP on it, evaluate them."""
     from pipeline.store import Store
 
     total = 7
@@ -101,15 +98,11 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = print) -> DemoResu
     _text(store, sim.text_file, say)
     banner(5, total, f"windows ({SETTING}, T = {', '.join(map(str, HORIZONS))})", say)
     counts = {h: _windows(store, h, say) for h in HORIZONS}
-    result = DemoResult(release=sim.release_dir, store=store_url, windows=counts)
-    if importlib.util.find_spec("clad.train") is None:
-        reason = "clad is not installed: the store is built, no models trained"
-        say(f"{reason} (store: {store_url}).")
-        return replace(result, stopped=reason)
     banner(6, total, f"train CLAD and PDPP ({config.preset} preset, CPU)", say)
     runs = [_train(config, store_url, name, h, say) for h in HORIZONS for name in MODELS]
     banner(7, total, "evaluate on the test split", say)
-    return replace(result, report=_evaluate(config, store_url, runs, say))
+    report = _evaluate(config, store_url, runs, say)
+    return DemoResult(release=sim.release_dir, store=store_url, windows=counts, report=report)
 
 
 def _train(

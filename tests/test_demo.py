@@ -21,7 +21,7 @@ def test_demo_trains_and_evaluates_clad_pdpp_and_baselines(tmp_path):
     )
     lines: list[str] = []
     result = run_demo(config, say=lines.append)
-    assert result.stopped is None and set(result.windows) == {3, 4}
+    assert set(result.windows) == {3, 4}
     for name in ("clad_T3", "pdpp_T3", "clad_T4", "pdpp_T4"):
         assert (config.out / "runs" / name / "checkpoints" / "last.pt").is_file()
     report = json.loads((config.out / "eval" / "report.json").read_text())

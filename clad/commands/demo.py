@@ -42,5 +42,4 @@ def demo(out: Path, quick: bool, seeds: int) -> None:
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from exc
     result = run_demo(config, say=click.echo)
-    where = f"; results in {result.report}" if result.report else ""
-    click.echo(f"\ndemo done: store {result.store}{where}")
+    click.echo(f"\ndemo done: store {result.store}; results in {result.report}")

@@ -1,14 +1,13 @@
-"""``clad-data features``: per-video features into the store (``import``; ``encode`` when present)."""
+"""``clad-data features``: per-video features into the store (``import`` and ``encode``)."""
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 from pathlib import Path
 
 import click
 
 from pipeline.commands.common import store_option, user_errors, wait_option
+from pipeline.commands.features_encode import encode
 from pipeline.distributed import SCHEDULERS
 
 SHOW_MISSING = 10  # missing videos named on the terminal; the manifest lists them all
@@ -123,6 +122,4 @@ def import_(
         )
 
 
-# ``features encode`` is written separately; register it once its module exists
-if importlib.util.find_spec("pipeline.commands.features_encode") is not None:
-    features.add_command(importlib.import_module("pipeline.commands.features_encode").encode)
+features.add_command(encode)

@@ -1,11 +1,3 @@
-"""Dataset readers. Importing this package registers every reader that is present."""
+"""Dataset readers. Importing this package registers every reader (``base.register`` on import)."""
 
-import importlib
-import importlib.util
-
-# one module per dataset; a reader registers itself with ``base.register`` on import
-_READERS = ("crosstask", "coin", "niv", "fmb")
-
-for _name in _READERS:
-    if importlib.util.find_spec(f"pipeline.sources.{_name}") is not None:
-        importlib.import_module(f"pipeline.sources.{_name}")
+from pipeline.sources import coin, crosstask, fmb, niv  # noqa: F401  (they register themselves)
