@@ -50,9 +50,9 @@ def _sync(device: torch.device) -> None:
 def time_preset(name: str, url: str, steps: int, device: torch.device) -> tuple[float, float]:
     """(seconds per step, fraction of the step spent getting the batch)."""
     from clad import ddp
+    from clad.batches import StepBatches
     from clad.config import build_config
     from clad.splits import carve_splits, data_dims, open_windows
-    from clad.train_parts import StepBatches
 
     config = build_config(name, base={"data": {"store": url, "dataset": "toy"}, "out_dir": "x"})
     ws = open_windows(config.data)

@@ -14,7 +14,7 @@ module reads the store through ``schemas`` only; it does not import ``pipeline``
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -290,6 +290,36 @@ class WindowStore:
             unique, inverse = np.unique(idx, return_inverse=True)
             obs, text = (self._read_rows(n, unique)[inverse] for n in ("obs", "text"))
         return self._batch(idx, obs, text)
+
+    def read(self, batches: Iterable[np.ndarray]) -> Iterator[Batch]:
+        """The ``Batch`` of each array of window rows, in the order given.
+
+        Streamed, each batch's chunks are read whole and the last ``BUFFER_CHUNKS`` kept, so
+        batches in store order (validation) read every chunk once.
+        """
+        if self.in_memory:
+            yield from (self.get(rows) for rows in batches)
+            return
+        cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for rows in batches:
+            idx = self._check(rows)
+            chunks = [int(c) for c in np.unique(idx // self.chunk)]
+            for c in chunks:
+                if c not in cache:
+                    cache[c] = self._read_chunk(c)
+            span = np.concatenate([np.arange(c * self.chunk, (c + 1) * self.chunk) for c in chunks])
+            where = np.searchsorted(span, idx)  # a chunk's last rows may lie past the end: unused
+            obs, text = (np.concatenate([cache[c][i] for c in chunks])[where] for i in (0, 1))
+            yield self._batch(idx, obs, text)
+            for c in [c for c in cache if c not in chunks][: max(0, len(cache) - BUFFER_CHUNKS)]:
+                del cache[c]
+
+    def _read_chunk(self, chunk: int) -> tuple[np.ndarray, np.ndarray]:
+        """obs, text of every window of one chunk (text [n, 2, 0] when there is none)."""
+        arrays, part = self._handles(), slice(chunk * self.chunk, (chunk + 1) * self.chunk)
+        obs = arrays["obs"][part]
+        text = arrays["text"][part] if "text" in arrays else np.zeros((len(obs), 2, 0), np.float32)
+        return obs, text
 
     def batches(
         self,

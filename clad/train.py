@@ -29,6 +29,7 @@ from torch import nn
 from tqdm import tqdm
 
 from clad import ddp
+from clad.batches import StepBatches
 from clad.checkpoint import RunMeta, build_modules, load_checkpoint, save_checkpoint
 from clad.classifier import TaskClassifier
 from clad.config import ConfigError, DataDims, RunConfig, StageConfig, to_dict
@@ -36,7 +37,7 @@ from clad.metrics import mean_accuracy, success_rate
 from clad.model import CLAD, parameter_count
 from clad.resume import check_resume, trim_metrics
 from clad.splits import TrainSplits, carve_splits, data_dims, open_windows
-from clad.train_parts import EMA, STAGES, MetricsLog, StepBatches, autocast, lr_factor
+from clad.train_parts import EMA, STAGES, MetricsLog, autocast, lr_factor
 from schemas import StoreError
 
 LAST, BEST = "last.pt", "best.pt"
@@ -146,8 +147,7 @@ def validate(model: CLAD, classifier: TaskClassifier, indices: np.ndarray, tr: T
     diffusion = tr.config.model.diffusion
     preds, gts, task_hits = [], [], []
     generator = torch.Generator(tr.ctx.device).manual_seed(tr.config.train.seed)
-    for batch in tr.splits.ws.batches(indices, tr.batches.batch_size, shuffle=False, seed=0):
-        batch = batch.to(tr.ctx.device)
+    for batch in tr.batches.in_order(indices):
         with autocast(tr.config, tr.ctx):
             task_hat = classifier.predict(batch.obs)
             plan = model.sample(

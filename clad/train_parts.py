@@ -1,4 +1,4 @@
-"""Parts of the training loop, each testable alone: EMA, LR schedule, step batches, metrics log."""
+"""Parts of the training loop, each testable alone: EMA, LR schedule, metrics log."""
 
 from __future__ import annotations
 
@@ -10,12 +10,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
 from clad import ddp
-from clad.config import ConfigError, RunConfig, StageConfig
+from clad.config import RunConfig, StageConfig
 
 STAGES = ("vae", "classifier", "diffusion")
 
@@ -82,31 +81,6 @@ def _tensorboard(run_dir: Path) -> Any:
     except ImportError:
         return None
     return SummaryWriter(str(run_dir / "tensorboard"))
-
-
-class StepBatches:
-    """The batch of a step: a seeded permutation per epoch, this rank's share of it."""
-
-    def __init__(self, ws: Any, indices: np.ndarray, config: RunConfig, ctx: ddp.DistContext):
-        self.ws, self.indices, self.ctx = ws, np.asarray(indices), ctx
-        self.batch_size = min(config.train.batch_size, len(self.indices))
-        if self.batch_size < ctx.world_size:  # a rank with no windows has no loss to reduce
-            raise ConfigError(
-                f"train.batch_size: {self.batch_size} windows a step for {ctx.world_size} ranks"
-            )
-        self.per_epoch = max(1, len(self.indices) // self.batch_size)
-        self.seed = config.train.seed
-        self._perm: tuple[tuple[int, int], np.ndarray] | None = None
-
-    def __call__(self, stage: str, step: int) -> Any:
-        epoch, k = divmod(step, self.per_epoch)
-        key = (STAGES.index(stage), epoch)
-        if self._perm is None or self._perm[0] != key:
-            rng = np.random.default_rng([self.seed, *key])
-            self._perm = (key, rng.permutation(len(self.indices)))
-        chunk = self._perm[1][k * self.batch_size : (k + 1) * self.batch_size]
-        mine = self.indices[chunk[self.ctx.rank :: self.ctx.world_size]]
-        return self.ws.get(mine).to(self.ctx.device)
 
 
 def autocast(config: RunConfig, ctx: ddp.DistContext) -> contextlib.AbstractContextManager:

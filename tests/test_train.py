@@ -264,8 +264,8 @@ def test_ddp_with_two_gloo_processes(store, tmp_path):
 
 
 def test_a_batch_smaller_than_the_ranks_is_a_config_error(store, tmp_path):
+    from clad.batches import StepBatches
     from clad.ddp import DistContext
-    from clad.train_parts import StepBatches
 
     ctx = DistContext(rank=0, world_size=16, local_rank=0, device=torch.device("cpu"))
     config = _config(store, tmp_path / "run")  # tiny: 8 windows a step
