@@ -81,6 +81,16 @@ WINDOW_DROPS = pa.schema(
     ]
 )
 
+# Counts of consecutive action pairs in the full step lists of the train videos (self-loops
+# kept): the procedure knowledge graph of KEPP and the transition matrix of SCHEMA's Viterbi.
+TRANSITIONS = pa.schema(
+    [
+        pa.field("from_action", pa.int32(), nullable=False),
+        pa.field("to_action", pa.int32(), nullable=False),
+        pa.field("count", pa.int64(), nullable=False),  # >= 1; absent pairs have no row
+    ]
+)
+
 # Metadata key of the videos table naming the dataset's video drop rule for windows
 # (DESIGN.md section 3): "any_start_beyond" (CrossTask: a step starts at or after n_frames),
 # "last_end_beyond" (COIN: ceil(last end) > n_frames), "none" (only missing features drop).
@@ -92,6 +102,7 @@ BASE_TABLES: dict[str, pa.Schema] = {
     "actions": ACTIONS,
     "videos": VIDEOS,
     "steps": STEPS,
+    "transitions": TRANSITIONS,
 }
 
 
