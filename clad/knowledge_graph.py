@@ -1,0 +1,94 @@
+"""KEPP's procedure knowledge graph and its path retrieval, for any horizon.
+
+The graph's nodes are actions; the weight of edge ``a -> b`` is how often ``b`` directly
+follows ``a`` in the train videos (the store's ``transitions`` table), normalised over ``a``'s
+out-edges (KEPP's ``train_out_n`` mode). Retrieval returns the ``k`` most probable walks of
+exactly T actions from a start action to an end action, a walk's probability being the product
+of its edge weights; repeats and self-loops are allowed, as in KEPP's search.
+
+KEPP enumerates every walk by depth-first search with T = 4 hard-coded. Here a dynamic program
+keeps, after each step, the ``k`` best walks ending at each node: the k best walks of length
+j + 1 ending at ``v`` extend the k best of length j ending at some predecessor ``u`` (extending
+by ``u -> v`` multiplies every walk from ``u`` by the same weight, so it keeps their order), so
+the search is exact and costs O(T · edges · k) instead of O(A^(T-2)). Ties go to the
+lexicographically smaller walk; products are taken left to right, as a brute-force
+enumeration would, so both give the same floats.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+TOP_K = 2  # KEPP keeps the two most probable walks
+
+
+@dataclass(frozen=True)
+class Walk:
+    actions: tuple[int, ...]  # [T] action indices, start first
+    probability: float  # product of the edge weights along the walk
+
+
+@dataclass(frozen=True)
+class KnowledgeGraph:
+    """Row-normalised out-edges over A actions."""
+
+    weights: np.ndarray  # float64 [A, A]; row a sums to 1, or is all zero (no out-edges)
+
+    @classmethod
+    def from_counts(
+        cls,
+        from_action: Sequence[int],
+        to_action: Sequence[int],
+        count: Sequence[int],
+        n_actions: int,
+    ) -> KnowledgeGraph:
+        """From the rows of a transitions table (``from_action``, ``to_action``, ``count``)."""
+        counts = np.zeros((n_actions, n_actions), np.float64)
+        np.add.at(
+            counts, (np.asarray(from_action), np.asarray(to_action)), np.asarray(count, np.float64)
+        )
+        totals = counts.sum(axis=1, keepdims=True)
+        weights = np.divide(counts, totals, out=np.zeros_like(counts), where=totals > 0)
+        return cls(weights)
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.weights.shape[0])
+
+    def top_walks(self, start: int, end: int, length: int, k: int = TOP_K) -> list[Walk]:
+        """The ``k`` most probable walks of exactly ``length`` actions from ``start`` to ``end``."""
+        if length < 1:
+            raise ValueError(f"length: a walk has at least one action, got {length}")
+        successors = [np.flatnonzero(row) for row in self.weights]
+        beams: dict[int, list[Walk]] = {start: [Walk((start,), 1.0)]}
+        for _ in range(length - 1):
+            grown: dict[int, list[Walk]] = {}
+            for u, walks in beams.items():
+                for v in successors[u]:
+                    weight = float(self.weights[u, v])
+                    grown.setdefault(int(v), []).extend(
+                        Walk((*w.actions, int(v)), w.probability * weight) for w in walks
+                    )
+            beams = {v: _best(walks, k) for v, walks in grown.items()}
+        return beams.get(end, [])
+
+    def paths(self, start: int, end: int, length: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """KEPP's two retrieved paths, with its fallbacks.
+
+        No walk: ``[s, s, …, e, e]`` (the first ceil(T/2) actions ``s``, the rest ``e``) for
+        both; one walk: that walk twice.
+        """
+        walks = self.top_walks(start, end, length, TOP_K)
+        if not walks:
+            half = (length + 1) // 2
+            fallback = (start,) * half + (end,) * (length - half)
+            return fallback, fallback
+        first = walks[0].actions
+        return first, (walks[1].actions if len(walks) > 1 else first)
+
+
+def _best(walks: list[Walk], k: int) -> list[Walk]:
+    return sorted(walks, key=lambda w: (-w.probability, w.actions))[:k]
