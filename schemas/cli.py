@@ -18,6 +18,7 @@ from typing import Any
 import click
 
 from schemas.errors import CladDataError
+from schemas.layout import HORIZONS, horizon_message
 
 DEBUG_FLAG = "--debug"
 DEBUG_ENV = "CLAD_DEBUG"
@@ -81,3 +82,57 @@ class GuardedCommand(_Guarded, click.Command):
 
 class GuardedGroup(_Guarded, click.Group):
     """A ``click.Group`` whose subcommands' failures are one line."""
+
+
+class HorizonType(click.ParamType):
+    """``--T``: a plan horizon ``3``, a range ``3-6`` or a list ``3,5``, each in ``HORIZONS``.
+
+    Converts to a tuple of horizons; ``single=True`` (``clad-train``: a run is one model at one
+    horizon) accepts exactly one and converts to an int. ``horizons_of`` merges a repeated option.
+    """
+
+    def __init__(self, single: bool = False) -> None:
+        self.single = single
+        self.name = "T" if single else "T|A-B|A,B"
+
+    def convert(
+        self, value: Any, param: click.Parameter | None, ctx: click.Context | None
+    ) -> int | tuple[int, ...]:
+        if isinstance(value, int | tuple):  # a default, already converted
+            return value
+        text = str(value).strip()
+        try:
+            horizons = parse_horizons(text)
+        except ValueError as exc:
+            self.fail(str(exc), param, ctx)
+        if not self.single:
+            return horizons
+        if len(horizons) != 1 or not text.isdigit():
+            self.fail(f"{text!r}: give one horizon T (a run trains one horizon)", param, ctx)
+        return horizons[0]
+
+
+def parse_horizons(text: str) -> tuple[int, ...]:
+    """``"3"``, ``"3-6"``, ``"3,5"`` -> sorted horizons; ValueError names what is wrong."""
+    horizons: set[int] = set()
+    for part in text.split(","):
+        low, dash, high = part.strip().partition("-")
+        if not _digits(low) or (dash and not _digits(high)):
+            raise ValueError(f"{text!r} is not a horizon: expected T, a range A-B or a list A,B")
+        first, last = int(low), int(high or low)
+        if last < first:
+            raise ValueError(f"{part.strip()!r} is an empty range")
+        for end in (first, last):  # HORIZONS is contiguous: its ends bound the whole range
+            if end not in HORIZONS:
+                raise ValueError(horizon_message(end))
+        horizons.update(range(first, last + 1))
+    return tuple(sorted(horizons))
+
+
+def _digits(text: str) -> bool:
+    return text.isascii() and text.isdigit()
+
+
+def horizons_of(values: Sequence[tuple[int, ...]]) -> tuple[int, ...]:
+    """The sorted horizons of a repeated ``--T`` (``--T 3-4 --T 6`` -> ``(3, 4, 6)``)."""
+    return tuple(sorted({h for group in values for h in group}))

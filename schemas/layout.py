@@ -44,6 +44,14 @@ M_FRAMES = 3  # consecutive feature frames per observation
 HORIZONS = range(3, 7)  # plan lengths T the model supports (DESIGN.md section 1: 3..6)
 
 
+def horizon_message(horizon: int) -> str:
+    """The one line that rejects an unsupported horizon (it names the supported range)."""
+    return (
+        f"horizon T={horizon} is not supported: the model plans T in "
+        f"{HORIZONS.start}..{HORIZONS.stop - 1}"
+    )
+
+
 def windows_name(setting: str, horizon: int) -> str:
     """``kepp``, 3 -> ``kepp_T3``: the key shared by the windows table and its arrays."""
     return f"{setting}_T{horizon}"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import re
 
 import click
 import pytest
@@ -10,7 +11,7 @@ from click.testing import CliRunner
 
 from pipeline.cli import main
 from schemas import InputError
-from schemas.cli import GuardedCommand, one_line_error
+from schemas.cli import GuardedCommand, HorizonType, horizons_of, one_line_error, parse_horizons
 
 
 def _failing(exc: BaseException) -> click.Command:
@@ -51,3 +52,43 @@ def test_unexpected_error_names_the_debug_flag() -> None:
 def test_clad_data_accepts_short_help() -> None:
     result = CliRunner().invoke(main, ["-h"])
     assert result.exit_code == 0 and "ingest" in result.output
+
+
+@pytest.mark.parametrize(
+    ("text", "horizons"),
+    [("3", (3,)), ("3-6", (3, 4, 5, 6)), ("5,3", (3, 5)), ("3-4, 6", (3, 4, 6))],
+)
+def test_horizons_parse_one_a_range_and_a_list(text, horizons):
+    assert parse_horizons(text) == horizons
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("7", "horizon T=7 is not supported: the model plans T in 3..6"),
+        ("2-4", "T=2 is not supported"),
+        ("3-10000000000", "T=10000000000 is not supported"),  # refused before it is expanded
+        ("5-3", "'5-3' is an empty range"),
+        ("x", "'x' is not a horizon"),
+        ("3-", "'3-' is not a horizon"),
+        ("\u00b3", "is not a horizon"),  # a superscript digit: isdigit() but not a number here
+    ],
+)
+def test_horizons_outside_the_supported_range_or_malformed_are_refused(text, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        parse_horizons(text)
+
+
+def test_the_horizon_option_of_each_command():
+    from clad.commands.evaluate import evaluate
+    from clad.commands.train import train
+
+    windows_args = ["windows", "--dataset", "toy", "--setting", "kepp"]
+    windows = CliRunner().invoke(main, [*windows_args, "--T", "3-4", "--T", "9"])
+    assert windows.exit_code == 2 and "T=9 is not supported" in windows.output
+    evaluated = CliRunner().invoke(evaluate, ["--T", "3,7"])
+    assert evaluated.exit_code == 2 and "T=7 is not supported" in evaluated.output
+    trained = CliRunner().invoke(train, ["--dataset", "toy", "--T", "3,4"])
+    assert trained.exit_code == 2 and "give one horizon T" in trained.output
+    assert HorizonType(single=True).convert("4", None, None) == 4
+    assert horizons_of([(3, 4), (6,), (4,)]) == (3, 4, 6)

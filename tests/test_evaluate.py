@@ -12,7 +12,6 @@ from run_helpers import tiny_runs
 
 from clad.baselines import random_plans, with_gt_ends
 from clad.commands.evaluate import evaluate as eval_command
-from clad.commands.evaluate import parse_horizons
 from clad.evaluate import EvalConfig, EvalWindows, SamplerSpec, evaluate
 from clad.metrics import success_rate
 
@@ -115,8 +114,7 @@ def test_a_checkpoint_missing_a_tensor_is_one_line(tiny, tmp_path):
     )
 
 
-def test_parse_horizons_and_sampler():
-    assert parse_horizons(("3", "5-6")) == (3, 5, 6) and parse_horizons(("3,4",)) == (3, 4)
+def test_parse_sampler():
     assert SamplerSpec.parse("ddpm").label(200) == "ddpm:200"
     assert SamplerSpec.parse("ddim").steps == 10
     with pytest.raises(ValueError):

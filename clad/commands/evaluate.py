@@ -4,20 +4,8 @@ from __future__ import annotations
 
 import click
 
-from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
+from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType, horizons_of
 from schemas.layout import SETTINGS
-
-
-def parse_horizons(values: tuple[str, ...]) -> tuple[int, ...]:
-    """``("3", "5-6")`` -> ``(3, 5, 6)``; each value is T or a range LOW-HIGH."""
-    horizons: set[int] = set()
-    for value in values:
-        for part in value.split(","):
-            low, _, high = part.strip().partition("-")
-            if not low.isdigit() or (high and not high.isdigit()):
-                raise click.BadParameter(f"{value!r}: expected T or LOW-HIGH", param_hint="--T")
-            horizons.update(range(int(low), int(high or low) + 1))
-    return tuple(sorted(horizons))
 
 
 @click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
@@ -32,7 +20,11 @@ def parse_horizons(values: tuple[str, ...]) -> tuple[int, ...]:
 @click.option("--dataset", default=None, help="Dataset, for baselines without --run.")
 @click.option("--setting", type=click.Choice(SETTINGS), default=None, help="For baselines only.")
 @click.option(
-    "--T", "horizons", multiple=True, help="Horizons: 3, 3-4 or 3,5 [default: the runs']."
+    "--T",
+    "horizons",
+    type=HorizonType(),
+    multiple=True,
+    help="Horizons: 3, 3-4 or 3,5 (repeatable) [default: the runs'].",
 )
 @click.option(
     "--seeds", type=click.IntRange(1), default=5, show_default=True, help="Sampling seeds."
@@ -62,7 +54,7 @@ def evaluate(
     store_url: str | None,
     dataset: str | None,
     setting: str | None,
-    horizons: tuple[str, ...],
+    horizons: tuple[tuple[int, ...], ...],
     seeds: int,
     sampler: str,
     gt_ends: bool,
@@ -97,7 +89,7 @@ def evaluate(
             store=store_url,
             dataset=dataset,
             setting=setting,
-            horizons=parse_horizons(horizons),
+            horizons=horizons_of(horizons),
             seeds=seeds,
             sampler=SamplerSpec.parse(sampler),
             checkpoint=checkpoint,  # type: ignore[arg-type]

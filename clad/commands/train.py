@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import click
 
-from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
-from schemas.layout import DEFAULT_STORE, SETTINGS
+from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType
+from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
 
 
 @click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
@@ -19,7 +19,12 @@ from schemas.layout import DEFAULT_STORE, SETTINGS
 @click.option("--dataset", required=True, help="Dataset inside the store.")
 @click.option("--setting", type=click.Choice(SETTINGS), default="kepp", show_default=True)
 @click.option(
-    "--T", "horizon", type=click.IntRange(1), default=3, show_default=True, help="Plan horizon T."
+    "--T",
+    "horizon",
+    type=HorizonType(single=True),
+    default=3,
+    show_default=True,
+    help=f"Plan horizon T ({HORIZONS.start}..{HORIZONS.stop - 1}).",
 )
 @click.option(
     "--preset",

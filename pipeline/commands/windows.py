@@ -7,29 +7,8 @@ from pathlib import Path
 import click
 
 from pipeline.commands.common import store_option, user_errors, wait_option
+from schemas.cli import HorizonType, horizons_of
 from schemas.layout import HORIZONS, SETTINGS
-
-
-class HorizonsType(click.ParamType):
-    """``4`` or a range ``3-6``; only the horizons the model supports."""
-
-    name = "N|A-B"
-
-    def convert(self, value, param, ctx) -> tuple[int, ...]:
-        from pipeline.stages.windows import horizon_message
-
-        text = str(value).strip()
-        try:
-            low, _, high = text.partition("-")
-            horizons = tuple(range(int(low), int(high or low) + 1))
-        except ValueError:
-            self.fail(f"{text!r} is not a horizon N or a range A-B", param, ctx)
-        if not horizons:
-            self.fail(f"{text!r} is an empty range", param, ctx)
-        for horizon in horizons:
-            if horizon not in HORIZONS:
-                self.fail(horizon_message(horizon), param, ctx)
-        return horizons
 
 
 @click.command()
@@ -44,10 +23,10 @@ class HorizonsType(click.ParamType):
 @click.option(
     "--T",
     "horizons",
-    type=HorizonsType(),
+    type=HorizonType(),
     multiple=True,
     required=True,
-    help=f"Horizon(s): N or A-B, repeatable; supported {HORIZONS.start}..{HORIZONS.stop - 1}.",
+    help=f"Horizon(s): T, A-B or A,B, repeatable; supported {HORIZONS.start}..{HORIZONS.stop - 1}.",
 )
 @click.option(
     "--frames",
@@ -86,7 +65,7 @@ def windows(
 
     configs = [
         WindowsConfig(dataset, setting, horizon, frames=frames, force=force)
-        for horizon in sorted({h for group in horizons for h in group})
+        for horizon in horizons_of(horizons)
     ]
     for result, arrays in run_windows(Store(store_url, wait=wait), configs, text_encoder):
         _report(result)

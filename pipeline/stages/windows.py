@@ -23,7 +23,15 @@ import pyarrow.compute as pc
 from pipeline.curation import KEPT, RULES_VERSION, Windows, make_windows
 from pipeline.store import StageRecord, Store, hash_files
 from schemas import SPLITS, InputError, SchemaError, StoreError
-from schemas.layout import HORIZONS, M_FRAMES, SETTINGS, drops_table, windows_name, windows_table
+from schemas.layout import (
+    HORIZONS,
+    M_FRAMES,
+    SETTINGS,
+    drops_table,
+    horizon_message,
+    windows_name,
+    windows_table,
+)
 from schemas.tables import DROP_RULE_KEY, DROP_RULES, WINDOW_DROPS, WINDOWS
 
 
@@ -64,14 +72,6 @@ class WindowsConfig:
             "rules_version": RULES_VERSION,
             "frames": self.frames is not None,
         }
-
-
-def horizon_message(horizon: int) -> str:
-    """The one line that rejects an unsupported horizon."""
-    return (
-        f"horizon T={horizon} is not supported: the model plans T in "
-        f"{HORIZONS.start}..{HORIZONS.stop - 1}"
-    )
 
 
 @dataclass(frozen=True)
