@@ -1,0 +1,97 @@
+"""ActionDiffusion's action-embedding noise: the forward-diffusion noise of its training.
+
+ActionDiffusion (PEERS.md §3) diffuses a plan with Gaussian noise everywhere except in places
+filled from the text embeddings of the ground-truth actions, so the noise itself says which
+actions the plan holds:
+
+``multi_add``, ``subsample`` (its CrossTask and NIV runs): the action block of row j is the
+    cumulative sum over k ≤ j of ``emb[a_k]`` subsampled to A dimensions at random indices
+    (new indices for every row of every sample).
+``multi_add``, ``slice`` (COIN, A ≥ Dt): a Dt-wide slice of the action block at a random offset
+    becomes the previous row's values there plus ``emb[a_j]``.
+``single_add``: a Dt-wide slice of the whole row at a random offset (``subsample``) or of the
+    action block (``slice``) becomes ``emb[a_j]``, without the sum.
+
+The embeddings are min-max scaled to [-1, 1] over the whole table. Its code re-seeds numpy's
+legacy generator with the run's seed on every call, so every batch gets the same indices and
+offsets: the pattern is a fixed function of (seed, position in the batch), drawn here once with
+the same generator and draws in the same order, and reused.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+
+from clad.plan_layout import PlanLayout
+
+NoiseMode = Literal["multi_add", "single_add"]
+Placement = Literal["subsample", "slice"]
+
+
+def scale_embeddings(embeddings: torch.Tensor) -> torch.Tensor:
+    """[A, Dt] -> [A, Dt] min-max scaled to [-1, 1] over the whole table."""
+    low, high = embeddings.min(), embeddings.max()
+    return (embeddings - low) / (high - low).clamp_min(1e-12) * 2 - 1
+
+
+@dataclass
+class ActionNoise:
+    """Builds the noise for batches of ground-truth actions; caches the fixed pattern."""
+
+    layout: PlanLayout
+    embeddings: torch.Tensor  # [A, Dt], already scaled
+    mode: NoiseMode = "multi_add"
+    placement: Placement = "subsample"
+    seed: int = 0
+    _pattern: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        dim = self.embeddings.shape[1]
+        if self.placement == "slice" and self.layout.n_actions <= dim:
+            raise ValueError(f"slice placement needs A > Dt (A {self.layout.n_actions}, Dt {dim})")
+        if self.placement == "subsample" and self.mode == "single_add" and self.layout.width <= dim:
+            raise ValueError(f"a {dim}-d embedding does not fit a row of {self.layout.width}")
+
+    def __call__(self, actions: torch.Tensor, gaussian: torch.Tensor) -> torch.Tensor:
+        """actions [B, T] int64, gaussian [B, T, W] (the usual noise) -> noise [B, T, W]."""
+        batch, horizon = actions.shape
+        pattern = torch.as_tensor(self.pattern(batch, horizon), device=actions.device)
+        emb = self.embeddings.to(gaussian.device, gaussian.dtype)[actions]  # [B, T, Dt]
+        noise = gaussian.clone()
+        if self.placement == "subsample" and self.mode == "multi_add":
+            picked = torch.gather(emb, 2, pattern)  # [B, T, A]
+            noise[..., self.layout.action] = picked.cumsum(dim=1)
+            return noise
+        span = pattern[..., None] + torch.arange(emb.shape[-1], device=noise.device)  # [B, T, Dt]
+        for j in range(horizon):
+            base = emb[:, j]
+            if self.mode == "multi_add" and j > 0:
+                base = base + torch.gather(noise[:, j - 1], 1, span[:, j])
+            noise[:, j].scatter_(1, span[:, j], base)
+        return noise
+
+    def pattern(self, batch: int, horizon: int) -> np.ndarray:
+        """int64 [B, T, A] subsample indices, or [B, T] slice offsets, as its code draws them."""
+        cached = self._pattern
+        if cached is None or cached.shape[0] < batch or cached.shape[1] != horizon:
+            cached = self._draw(batch, horizon)
+            self._pattern = cached
+        return cached[:batch]
+
+    def _draw(self, batch: int, horizon: int) -> np.ndarray:
+        rng = np.random.RandomState(self.seed)  # the legacy generator its code seeds per call
+        dim, lay = self.embeddings.shape[1], self.layout
+        draws = []
+        for _ in range(batch * horizon):  # row-major over (sample, row), as its loops go
+            if self.placement == "subsample" and self.mode == "multi_add":
+                draws.append(rng.randint(0, dim, lay.n_actions))
+            elif self.placement == "subsample":
+                draws.append(np.int64(rng.randint(0, lay.width - dim)))
+            else:
+                start = lay.n_tasks
+                draws.append(np.int64(rng.randint(start, start + lay.n_actions - dim)))
+        return np.asarray(draws, dtype=np.int64).reshape(batch, horizon, *np.shape(draws[0]))
