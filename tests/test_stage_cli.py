@@ -57,6 +57,7 @@ def test_file_url_through_every_stage_validate_and_info(sim, tmp_path):
     assert run(["validate"], url).output.strip().endswith("ok (crosstask)")
     info = run(["info"], url).output
     assert f"store {url}: 1 dataset(s)" in info and "windows/pdpp_T3/obs" in info
+    assert "transitions" in info  # the windows command builds the planners' graph too
     again = run(stage_args(sim)["ingest"], url)
     assert again.exit_code == 0 and again.output.startswith("crosstask: up to date")
 

@@ -52,14 +52,16 @@ def windows(
 
     Writes tables/windows_<setting>_T<N>.parquet and its _drops sidecar (every video that gave
     no windows, with the reason), prints a summary per split, and, without --frames,
-    materialises the window arrays. Every horizon is checked (features of the current ingest,
-    train windows for the min-max) before anything is written; a failing run changes nothing.
+    materialises the window arrays; then the transitions table (as `clad-data transitions`).
+    Every horizon is checked (features of the current ingest, train windows for the min-max)
+    before anything is written; a failing run changes nothing.
 
     \b
     Example:
       clad-data windows --dataset crosstask --setting kepp --T 3-6
       clad-data windows --dataset coin --setting pdpp --T 3 --T 4 --frames n_frames.json
     """
+    from pipeline.stages.transitions import build_transitions
     from pipeline.stages.windows import WindowsConfig, run_windows
     from pipeline.store import Store
 
@@ -67,10 +69,14 @@ def windows(
         WindowsConfig(dataset, setting, horizon, frames=frames, force=force)
         for horizon in horizons_of(horizons)
     ]
-    for result, arrays in run_windows(Store(store_url, wait=wait), configs, text_encoder):
+    store = Store(store_url, wait=wait)
+    for result, arrays in run_windows(store, configs, text_encoder):
         _report(result)
         if arrays is not None:
             _report_arrays(arrays)
+    done = build_transitions(store, dataset)  # the planners' graph of the same train videos
+    state = "up to date" if done.skipped else "written"
+    click.echo(f"transitions: {done.n_pairs} pairs, {done.n_self_loops} self-loops ({state})")
 
 
 def _report(result) -> None:
