@@ -62,8 +62,9 @@ class DemoConfig:
         """The simulation settings, writing into ``<out>/sim`` (replaced on every run)."""
         if self.simulate is not None:
             return replace(self.simulate, out=self.out / "sim", overwrite=True)
-        sizes = {"tasks": 2, "videos_per_task": 12} if self.quick else {}
-        return SimulateConfig(out=self.out / "sim", overwrite=True, **sizes)
+        if self.quick:
+            return SimulateConfig(out=self.out / "sim", overwrite=True, tasks=2, videos_per_task=12)
+        return SimulateConfig(out=self.out / "sim", overwrite=True)
 
 
 @dataclass(frozen=True)

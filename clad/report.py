@@ -92,8 +92,12 @@ def summarize_plans(
         seeds=tuple(plans),
         metrics=metrics,
         per_task_sr=tuple(float(v) for v in task_sr),
-        confusion_first=sum(confusion(p[:, 0], gt[:, 0], n_actions) for p in plans.values()),
-        confusion_last=sum(confusion(p[:, -1], gt[:, -1], n_actions) for p in plans.values()),
+        confusion_first=np.sum(
+            [confusion(p[:, 0], gt[:, 0], n_actions) for p in plans.values()], 0
+        ),
+        confusion_last=np.sum(
+            [confusion(p[:, -1], gt[:, -1], n_actions) for p in plans.values()], 0
+        ),
         run=run,
     )
 

@@ -124,4 +124,4 @@ def _before(line: str, progress: Mapping[str, int]) -> bool:
     if not isinstance(record, dict) or not isinstance(record.get("step"), int):
         return False
     stage = "diffusion" if record.get("stage") == "val" else record.get("stage")
-    return record["step"] <= progress.get(stage, 0)
+    return record["step"] <= (progress.get(stage, 0) if isinstance(stage, str) else 0)

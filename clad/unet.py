@@ -42,6 +42,7 @@ class ConvBlock(nn.Module):
         self.conv = nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2)
         if zero_init:
             nn.init.zeros_(self.conv.weight)
+            assert self.conv.bias is not None  # Conv1d has a bias unless told otherwise
             nn.init.zeros_(self.conv.bias)
         self.norm = nn.GroupNorm(n_groups, c_out)
         self.act = nn.Mish()

@@ -42,6 +42,9 @@ def vae_input_dim(cfg: VAEConfig, obs_dim: int, text_dim: int) -> int:
 class VAE(nn.Module):
     """MLP encoder / decoder with one hidden layer each."""
 
+    shift: torch.Tensor  # [D_in] buffers: the train split's min and 1 / (max - min)
+    scale: torch.Tensor
+
     def __init__(self, cfg: VAEConfig, obs_dim: int, text_dim: int):
         super().__init__()
         self.cfg = cfg
