@@ -19,14 +19,9 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from clad.evaluate import (
-    EvalConfig,
-    EvalWindows,
-    SamplerSpec,
-    load_runs,
-    model_plans,
-    resolve_device,
-)
+from clad.checkpoint import resolve_device
+from clad.config import SamplerSpec
+from clad.evaluate import EvalConfig, EvalWindows, load_runs, model_plans
 from clad.metrics import mean_accuracy, success_rate
 
 

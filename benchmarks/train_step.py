@@ -58,9 +58,9 @@ def time_preset(name: str, url: str, steps: int, device: torch.device) -> tuple[
     ws = open_windows(config.data)
     ctx = ddp.DistContext(0, 1, 0, device)
     batches = StepBatches(ws, carve_splits(ws, config.data, 0).train, config, ctx)
-    from clad.checkpoint import build_modules
+    from clad.checkpoint import build_planner
 
-    model, _ = build_modules(config, data_dims(ws))
+    model = build_planner(config, data_dims(ws)).model  # the diffusion model (CLAD or PDPP)
     model.to(device)
     model.freeze_vae()
     model.train()

@@ -1,10 +1,14 @@
-"""Checkpoints: everything needed to rebuild a trained model, and to resume its training.
+"""Run directories and checkpoints: everything needed to rebuild a trained planner and resume it.
 
-A checkpoint holds the run config, the data sizes, the store facts the model depends on (schema
-version, digest, normalisation statistics, action descriptions, task names), the weights of the
-diffusion model (raw and EMA), of the classifier, and, when training is not finished, the
-optimiser and RNG state. It is loaded with ``torch.load(weights_only=True)``: plain containers
-and tensors only, nothing is unpickled.
+A checkpoint holds the run config (its ``method`` names the planner), the data sizes, the store
+facts the model depends on (schema version, digest, normalisation statistics, action
+descriptions, task names), the planner's weights (every network of it, one state dict) and their
+EMA, and, when training is not finished, the optimiser and RNG state. It is loaded with
+``torch.load(weights_only=True)``: plain containers and tensors only, nothing is unpickled.
+
+Format 2 (the planner interface): ``planner`` and ``ema`` are the planner's state dicts, keyed
+``model.*`` (format 1's ``model``) and ``classifier.*`` (format 1's ``classifier``) for CLAD and
+PDPP. Format 1 checkpoints are refused with one line: retrain them.
 """
 
 from __future__ import annotations
@@ -13,19 +17,69 @@ import json
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import torch
 
 from clad import __version__
-from clad.classifier import TaskClassifier
 from clad.config import ConfigError, DataDims, RunConfig, from_dict, to_dict
-from clad.model import CLAD
-from clad.vae import VAE, Normalization
+from clad.planners import planner_class
+from clad.vae import Normalization
 from schemas import StoreError, layout
 
+if TYPE_CHECKING:
+    from clad.data import WindowStore
+    from clad.planners.base import Planner
+
 FORMAT = "clad-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+LAST, BEST = "last.pt", "best.pt"
+
+
+@dataclass(frozen=True)
+class RunDir:
+    """The files of a run directory: clad-train writes them, clad-eval and clad-plan read them."""
+
+    path: Path
+
+    @property
+    def config(self) -> Path:
+        return self.path / "config.json"  # the run's config, as --config reads it
+
+    @property
+    def metrics(self) -> Path:
+        return self.path / "metrics.jsonl"  # one record per logged step and validation
+
+    @property
+    def summary(self) -> Path:
+        return self.path / "run.json"  # written when training ends: the selected checkpoint
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.path / "tensorboard"
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.path / "checkpoints"
+
+    @property
+    def last(self) -> Path:
+        return self.checkpoints / LAST  # every checkpoint_every steps and at each stage's end
+
+    @property
+    def best(self) -> Path:
+        return self.checkpoints / BEST  # the best validation SR
+
+    def find_checkpoint(self, which: str) -> Path:
+        """``best.pt`` (or ``last.pt`` when there is no best, or when ``which`` is "last")."""
+        names = [BEST, LAST] if which == "best" else [LAST]
+        for name in names:
+            if (self.checkpoints / name).is_file():
+                return self.checkpoints / name
+        raise StoreError(
+            self.checkpoints,
+            f"no {' or '.join(names)}: is {self.path} a finished clad-train run?",
+        )
 
 
 @dataclass(frozen=True)
@@ -45,7 +99,7 @@ class RunMeta:
     m_frames: int = layout.M_FRAMES
 
     @classmethod
-    def from_store(cls, ws: Any) -> RunMeta:
+    def from_store(cls, ws: WindowStore) -> RunMeta:
         """From an open ``clad.data.WindowStore``."""
         m = ws.meta
         norm = {k: [float(v) for v in getattr(ws.norm, k)] for k in _NORM_KEYS}
@@ -67,6 +121,7 @@ class RunMeta:
         return Normalization(**tensors)
 
 
+_T = TypeVar("_T")
 _NORM_KEYS = ("obs_min", "obs_max", "text_min", "text_max")
 
 
@@ -75,24 +130,25 @@ class LoadedRun:
     config: RunConfig
     dims: DataDims
     meta: RunMeta
-    model: CLAD  # EMA weights when the checkpoint has them (what evaluation uses)
-    classifier: TaskClassifier
-    progress: dict[str, int]  # steps done per stage: vae, classifier, diffusion
+    planner: Planner  # EMA weights when the checkpoint has them (what evaluation uses)
+    progress: dict[str, int]  # steps done per stage, e.g. vae, classifier, diffusion
     weights: str  # "ema" or "raw"
     training: dict[str, Any]  # optimiser / RNG state for resuming ({} when absent)
-    raw_state: dict[str, torch.Tensor]  # the diffusion weights before averaging
+    raw_state: dict[str, torch.Tensor]  # the planner's weights before averaging
     ema_state: dict[str, torch.Tensor] | None  # their EMA (None before the EMA exists)
 
-    @property
-    def vae(self) -> VAE | None:
-        return self.model.vae
+
+def resolve_device(device: str) -> str:
+    """``auto``: CUDA when there is a GPU; ``cuda`` without one is a one-line ``ConfigError``."""
+    from clad.ddp import resolve_device as resolve
+
+    resolved = resolve(device, option="--device")
+    return "cuda" if resolved.type == "cuda" else str(resolved)
 
 
-def build_modules(config: RunConfig, dims: DataDims) -> tuple[CLAD, TaskClassifier]:
-    """Fresh (untrained) diffusion model and classifier for a config and data sizes."""
-    model = CLAD(config.model, dims)
-    classifier = TaskClassifier(config.model.classifier, dims.obs_dim, dims.n_tasks)
-    return model, classifier
+def build_planner(config: RunConfig, dims: DataDims) -> Planner:
+    """A fresh (untrained) planner of ``config.method`` for a config and data sizes."""
+    return planner_class(config.method)(config, dims)
 
 
 def save_checkpoint(
@@ -101,10 +157,9 @@ def save_checkpoint(
     config: RunConfig,
     dims: DataDims,
     meta: RunMeta,
-    model: CLAD,
-    classifier: TaskClassifier,
+    planner: Planner,
     progress: dict[str, int],
-    ema: CLAD | None = None,
+    ema: Planner | None = None,
     training: dict[str, Any] | None = None,
 ) -> Path:
     """Write atomically (a temporary file renamed into place), so a crash leaves the old one."""
@@ -122,9 +177,8 @@ def save_checkpoint(
             "task_names": list(meta.task_names),
         },
         "progress": dict(progress),
-        "model": model.state_dict(),
+        "planner": planner.state_dict(),
         "ema": ema.state_dict() if ema is not None else None,
-        "classifier": classifier.state_dict(),
         "training": training or {},
     }
     tmp = path.with_name(f".{path.name}.tmp")
@@ -143,31 +197,30 @@ def load_checkpoint(
     path = Path(path)
     payload = _read_payload(path, map_location)
     config, dims, meta = _run_facts(path, payload)
-    model, classifier = build_modules(config, dims)
-    for key in ("model", "ema"):
-        if key == "model" or payload[key] is not None:
-            check_state(path, key, payload[key], model)
-    check_state(path, "classifier", payload["classifier"], classifier)
+    try:
+        planner = build_planner(config, dims)
+    except ConfigError as exc:  # a method this clad does not know
+        raise StoreError(path, str(exc), "config.method") from exc
+    for key in ("planner", "ema"):
+        if key == "planner" or payload[key] is not None:
+            check_state(path, key, payload[key], planner)
     use_ema = weights == "ema" and payload["ema"] is not None
-    model.load_state_dict(payload["ema"] if use_ema else payload["model"])
-    classifier.load_state_dict(payload["classifier"])
-    model.to(map_location).eval()
-    classifier.to(map_location).eval()
+    planner.load_state_dict(payload["ema"] if use_ema else payload["planner"])
+    planner.to(map_location).eval()
     return LoadedRun(
         config=config,
         dims=dims,
         meta=meta,
-        model=model,
-        classifier=classifier,
+        planner=planner,
         progress=payload["progress"],
         weights="ema" if use_ema else "raw",
         training=payload["training"],
-        raw_state=payload["model"],
+        raw_state=payload["planner"],
         ema_state=payload["ema"],
     )
 
 
-_KEYS = ("format_version", "config", "dims", "meta", "progress", "model", "ema", "classifier")
+_KEYS = ("format_version", "config", "dims", "meta", "progress", "planner", "ema")
 
 
 def _read_payload(path: Path, map_location: str | torch.device) -> dict[str, Any]:
@@ -179,11 +232,19 @@ def _read_payload(path: Path, map_location: str | torch.device) -> dict[str, Any
         raise StoreError(path, f"not a readable checkpoint ({type(exc).__name__})") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise StoreError(path, "not a clad checkpoint", field="format")
+    version = payload.get("format_version")
+    if version == 1:
+        raise StoreError(
+            path,
+            f"format version 1, from before the planner interface (this clad reads "
+            f"{FORMAT_VERSION}): train the run again",
+            "format_version",
+        )
     for key in _KEYS:
         if key not in payload:
             raise StoreError(path, "missing from the checkpoint", key)
-    if payload["format_version"] != FORMAT_VERSION:
-        raise StoreError(path, f"format version {payload['format_version']}", "format_version")
+    if version != FORMAT_VERSION:
+        raise StoreError(path, f"format version {version}", "format_version")
     progress = payload["progress"]
     if not isinstance(progress, dict) or not all(isinstance(v, int) for v in progress.values()):
         raise StoreError(path, f"expected steps per stage, got {progress!r}", "progress")
@@ -218,7 +279,7 @@ def _run_facts(path: Path, payload: dict[str, Any]) -> tuple[RunConfig, DataDims
     return config, dims, meta
 
 
-def _build(path: Path, key: str, cls: type, fields: dict[str, Any]) -> Any:
+def _build(path: Path, key: str, cls: type[_T], fields: dict[str, Any]) -> _T:
     try:
         return cls(**fields)
     except TypeError as exc:  # a missing or an unknown field

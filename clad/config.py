@@ -1,8 +1,10 @@
 """Every setting of a training run, as frozen dataclasses, with presets and overrides.
 
-A run's config is built in one way: a preset (``tiny``, ``small``, ``pdpp``, ``paper``), then an
-optional TOML file, then ``--set section.field=value`` overrides, each checked against the
-field's type. Sizes that depend on the data (C, A, O, Dt) are not here: they come from the store
+A run's config is built in one way: a preset (``tiny``, ``small``, ``pdpp``, ``paper``: sizes),
+the method (the planner, ``clad.planners``), then an optional TOML file, then ``--set
+section.field=value`` overrides, each checked against the field's type. A preset names the method
+it is for (``pdpp``: PDPP, the others: CLAD), used when no method is given. Sizes that depend on
+the data (C, A, O, Dt) are not here: they come from the store
 (:class:`DataDims`). The config travels into every artifact (``config.json``, checkpoints).
 """
 
@@ -26,6 +28,7 @@ class ConfigError(ValueError):
 VAEInputs = Literal["both", "visual", "language"]
 Sampler = Literal["ddpm", "ddim"]
 Device = Literal["auto", "cpu", "cuda"]
+DEVICES: tuple[str, ...] = typing.get_args(Device)
 
 
 @dataclass(frozen=True)
@@ -87,7 +90,8 @@ class DiffusionConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    constraint: bool = True  # the latent constraint branch; False gives PDPP
+    """The networks of the diffusion planners (``clad``: all of them; ``pdpp``: no VAE, no f)."""
+
     constraint_hidden: int = 2048  # hidden width of f: 2·latent -> hidden -> mid_dim
     unet: UNetConfig = field(default_factory=UNetConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
@@ -172,11 +176,37 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
+    method: str = "clad"  # the planner (clad.planners); recorded in every checkpoint
     preset: str = "paper"
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     out_dir: str = ""  # the run directory; "" lets clad-train name it
+
+
+@dataclass(frozen=True)
+class SamplerSpec:
+    """How a model samples: DDIM with ``steps`` steps, or DDPM over all N steps."""
+
+    kind: Literal["ddim", "ddpm"] = "ddim"
+    steps: int = 10  # DDIM steps; ignored by DDPM, which always takes all N
+
+    @classmethod
+    def parse(cls, text: str) -> SamplerSpec:
+        """``"ddim:10"``, ``"ddim"`` (10 steps) or ``"ddpm"``."""
+        kind, _, steps = text.strip().partition(":")
+        if kind not in ("ddim", "ddpm") or (steps and not steps.isdigit()):
+            raise ValueError(f"sampler {text!r}: expected ddim:STEPS or ddpm")
+        if kind == "ddpm" and steps:
+            raise ValueError(f"sampler {text!r}: ddpm always takes all N steps; write ddpm")
+        spec = cls(kind, int(steps) if steps else 10)  # type: ignore[arg-type]
+        if spec.steps < 1:
+            raise ValueError(f"sampler {text!r}: needs at least one step")
+        return spec
+
+    def label(self, n_steps: int) -> str:
+        """``ddim:10`` or ``ddpm:200`` (the model's N); DDIM never takes more than N steps."""
+        return f"ddpm:{n_steps}" if self.kind == "ddpm" else f"ddim:{min(self.steps, n_steps)}"
 
 
 @dataclass(frozen=True)
@@ -262,12 +292,8 @@ def _tiny() -> RunConfig:
 def _pdpp() -> RunConfig:
     """PDPP: the same diffusion without the constraint branch, at PDPP's U-Net size."""
     paper = RunConfig()
-    model = replace(
-        paper.model,
-        constraint=False,
-        unet=UNetConfig(dim=256, dim_mults=(1, 2, 4), updown_kernel=2),
-    )
-    return replace(paper, preset="pdpp", model=model)
+    model = replace(paper.model, unet=UNetConfig(dim=256, dim_mults=(1, 2, 4), updown_kernel=2))
+    return replace(paper, method="pdpp", preset="pdpp", model=model)
 
 
 PRESETS = {
@@ -276,12 +302,17 @@ PRESETS = {
     "pdpp": _pdpp,
     "paper": RunConfig,
 }
+PRESET_NAMES: tuple[str, ...] = tuple(PRESETS)
+# fields that left the config, with where their setting went (a one-line error, not "unknown")
+MOVED = {"model.constraint": "the method chooses it: --method pdpp (or clad)"}
 
 
-def preset(name: str) -> RunConfig:
+def preset(name: str, method: str | None = None) -> RunConfig:
+    """The preset's sizes for ``method`` (default: the method the preset is for)."""
     if name not in PRESETS:
         raise ConfigError(f"preset: unknown {name!r} (one of {', '.join(PRESETS)})")
-    return PRESETS[name]()
+    config = PRESETS[name]()
+    return config if method is None else replace(config, method=method)
 
 
 def to_dict(config: Any) -> dict[str, Any]:
@@ -300,6 +331,9 @@ def _merge(base: Any, data: Mapping[str, Any], where: str) -> Any:
     changes = {}
     for key, value in data.items():
         name = f"{where}{key}"
+        moved = MOVED.get(name.rpartition(": ")[2])
+        if key not in fields and moved:
+            raise ConfigError(f"{name}: no longer a field ({moved})")
         if key not in fields:
             raise ConfigError(f"{name}: unknown field (one of {', '.join(fields)})")
         current = getattr(base, key)
@@ -365,9 +399,10 @@ def build_config(
     config_file: str | Path | None = None,
     overrides: Iterable[str] = (),
     base: Mapping[str, Any] | None = None,
+    method: str | None = None,
 ) -> RunConfig:
-    """Preset, then the TOML file, then ``base`` (CLI options), then ``--set`` overrides."""
-    config = preset(preset_name)
+    """Preset (for ``method``), then the TOML file, then ``base`` (CLI options), then ``--set``."""
+    config = preset(preset_name, method)
     if config_file is not None:
         path = Path(config_file)
         try:

@@ -21,8 +21,8 @@ SETTING = "kepp"
 HORIZONS = (3, 4)
 
 # The CPU budget of the demo's training (the whole demo must stay under 10 minutes on 2 cores):
-# the ``small`` preset with fewer steps. PDPP is the same network without the constraint branch
-# (at the CPU size: the PDPP-size U-Net of the ``pdpp`` preset needs a GPU).
+# the ``small`` preset with fewer steps. PDPP (``--method pdpp``) is the same network without the
+# constraint branch (at the CPU size: the PDPP-size U-Net of the ``pdpp`` preset needs a GPU).
 TRAIN_PRESET = "small"
 TRAIN_BUDGET = (
     "train.vae.steps=300",
@@ -39,7 +39,7 @@ QUICK_BUDGET = (
     "train.eval_every=60",
     "train.checkpoint_every=60",
 )
-MODELS = {"clad": (), "pdpp": ("model.constraint=false",)}  # run name -> extra overrides
+MODELS = ("clad", "pdpp")  # the methods; each trains into runs/<method>_T<T>
 
 
 @dataclass(frozen=True)
@@ -118,9 +118,12 @@ def _train(
     budget = config.train_overrides
     if budget is None:
         budget = QUICK_BUDGET if config.quick else TRAIN_BUDGET
-    overrides = ("train.device='cpu'", *budget, *MODELS[name])
+    overrides = ("train.device='cpu'", *budget)
     run = build_config(
-        config.preset, overrides=overrides, base={"data": data, "out_dir": str(run_dir)}
+        config.preset,
+        overrides=overrides,
+        base={"data": data, "out_dir": str(run_dir)},
+        method=name,
     )
     say(f"-- {name} T={horizon} -> {run_dir}")
     train(run, report=say)  # reports the sizes, progress and the selected checkpoint

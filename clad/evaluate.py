@@ -5,7 +5,8 @@ baselines (random plans, nearest neighbour) are computed on the same store and t
 windows. A model samples once per seed with one generator per seed (never re-seeded per batch);
 each metric is reported as the mean across seeds with a 95 % t-interval. Baselines, which cannot
 read the start and goal descriptions, get the ground-truth first and last actions (the paper's
-protocol, ``gt_ends``); CLAD never does. The table says which rows had them.
+protocol, ``gt_ends``); so do the planners that are baselines (``Planner.gt_ends``: PDPP), CLAD
+never does. The table says which rows had them.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
@@ -22,36 +23,17 @@ from tqdm import tqdm
 
 from clad import __version__
 from clad.baselines import NearestNeighbourPlanner, random_plans, with_gt_ends
+from clad.checkpoint import LoadedRun, RunDir, load_checkpoint, resolve_device
+from clad.config import SamplerSpec
+from clad.planners.base import PlanInputs
 from clad.report import EvalReport, MethodResult, summarize_plans, write_report
 from schemas import SCHEMA_VERSION, StoreError
 from schemas.layout import DEFAULT_STORE
 
+if TYPE_CHECKING:
+    from clad.data import Batch, WindowStore
+
 BASELINES = ("random", "nearest-neighbour")
-
-
-@dataclass(frozen=True)
-class SamplerSpec:
-    """How a model samples: DDIM with ``steps`` steps, or DDPM over all N steps."""
-
-    kind: Literal["ddim", "ddpm"] = "ddim"
-    steps: int = 10  # DDIM steps; ignored by DDPM, which always takes all N
-
-    @classmethod
-    def parse(cls, text: str) -> SamplerSpec:
-        """``"ddim:10"``, ``"ddim"`` (10 steps) or ``"ddpm"``."""
-        kind, _, steps = text.strip().partition(":")
-        if kind not in ("ddim", "ddpm") or (steps and not steps.isdigit()):
-            raise ValueError(f"sampler {text!r}: expected ddim:STEPS or ddpm")
-        if kind == "ddpm" and steps:
-            raise ValueError(f"sampler {text!r}: ddpm always takes all N steps; write ddpm")
-        spec = cls(kind, int(steps) if steps else 10)  # type: ignore[arg-type]
-        if spec.steps < 1:
-            raise ValueError(f"sampler {text!r}: needs at least one step")
-        return spec
-
-    def label(self, n_steps: int) -> str:
-        """``ddim:10`` or ``ddpm:200`` (the model's N); DDIM never takes more than N steps."""
-        return f"ddpm:{n_steps}" if self.kind == "ddpm" else f"ddim:{min(self.steps, n_steps)}"
 
 
 @dataclass(frozen=True)
@@ -98,8 +80,8 @@ class ModelRun:
 
     run_dir: Path
     checkpoint: Path
-    loaded: Any  # clad.checkpoint.LoadedRun
-    method: str  # the table label: CLAD, PDPP, or an ablation's name
+    loaded: LoadedRun
+    method: str  # the table label: the planner's (CLAD, PDPP, an ablation's name), made unique
 
     @property
     def horizon(self) -> int:
@@ -107,43 +89,20 @@ class ModelRun:
 
     @property
     def is_baseline(self) -> bool:
-        """A model without the constraint branch is PDPP, a baseline: it gets the GT ends."""
-        return not self.loaded.config.model.constraint
-
-
-def method_name(model_config: Any) -> str:
-    """The table label of a run from its ``ModelConfig``."""
-    if not model_config.constraint:
-        return "PDPP"
-    return {
-        "both": "CLAD",
-        "visual": "CLAD (visual-only VAE)",
-        "language": "CLAD (language-only VAE)",
-    }[model_config.vae.inputs]
-
-
-def find_checkpoint(run_dir: Path, which: str) -> Path:
-    """``checkpoints/best.pt`` (or ``last.pt`` when there is no best, or when asked)."""
-    folder = run_dir / "checkpoints"
-    names = ["best.pt", "last.pt"] if which == "best" else ["last.pt"]
-    for name in names:
-        if (folder / name).is_file():
-            return folder / name
-    raise StoreError(folder, f"no {' or '.join(names)}: is {run_dir} a finished clad-train run?")
+        """A baseline planner (PDPP) gets the GT ends under the paper's protocol."""
+        return self.loaded.planner.gt_ends
 
 
 def load_runs(config: EvalConfig, device: str) -> list[ModelRun]:
     """The runs of ``config`` at the horizons asked for, with unique labels."""
-    from clad.checkpoint import load_checkpoint
-
     runs = []
     for text in config.runs:
         run_dir = Path(text)
-        checkpoint = find_checkpoint(run_dir, config.checkpoint)
+        checkpoint = RunDir(run_dir).find_checkpoint(config.checkpoint)
         loaded = load_checkpoint(checkpoint, map_location=device)
         if config.horizons and loaded.meta.horizon not in config.horizons:
             continue
-        runs.append(ModelRun(run_dir, checkpoint, loaded, method_name(loaded.config.model)))
+        runs.append(ModelRun(run_dir, checkpoint, loaded, loaded.planner.label))
     _check_same_data(runs)
     labels = [(r.method, r.horizon) for r in runs]
     for run in runs:
@@ -165,13 +124,15 @@ def _check_same_data(runs: list[ModelRun]) -> None:
 class EvalWindows:
     """The evaluated windows of one horizon, in store order (the batch-mIoU order)."""
 
-    store: Any  # clad.data.WindowStore
-    batch: Any  # clad.data.Batch of all of them (a test split fits in memory: ~60 MB CrossTask)
+    store: WindowStore
+    batch: Batch  # all of them (a test split fits in memory: ~60 MB CrossTask)
     actions: np.ndarray  # int64 [N, T] ground truth
     task: np.ndarray  # int64 [N]
 
     @classmethod
-    def open(cls, store_url: str, dataset: str, setting: str, horizon: int, split: str):
+    def open(
+        cls, store_url: str, dataset: str, setting: str, horizon: int, split: str
+    ) -> EvalWindows:
         from clad.data import WindowStore
 
         # staleness is clad-train's gate (the checkpoint's store digest is checked against these)
@@ -196,22 +157,20 @@ class EvalWindows:
 def model_plans(
     run: ModelRun, windows: EvalWindows, config: EvalConfig, device: str
 ) -> dict[int, np.ndarray]:
-    """Plans int64 [N, T] per seed: ĉ from the classifier, then one sampling pass per seed.
+    """Plans int64 [N, T] per seed: one sampling pass of the planner per seed.
 
     Each seed has one generator for the whole pass (never re-seeded per batch), so a seed's
     plans depend only on the window order and the batch size.
     """
-    model, classifier, spec = run.loaded.model, run.loaded.classifier, config.sampler
+    planner, spec = run.loaded.planner, config.sampler
     generators = {s: torch.Generator(device=device).manual_seed(s) for s in range(config.seeds)}
     plans: dict[int, list[np.ndarray]] = {s: [] for s in generators}
     starts = range(0, len(windows), config.batch_size)
     for lo in tqdm(starts, desc=f"{run.method} T={run.horizon}", leave=False):
         part = slice(lo, lo + config.batch_size)
-        obs = windows.batch.obs[part].to(device)
-        text = windows.batch.text[part].to(device)
-        task_hat = classifier.predict(obs)
+        inputs = PlanInputs(windows.batch.obs[part].to(device), windows.batch.text[part].to(device))
         for seed, generator in generators.items():
-            sample = model.sample(obs, text, task_hat, spec.kind, spec.steps, generator=generator)
+            sample = planner.sample(inputs, spec, generator)
             plans[seed].append(sample.actions.cpu().numpy().astype(np.int64))
     return {seed: np.concatenate(parts) for seed, parts in plans.items()}
 
@@ -261,7 +220,7 @@ def run_result(
     gt_ends = config.gt_ends and run.is_baseline
     if gt_ends:
         plans = {s: with_gt_ends(p, windows.actions) for s, p in plans.items()}
-    sampler = config.sampler.label(run.loaded.config.model.diffusion.n_steps)
+    sampler = run.loaded.planner.sampler_label(config.sampler)
     return _summarize(
         run.method, plans, windows, config, gt_ends=gt_ends, sampler=sampler, run=str(run.run_dir)
     )
@@ -281,14 +240,6 @@ def _check_fits(run: ModelRun, windows: EvalWindows) -> list[str]:
     if run.loaded.meta.store_digest != meta.digest:
         return [f"{run.method} T={run.horizon} was trained on other windows (digest differs)."]
     return []
-
-
-def resolve_device(device: str) -> str:
-    """``auto``: CUDA when there is a GPU; ``cuda`` without one is a one-line ``ConfigError``."""
-    from clad.ddp import resolve_device as resolve
-
-    resolved = resolve(device, option="--device")
-    return "cuda" if resolved.type == "cuda" else str(resolved)
 
 
 def evaluate(config: EvalConfig, report: Callable[[str], None] = print) -> EvalReport:

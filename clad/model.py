@@ -1,8 +1,8 @@
 """CLAD: the temporal U-Net, the noise schedule and the latent constraint branch, composed.
 
-The constraint branch (``ModelConfig.constraint``) is the frozen VAE plus ``f``: the latents of
+The constraint branch (``constraint=True``) is the frozen VAE plus ``f``: the latents of
 (o_s ⊕ N_s, o_g ⊕ N_g) go through ``f`` to ``z_c``, which the U-Net adds at its mid block. Without
-it the model is PDPP. The network predicts x0; the task and obs blocks are projected onto the
+it the model is PDPP's (``clad.planners.pdpp``). The network predicts x0; the task and obs blocks are projected onto the
 condition before the network, after it, and after every sampling step (DESIGN.md section 5).
 """
 
@@ -13,8 +13,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from clad.config import DataDims, ModelConfig
+from clad.config import DataDims, ModelConfig, Sampler
 from clad.plan_layout import PlanLayout
+from clad.planners.base import PlanSample
 from clad.schedule import NoiseSchedule
 from clad.unet import TemporalUNet
 from clad.vae import VAE
@@ -24,12 +25,6 @@ from clad.vae import VAE
 class LossOutput:
     loss: torch.Tensor  # scalar: weighted squared error, summed over a plan, mean over the batch
     action_error: torch.Tensor  # scalar, detached: unweighted squared error of the action block
-
-
-@dataclass
-class PlanSample:
-    actions: torch.Tensor  # [B, T] int64, argmax of the scores (ties -> lowest index)
-    action_scores: torch.Tensor  # [B, T, A] the action block of the sampled x0
 
 
 class ConstraintMLP(nn.Module):
@@ -45,7 +40,9 @@ class ConstraintMLP(nn.Module):
 
 
 class CLAD(nn.Module):
-    def __init__(self, cfg: ModelConfig, dims: DataDims):
+    loss_weights: torch.Tensor  # [T, W] a buffer: the weights of the model's horizon
+
+    def __init__(self, cfg: ModelConfig, dims: DataDims, constraint: bool = True):
         super().__init__()
         self.cfg = cfg
         self.dims = dims
@@ -57,7 +54,7 @@ class CLAD(nn.Module):
         self.register_buffer("loss_weights", weights, persistent=False)
         self.vae: VAE | None = None
         self.constraint: ConstraintMLP | None = None
-        if cfg.constraint:
+        if constraint:
             self.vae = VAE(cfg.vae, dims.obs_dim, dims.text_dim)
             self.constraint = ConstraintMLP(cfg.vae.latent, cfg.constraint_hidden, cfg.unet.mid_dim)
 
@@ -105,17 +102,13 @@ class CLAD(nn.Module):
         action_error = self.layout.action_scores(error).sum(dim=(1, 2)).mean().detach()
         return LossOutput(loss, action_error)
 
-    def loss(self, batch) -> LossOutput:
-        """The training loss of a ``clad.data.Batch`` (already on the model's device)."""
-        return self(batch.obs, batch.text, batch.task, batch.actions)
-
     @torch.no_grad()
     def sample(
         self,
         obs: torch.Tensor,
         text: torch.Tensor,
         task_index: torch.Tensor,
-        sampler: str = "ddim",
+        sampler: Sampler = "ddim",
         steps: int = 10,
         generator: torch.Generator | None = None,
         horizon: int | None = None,
@@ -144,7 +137,3 @@ class CLAD(nn.Module):
             x = self.layout.project(x, condition)
         scores = self.layout.action_scores(x).float()
         return PlanSample(actions=scores.argmax(dim=-1), action_scores=scores)
-
-
-def parameter_count(module: nn.Module | None) -> int:
-    return 0 if module is None else sum(p.numel() for p in module.parameters())

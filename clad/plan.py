@@ -17,17 +17,20 @@ text is an error there. ``pipeline`` is imported only inside the functions that 
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from schemas import InputError, StoreError, layout
+from schemas import InputError, StoreError, layout, stages
+from schemas.reader import StoreReader
+
+if TYPE_CHECKING:
+    from clad.checkpoint import LoadedRun
 
 FEATURE_SUFFIXES = (".npy", ".npz")
 ObsInput = np.ndarray | str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
@@ -35,12 +38,12 @@ ObsInput = np.ndarray | str | os.PathLike[str] | Sequence[str | os.PathLike[str]
 
 @dataclass(frozen=True)
 class PlanResult:
-    """A plan of T actions, with the task the classifier saw."""
+    """A plan of T actions, with the task the planner planned for (when it predicts one)."""
 
     actions: tuple[int, ...]  # [T] action indices
     descriptions: tuple[str, ...]  # [T] their descriptions
-    task: int  # ĉ, the predicted task
-    task_name: str
+    task: int | None  # ĉ, the predicted task; None for a planner without a task
+    task_name: str | None
     sampler: str  # "ddim:10" or "ddpm:200"
     seed: int
 
@@ -65,17 +68,16 @@ class StoredText:
 
     @classmethod
     def read(cls, store_url: str, dataset: str, array: str) -> StoredText:
-        """From ``<store>/<dataset>/text/<array>``; the array name alone when it is missing."""
-        from clad.data import open_zarr_group
-
-        where = f"{store_url.rstrip('/')}/{dataset}/{layout.text_array(array)}"
+        """From ``<store>/<dataset>/text/<array>``; the array name alone when the store or the
+        array is missing (known descriptions then need an encoder that can re-embed them)."""
+        reader = StoreReader(store_url)
+        where = reader.path(dataset, layout.text_array(array))
         try:
-            group = open_zarr_group(store_url, dataset)
-            stored = group[layout.text_array(array)]
-        except (FileNotFoundError, KeyError, ValueError, OSError):
+            stored = reader.read_array(dataset, layout.text_array(array))
+        except StoreError:
             return cls(encoder=array, embeddings=None, where=where)
         encoder = str(stored.attrs.get("encoder", array))
-        return cls(encoder=encoder, embeddings=stored[:], where=where)
+        return cls(encoder=encoder, embeddings=np.asarray(stored[:]), where=where)
 
 
 class TextEmbedder:
@@ -182,22 +184,11 @@ class EncoderSpec:
 
 
 def store_encoder(store_url: str, dataset: str) -> EncoderSpec | None:
-    """The visual encoder the store's features stage used, when its manifest names one."""
-    import fsspec
-
-    fs, root = fsspec.core.url_to_fs(store_url)
-    path = f"{root.rstrip('/')}/{dataset}/{layout.MANIFEST}"
-    try:
-        stages = json.loads(fs.cat_file(path))["stages"]
-    except (FileNotFoundError, OSError, KeyError, ValueError):
-        return None
-    for name, record in sorted(stages.items()):
-        params = record.get("params")
-        if name.startswith("features") and isinstance(params, dict):
-            spec = EncoderSpec.from_params(params.get("encoder"))
-            if spec is not None:
-                return spec
-    return None
+    """The visual encoder the store's features stage used, when its manifest names one (None:
+    no store, dataset or features stage here; an unreadable manifest is a ``StoreError``)."""
+    record = StoreReader(store_url).manifest(dataset).get(stages.FEATURES, {})
+    params = record.get("params")
+    return EncoderSpec.from_params(params.get("encoder")) if isinstance(params, dict) else None
 
 
 def build_encoder(spec: EncoderSpec | None, weights: Path | None, device: str, where: Path):
@@ -254,13 +245,13 @@ class Planner:
 
     def __init__(
         self,
-        loaded: Any,
+        loaded: LoadedRun,
         text: TextEmbedder,
         device: str,
         visual_encoder: EncoderSpec | None,
         encoder_weights: Path | None = None,
     ):
-        self.loaded = loaded  # clad.checkpoint.LoadedRun
+        self.loaded = loaded
         self.text = text
         self.device = device
         self.visual_encoder = visual_encoder
@@ -283,11 +274,10 @@ class Planner:
         and clips unless ``visual_encoder`` names another. ``encoder_weights``: a weights file
         for encoders without packaged weights (s3d).
         """
-        from clad.checkpoint import load_checkpoint
-        from clad.evaluate import find_checkpoint, resolve_device
+        from clad.checkpoint import RunDir, load_checkpoint, resolve_device
 
         path = Path(path)
-        checkpoint = find_checkpoint(path, "best") if path.is_dir() else path
+        checkpoint = RunDir(path).find_checkpoint("best") if path.is_dir() else path
         device = resolve_device(device)
         loaded = load_checkpoint(checkpoint, map_location=device)
         meta = loaded.meta
@@ -342,23 +332,24 @@ class Planner:
         seed: int = 0,
     ) -> PlanResult:
         """The plan from ``start_obs`` to ``goal_obs`` given the start and goal descriptions."""
-        from clad.evaluate import SamplerSpec
+        from clad.config import SamplerSpec
+        from clad.planners.base import PlanInputs
 
         spec = SamplerSpec.parse(sampler)
         obs = np.stack([self.observation(start_obs, "start"), self.observation(goal_obs, "goal")])
         obs_t = torch.from_numpy(obs)[None].to(self.device)  # [1, 2, O]
         text_t = torch.from_numpy(self.text([start_text, goal_text]))[None].to(self.device)
-        model, classifier = self.loaded.model, self.loaded.classifier
-        task = classifier.predict(obs_t)
+        planner = self.loaded.planner
         generator = torch.Generator(device=self.device).manual_seed(seed)
-        sample = model.sample(obs_t, text_t, task, spec.kind, spec.steps, generator=generator)
+        sample = planner.sample(PlanInputs(obs_t, text_t), spec, generator)
         actions = tuple(int(a) for a in sample.actions[0].cpu())
         meta = self.loaded.meta
+        task = int(sample.task[0]) if sample.task is not None else None
         return PlanResult(
             actions=actions,
             descriptions=tuple(meta.action_descriptions[a] for a in actions),
-            task=int(task[0]),
-            task_name=meta.task_names[int(task[0])],
-            sampler=spec.label(model.cfg.diffusion.n_steps),
+            task=task,
+            task_name=meta.task_names[task] if task is not None else None,
+            sampler=planner.sampler_label(spec),
             seed=seed,
         )

@@ -33,7 +33,8 @@ RESUMABLE = frozenset(
         "data.allow_stale",  # the store's staleness is checked again on every start
     }
 )
-FIXED = ("model.", "data.")  # never forced: the checkpoint's weights and splits depend on them
+# never forced: the checkpoint's planner, weights and splits depend on them
+FIXED = ("method", "model.", "data.")
 
 
 @dataclass(frozen=True)
@@ -102,26 +103,30 @@ def _saved_config(path: Path, last: Path, trained: RunConfig) -> tuple[Path, Run
         return last, trained
 
 
-def trim_metrics(path: Path, progress: Mapping[str, int]) -> None:
+def trim_metrics(
+    path: Path, progress: Mapping[str, int], validated: str | None = "diffusion"
+) -> None:
     """Keep the records up to ``progress`` (the checkpoint resumed from), so the log reads as
     the uninterrupted run's: a killed run's rows past its checkpoint are logged again.
 
-    Validation rows count as diffusion steps; with no progress the log starts empty.
+    Validation rows count as steps of the stage that validates (``validated``: CLAD's
+    diffusion); with no progress the log starts empty.
     """
     if not path.is_file():
         return
-    kept = [line for line in path.read_text().splitlines() if _before(line, progress)]
+    lines = path.read_text().splitlines()
+    kept = [line for line in lines if _before(line, progress, validated)]
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text("".join(f"{line}\n" for line in kept))
     os.replace(tmp, path)
 
 
-def _before(line: str, progress: Mapping[str, int]) -> bool:
+def _before(line: str, progress: Mapping[str, int], validated: str | None) -> bool:
     try:
         record = json.loads(line)
     except ValueError:  # a line cut short by the kill
         return False
     if not isinstance(record, dict) or not isinstance(record.get("step"), int):
         return False
-    stage = "diffusion" if record.get("stage") == "val" else record.get("stage")
+    stage = validated if record.get("stage") == "val" else record.get("stage")
     return record["step"] <= (progress.get(stage, 0) if isinstance(stage, str) else 0)

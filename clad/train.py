@@ -1,16 +1,15 @@
-"""Training: the VAE first, then the task classifier, then the diffusion model on the frozen VAE.
+"""Training: the stages a planner declares (``clad.planners``), in order, through one loop.
 
-Each stage is the same loop (:func:`run_stage`) over its own loss: AdamW with linear warm-up and
-step decay, gradient clipping, bfloat16 autocast on CUDA, DDP under torchrun. The diffusion stage
-also keeps an EMA of the weights, checks the EMA's validation SR (DDIM sampling on a fixed
-subset) and keeps the best as ``best.pt``. ``last.pt`` is written every ``checkpoint_every``
-steps and at each stage's end; a run started again on the same directory resumes from it.
-Batches are a pure function of (seed, stage, step), so a resumed run sees the data it would have;
-``last.pt`` keeps every rank's RNG state, so it draws the noise it would have too (``clad.ddp``),
-and ``metrics.jsonl`` is cut back to the checkpoint (``clad.resume``). A run directory holds one
-run: resuming with another config is refused unless forced (``clad.resume.check_resume``).
-
-Run directory: ``config.json``, ``metrics.jsonl``, ``checkpoints/{last,best}.pt``, ``run.json``.
+Every stage is the same loop (:func:`train_stage`) over its own loss: AdamW with linear warm-up
+and step decay, gradient clipping, bfloat16 autocast on CUDA, DDP under torchrun. A stage may keep
+an EMA of the planner (CLAD's and PDPP's diffusion stage do), validate it (the SR of DDIM
+sampling on a fixed subset) and keep the best as ``best.pt``. ``last.pt`` is written every
+``checkpoint_every`` steps and at each stage's end; a run started again on the same directory
+resumes from it. Batches are a pure function of (seed, stage, step), so a resumed run sees the
+data it would have; ``last.pt`` keeps every rank's RNG state, so it draws the noise it would have
+too (``clad.ddp``), and ``metrics.jsonl`` is cut back to the checkpoint (``clad.resume``). A run
+directory holds one run: resuming with another config is refused unless forced
+(``clad.resume.check_resume``). Its files: ``clad.checkpoint.RunDir``.
 """
 
 from __future__ import annotations
@@ -24,23 +23,27 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
 from clad import ddp
 from clad.batches import StepBatches
-from clad.checkpoint import RunMeta, build_modules, load_checkpoint, save_checkpoint
-from clad.classifier import TaskClassifier
-from clad.config import ConfigError, DataDims, RunConfig, StageConfig, to_dict
+from clad.checkpoint import (
+    BEST,
+    LAST,
+    RunDir,
+    RunMeta,
+    build_planner,
+    load_checkpoint,
+    save_checkpoint,
+)
+from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, to_dict
 from clad.metrics import mean_accuracy, success_rate
-from clad.model import CLAD, parameter_count
+from clad.planners.base import Planner, Stage
 from clad.resume import check_resume, trim_metrics
 from clad.splits import TrainSplits, carve_splits, data_dims, open_windows
-from clad.train_parts import EMA, STAGES, MetricsLog, autocast, lr_factor
+from clad.train_parts import EMA, MetricsLog, autocast, lr_factor
 from schemas import StoreError
-
-LAST, BEST = "last.pt", "best.pt"
 
 
 @dataclass
@@ -56,10 +59,9 @@ class TrainResult:
 
 @dataclass
 class RunState:
-    """What a checkpoint holds, live: the modules, the EMA, steps done, the best validation."""
+    """What a checkpoint holds, live: the planner, its EMA, steps done, the best validation."""
 
-    model: CLAD
-    classifier: TaskClassifier
+    planner: Planner
     ema: EMA | None
     progress: dict[str, int]
     best: dict[str, float] = field(default_factory=dict)  # {"val_sr", "step"} of best.pt
@@ -67,33 +69,9 @@ class RunState:
     forced: list[str] = field(default_factory=list)  # what --force-resume let differ, so far
 
 
-# Each loss also returns detached scalar tensors to log. They become floats on logging steps
-# only: a float() every step would wait for the GPU between the forward and the backward pass.
-Extras = dict[str, torch.Tensor]
-
-
-def vae_loss(module: nn.Module, batch: Any) -> tuple[torch.Tensor, Extras]:
-    out = module(batch.obs, batch.text)
-    return out.loss, {"reconstruction": out.reconstruction, "kl": out.kl}
-
-
-def classifier_loss(module: nn.Module, batch: Any) -> tuple[torch.Tensor, Extras]:
-    logits = module(batch.obs)
-    accuracy = (logits.argmax(-1) == batch.task).float().mean()
-    return F.cross_entropy(logits.float(), batch.task), {"accuracy": accuracy}
-
-
-def diffusion_loss(module: nn.Module, batch: Any) -> tuple[torch.Tensor, Extras]:
-    out = module(batch.obs, batch.text, batch.task, batch.actions)
-    return out.loss, {"action_error": out.action_error}
-
-
-LOSSES = {"vae": vae_loss, "classifier": classifier_loss, "diffusion": diffusion_loss}
-
-
 @dataclass
-class Trainer:
-    """The fixed parts of a run that every stage needs."""
+class Run:
+    """The fixed parts of a run that every stage needs, and its live state."""
 
     config: RunConfig
     ctx: ddp.DistContext
@@ -101,160 +79,22 @@ class Trainer:
     meta: RunMeta
     splits: TrainSplits
     batches: StepBatches
-    run_dir: Path
+    files: RunDir
     log: MetricsLog
     state: RunState
     report: Callable[[str], None]
 
-    @property
-    def checkpoint_dir(self) -> Path:
-        return self.run_dir / "checkpoints"
 
-    def stage_module(self, stage: str) -> nn.Module:
-        if stage == "vae":
-            assert self.state.model.vae is not None
-            return self.state.model.vae
-        return self.state.classifier if stage == "classifier" else self.state.model
+@dataclass
+class StageRun:
+    """One stage under way: what its steps update."""
 
-    def save(
-        self, name: str, training: dict[str, Any] | None = None, weights: str = "both"
-    ) -> None:
-        if not self.ctx.is_main:
-            return
-        state = self.state
-        save_checkpoint(
-            self.checkpoint_dir / name,
-            config=self.config,
-            dims=self.dims,
-            meta=self.meta,
-            model=state.model,
-            classifier=state.classifier,
-            progress=state.progress,
-            ema=state.ema.model if state.ema is not None else None,
-            training={**(training or {}), "best": dict(state.best), "forced": state.forced},
-        )
-
-    def validate(self) -> dict[str, float]:
-        """SR / mAcc of the EMA weights with the predicted task, on the validation subset."""
-        model = self.state.ema.model if self.state.ema is not None else self.state.model
-        return validate(model, self.state.classifier, self.splits.val_subset, self)
-
-
-@torch.no_grad()
-def validate(model: CLAD, classifier: TaskClassifier, indices: np.ndarray, tr: Trainer) -> dict:
-    model.eval()
-    classifier.eval()
-    diffusion = tr.config.model.diffusion
-    preds, gts, task_hits = [], [], []
-    generator = torch.Generator(tr.ctx.device).manual_seed(tr.config.train.seed)
-    for batch in tr.batches.in_order(indices):
-        with autocast(tr.config, tr.ctx):
-            task_hat = classifier.predict(batch.obs)
-            plan = model.sample(
-                batch.obs,
-                batch.text,
-                task_hat,
-                diffusion.sampler,
-                diffusion.sample_steps,
-                generator,
-            )
-        preds.append(plan.actions.cpu().numpy())
-        gts.append(batch.actions.cpu().numpy())
-        task_hits.append((task_hat == batch.task).cpu().numpy())
-    pred, gt = np.concatenate(preds), np.concatenate(gts)
-    return {
-        "val_sr": success_rate(pred, gt),
-        "val_macc": mean_accuracy(pred, gt),
-        "val_task_acc": 100.0 * float(np.concatenate(task_hits).mean()),
-    }
-
-
-def run_stage(tr: Trainer, stage: str) -> None:
-    """Train one stage from the step it reached to its configured steps."""
-    stage_cfg: StageConfig = getattr(tr.config.train, stage)
-    start = tr.state.progress.get(stage, 0)
-    if start >= stage_cfg.steps:
-        return
-    module = tr.stage_module(stage)
-    module.train()
-    params = [p for p in module.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=stage_cfg.lr, weight_decay=stage_cfg.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(stage_cfg))
-    if tr.state.resume.get("stage") == stage:
-        optimizer.load_state_dict(tr.state.resume["optimizer"])
-        scheduler.load_state_dict(tr.state.resume["scheduler"])
-    forward = ddp.wrap(module, tr.ctx)
-    if tr.config.train.compile:
-        forward = torch.compile(forward)
-    bar = tqdm(
-        range(start, stage_cfg.steps),
-        desc=stage,
-        disable=not tr.ctx.is_main,
-        initial=start,
-        total=stage_cfg.steps,
-        dynamic_ncols=True,
-    )
-    for step in bar:
-        loss, extra = _train_step(tr, stage, step, forward, params, optimizer)
-        scheduler.step()
-        tr.state.progress[stage] = step + 1
-        _after_step(tr, stage, step + 1, loss, extra, optimizer, scheduler, bar)
-    bar.close()
-    module.eval()
-
-
-def _train_step(tr, stage, step, forward, params, optimizer) -> tuple[float, Extras]:
-    batch = tr.batches(stage, step)
-    with autocast(tr.config, tr.ctx):
-        loss, extra = LOSSES[stage](forward, batch)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    if tr.config.train.grad_clip > 0:
-        torch.nn.utils.clip_grad_norm_(params, tr.config.train.grad_clip)
-    optimizer.step()
-    value = float(loss.detach())
-    if not math.isfinite(value):
-        raise FloatingPointError(f"{stage} step {step}: loss is {value}")
-    return value, extra
-
-
-def _after_step(tr, stage, step, loss, extra, optimizer, scheduler, bar) -> None:
-    """EMA, logging, periodic checkpoint and (diffusion) validation after ``step`` steps."""
-    train_cfg, total = tr.config.train, getattr(tr.config.train, stage).steps
-    if stage == "diffusion" and tr.state.ema is not None:
-        tr.state.ema.update(tr.state.model, step)
-    if step % train_cfg.log_every == 0 or step == total:
-        values = {"loss": ddp.mean_across(loss, tr.ctx), "lr": scheduler.get_last_lr()[0]}
-        values |= {key: float(value) for key, value in extra.items()}
-        tr.log.write(stage, step, values)
-        bar.set_postfix(loss=f"{values['loss']:.4g}")
-    if stage == "diffusion" and (step % train_cfg.eval_every == 0 or step == total):
-        _validate_and_keep_best(tr, step)
-    if step % train_cfg.checkpoint_every == 0 or step == total:
-        # the optimiser state is kept at a stage's end too, so a run can be extended
-        rng = ddp.gather_rng_states(tr.ctx)  # every rank takes part
-        tr.save(LAST, _training_state(stage, optimizer, scheduler, rng))
-        ddp.barrier(tr.ctx)
-
-
-def _validate_and_keep_best(tr: Trainer, step: int) -> None:
-    if not tr.ctx.is_main:
-        return
-    values = tr.validate()
-    tr.log.write("val", step, values)
-    tr.state.model.train()
-    if values["val_sr"] > tr.state.best.get("val_sr", -1.0):
-        tr.state.best = {"val_sr": values["val_sr"], "step": float(step)}
-        tr.save(BEST)
-
-
-def _training_state(stage: str, optimizer, scheduler, rng) -> dict[str, Any]:
-    return {
-        "stage": stage,
-        "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(),
-        "rng": rng,  # one state per rank, in rank order
-    }
+    stage: Stage
+    module: nn.Module  # the planner's submodule it trains
+    forward: Callable[..., Any]  # the module, DDP-wrapped and compiled as configured
+    params: list[nn.Parameter]
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
 
 
 def train(
@@ -264,107 +104,233 @@ def train(
     force_resume: bool = False,
     report: Callable[[str], None] = print,
 ) -> TrainResult:
-    """Train all stages of ``config`` into ``config.out_dir`` (resuming from ``last.pt``).
+    """Train every stage of ``config``'s planner into ``config.out_dir`` (resuming ``last.pt``).
 
     ``force_resume`` resumes although training fields differ from the saved run's (recorded).
     """
     ctx = ddp.setup(config.train.device)
     try:
-        tr = prepare(config, ctx, resume, report, force_resume)
-        for stage in STAGES:
-            if stage == "vae" and tr.state.model.vae is None:
-                continue
-            if stage == "diffusion":
-                _start_diffusion(tr)
-            run_stage(tr, stage)
-        return _finish(tr)
+        run = open_run(config, ctx, resume, report, force_resume)
+        for stage in run.state.planner.stages(config.train):
+            train_stage(run, stage)
+        return finish(run)
     finally:
         ddp.teardown(ctx)
 
 
-def prepare(
+def open_run(
     config: RunConfig,
     ctx: ddp.DistContext,
     resume: bool,
     report: Callable[[str], None],
     force_resume: bool = False,
-) -> Trainer:
-    """Open the data, build or restore the modules, write ``config.json``, print the sizes."""
+) -> Run:
+    """Open the data, build or restore the planner, write ``config.json``, print the sizes."""
     torch.manual_seed(config.train.seed)
     ws = open_windows(config.data)
     splits = carve_splits(ws, config.data, config.train.val_windows)
     dims, meta = data_dims(ws), RunMeta.from_store(ws)
     if not config.out_dir:
         raise ConfigError("out_dir: a run needs a directory")
-    run_dir = Path(config.out_dir)
-    state = _initial_state(config, dims, meta, run_dir, ctx, resume, force_resume)
+    files = RunDir(Path(config.out_dir))
+    state = _initial_state(config, dims, meta, files, ctx, resume, force_resume)
     if not _restore_rng(state.resume, ctx):  # a fresh run, or another number of ranks
         ddp.seed_everything(config.train.seed + 7919 * ctx.rank + sum(state.progress.values()))
     if ctx.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(to_dict(config), indent=2) + "\n")
-        trim_metrics(run_dir / "metrics.jsonl", state.progress)
+        files.path.mkdir(parents=True, exist_ok=True)
+        files.config.write_text(json.dumps(to_dict(config), indent=2) + "\n")
+        validated = [s.name for s in state.planner.stages(config.train) if s.validates]
+        trim_metrics(files.metrics, state.progress, validated[0] if validated else None)
         for line in ws.stale:
             report(f"warning: training on a stale store (--allow-stale): {line}")
         report(
-            _sizes_line(state) + f" | train {len(splits.train)} val {len(splits.val)} "
-            f"windows ({splits.val_source} val)"
+            state.planner.parameter_summary() + f" | train {len(splits.train)} val "
+            f"{len(splits.val)} windows ({splits.val_source} val)"
         )
     report_fn = report if ctx.is_main else (lambda _: None)
     batches = StepBatches(ws, splits.train, config, ctx)
-    log = MetricsLog(run_dir, enabled=ctx.is_main)
-    return Trainer(config, ctx, dims, meta, splits, batches, run_dir, log, state, report_fn)
+    log = MetricsLog(files.metrics, files.tensorboard, enabled=ctx.is_main)
+    return Run(config, ctx, dims, meta, splits, batches, files, log, state, report_fn)
 
 
-def _sizes_line(state: RunState) -> str:
-    model = state.model
-    diffusion = parameter_count(model.unet) + parameter_count(model.constraint)
-    parts = [
-        f"VAE {_count(parameter_count(model.vae)) if model.vae is not None else 'none'}",
-        f"classifier {_count(parameter_count(state.classifier))}",
-        f"diffusion model {_count(diffusion)} (U-Net {_count(parameter_count(model.unet))})",
-    ]
-    return "parameters: " + ", ".join(parts)
+def train_stage(run: Run, stage: Stage) -> None:
+    """Train one stage from the step it reached to its configured steps."""
+    state, train_cfg = run.state, run.config.train
+    if stage.before is not None:
+        stage.before()
+    if stage.ema and state.ema is None:
+        state.ema = EMA(
+            state.planner, train_cfg.ema_decay, train_cfg.ema_every, train_cfg.ema_start
+        )
+    start, total = state.progress.get(stage.name, 0), stage.optim.steps
+    if start >= total:
+        return
+    sr = _start_stage(run, stage)
+    bar = tqdm(
+        range(start, total),
+        desc=stage.name,
+        disable=not run.ctx.is_main,
+        initial=start,
+        total=total,
+        dynamic_ncols=True,
+    )
+    for step in bar:
+        loss, extras = _train_step(run, sr, step)
+        sr.scheduler.step()
+        state.progress[stage.name] = step + 1
+        logged = _after_step(run, sr, step + 1, loss, extras)
+        if logged is not None:
+            bar.set_postfix(loss=f"{logged:.4g}")
+    bar.close()
+    sr.module.eval()
 
 
-def _count(n: int) -> str:
-    return f"{n / 1e6:.2f} M" if n >= 100_000 else f"{n / 1e3:.1f} k"
+def _start_stage(run: Run, stage: Stage) -> StageRun:
+    """The module in train mode, its optimiser and schedule (their state when resuming)."""
+    module = run.state.planner.get_submodule(stage.module)
+    module.train()
+    params = [p for p in module.parameters() if p.requires_grad]
+    optim = stage.optim
+    optimizer = torch.optim.AdamW(params, lr=optim.lr, weight_decay=optim.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(optim))
+    if run.state.resume.get("stage") == stage.name:
+        optimizer.load_state_dict(run.state.resume["optimizer"])
+        scheduler.load_state_dict(run.state.resume["scheduler"])
+    forward: Callable[..., Any] = ddp.wrap(module, run.ctx)
+    if run.config.train.compile:
+        forward = torch.compile(forward)
+    return StageRun(stage, module, forward, params, optimizer, scheduler)
+
+
+def _train_step(run: Run, sr: StageRun, step: int) -> tuple[float, dict[str, torch.Tensor]]:
+    batch = run.batches(sr.stage.name, step)
+    with autocast(run.config, run.ctx):
+        out = sr.stage.loss(sr.forward, batch)
+    sr.optimizer.zero_grad(set_to_none=True)
+    out.loss.backward()
+    if run.config.train.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(sr.params, run.config.train.grad_clip)
+    sr.optimizer.step()
+    value = float(out.loss.detach())
+    if not math.isfinite(value):
+        raise FloatingPointError(f"{sr.stage.name} step {step}: loss is {value}")
+    return value, out.extras
+
+
+def _after_step(
+    run: Run, sr: StageRun, step: int, loss: float, extras: dict[str, torch.Tensor]
+) -> float | None:
+    """EMA, logging, validation and the periodic checkpoint after ``step`` steps; the loss
+    logged (the mean across ranks), on logging steps."""
+    train_cfg, stage, state = run.config.train, sr.stage, run.state
+    last_step = step == stage.optim.steps
+    if stage.ema and state.ema is not None:
+        state.ema.update(state.planner, stage.module, step)
+    if step % train_cfg.log_every == 0 or last_step:
+        lr = float(sr.scheduler.get_last_lr()[0])
+        values: dict[str, float] = {"loss": ddp.mean_across(loss, run.ctx), "lr": lr}
+        values |= {key: float(value) for key, value in extras.items()}
+        run.log.write(stage.name, step, values)
+        logged: float | None = values["loss"]
+    else:
+        logged = None
+    if stage.validates and (step % train_cfg.eval_every == 0 or last_step):
+        _validate_and_keep_best(run, sr, step)
+    if step % train_cfg.checkpoint_every == 0 or last_step:
+        # the optimiser state is kept at a stage's end too, so a run can be extended
+        rng = ddp.gather_rng_states(run.ctx)  # every rank takes part
+        training = {
+            "stage": stage.name,
+            "optimizer": sr.optimizer.state_dict(),
+            "scheduler": sr.scheduler.state_dict(),
+            "rng": rng,  # one state per rank, in rank order
+        }
+        _save(run, run.files.last, training)
+        ddp.barrier(run.ctx)
+    return logged
+
+
+def _validate_and_keep_best(run: Run, sr: StageRun, step: int) -> None:
+    if not run.ctx.is_main:
+        return
+    state = run.state
+    values = validate(state.ema.model if state.ema is not None else state.planner, run)
+    run.log.write("val", step, values)
+    sr.module.train()
+    if values["val_sr"] > state.best.get("val_sr", -1.0):
+        state.best = {"val_sr": values["val_sr"], "step": float(step)}
+        _save(run, run.files.best)
+
+
+@torch.no_grad()
+def validate(planner: Planner, run: Run) -> dict[str, float]:
+    """SR / mAcc (and the task accuracy of ĉ) of ``planner`` on the validation subset."""
+    planner.eval()
+    diffusion = run.config.model.diffusion
+    sampler = SamplerSpec(diffusion.sampler, diffusion.sample_steps)
+    preds, gts, task_hits = [], [], []
+    generator = torch.Generator(run.ctx.device).manual_seed(run.config.train.seed)
+    for batch in run.batches.in_order(run.splits.val_subset):
+        with autocast(run.config, run.ctx):
+            plan = planner.sample(batch, sampler, generator)
+        preds.append(plan.actions.cpu().numpy())
+        gts.append(batch.actions.cpu().numpy())
+        if plan.task is not None:
+            task_hits.append((plan.task == batch.task).cpu().numpy())
+    pred, gt = np.concatenate(preds), np.concatenate(gts)
+    values = {"val_sr": success_rate(pred, gt), "val_macc": mean_accuracy(pred, gt)}
+    if task_hits:
+        values["val_task_acc"] = 100.0 * float(np.concatenate(task_hits).mean())
+    return values
+
+
+def _save(run: Run, path: Path, training: dict[str, Any] | None = None) -> None:
+    if not run.ctx.is_main:
+        return
+    state = run.state
+    save_checkpoint(
+        path,
+        config=run.config,
+        dims=run.dims,
+        meta=run.meta,
+        planner=state.planner,
+        progress=state.progress,
+        ema=state.ema.model if state.ema is not None else None,
+        training={**(training or {}), "best": dict(state.best), "forced": state.forced},
+    )
 
 
 def _initial_state(
     config: RunConfig,
     dims: DataDims,
     meta: RunMeta,
-    run_dir: Path,
+    files: RunDir,
     ctx: ddp.DistContext,
     resume: bool,
     force_resume: bool,
 ) -> RunState:
-    last = run_dir / "checkpoints" / LAST
-    if last.is_file() and not resume:
+    if files.last.is_file() and not resume:
         raise StoreError(
-            last, "the run directory already has a checkpoint (resume it or pick --out)"
+            files.last, "the run directory already has a checkpoint (resume it or pick --out)"
         )
-    if not last.is_file():
-        model, classifier = build_modules(config, dims)
-        if model.vae is not None:
-            model.vae.set_normalization(meta.normalization())
-        model.to(ctx.device), classifier.to(ctx.device)
-        return RunState(model, classifier, None, {})
-    loaded = load_checkpoint(last, map_location=ctx.device, weights="raw")
-    forced = check_resume(run_dir, last, loaded.config, config, force=force_resume)
+    if not files.last.is_file():
+        planner = build_planner(config, dims)
+        planner.start_from_store(meta)
+        planner.to(ctx.device)
+        return RunState(planner, None, {})
+    loaded = load_checkpoint(files.last, map_location=ctx.device, weights="raw")
+    forced = check_resume(files.path, files.last, loaded.config, config, force=force_resume)
     if loaded.meta.store_digest != meta.store_digest:
-        raise StoreError(last, "was trained on another version of the store", "store_digest")
+        raise StoreError(files.last, "was trained on another version of the store", "store_digest")
     ema = None
     if loaded.ema_state is not None:
-        ema = EMA(
-            loaded.model, config.train.ema_decay, config.train.ema_every, config.train.ema_start
-        )
+        train_cfg = config.train
+        ema = EMA(loaded.planner, train_cfg.ema_decay, train_cfg.ema_every, train_cfg.ema_start)
         ema.model.load_state_dict(loaded.ema_state)
     training = loaded.training
     best = training.get("best", {})
     forced = [*training.get("forced", []), *forced]
-    return RunState(loaded.model, loaded.classifier, ema, loaded.progress, best, training, forced)
+    return RunState(loaded.planner, ema, loaded.progress, best, training, forced)
 
 
 def _restore_rng(training: dict[str, Any], ctx: ddp.DistContext) -> bool:
@@ -375,47 +341,42 @@ def _restore_rng(training: dict[str, Any], ctx: ddp.DistContext) -> bool:
     return ddp.restore_rng_state(training.get("rng"), ctx)
 
 
-def _start_diffusion(tr: Trainer) -> None:
-    state, train_cfg = tr.state, tr.config.train
-    state.model.freeze_vae()
-    if state.ema is None:
-        state.ema = EMA(state.model, train_cfg.ema_decay, train_cfg.ema_every, train_cfg.ema_start)
-
-
-def _finish(tr: Trainer) -> TrainResult:
-    best = tr.checkpoint_dir / BEST
-    has_best = best.is_file() and bool(tr.state.best)
+def finish(run: Run) -> TrainResult:
+    """The selected checkpoint, and ``run.json`` saying which and what the run was."""
+    state, files, splits = run.state, run.files, run.splits
+    has_best = files.best.is_file() and bool(state.best)
     result = TrainResult(
-        run_dir=tr.run_dir,
-        last_checkpoint=tr.checkpoint_dir / LAST,
-        best_checkpoint=best if has_best else None,
+        run_dir=files.path,
+        last_checkpoint=files.last,
+        best_checkpoint=files.best if has_best else None,
         selected="best-val" if has_best else "last",
-        best_val_sr=tr.state.best.get("val_sr") if has_best else None,
-        progress=dict(tr.state.progress),
-        is_main=tr.ctx.is_main,
+        best_val_sr=state.best.get("val_sr") if has_best else None,
+        progress=dict(state.progress),
+        is_main=run.ctx.is_main,
     )
-    if tr.ctx.is_main:
+    if run.ctx.is_main:
         summary = {
+            "method": run.config.method,
             "selected": result.selected,
             "checkpoints": {"last": LAST, "best": BEST if has_best else None},
-            "best": tr.state.best,
+            "best": state.best,
             "progress": result.progress,
             "splits": {
-                "train": len(tr.splits.train),
-                "val": len(tr.splits.val),
-                "val_subset": len(tr.splits.val_subset),
-                "val_source": tr.splits.val_source,
+                "train": len(splits.train),
+                "val": len(splits.val),
+                "val_subset": len(splits.val_subset),
+                "val_source": splits.val_source,
             },
             "store": {
-                "digest": tr.meta.store_digest,
-                "schema_version": tr.meta.schema_version,
-                "stale": list(tr.splits.ws.stale),  # trained anyway: data.allow_stale
+                "digest": run.meta.store_digest,
+                "schema_version": run.meta.schema_version,
+                "stale": list(splits.ws.stale),  # trained anyway: data.allow_stale
             },
-            "forced_resume": tr.state.forced,  # fields --force-resume let differ
-            "world_size": tr.ctx.world_size,
-            "device": str(tr.ctx.device),
+            "forced_resume": state.forced,  # fields --force-resume let differ
+            "world_size": run.ctx.world_size,
+            "device": str(run.ctx.device),
         }
-        (tr.run_dir / "run.json").write_text(json.dumps(summary, indent=2) + "\n")
+        files.summary.write_text(json.dumps(summary, indent=2) + "\n")
         best = "" if result.best_val_sr is None else f", best val SR {result.best_val_sr:.1f}"
-        tr.report(f"done: {result.selected} checkpoint{best}")
+        run.report(f"done: {result.selected} checkpoint{best}")
     return result

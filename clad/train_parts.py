@@ -1,4 +1,7 @@
-"""Parts of the training loop, each testable alone: EMA, LR schedule, metrics log."""
+"""The training loop's helpers, each testable alone: EMA, LR schedule, metrics log, autocast.
+
+They live beside ``clad.train`` rather than in it to keep the loop's file under ~350 lines.
+"""
 
 from __future__ import annotations
 
@@ -15,32 +18,35 @@ from torch import nn
 
 from clad import ddp
 from clad.config import RunConfig, StageConfig
-
-STAGES = ("vae", "classifier", "diffusion")
+from clad.planners.base import Planner
 
 
 class EMA:
-    """Exponential moving average of a model's weights (diffuser's schedule).
+    """Exponential moving average of a planner's weights (diffuser's schedule).
 
-    Every ``every`` steps: before ``start`` the average is reset to the weights, after it
-    moves toward them by ``1 - decay``.
+    A copy of the whole planner, so it samples and validates as the planner does; a stage
+    averages only its own module into it. Every ``every`` steps: before ``start`` the average
+    is reset to the weights, after it moves toward them by ``1 - decay``.
     """
 
-    def __init__(self, model: nn.Module, decay: float, every: int, start: int):
-        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+    def __init__(self, planner: Planner, decay: float, every: int, start: int):
+        self.model: Planner = copy.deepcopy(planner)
+        self.model.eval().requires_grad_(False)
         self.decay, self.every, self.start = decay, every, start
 
     @torch.no_grad()
-    def update(self, model: nn.Module, step: int) -> None:
+    def update(self, planner: nn.Module, module: str, step: int) -> None:
+        """Average ``planner``'s submodule ``module`` ("" for all of it) after ``step`` steps."""
         if step % self.every:
             return
+        model, average = planner.get_submodule(module), self.model.get_submodule(module)
         if step < self.start:
-            self.model.load_state_dict(model.state_dict())
+            average.load_state_dict(model.state_dict())
             return
-        for avg, new in zip(self.model.parameters(), model.parameters(), strict=True):
+        for avg, new in zip(average.parameters(), model.parameters(), strict=True):
             avg.lerp_(new, 1.0 - self.decay)
-        for avg, new in zip(self.model.buffers(), model.buffers(), strict=True):
-            avg.copy_(new)
+        for buffer, value in zip(average.buffers(), model.buffers(), strict=True):
+            buffer.copy_(value)
 
 
 def lr_factor(stage: StageConfig) -> Callable[[int], float]:
@@ -59,10 +65,10 @@ def lr_factor(stage: StageConfig) -> Callable[[int], float]:
 class MetricsLog:
     """Appends one JSON object per record to ``metrics.jsonl`` (and TensorBoard when installed)."""
 
-    def __init__(self, run_dir: Path, enabled: bool):
-        self.path = run_dir / "metrics.jsonl"
+    def __init__(self, path: Path, board: Path, enabled: bool):
+        self.path = path
         self.enabled = enabled
-        self.board = _tensorboard(run_dir) if enabled else None
+        self.board = _tensorboard(board) if enabled else None
 
     def write(self, stage: str, step: int, values: dict[str, float]) -> None:
         if not self.enabled:
@@ -75,12 +81,12 @@ class MetricsLog:
                 self.board.add_scalar(f"{stage}/{key}", value, step)
 
 
-def _tensorboard(run_dir: Path) -> Any:
+def _tensorboard(folder: Path) -> Any:
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
         return None
-    return SummaryWriter(str(run_dir / "tensorboard"))
+    return SummaryWriter(str(folder))
 
 
 def autocast(config: RunConfig, ctx: ddp.DistContext) -> contextlib.AbstractContextManager:

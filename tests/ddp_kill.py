@@ -16,11 +16,12 @@ from clad.commands.train import train
 _after_step = clad.train._after_step
 
 
-def _after_step_then_die(tr, stage, step, *args) -> None:
-    _after_step(tr, stage, step, *args)
+def _after_step_then_die(run, stage_run, step, *args) -> float | None:
+    logged = _after_step(run, stage_run, step, *args)
     where, at = os.environ["CLAD_KILL_AFTER"].split(":")
-    if tr.ctx.rank == 0 and stage == where and step == int(at):
+    if run.ctx.rank == 0 and stage_run.stage.name == where and step == int(at):
         os.kill(os.getpid(), signal.SIGKILL)
+    return logged
 
 
 if __name__ == "__main__":

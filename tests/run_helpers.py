@@ -2,7 +2,7 @@
 
 A toy store (``materialise_helpers.toy_store``) with windows at T = 3 and T = 4, materialised by
 ``pipeline.stages.materialise``, and ``tiny``-preset runs trained on it by ``clad.train.train``: CLAD and,
-with ``model.constraint = false``, PDPP. A few optimiser steps each: seconds on a CPU.
+with ``method = "pdpp"``, PDPP. A few optimiser steps each: seconds on a CPU.
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ def train_tiny(store: Path, out: Path, horizon: int, constraint: bool = True) ->
         "out_dir": str(out),
         "train": {"device": "cpu"},
     }
-    overrides = [] if constraint else ["model.constraint=false"]
-    train(build_config("tiny", None, overrides, base), report=lambda _: None)
+    method = "clad" if constraint else "pdpp"
+    train(build_config("tiny", None, (), base, method=method), report=lambda _: None)
     return out
 
 

@@ -1,12 +1,13 @@
-"""A checkpoint alone rebuilds the model: same outputs on a fixed batch, same store facts."""
+"""A checkpoint alone rebuilds the planner: same outputs on a fixed batch, same store facts."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from clad.checkpoint import RunMeta, build_modules, load_checkpoint, save_checkpoint
-from clad.config import DataDims, build_config
+from clad.checkpoint import RunDir, RunMeta, build_planner, load_checkpoint, save_checkpoint
+from clad.config import DataDims, SamplerSpec, build_config
+from clad.planners.base import PlanInputs
 from clad.train_parts import EMA
 from schemas import StoreError
 
@@ -28,34 +29,34 @@ def _batch():
 @pytest.mark.parametrize("preset", ["tiny", "pdpp"])
 def test_round_trip_gives_identical_outputs(tmp_path, preset):
     config = build_config(preset, overrides=["model.unet.n_groups=8", "model.unet.dim=16"])
+    assert config.method == ("pdpp" if preset == "pdpp" else "clad")
     torch.manual_seed(0)
-    model, classifier = build_modules(config, DIMS)
-    if model.vae is not None:
-        model.vae.set_normalization(_meta().normalization())
-    ema = EMA(model, 0.5, 1, 0)
-    for p in model.parameters():  # make the EMA differ from the raw weights
+    planner = build_planner(config, DIMS)
+    planner.start_from_store(_meta())
+    ema = EMA(planner, 0.5, 1, 0)
+    for p in planner.parameters():  # make the EMA differ from the raw weights
         p.data.add_(0.01)
     path = save_checkpoint(tmp_path / "c" / "last.pt", config=config, dims=DIMS, meta=_meta(),
-                           model=model, classifier=classifier, progress={"diffusion": 3},
-                           ema=ema.model)  # fmt: skip
+                           planner=planner, progress={"diffusion": 3}, ema=ema.model)  # fmt: skip
     loaded = load_checkpoint(path)
     assert loaded.config == config and loaded.dims == DIMS and loaded.meta == _meta()
     assert loaded.weights == "ema" and loaded.progress == {"diffusion": 3}
+    assert type(loaded.planner) is type(planner) and loaded.planner.label == planner.label
     assert loaded.meta.action_descriptions[2] == "c" and loaded.meta.task_names == ("x", "y", "z")
-    obs, text = _batch()
-    task = classifier.eval().predict(obs)
-    assert torch.equal(loaded.classifier.predict(obs), task)
+    inputs = PlanInputs(*_batch())
 
     def plan(net):
-        return net.sample(obs, text, task, generator=torch.Generator().manual_seed(1))
+        return net.sample(inputs, SamplerSpec("ddim", 4), torch.Generator().manual_seed(1))
 
     ema.model.eval()
-    assert torch.equal(plan(loaded.model).action_scores, plan(ema.model).action_scores)
+    assert torch.equal(plan(loaded.planner).action_scores, plan(ema.model).action_scores)
+    assert torch.equal(plan(loaded.planner).task, plan(ema.model).task)
     raw = load_checkpoint(path, weights="raw")
-    assert torch.equal(plan(raw.model).action_scores, plan(model.eval()).action_scores)
+    assert torch.equal(plan(raw.planner).action_scores, plan(planner.eval()).action_scores)
     if preset == "tiny":  # the VAE's scaling travels in the weights
         torch.testing.assert_close(
-            loaded.vae.scale, torch.cat([torch.full((12,), 0.5), torch.full((6,), 0.5)])
+            loaded.planner.model.vae.scale,
+            torch.cat([torch.full((12,), 0.5), torch.full((6,), 0.5)]),
         )
 
 
@@ -74,9 +75,8 @@ def test_bad_files_are_one_line_errors(tmp_path):
 
 def _saved(tmp_path):
     config = build_config("tiny")
-    model, classifier = build_modules(config, DIMS)
     return save_checkpoint(tmp_path / "last.pt", config=config, dims=DIMS, meta=_meta(),
-                           model=model, classifier=classifier, progress={"vae": 1})  # fmt: skip
+                           planner=build_planner(config, DIMS), progress={"vae": 1})  # fmt: skip
 
 
 def _edited(tmp_path, edit) -> str:
@@ -88,27 +88,36 @@ def _edited(tmp_path, edit) -> str:
 
 
 def _drop_tensor(payload):
-    del payload["model"]["unet.final.1.weight"]
+    del payload["planner"]["model.unet.final.1.weight"]
 
 
 def _reshape_tensor(payload):
-    payload["classifier"]["body.0.weight"] = torch.zeros(3, 3)
+    payload["planner"]["classifier.body.0.weight"] = torch.zeros(3, 3)
 
 
 @pytest.mark.parametrize(
     ("edit", "message"),
     [
-        (_drop_tensor, r"edited.pt \[model.unet.final.1.weight\]: missing tensor"),
+        (_drop_tensor, r"edited.pt \[planner.model.unet.final.1.weight\]: missing tensor"),
         (
             _reshape_tensor,
-            r"edited.pt \[classifier.body.0.weight\]: shape \[3, 3\], the run's "
+            r"edited.pt \[planner.classifier.body.0.weight\]: shape \[3, 3\], the run's "
             r"config builds \[16, 12\]",
         ),
         (
-            lambda p: p["model"].update(extra=torch.zeros(1)),
-            r"edited.pt \[model.extra\]: a tensor the run's config does not build",
+            lambda p: p["planner"].update(extra=torch.zeros(1)),
+            r"edited.pt \[planner.extra\]: a tensor the run's config does not build",
         ),
-        (lambda p: p.pop("classifier"), r"edited.pt \[classifier\]: missing from the checkpoint"),
+        (lambda p: p.pop("planner"), r"edited.pt \[planner\]: missing from the checkpoint"),
+        (
+            lambda p: p["config"].update(method="schema"),
+            r"edited.pt \[config.method\]: method: unknown 'schema' \(one of clad, pdpp",
+        ),
+        (
+            lambda p: p.update(format_version=1),
+            r"edited.pt \[format_version\]: format version 1, from before the planner "
+            r"interface \(this clad reads 2\): train the run again",
+        ),
         (lambda p: p["dims"].pop("n_tasks"), r"edited.pt \[dims\]: fields do not match"),
         (lambda p: p["dims"].update(n_tasks="3"), r"edited.pt \[dims.n_tasks\]: expected a size"),
         (lambda p: p["meta"].pop("task_names"), r"edited.pt \[meta.task_names\]: expected a list"),
@@ -129,3 +138,17 @@ def test_a_truncated_checkpoint_is_one_error(tmp_path):
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     with pytest.raises(StoreError, match=r"last.pt: not a readable checkpoint"):
         load_checkpoint(path)
+
+
+def test_run_dir_names_its_files_and_finds_the_best_checkpoint(tmp_path):
+    files = RunDir(tmp_path / "run")
+    assert (files.config.name, files.metrics.name, files.summary.name) == (
+        "config.json", "metrics.jsonl", "run.json")  # fmt: skip
+    with pytest.raises(StoreError, match=r"no best.pt or last.pt: is .*run a finished"):
+        files.find_checkpoint("best")
+    files.checkpoints.mkdir(parents=True)
+    files.last.write_bytes(b"")
+    assert files.find_checkpoint("best") == files.last  # no best: the last
+    files.best.write_bytes(b"")
+    assert files.find_checkpoint("best") == files.best
+    assert files.find_checkpoint("last") == files.last

@@ -19,8 +19,22 @@ def test_presets_round_trip_through_json(name):
 
 def test_pdpp_preset_is_the_baseline():
     config = build_config("pdpp")
-    assert config.model.constraint is False
+    assert config.method == "pdpp"
     assert (config.model.unet.dim, config.model.unet.updown_kernel) == (256, 2)
+
+
+def test_a_method_changes_only_the_method_of_a_preset():
+    from dataclasses import replace
+
+    assert build_config("tiny").method == "clad"
+    pdpp = build_config("tiny", method="pdpp")
+    assert pdpp == replace(build_config("tiny"), method="pdpp")
+    assert build_config("pdpp", method="clad").model == build_config("pdpp").model
+
+
+def test_the_constraint_switch_is_now_the_method():
+    with pytest.raises(ConfigError, match=r"model.constraint: no longer a field .*--method pdpp"):
+        build_config("tiny", overrides=["model.constraint=false"])
 
 
 def test_overrides_are_typed():
@@ -89,14 +103,12 @@ def test_a_range_error_in_a_file_names_the_file_and_field(tmp_path):
 
 def test_toml_file_then_overrides(tmp_path):
     path = tmp_path / "run.toml"
-    path.write_text(
-        "[train]\nbatch_size = 32\n[train.vae]\nsteps = 7\n[model]\nconstraint = false\n"
-    )
+    path.write_text('method = "pdpp"\n[train]\nbatch_size = 32\n[train.vae]\nsteps = 7\n')
     config = build_config("small", path, ["train.batch_size=16"])
     assert config.train.batch_size == 16  # --set comes last
     assert config.train.vae.steps == 7
     assert config.train.vae.lr == build_config("small").train.vae.lr  # untouched
-    assert config.model.constraint is False
+    assert config.method == "pdpp"
     path.write_text("[train]\nbatchsize = 32\n")
     with pytest.raises(ConfigError, match="run.toml: train.batchsize: unknown field"):
         build_config("small", path)

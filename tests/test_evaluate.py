@@ -12,7 +12,8 @@ from run_helpers import tiny_runs
 
 from clad.baselines import random_plans, with_gt_ends
 from clad.commands.evaluate import evaluate as eval_command
-from clad.evaluate import EvalConfig, EvalWindows, SamplerSpec, evaluate
+from clad.config import SamplerSpec
+from clad.evaluate import EvalConfig, EvalWindows, evaluate
 from clad.metrics import success_rate
 
 
@@ -105,12 +106,12 @@ def test_a_checkpoint_missing_a_tensor_is_one_line(tiny, tmp_path):
     (run / "checkpoints").mkdir(parents=True)
     source = tiny.runs["CLAD", 3] / "checkpoints" / "best.pt"
     payload = torch.load(source, weights_only=True)
-    del payload["classifier"]["head.weight"]
+    del payload["planner"]["classifier.head.weight"]
     torch.save(payload, run / "checkpoints" / "best.pt")
     result = CliRunner().invoke(eval_command, ["--run", str(run), "--device", "cpu"])
     assert result.exit_code == 1
     assert result.output == (
-        f"Error: {run / 'checkpoints' / 'best.pt'} [classifier.head.weight]: missing tensor\n"
+        f"Error: {run / 'checkpoints' / 'best.pt'} [planner.classifier.head.weight]: missing tensor\n"
     )
 
 

@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from clad.config import DataDims, preset
-from clad.model import CLAD, parameter_count
+from clad.model import CLAD
 from clad.plan_layout import PlanLayout
+from clad.planners.base import parameter_count
 
 C, A, OBS, DT = 3, 7, 12, 6
 
@@ -77,9 +78,9 @@ def test_loss_of_a_zero_network_is_the_weighted_one_hot_mass(horizon):
 def test_shapes_for_every_horizon(horizon, name):
     cfg = preset(name).model
     if name == "pdpp":  # PDPP's architecture at a test size
-        cfg = type(cfg)(constraint=False, unet=type(cfg.unet)(dim=16, n_groups=8, updown_kernel=2),
+        cfg = type(cfg)(unet=type(cfg.unet)(dim=16, n_groups=8, updown_kernel=2),
                         diffusion=preset("tiny").model.diffusion)  # fmt: skip
-    model = CLAD(cfg, DataDims(C, A, OBS, DT, horizon))
+    model = CLAD(cfg, DataDims(C, A, OBS, DT, horizon), constraint=name != "pdpp")
     assert (model.vae is None) == (name == "pdpp")
     obs, text, task, actions = _batch(horizon)
     model(obs, text, task, actions).loss.backward()
@@ -123,14 +124,14 @@ def test_paper_preset_sizes_on_crosstask():
 def test_ablations_read_only_their_inputs(inputs, label):
     from dataclasses import replace
 
-    from clad.evaluate import method_name
+    from clad.planners.clad import CladPlanner
 
-    cfg = preset("tiny").model
-    cfg = replace(cfg, vae=replace(cfg.vae, inputs=inputs))
+    config = preset("tiny")
+    cfg = replace(config.model, vae=replace(config.model.vae, inputs=inputs))
     torch.manual_seed(0)
     model = CLAD(cfg, DataDims(C, A, OBS, DT, 3)).eval()
     obs, text, _, _ = _batch(3)
     code = model.constraint_code(obs, text, sample=False)
     changed = (obs + 1, text) if inputs == "language" else (obs, text + 1)  # the ignored input
     assert torch.equal(model.constraint_code(*changed, sample=False), code)
-    assert method_name(cfg) == label
+    assert CladPlanner(replace(config, model=cfg), DataDims(C, A, OBS, DT, 3)).label == label

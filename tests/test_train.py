@@ -112,10 +112,11 @@ def test_a_crash_mid_stage_resumes_with_the_log_of_an_uninterrupted_run(
     whole = train(_config(store, tmp_path / "whole"), report=lambda _: None)
     after_step = clad.train._after_step
 
-    def crash_after_diffusion_step_5(tr, stage, step, *args):
-        after_step(tr, stage, step, *args)
-        if (stage, step) == ("diffusion", 5):  # step 4 is logged, the checkpoint is at 3
+    def crash_after_diffusion_step_5(run, stage_run, step, *args):
+        logged = after_step(run, stage_run, step, *args)
+        if (stage_run.stage.name, step) == ("diffusion", 5):  # step 4 logged, checkpoint at 3
             raise Crash
+        return logged
 
     monkeypatch.setattr(clad.train, "_after_step", crash_after_diffusion_step_5)
     with pytest.raises(Crash):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 
+from clad.config import DEVICES
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType, horizons_of
 from schemas.layout import SETTINGS
 
@@ -48,7 +49,7 @@ from schemas.layout import SETTINGS
     show_default=True,
     help="Batch size of the peers' batch-level mIoU column.",
 )
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@click.option("--device", type=click.Choice(DEVICES), default="auto")
 def evaluate(
     runs: tuple[str, ...],
     store_url: str | None,
@@ -77,8 +78,8 @@ def evaluate(
       clad-eval --run runs/crosstask_T3 --sampler ddpm --out eval/ddpm
       clad-eval --store features.zarr --dataset sim --setting kepp --T 3-4   # baselines only
     """
-    from clad.config import ConfigError
-    from clad.evaluate import EvalConfig, SamplerSpec
+    from clad.config import ConfigError, SamplerSpec
+    from clad.evaluate import EvalConfig
     from clad.evaluate import evaluate as run_evaluation
     from clad.report import render_markdown
     from schemas import CladDataError

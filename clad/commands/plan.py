@@ -6,6 +6,7 @@ import json
 
 import click
 
+from clad.config import DEVICES
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
 
 
@@ -47,7 +48,7 @@ from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
     default=None,
     help="Weights file for an encoder without packaged weights (s3d).",
 )
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@click.option("--device", type=click.Choice(DEVICES), default="auto")
 @click.option("--json", "as_json", is_flag=True, help="Print the plan as one JSON object.")
 def plan(
     run_path: str,
@@ -80,8 +81,7 @@ def plan(
       clad-plan --run runs/fmb_fmb_T3_small --start first.png --goal last.png \\
         --start-text "grasp the round peg" --goal-text "insert the round peg"
     """
-    from clad.config import ConfigError
-    from clad.evaluate import SamplerSpec
+    from clad.config import ConfigError, SamplerSpec
     from clad.plan import Planner
     from schemas import CladDataError
 
@@ -105,7 +105,7 @@ def plan(
     if as_json:
         click.echo(json.dumps(result.to_json()))
         return
-    click.echo(f"task: {result.task_name} ({result.sampler}, seed {result.seed})")
+    click.echo(f"task: {result.task_name or '-'} ({result.sampler}, seed {result.seed})")
     for step, (action, text) in enumerate(zip(result.actions, result.descriptions, strict=True)):
         click.echo(f"{step + 1}. {text} [{action}]")
 

@@ -1,9 +1,11 @@
-"""``clad-train``: train CLAD (or PDPP) on a store's windows."""
+"""``clad-train``: train a planner (CLAD, PDPP, ...: ``--method``) on a store's windows."""
 
 from __future__ import annotations
 
 import click
 
+from clad.config import DEVICES, PRESET_NAMES, PRESETS
+from clad.planners import PLANNERS
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType
 from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
 
@@ -27,11 +29,17 @@ from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
     help=f"Plan horizon T ({HORIZONS.start}..{HORIZONS.stop - 1}).",
 )
 @click.option(
+    "--method",
+    type=click.Choice(tuple(PLANNERS)),
+    default=None,
+    help="The planner [default: the preset's: pdpp for --preset pdpp, else clad].",
+)
+@click.option(
     "--preset",
-    type=click.Choice(["tiny", "small", "pdpp", "paper"]),
-    default="paper",
-    show_default=True,
-    help="paper: the paper's sizes; small: minutes on a CPU; pdpp: the PDPP baseline.",
+    type=click.Choice(PRESET_NAMES),
+    default=None,
+    help="Sizes. paper: the paper's; small: minutes on a CPU; tiny: tests; pdpp: PDPP's "
+    "paper sizes [default: the method's: pdpp for --method pdpp, else paper].",
 )
 @click.option(
     "--config",
@@ -50,11 +58,12 @@ from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
     "--out",
     "out_dir",
     default=None,
-    help="Run directory [default: runs/<dataset>_<setting>_T<T>_<preset>].",
+    help="Run directory [default: runs/<dataset>_<setting>_T<T>_<preset>, "
+    "_<preset>-<method> for a method other than the preset's].",
 )
 @click.option(
     "--device",
-    type=click.Choice(["auto", "cpu", "cuda"]),
+    type=click.Choice(DEVICES),
     default=None,
     help="Where to train [default: the config's, auto].",
 )
@@ -89,7 +98,8 @@ def train(
     dataset: str,
     setting: str,
     horizon: int,
-    preset: str,
+    method: str | None,
+    preset: str | None,
     config_file: str | None,
     overrides: tuple[str, ...],
     out_dir: str | None,
@@ -100,13 +110,14 @@ def train(
     force_resume: bool,
     allow_stale: bool,
 ) -> None:
-    """Train the VAE, the task classifier and the diffusion planner on a store's windows.
+    """Train a planner's stages on a store's windows: CLAD's VAE, task classifier and
+    diffusion model; PDPP's classifier and diffusion model (--method pdpp, a baseline).
 
     Sizes (tasks, actions, feature dims) come from the store. A validation split, carved from
     the train videos (10 %, seeded; --set data.val_source=store takes the store's val split),
     picks best.pt; the test split is never read. Ablations: --set model.vae.inputs=visual
-    (CLAD on visual observations only) or =language (the VAE on language only); --preset
-    pdpp is the PDPP baseline. Multi-GPU: launch with torchrun (only rank 0 writes and
+    (CLAD on visual observations only) or =language (the VAE on language only); --method
+    pdpp (or --preset pdpp) is the PDPP baseline. Multi-GPU: launch with torchrun (only rank 0 writes and
     prints). Writes RUN_DIR/{config.json, metrics.jsonl, run.json, checkpoints/{last,best}.pt}.
     Run again on RUN_DIR, it resumes (more steps extend it; other changes need --force-resume);
     a store that clad-data validate reports stale is refused unless --allow-stale.
@@ -115,13 +126,15 @@ def train(
     Example:
       clad-train --store features.zarr --dataset crosstask --setting kepp --T 3 --preset paper
       clad-train --dataset sim --preset small --set train.diffusion.steps=500 --device cpu
+      clad-train --dataset sim --preset small --method pdpp  # the PDPP baseline
       clad-train --dataset sim --preset small --set model.vae.inputs=visual    # ablation
       clad-train --dataset sim --preset small --set model.vae.inputs=language  # ablation
       torchrun --nproc_per_node 4 -m clad.commands.train --dataset crosstask --T 4
     """
     from dataclasses import replace
 
-    from clad.config import ConfigError, build_config
+    from clad.config import ConfigError
+    from clad.planners import run_config
     from schemas import CladDataError
 
     base: dict = {
@@ -134,9 +147,10 @@ def train(
     train_options = {"device": device, "compile": compile_, "seed": seed}
     base["train"] = {k: v for k, v in train_options.items() if v is not None}
     try:
-        config = build_config(preset, config_file, overrides, base)
+        config = run_config(method, preset, config_file, overrides, base)
         if not config.out_dir:
-            config = replace(config, out_dir=f"runs/{dataset}_{setting}_T{horizon}_{preset}")
+            name = f"runs/{dataset}_{setting}_T{horizon}_{run_name(config.method, config.preset)}"
+            config = replace(config, out_dir=name)
         from clad.train import train as run_training
 
         result = run_training(config, resume=resume, force_resume=force_resume, report=click.echo)
@@ -144,6 +158,13 @@ def train(
         raise click.ClickException(str(exc)) from exc
     if result.is_main:  # under torchrun only rank 0 reports
         click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")
+
+
+def run_name(method: str, preset: str) -> str:
+    """The default run directory's last part: the preset, and the method when it is not the
+    preset's own (``tiny-pdpp``), so the runs of two methods do not share a directory."""
+    own = PRESETS[preset]().method if preset in PRESETS else None
+    return preset if method == own else f"{preset}-{method}"
 
 
 if __name__ == "__main__":

@@ -1,0 +1,122 @@
+"""What every planner is: its stages, its loss per stage, how it samples a plan, what it needs.
+
+A planner is an ``nn.Module`` holding all its networks, so one state dict is its checkpoint. The
+training loop (``clad.train``) runs the stages it declares, in order, each on its own loss;
+``clad-eval`` and ``clad-plan`` call :meth:`Planner.sample` and read :attr:`Planner.gt_ends`.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import torch
+from torch import nn
+
+from clad.config import DataDims, RunConfig, SamplerSpec, StageConfig, TrainConfig
+
+if TYPE_CHECKING:
+    from clad.checkpoint import RunMeta
+    from clad.data import Batch
+
+
+class Conditions(Protocol):
+    """What a plan is conditioned on: a ``clad.data.Batch``, or :class:`PlanInputs`."""
+
+    @property
+    def obs(self) -> torch.Tensor: ...  # [B, 2, O] start and goal observations
+
+    @property
+    def text(self) -> torch.Tensor: ...  # [B, 2, Dt] start and goal descriptions, embedded
+
+
+@dataclass(frozen=True)
+class PlanInputs:
+    """Conditions of new inputs (``clad-plan``), where there are no windows."""
+
+    obs: torch.Tensor  # [B, 2, O]
+    text: torch.Tensor  # [B, 2, Dt]
+
+
+@dataclass
+class StageLoss:
+    """A stage's loss on one batch, with the detached scalars to log beside it.
+
+    The extras become floats on logging steps only: a float() every step would wait for the GPU
+    between the forward and the backward pass.
+    """
+
+    loss: torch.Tensor  # scalar
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)
+
+
+@dataclass
+class PlanSample:
+    actions: torch.Tensor  # [B, T] int64, argmax of the scores (ties -> lowest index)
+    action_scores: torch.Tensor  # [B, T, A]
+    task: torch.Tensor | None = None  # [B] int64: the task it planned for (ĉ), when it has one
+
+
+# the module of the stage (or its DDP / torch.compile wrapper) and a batch on its device
+StageLossFn = Callable[[Callable[..., Any], "Batch"], StageLoss]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One training stage: an optimiser over one module's trainable parameters, its own loss."""
+
+    name: str  # in progress, metrics.jsonl and the batch stream (clad.batches.stage_stream)
+    module: str  # the submodule it trains, a path in the planner ("" for the whole planner)
+    loss: StageLossFn
+    optim: StageConfig  # steps, lr, warm-up and decay (a section of train)
+    ema: bool = False  # keep an EMA copy of the planner in which this module is averaged
+    validates: bool = False  # the SR on the validation subset every eval_every steps -> best.pt
+    before: Callable[[], None] | None = None  # at the stage's start, e.g. freeze what it reads
+
+
+class Planner(nn.Module, ABC):
+    """The interface of a planner; subclasses are registered in ``clad.planners.PLANNERS``."""
+
+    gt_ends: ClassVar[bool] = False  # the paper's protocol gives it the GT first and last actions
+    default_preset: ClassVar[str] = "paper"  # the sizes of ``clad-train --method NAME`` alone
+
+    def __init__(self, config: RunConfig, dims: DataDims):
+        super().__init__()
+        self.config, self.dims = config, dims
+
+    @property
+    @abstractmethod
+    def label(self) -> str:
+        """The method's name in tables (``CLAD``, ``PDPP``, an ablation's name)."""
+
+    @abstractmethod
+    def stages(self, train: TrainConfig) -> list[Stage]:
+        """The stages to train, in order, with the run's optimisation settings (a resumed run's
+        own, which may extend the steps of the planner's checkpointed config)."""
+
+    @abstractmethod
+    def sample(
+        self, inputs: Conditions, sampler: SamplerSpec, generator: torch.Generator | None
+    ) -> PlanSample:
+        """Plans of the model's horizon for ``inputs``; ``generator`` seeds every draw."""
+
+    @abstractmethod
+    def sampler_label(self, sampler: SamplerSpec) -> str:
+        """How it sampled, for tables: ``ddim:10``, ``ddpm:200``."""
+
+    def start_from_store(self, meta: RunMeta) -> None:  # noqa: B027 - most planners need nothing
+        """Take the store facts a fresh planner needs before training (not when loaded)."""
+
+    def parameter_summary(self) -> str:
+        """One line of parameter counts, printed when training starts."""
+        return f"planner {format_count(parameter_count(self))}"
+
+
+def parameter_count(module: nn.Module | None) -> int:
+    return 0 if module is None else sum(p.numel() for p in module.parameters())
+
+
+def format_count(n: int) -> str:
+    return f"{n / 1e6:.2f} M" if n >= 100_000 else f"{n / 1e3:.1f} k"
