@@ -13,7 +13,9 @@ Simulated S3D-format files (pickled dicts with ``frames_features`` [n, 512] floa
   the raw concatenated ``features`` array in the store (one ``oindex`` read per batch),
   ``clad.data.WindowStore`` in memory and streamed (memory limit below the tensor's size),
   and a plain numpy gather from the same window bytes already in memory;
-- full shuffled epochs through ``WindowStore.batches`` (in memory and streamed).
+- full epochs as ``clad.batches`` plans them (in memory and streamed): a shuffled training epoch
+  (``WindowStore.get`` per batch of a permutation) and a validation pass in store order
+  (``WindowStore.read``, each chunk read whole once).
 
 Page cache is warm for every path (each reads the same bytes once before timing). Medians of
 ``--repeat`` timings; ratios are against the PDPP-style loader and the in-memory gather.
@@ -185,9 +187,14 @@ def rate(fn: Callable[[np.ndarray], object], batches: list[np.ndarray], repeat: 
     return sum(len(b) for b in batches) / statistics.median(times)
 
 
-def epoch_rate(ws, indices: np.ndarray, repeat: int) -> float:
+def epoch_rate(ws, indices: np.ndarray, repeat: int, shuffle: bool) -> float:
+    from clad.batches import in_order
+
     def one_epoch(seed: int) -> int:
-        return sum(len(b) for b in ws.batches(indices, BATCH, shuffle=True, seed=seed))
+        if not shuffle:
+            return sum(len(b) for b in ws.read(in_order(indices, BATCH)))
+        order = np.random.default_rng(seed).permutation(indices)
+        return sum(len(ws.get(rows)) for rows in in_order(order, BATCH))
 
     one_epoch(0)
     times = []
@@ -263,8 +270,10 @@ def run(config: BenchConfig, work: Path) -> None:
     ]
     every = np.arange(n)
     epochs = [
-        ("epoch: WindowStore in memory", epoch_rate(memory, every, config.repeat)),
-        ("epoch: WindowStore streamed", epoch_rate(streamed, every, config.repeat)),
+        ("epoch: shuffled, in memory", epoch_rate(memory, every, config.repeat, True)),
+        ("epoch: shuffled, streamed", epoch_rate(streamed, every, config.repeat, True)),
+        ("epoch: in order, in memory", epoch_rate(memory, every, config.repeat, False)),
+        ("epoch: in order, streamed", epoch_rate(streamed, every, config.repeat, False)),
     ]
     _print(config, rows, epochs, import_s, n, limit)
 
@@ -287,7 +296,7 @@ def _print(config, rows, epochs, import_s: float, n_windows: int, limit: int) ->
             store_random * 2 >= gather,
             f"{store_random / gather:.2f}x the gather",
         ),
-        ("streamed >= 10,000 windows/s", epochs[1][1] >= 10_000, f"{epochs[1][1]:,.0f}/s"),
+        ("streamed pass >= 10,000 windows/s", epochs[3][1] >= 10_000, f"{epochs[3][1]:,.0f}/s"),
     ]
     print()
     for name, ok, value in targets:

@@ -1,14 +1,14 @@
 """Reading materialised windows for training: named ``Batch``es of obs, text, actions, task.
 
 ``WindowStore.open`` reads ``<store>/<dataset>/windows/<setting>_T<N>/`` (``schemas.layout``),
-written by ``clad-data windows`` after the features import. The window tensors are loaded into
-memory when they fit under a limit (a CrossTask tensor is ~135 MB, DESIGN section 8), and read
-from Zarr otherwise: then epochs visit chunks in a shuffled order and shuffle windows within a
-buffer of chunks, so every chunk is read whole, once per epoch.
+written by ``clad-data windows`` after the features import, through ``schemas.reader`` (``clad``
+never opens a store any other way). The window tensors are loaded into memory when they fit
+under a limit (a CrossTask tensor is ~135 MB, DESIGN section 8), and read from Zarr otherwise.
 
-Zarr handles are opened lazily in the process that reads and dropped when the store is pickled,
-so ``make_loader`` (``clad.loader``, which plans the epochs) is safe with worker processes. This
-module reads the store through ``schemas`` only; it does not import ``pipeline``.
+Which windows make a batch is ``clad.batches``'s plan; this module reads them: ``get`` any rows in
+one vectorised read, ``read`` a sequence of batches (a streamed store reads each chunk whole, so
+batches in store order read every chunk once). Zarr handles are opened lazily in the process that
+reads and dropped when the store is pickled, so a forked or unpickled copy opens its own.
 """
 
 from __future__ import annotations
@@ -16,20 +16,21 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import fsspec
 import numpy as np
-import pyarrow.parquet as pq
 import torch
-import zarr
-import zarr.storage
 
-from clad.loader import BUFFER_CHUNKS, cut_batches, plan_buffers
-from clad.loader import make_loader as make_loader  # re-exported: callers import it from here
-from schemas import SCHEMA_VERSION, SPLITS, StoreError, layout
-from schemas.staleness import parse_manifest, stale_links
-from schemas.validate import validate_table
+from schemas import SPLITS, StoreError, layout
+from schemas.groups import WindowsAttrs
+from schemas.reader import StoreReader
+from schemas.stages import materialise_stage
+from schemas.staleness import stale_links
+
+if TYPE_CHECKING:
+    from schemas.reader import Array
+
+BUFFER_CHUNKS = 8  # chunks a streamed ``read`` keeps: batches in store order read each once
 
 
 @dataclass(frozen=True)
@@ -37,7 +38,7 @@ class WindowsMeta:
     """What the window tensors are: sizes read from the store, never typed in."""
 
     dataset: str
-    setting: str  # pdpp or kepp
+    setting: str  # pdpp, kepp or fmb
     horizon: int  # T
     m_frames: int  # M frames per observation
     n_tasks: int  # C
@@ -49,6 +50,23 @@ class WindowsMeta:
     schema_version: str
     digest: str  # the materialise stage's digest: identifies exactly these tensors
 
+    @classmethod
+    def of(cls, attrs: WindowsAttrs, n_tasks: int, n_actions: int) -> WindowsMeta:
+        return cls(
+            dataset=attrs.dataset,
+            setting=attrs.setting,
+            horizon=attrs.horizon,
+            m_frames=attrs.m_frames,
+            n_tasks=n_tasks,
+            n_actions=n_actions,
+            obs_dim=attrs.obs_dim,
+            text_dim=attrs.text_dim or 0,
+            text_encoder=attrs.text_encoder,
+            n_windows=attrs.n_windows,
+            schema_version=attrs.schema_version,
+            digest=attrs.digest,
+        )
+
 
 @dataclass(frozen=True)
 class Norm:
@@ -58,6 +76,17 @@ class Norm:
     obs_max: np.ndarray  # float32 [O]
     text_min: np.ndarray  # float32 [Dt]
     text_max: np.ndarray  # float32 [Dt]
+
+
+@dataclass(frozen=True)
+class Labels:
+    """What every window is, small enough to hold in memory whatever the store's size."""
+
+    actions: np.ndarray  # int64 [W, T]
+    task: np.ndarray  # int64 [W]
+    split: np.ndarray  # int8 [W], index into SPLITS
+    action_descriptions: tuple[str, ...]  # [A], from the actions table
+    task_names: tuple[str, ...]  # [C], from the tasks table
 
 
 @dataclass
@@ -78,25 +107,10 @@ class Batch:
         return Batch(*(t.to(device, non_blocking=non_blocking) for t in self._tensors()))
 
     def pin_memory(self) -> Batch:
-        """Called by ``DataLoader(pin_memory=True)``."""
         return Batch(*(t.pin_memory() for t in self._tensors()))
 
     def _tensors(self) -> tuple[torch.Tensor, ...]:
         return (self.obs, self.text, self.actions, self.task, self.index)
-
-
-def _fs(store_url: str) -> tuple[Any, str]:
-    return fsspec.core.url_to_fs(str(store_url))
-
-
-def open_zarr_group(store_url: str, path: str):
-    """The Zarr group at ``path`` under ``store_url``, read-only (local or any fsspec URL)."""
-    fs, root = _fs(store_url)
-    if "file" in fs.protocol:
-        store = zarr.storage.LocalStore(root, read_only=True)
-    else:
-        store = zarr.storage.FsspecStore.from_url(str(store_url), read_only=True)
-    return zarr.open_group(store, mode="r", path=path)
 
 
 def _default_memory_limit() -> int:
@@ -107,17 +121,26 @@ def _default_memory_limit() -> int:
 
 
 class WindowStore:
-    """The materialised windows of one dataset, setting and horizon."""
+    """The materialised windows of one dataset, setting and horizon (``WindowStore.open``)."""
 
-    def __init__(self, store_url: str, dataset: str, setting: str, horizon: int):
-        self.store_url, self.dataset = str(store_url), dataset
-        self.setting, self.horizon = setting, horizon
-        self.group_path = f"{dataset}/{layout.window_group(setting, horizon)}"
+    def __init__(
+        self,
+        reader: StoreReader,
+        meta: WindowsMeta,
+        norm: Norm,
+        labels: Labels,
+        chunk: int,
+        memory: dict[str, np.ndarray] | None = None,
+        stale: tuple[str, ...] = (),
+    ):
+        self.reader, self.meta, self.norm, self.labels = reader, meta, norm, labels
+        self.chunk = chunk  # windows per Zarr chunk
+        self.group_path = layout.window_group(meta.setting, meta.horizon)
+        self.stale = stale  # broken upstream links of these windows (opened with allow_stale)
+        self._memory = memory or {}  # "obs", "text" when loaded: float32 [W, 2, O], [W, 2, Dt]
+        self._arrays: dict[str, Array] = {}  # this process's Zarr handles (``_handles``)
         self._pid: int | None = None
-        self._arrays: dict[str, Any] = {}
-        self._memory: dict[str, np.ndarray] = {}
-        self._tables: dict[str, Any] = {}
-        self.stale: tuple[str, ...] = ()  # broken upstream links of these windows (when allowed)
+        self._video_ids: np.ndarray | None = None  # read from the windows table when first asked
 
     @classmethod
     def open(
@@ -134,123 +157,52 @@ class WindowStore:
         Windows built from upstream stages that changed since (``schemas.staleness``) are a
         ``StoreError`` unless ``allow_stale``; ``ws.stale`` lists what is stale either way.
         """
-        ws = cls(str(store_url), dataset, setting, horizon)
-        digest = ws._committed_digest(allow_stale)
-        group = ws._handles()["group"]
-        if group.attrs.get("digest") != digest:
+        reader = StoreReader(store_url)
+        digest, stale = _committed_digest(reader, dataset, setting, horizon, allow_stale)
+        arrays = _GroupReader(reader, dataset, layout.window_group(setting, horizon))
+        attrs = WindowsAttrs.from_attrs(arrays.group.attrs, arrays.where)
+        if attrs.digest != digest:
             raise StoreError(
-                ws._where(), "arrays do not match the manifest: rerun clad-data windows"
+                arrays.where, "arrays do not match the manifest: rerun clad-data windows"
             )
-        version = group.attrs.get("schema_version")
-        if version != SCHEMA_VERSION:
-            raise StoreError(
-                ws._where(),
-                f"schema version {version}, expected {SCHEMA_VERSION}",
-                "schema_version",
-            )
-        ws.meta = ws._read_meta(group, digest)
-        ws.norm = ws._read_norm(group)
-        ws.chunk = int(group["obs"].chunks[0])
-        ws._actions = group["actions"][:].astype(np.int64)
-        ws._task = group["task"][:].astype(np.int64)
-        ws._split = group["split"][:]
+        tasks, actions = (reader.read_table(dataset, name) for name in ("tasks", "actions"))
+        meta = WindowsMeta.of(attrs, tasks.num_rows, actions.num_rows)
+        labels = Labels(
+            actions=arrays.load("actions").astype(np.int64),
+            task=arrays.load("task").astype(np.int64),
+            split=arrays.load("split"),
+            action_descriptions=tuple(actions.column("description").to_pylist()),
+            task_names=tuple(tasks.column("name").to_pylist()),
+        )
+        obs = arrays.array("obs")
         limit = _default_memory_limit() if memory_limit_bytes is None else memory_limit_bytes
-        needed = group["obs"].nbytes + (group["text"].nbytes if "text" in group else 0)
+        needed = obs.nbytes + (arrays.array("text").nbytes if "text" in arrays.group else 0)
+        memory = None
         if needed <= limit:
-            ws._memory = {name: ws._read_all(name) for name in ("obs", "text")}
-        return ws
+            empty = np.zeros((meta.n_windows, 2, 0), np.float32)
+            memory = {"obs": arrays.load("obs"), "text": arrays.load("text", empty)}
+        norm = arrays.norm(meta.text_dim)
+        return cls(reader, meta, norm, labels, int(obs.chunks[0]), memory, stale)
+
+    @property
+    def store_url(self) -> str:
+        return self.reader.url
+
+    @property
+    def dataset(self) -> str:
+        return self.meta.dataset
 
     @property
     def in_memory(self) -> bool:
         return bool(self._memory)
 
-    # -- opening -------------------------------------------------------------------------
-    def _where(self) -> str:
-        return f"{self.store_url}/{self.group_path}"
-
-    def _committed_digest(self, allow_stale: bool) -> str:
-        fs, root = _fs(self.store_url)
-        path = f"{root.rstrip('/')}/{self.dataset}/{layout.MANIFEST}"
-        stage = f"materialise:{layout.windows_name(self.setting, self.horizon)}"
-        if not fs.exists(root):
-            raise StoreError(
-                self.store_url, "no store here (a relative path is read from the current directory)"
-            )
-        if not fs.exists(path):
-            raise StoreError(path, f"dataset {self.dataset!r} is not in this store", "dataset")
-        stages = parse_manifest(fs.cat_file(path), path)
-        if stage not in stages:
-            hint = (
-                f"run clad-data windows --dataset {self.dataset} --setting {self.setting} "
-                f"--T {self.horizon} after features import"
-            )
-            raise StoreError(path, f"no materialised windows: {hint}", stage)
-        links = stale_links(stages, stage)
-        self.stale = tuple(str(link) for link in links)
-        if links and not allow_stale:
-            more = f" (and {len(links) - 1} more)" if len(links) > 1 else ""
-            raise StoreError(
-                path,
-                f"stale: {links[0]}{more}: re-run the stages clad-data validate names, "
-                "or train anyway with --allow-stale",
-                links[0].field,
-            )
-        return stages[stage]["digest"]
-
-    def _handles(self) -> dict[str, Any]:
+    def _handles(self) -> dict[str, Array]:
         """Zarr handles of this process (a forked or unpickled copy opens its own)."""
         if self._pid != os.getpid():
-            try:
-                group = open_zarr_group(self.store_url, self.group_path)
-            except FileNotFoundError as exc:  # zarr's GroupNotFoundError is one
-                raise StoreError(
-                    self._where(), "no window arrays: rerun clad-data windows"
-                ) from exc
-            self._arrays = {"group": group, **{n: group[n] for n in ("obs", "text") if n in group}}
+            arrays = _GroupReader(self.reader, self.dataset, self.group_path)
+            self._arrays = {n: arrays.array(n) for n in ("obs", "text") if n in arrays.group}
             self._pid = os.getpid()
         return self._arrays
-
-    def _read_meta(self, group, digest: str) -> WindowsMeta:
-        a = group.attrs
-        return WindowsMeta(
-            dataset=self.dataset,
-            setting=a["setting"],
-            horizon=int(a["horizon"]),
-            m_frames=int(a["m_frames"]),
-            n_tasks=self._table("tasks").num_rows,
-            n_actions=self._table("actions").num_rows,
-            obs_dim=int(a["obs_dim"]),
-            text_dim=int(a["text_dim"] or 0),
-            text_encoder=a["text_encoder"],
-            n_windows=int(a["n_windows"]),
-            schema_version=a["schema_version"],
-            digest=digest,
-        )
-
-    def _read_norm(self, group) -> Norm:
-        def read(name: str, dim: int) -> np.ndarray:
-            return group[name][:] if name in group else np.zeros(dim, np.float32)
-
-        dt = self.meta.text_dim
-        return Norm(
-            read("obs_min", 0), read("obs_max", 0), read("text_min", dt), read("text_max", dt)
-        )
-
-    def _table(self, name: str):
-        if name not in self._tables:
-            fs, root = _fs(self.store_url)
-            path = f"{root.rstrip('/')}/{layout.table_path(self.dataset, name)}"
-            if not fs.exists(path):
-                raise StoreError(path, f"no table {name!r}: run clad-data ingest first")
-            self._tables[name] = pq.read_table(path, filesystem=fs)
-            validate_table(self._tables[name], name, path, self.dataset)
-        return self._tables[name]
-
-    def _read_all(self, name: str) -> np.ndarray:
-        arrays = self._handles()
-        if name in arrays:
-            return arrays[name][:]
-        return np.zeros((self.meta.n_windows, 2, 0), np.float32)
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
@@ -265,18 +217,21 @@ class WindowStore:
         """int64 window indices of the ``train``, ``val`` or ``test`` split."""
         if name not in SPLITS:
             raise ValueError(f"unknown split {name!r}: expected one of {', '.join(SPLITS)}")
-        return np.flatnonzero(self._split == SPLITS.index(name)).astype(np.int64)
+        return np.flatnonzero(self.labels.split == SPLITS.index(name)).astype(np.int64)
 
     def video_ids(self) -> np.ndarray:
         """The video of every window (to carve a validation split by video)."""
-        table = layout.windows_table(self.setting, self.horizon)
-        return np.asarray(self._table(table).column("video_id").to_pylist(), dtype=object)
+        if self._video_ids is None:
+            name = layout.windows_table(self.meta.setting, self.meta.horizon)
+            table = self.reader.read_table(self.dataset, name)
+            self._video_ids = np.asarray(table.column("video_id").to_pylist(), dtype=object)
+        return self._video_ids
 
     def action_descriptions(self) -> list[str]:
-        return self._table("actions").column("description").to_pylist()
+        return list(self.labels.action_descriptions)
 
     def task_names(self) -> list[str]:
-        return self._table("tasks").column("name").to_pylist()
+        return list(self.labels.task_names)
 
     # -- reading -------------------------------------------------------------------------
     def get(self, indices: np.ndarray) -> Batch:
@@ -316,68 +271,16 @@ class WindowStore:
 
     def _read_chunk(self, chunk: int) -> tuple[np.ndarray, np.ndarray]:
         """obs, text of every window of one chunk (text [n, 2, 0] when there is none)."""
-        arrays, part = self._handles(), slice(chunk * self.chunk, (chunk + 1) * self.chunk)
-        obs = arrays["obs"][part]
-        text = arrays["text"][part] if "text" in arrays else np.zeros((len(obs), 2, 0), np.float32)
-        return obs, text
+        part = slice(chunk * self.chunk, (chunk + 1) * self.chunk)
+        rows = np.arange(part.start, min(part.stop, self.meta.n_windows))
+        return self._read_rows("obs", rows, part), self._read_rows("text", rows, part)
 
-    def batches(
-        self,
-        indices: np.ndarray,
-        batch_size: int,
-        shuffle: bool,
-        seed: int,
-        drop_last: bool = False,
-        buffer_chunks: int = BUFFER_CHUNKS,
-    ) -> Iterator[Batch]:
-        """One epoch over ``indices``; in streamed mode each chunk is read once, whole."""
-        rng = np.random.default_rng(seed)
-        buffers = plan_buffers(self._check(indices), self.chunk, shuffle, rng, buffer_chunks)
-        if self.in_memory:
-            for rows in cut_batches(buffers, batch_size, drop_last):
-                yield self.get(rows)
-            return
-        yield from self._streamed(buffers, batch_size, drop_last)
-
-    def _streamed(
-        self, buffers: list[np.ndarray], batch_size: int, drop_last: bool
-    ) -> Iterator[Batch]:
-        """Read each buffer's chunks whole; windows left over carry into the next buffer."""
-        rows, (obs, text) = np.zeros(0, np.int64), self._empty()
-        for buffer in buffers:
-            more_obs, more_text = self._read_chunks(buffer)
-            rows = np.concatenate([rows, buffer])
-            obs, text = np.concatenate([obs, more_obs]), np.concatenate([text, more_text])
-            while len(rows) >= batch_size:
-                yield self._batch(rows[:batch_size], obs[:batch_size], text[:batch_size])
-                rows, obs, text = rows[batch_size:], obs[batch_size:], text[batch_size:]
-        if len(rows) and not drop_last:
-            yield self._batch(rows, obs, text)
-
-    def _empty(self) -> tuple[np.ndarray, np.ndarray]:
-        return (
-            np.zeros((0, 2, self.meta.obs_dim), np.float32),
-            np.zeros((0, 2, self.meta.text_dim), np.float32),
-        )
-
-    def _read_chunks(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """obs, text of ``rows`` (in that order), reading the chunks that hold them whole."""
-        chunks = np.unique(rows // self.chunk)
-        span = np.concatenate([np.arange(c * self.chunk, (c + 1) * self.chunk) for c in chunks])
-        span = span[span < self.meta.n_windows]
-        where = np.searchsorted(span, rows)
-        return tuple(self._read_rows(n, span, whole_chunks=chunks)[where] for n in ("obs", "text"))
-
-    def _read_rows(
-        self, name: str, rows: np.ndarray, whole_chunks: np.ndarray | None = None
-    ) -> np.ndarray:
+    def _read_rows(self, name: str, rows: np.ndarray, part: slice | None = None) -> np.ndarray:
+        """``name`` of ``rows`` (sorted, unique), or of the contiguous ``part`` when given."""
         arrays = self._handles()
         if name not in arrays:
             return np.zeros((len(rows), 2, 0), np.float32)
-        if whole_chunks is None:
-            return arrays[name].oindex[rows]
-        parts = [arrays[name][c * self.chunk : (c + 1) * self.chunk] for c in whole_chunks]
-        return np.concatenate(parts)
+        return np.asarray(arrays[name][part] if part is not None else arrays[name].oindex[rows])
 
     def _check(self, indices: np.ndarray) -> np.ndarray:
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
@@ -385,12 +288,66 @@ class WindowStore:
             raise IndexError(f"window index out of range [0, {self.meta.n_windows})")
         return idx
 
-    def _batch(self, idx: np.ndarray, obs, text) -> Batch:
-        """A Batch of rows ``idx`` given their obs and text (numpy arrays or tensors)."""
+    def _batch(self, idx: np.ndarray, obs: np.ndarray, text: np.ndarray) -> Batch:
+        """A Batch of rows ``idx`` given their obs and text."""
         return Batch(
             obs=torch.as_tensor(obs),
             text=torch.as_tensor(text),
-            actions=torch.from_numpy(self._actions[idx]),
-            task=torch.from_numpy(self._task[idx]),
+            actions=torch.from_numpy(self.labels.actions[idx]),
+            task=torch.from_numpy(self.labels.task[idx]),
             index=torch.from_numpy(np.array(idx, dtype=np.int64)),
+        )
+
+
+# -- opening -------------------------------------------------------------------------------
+def _committed_digest(
+    reader: StoreReader, dataset: str, setting: str, horizon: int, allow_stale: bool
+) -> tuple[str, tuple[str, ...]]:
+    """The digest of the windows' materialise stage, and its broken upstream links."""
+    stages = reader.committed(dataset)
+    stage = materialise_stage(setting, horizon)
+    where = reader.path(dataset, layout.MANIFEST)
+    if stage not in stages:
+        hint = (
+            f"run clad-data windows --dataset {dataset} --setting {setting} "
+            f"--T {horizon} after features import"
+        )
+        raise StoreError(where, f"no materialised windows: {hint}", stage)
+    links = stale_links(stages, stage)
+    if links and not allow_stale:
+        more = f" (and {len(links) - 1} more)" if len(links) > 1 else ""
+        raise StoreError(
+            where,
+            f"stale: {links[0]}{more}: re-run the stages clad-data validate names, "
+            "or train anyway with --allow-stale",
+            links[0].field,
+        )
+    return str(stages[stage]["digest"]), tuple(str(link) for link in links)
+
+
+class _GroupReader:
+    """The arrays of one windows group, read-only (``StoreError`` when the group is missing)."""
+
+    def __init__(self, reader: StoreReader, dataset: str, path: str):
+        self.reader, self.dataset, self.path = reader, dataset, path
+        self.where = reader.path(dataset, path)
+        self.group = reader.read_group(dataset, path, "no window arrays: rerun clad-data windows")
+
+    def array(self, name: str) -> Array:
+        return self.reader.read_array(self.dataset, f"{self.path}/{name}")
+
+    def load(self, name: str, default: np.ndarray | None = None) -> np.ndarray:
+        """The whole array ``name``; ``default`` when the group has none (text without text)."""
+        if default is not None and name not in self.group:
+            return default
+        return np.asarray(self.array(name)[:])
+
+    def norm(self, text_dim: int) -> Norm:
+        """The train min-max (empty text ones when materialised without text)."""
+        obs, text = np.zeros(0, np.float32), np.zeros(text_dim, np.float32)
+        return Norm(
+            self.load("obs_min", obs),
+            self.load("obs_max", obs),
+            self.load("text_min", text),
+            self.load("text_max", text),
         )

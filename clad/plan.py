@@ -17,7 +17,6 @@ text is an error there. ``pipeline`` is imported only inside the functions that 
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,7 +26,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from schemas import InputError, StoreError, layout
+from schemas import InputError, StoreError, layout, stages
+from schemas.reader import StoreReader
 
 if TYPE_CHECKING:
     from clad.checkpoint import LoadedRun
@@ -68,17 +68,16 @@ class StoredText:
 
     @classmethod
     def read(cls, store_url: str, dataset: str, array: str) -> StoredText:
-        """From ``<store>/<dataset>/text/<array>``; the array name alone when it is missing."""
-        from clad.data import open_zarr_group
-
-        where = f"{store_url.rstrip('/')}/{dataset}/{layout.text_array(array)}"
+        """From ``<store>/<dataset>/text/<array>``; the array name alone when the store or the
+        array is missing (known descriptions then need an encoder that can re-embed them)."""
+        reader = StoreReader(store_url)
+        where = reader.path(dataset, layout.text_array(array))
         try:
-            group = open_zarr_group(store_url, dataset)
-            stored = group[layout.text_array(array)]
-        except (FileNotFoundError, KeyError, ValueError, OSError):
+            stored = reader.read_array(dataset, layout.text_array(array))
+        except StoreError:
             return cls(encoder=array, embeddings=None, where=where)
         encoder = str(stored.attrs.get("encoder", array))
-        return cls(encoder=encoder, embeddings=stored[:], where=where)
+        return cls(encoder=encoder, embeddings=np.asarray(stored[:]), where=where)
 
 
 class TextEmbedder:
@@ -185,22 +184,11 @@ class EncoderSpec:
 
 
 def store_encoder(store_url: str, dataset: str) -> EncoderSpec | None:
-    """The visual encoder the store's features stage used, when its manifest names one."""
-    import fsspec
-
-    fs, root = fsspec.core.url_to_fs(store_url)
-    path = f"{root.rstrip('/')}/{dataset}/{layout.MANIFEST}"
-    try:
-        stages = json.loads(fs.cat_file(path))["stages"]
-    except (FileNotFoundError, OSError, KeyError, ValueError):
-        return None
-    for name, record in sorted(stages.items()):
-        params = record.get("params")
-        if name.startswith("features") and isinstance(params, dict):
-            spec = EncoderSpec.from_params(params.get("encoder"))
-            if spec is not None:
-                return spec
-    return None
+    """The visual encoder the store's features stage used, when its manifest names one (None:
+    no store, dataset or features stage here; an unreadable manifest is a ``StoreError``)."""
+    record = StoreReader(store_url).manifest(dataset).get(stages.FEATURES, {})
+    params = record.get("params")
+    return EncoderSpec.from_params(params.get("encoder")) if isinstance(params, dict) else None
 
 
 def build_encoder(spec: EncoderSpec | None, weights: Path | None, device: str, where: Path):

@@ -9,24 +9,27 @@ two annotated videos in no PDPP list). The test split is never opened here.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from clad.config import DataConfig, DataDims
 from schemas import StoreError
 
+if TYPE_CHECKING:
+    from clad.data import WindowStore
+
 
 @dataclass(frozen=True)
 class TrainSplits:
-    ws: Any  # the open clad.data.WindowStore
+    ws: WindowStore
     train: np.ndarray  # window indices
     val: np.ndarray
     val_subset: np.ndarray  # the fixed part of val sampled for model selection
     val_source: str  # "store" or "carved"
 
 
-def open_windows(data: DataConfig) -> Any:
+def open_windows(data: DataConfig) -> WindowStore:
     """Open the windows of ``data`` (dataset, setting, horizon) in the store."""
     from clad.data import WindowStore
 
@@ -40,7 +43,7 @@ def open_windows(data: DataConfig) -> Any:
     )
 
 
-def data_dims(ws: Any) -> DataDims:
+def data_dims(ws: WindowStore) -> DataDims:
     m = ws.meta
     return DataDims(
         n_tasks=int(m.n_tasks),
@@ -51,7 +54,7 @@ def data_dims(ws: Any) -> DataDims:
     )
 
 
-def carve_splits(ws: Any, data: DataConfig, val_windows: int) -> TrainSplits:
+def carve_splits(ws: WindowStore, data: DataConfig, val_windows: int) -> TrainSplits:
     """Train / val window indices; ``val_windows`` > 0 bounds the selection subset."""
     train = np.asarray(ws.split("train"))
     val = np.asarray(ws.split("val")) if data.val_source == "store" else np.empty(0, np.int64)

@@ -1,4 +1,7 @@
-"""The store: the only module in ``pipeline`` that knows paths, atomic writes and the manifest.
+"""The writable store: atomic writes, manifest commits and the writer lock.
+
+``Store`` is a ``schemas.reader.StoreReader`` (paths, manifest, tables and arrays, read-only)
+that also writes; it is the only module in ``pipeline`` that knows paths.
 
 A stage commits in two steps: it writes its outputs (tables renamed into place from a staging
 name, arrays filled in regions), then records itself in the dataset's ``manifest.json``. The
@@ -40,21 +43,25 @@ import shutil
 import tempfile
 import time
 import uuid
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import fsspec
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import __version__
 from pipeline.lock import LockTimeout, WriterLock
 from schemas import SCHEMA_VERSION, StoreError, layout
+from schemas.reader import StoreReader
 from schemas.tables import with_metadata
 from schemas.validate import validate_table
+
+if TYPE_CHECKING:
+    import zarr
+    import zarr.storage
 
 
 def hash_files(paths: Iterable[str | Path], root: str | Path | None = None) -> dict[str, str]:
@@ -122,83 +129,19 @@ class StoreLocked(StoreError):
     """Another writer holds the dataset's writer lock."""
 
 
-class Store:
-    """A store rooted at a local directory or an fsspec URL (``file://``, ``memory://``, ``s3://``).
+class Store(StoreReader):
+    """A store rooted at a local directory or an fsspec URL (``file://``, ``memory://``, ``s3://``):
+    everything ``StoreReader`` reads, and the writes.
 
     ``wait``: seconds a writer waits for another writer's lock before refusing (0: refuse at once).
     """
 
     def __init__(self, root: str | os.PathLike[str] = layout.DEFAULT_STORE, wait: float = 0.0):
-        self.url = str(root)
-        self.fs, self.root = fsspec.core.url_to_fs(self.url)
-        self.local = self.fs.protocol in ("file", ("file", "local")) or "file" in self.fs.protocol
+        super().__init__(root)
         self.wait = wait
         self._locks: dict[str, WriterLock] = {}
 
-    def __repr__(self) -> str:
-        return f"Store({self.url!r})"
-
-    # -- paths ---------------------------------------------------------------------------
-    def path(self, *parts: str) -> str:
-        """A path inside the store, as the store's filesystem spells it."""
-        return "/".join([self.root.rstrip("/"), *parts])
-
-    def datasets(self) -> list[str]:
-        """The datasets in the store (directories with a manifest)."""
-        if not self.fs.exists(self.root):
-            return []
-        names = []
-        for entry in self.fs.ls(self.root, detail=False):
-            name = entry.rstrip("/").rsplit("/", 1)[-1]
-            if self.fs.exists(self.path(name, layout.MANIFEST)):
-                names.append(name)
-        return sorted(names)
-
-    def require_dataset(self, dataset: str) -> None:
-        """Raise ``StoreError`` unless ``dataset`` has a committed ingest (an unknown name)."""
-        if self.stage_digest(dataset, "ingest") is None:
-            present = ", ".join(self.datasets()) or "none"
-            raise StoreError(
-                self.path(dataset),
-                f"dataset {dataset!r} not ingested (present: {present}): run clad-data ingest",
-                "--dataset",
-            )
-
     # -- tables --------------------------------------------------------------------------
-    def table_path(self, dataset: str, table: str) -> str:
-        return self.path(layout.table_path(dataset, table))
-
-    def tables(self, dataset: str) -> list[str]:
-        """Names of the tables present in the dataset's tables folder, sorted."""
-        folder = self.path(dataset, layout.TABLES_DIR)
-        if not self.fs.exists(folder):
-            return []
-        found = self.fs.ls(folder, detail=False)
-        return sorted(
-            p.rsplit("/", 1)[-1].removesuffix(".parquet") for p in found if p.endswith(".parquet")
-        )
-
-    def has_table(self, dataset: str, table: str) -> bool:
-        return self.fs.exists(self.table_path(dataset, table))
-
-    def read_table(self, dataset: str, table: str, validate: bool = True) -> pa.Table:
-        """Read a table; raise ``StoreError`` if it is missing or unreadable, ``SchemaError`` if
-        malformed."""
-        path = self.table_path(dataset, table)
-        if not self.fs.exists(path):
-            raise StoreError(path, f"no table {table!r}: run the stage that writes it first")
-        result = _parquet(path, lambda: pq.read_table(path, filesystem=self.fs))
-        if validate:
-            validate_table(result, table, path, dataset)
-        return result
-
-    def table_metadata(self, dataset: str, table: str) -> dict[str, str]:
-        """The ``clad.*`` metadata of a table, keys without the prefix."""
-        path = self.table_path(dataset, table)
-        schema = _parquet(path, lambda: pq.read_schema(path, filesystem=self.fs))
-        meta = schema.metadata or {}
-        return {k.decode()[5:]: v.decode() for k, v in meta.items() if k.startswith(b"clad.")}
-
     def write_tables(
         self,
         dataset: str,
@@ -308,43 +251,9 @@ class Store:
                     self.fs.rm(entry, recursive=True)
 
     # -- manifest ------------------------------------------------------------------------
-    def manifest(self, dataset: str) -> dict[str, dict[str, Any]]:
-        """The stage records of a dataset (empty when the dataset has none)."""
-        path = self.path(dataset, layout.MANIFEST)
-        if not self.fs.exists(path):
-            return {}
-        with self.fs.open(path, "r") as f:
-            try:
-                return json.load(f)["stages"]
-            except (ValueError, KeyError) as exc:
-                raise StoreError(path, f"unreadable manifest ({exc})", "stages") from exc
-
-    def stage_digest(self, dataset: str, stage: str) -> str | None:
-        record = self.manifest(dataset).get(stage)
-        return record["digest"] if record else None
-
     def is_current(self, dataset: str, record: StageRecord) -> bool:
         """True when the stage is committed with exactly these inputs, params and upstream."""
         return self.stage_digest(dataset, record.stage) == record.digest
-
-    def require_fresh(self, dataset: str, stage: str, command: str) -> str:
-        """The digest of committed ``stage``; ``StoreError`` when it is not committed or is stale
-        (built from an upstream stage that has changed since), naming ``command`` to re-run."""
-        stages = self.manifest(dataset)
-        where = self.path(dataset, layout.MANIFEST)
-        record = stages.get(stage)
-        if record is None:
-            raise StoreError(where, f"no {stage} stage: run {command} first", stage)
-        for upstream, digest in sorted(record.get("upstream", {}).items()):
-            current = stages.get(upstream, {}).get("digest")
-            if current != digest:
-                since = "has changed since" if current else "is no longer committed"
-                raise StoreError(
-                    where,
-                    f"{stage} is stale: its {upstream} stage {since}; re-run {command}",
-                    stage,
-                )
-        return record["digest"]
 
     def commit(self, dataset: str, record: StageRecord) -> None:
         """Record a stage as done (the last write of every stage), under the writer lock."""
@@ -372,8 +281,8 @@ class Store:
         self._replace(tmp, path)
 
     # -- arrays --------------------------------------------------------------------------
-    def zarr_store(self):
-        """The zarr v3 store object for the store root."""
+    def zarr_store(self) -> zarr.storage.StoreLike:
+        """The writable zarr v3 store object for the store root (created when local)."""
         import zarr.storage
 
         if self.local:
@@ -381,16 +290,13 @@ class Store:
             return zarr.storage.LocalStore(self.root)
         return zarr.storage.FsspecStore.from_url(self.url)
 
-    def group(self, dataset: str, mode: str = "a"):
-        """The dataset's Zarr group (created when ``mode`` allows)."""
+    def group(self, dataset: str, mode: str = "a") -> zarr.Group:
+        """The dataset's Zarr group: read-only for ``mode="r"``, else created when missing."""
         import zarr
 
-        root = zarr.open_group(self.zarr_store(), mode="a" if mode != "r" else "r")
         if mode == "r":
-            if dataset not in root:
-                raise StoreError(self.path(dataset), "no array group for this dataset")
-            return root[dataset]
-        return root.require_group(dataset)
+            return self.read_group(dataset, missing="no array group for this dataset")
+        return zarr.open_group(self.zarr_store(), mode="a").require_group(dataset)
 
     # -- integrity -----------------------------------------------------------------------
     def checksum(self, dataset: str, path: str) -> str | None:
@@ -417,14 +323,3 @@ class Store:
                 for block in iter(lambda: f.read(1 << 20), b""):
                     h.update(block)
         return h.hexdigest()
-
-
-def _parquet(path: str, read: Callable[[], Any]) -> Any:
-    """Run a Parquet read; a truncated or foreign file is a one-line ``StoreError``."""
-    try:
-        return read()
-    except (pa.ArrowException, OSError) as exc:
-        reason = " ".join(str(exc).split()) or type(exc).__name__
-        raise StoreError(
-            path, f"unreadable Parquet file ({reason}): re-run the stage that writes it"
-        ) from exc

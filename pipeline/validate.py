@@ -25,6 +25,15 @@ import pyarrow.compute as pc
 
 from pipeline.store import Store
 from schemas import CladDataError, layout
+from schemas.stages import (
+    FEATURES,
+    INGEST,
+    MATERIALISE,
+    WINDOWS,
+    split_stage,
+    stage_name,
+    text_stage,
+)
 from schemas.tables import BASE_TABLES
 from schemas.validate import check_dense_index, check_references, validate_table
 
@@ -158,7 +167,7 @@ def _check_committed_tables(
     """Every table belongs to a committed stage (a crash mid-stage leaves it uncommitted)."""
     for name in sorted(tables):
         match = WINDOW_TABLE_RE.match(name)
-        stage = f"windows:{match['name']}" if match else "ingest"
+        stage = stage_name(WINDOWS, match["name"]) if match else INGEST
         if stage not in committed:
             command = "clad-data windows" if match else "clad-data ingest"
             yield _uncommitted(store.table_path(dataset, name), command)
@@ -201,7 +210,7 @@ def _check_arrays(
     except (CladDataError, FileNotFoundError):  # zarr's GroupNotFoundError is one
         return  # no arrays yet (tables only, before features import): nothing to check
     if layout.FEATURES in group or layout.OFFSETS in group:
-        if "features" not in committed:
+        if FEATURES not in committed:
             yield Problem(
                 store.path(dataset, layout.FEATURES),
                 "present but not committed in the "
@@ -286,7 +295,7 @@ def _check_materialised(
 ) -> Iterator[Problem]:
     """Window arrays are those of their committed materialise stage (the digest written last)."""
     where = store.path(dataset, layout.WINDOWS_GROUP, name)
-    record = committed.get(f"materialise:{name}")
+    record = committed.get(stage_name(MATERIALISE, name))
     if record is None:
         yield _uncommitted(where, "clad-data windows")
     elif windows.attrs.get("digest") != record["digest"]:
@@ -299,7 +308,7 @@ def _check_text(
     if layout.TEXT_GROUP not in group or actions is None:
         return
     for name in sorted(group[layout.TEXT_GROUP].array_keys()):
-        if f"text:{name}" not in committed:
+        if text_stage(name) not in committed:
             yield _uncommitted(store.path(dataset, layout.text_array(name)), "clad-data text")
         rows = group[layout.TEXT_GROUP][name].shape[0]
         if rows != actions.num_rows:
@@ -343,6 +352,6 @@ def _check_checksums(store: Store, dataset: str, stages: Manifest) -> Iterator[P
 
 
 def _rerun(stage: str) -> str:
-    if stage.startswith("materialise:"):
+    if split_stage(stage)[0] == MATERIALISE:
         return "clad-data windows --force"
     return "clad-data features import --force (or features encode)"

@@ -1,19 +1,16 @@
-"""Reading a dataset's ``manifest.json`` (written by ``pipeline.store``) and judging staleness.
+"""Judging staleness from a dataset's manifest (read by ``schemas.reader``).
 
 Each committed stage records the digests of the ``upstream`` stages it was built from. A stage is
 stale when one of them is no longer the committed digest of that stage (the rule ``clad-data
-validate`` applies); a stage built from a stale one is stale with it. Readers such as
-``clad-train`` use this without importing ``pipeline``: it only reads the manifest.
+validate`` applies); a stage built from a stale one is stale with it. Pure: the stage records in,
+the broken links out, so readers such as ``clad-train`` judge without importing ``pipeline``.
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
-
-from schemas.errors import StoreError
 
 Stages = Mapping[str, Mapping[str, Any]]  # stage name -> its record
 
@@ -34,23 +31,6 @@ class StaleLink:
     def __str__(self) -> str:
         now = f"now {self.current[:12]}" if self.current else "no longer committed"
         return f"stage {self.stage!r} was built from {self.upstream} {self.built_from[:12]}, {now}"
-
-
-def parse_manifest(text: str | bytes, path: str) -> dict[str, dict[str, Any]]:
-    """The stage records of a manifest's text; a truncated or malformed one is a ``StoreError``."""
-    try:
-        data = json.loads(text)
-    except (ValueError, UnicodeDecodeError) as exc:  # JSONDecodeError is a ValueError
-        raise StoreError(path, f"unreadable manifest ({exc})", "stages") from exc
-    stages = data.get("stages") if isinstance(data, dict) else None
-    if not isinstance(stages, dict):
-        raise StoreError(path, "manifest has no 'stages' table", "stages")
-    for name, record in stages.items():
-        if not isinstance(record, dict) or not isinstance(record.get("digest"), str):
-            raise StoreError(path, "stage record without a digest", f"stages.{name}.digest")
-        if not isinstance(record.get("upstream", {}), dict):
-            raise StoreError(path, "upstream is not a table", f"stages.{name}.upstream")
-    return stages
 
 
 def stale_links(stages: Stages, stage: str) -> list[StaleLink]:

@@ -1,4 +1,4 @@
-"""The training reader: in-memory and streamed modes agree; the DataLoader is worker-safe."""
+"""The training reader: in-memory and streamed modes agree; a pickled copy opens its own handles."""
 
 from __future__ import annotations
 
@@ -9,10 +9,11 @@ import pytest
 import torch
 from materialise_helpers import DATASET, N_ACTIONS, toy_store
 
-from clad.data import WindowStore, make_loader, plan_buffers
-from pipeline.stages.materialise import materialise_stage, materialise_windows
+from clad.data import WindowStore
+from pipeline.stages.materialise import materialise_windows
 from pipeline.store import StageRecord
 from schemas import SPLITS, StoreError, layout
+from schemas.stages import materialise_stage
 
 
 @pytest.fixture(scope="module")
@@ -67,63 +68,6 @@ def test_get_reads_any_order_with_repeats(materialised, streamed):
     _check_rows(batch, arrays)
     with pytest.raises(IndexError):
         ws.get(np.array([900]))
-
-
-def test_in_memory_and_streamed_give_the_same_windows(materialised):
-    toy, arrays = materialised
-    train = _open(toy, False).split("train")
-    epochs = {}
-    for streamed in (False, True):
-        ws = _open(toy, streamed)
-        batches = list(ws.batches(train, 64, shuffle=True, seed=3, buffer_chunks=2))
-        for batch in batches:
-            _check_rows(batch, arrays)
-        assert [len(b) for b in batches[:-1]] == [64] * (len(batches) - 1)
-        epochs[streamed] = np.concatenate([b.index.numpy() for b in batches])
-    for order in epochs.values():
-        assert sorted(order.tolist()) == sorted(train.tolist())  # every window once
-    assert not np.array_equal(epochs[True], np.sort(epochs[True]))  # shuffled
-
-
-def test_shuffle_is_seeded_and_drop_last_drops(materialised):
-    toy, _ = materialised
-    ws = _open(toy, True)
-    train = ws.split("train")
-
-    def order(seed):
-        return np.concatenate([b.index.numpy() for b in ws.batches(train, 50, True, seed)])
-
-    assert np.array_equal(order(1), order(1)) and not np.array_equal(order(1), order(2))
-    sizes = [len(b) for b in ws.batches(train, 50, shuffle=False, seed=0, drop_last=True)]
-    assert sizes == [50] * (len(train) // 50)
-    in_order = np.concatenate([b.index.numpy() for b in ws.batches(train, 50, False, 0)])
-    np.testing.assert_array_equal(in_order, train)
-
-
-def test_shuffled_buffers_hold_few_chunks():
-    indices = np.arange(0, 2000, 3)
-    buffers = plan_buffers(indices, 256, True, np.random.default_rng(0), buffer_chunks=2)
-    assert all(len(np.unique(b // 256)) <= 2 for b in buffers)
-    assert sorted(np.concatenate(buffers).tolist()) == indices.tolist()
-
-
-@pytest.mark.parametrize("streamed", [False, True])
-def test_loader_with_two_workers_covers_each_epoch(materialised, streamed):
-    toy, arrays = materialised
-    ws = _open(toy, streamed)
-    train = ws.split("train")
-    loader = make_loader(ws, train, batch_size=100, shuffle=True, seed=5, num_workers=2)
-    epochs = []
-    for _ in range(2):
-        batches = list(loader)
-        for batch in batches:
-            _check_rows(batch, arrays)
-        epochs.append(np.concatenate([b.index.numpy() for b in batches]))
-        assert len(batches) == len(loader)
-    assert sorted(epochs[0].tolist()) == sorted(epochs[1].tolist()) == sorted(train.tolist())
-    assert not np.array_equal(epochs[0], epochs[1])  # reshuffled per epoch
-    again = make_loader(ws, train, batch_size=100, shuffle=True, seed=5, num_workers=0)
-    np.testing.assert_array_equal(np.concatenate([b.index.numpy() for b in again]), epochs[0])
 
 
 def test_pickled_store_opens_its_own_handles(materialised):

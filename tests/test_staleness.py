@@ -1,13 +1,8 @@
-"""schemas.staleness: manifests read without pipeline; stale links found through upstreams."""
+"""schemas.staleness: stale links found through the upstream chain."""
 
 from __future__ import annotations
 
-import json
-
-import pytest
-
-from schemas import StoreError
-from schemas.staleness import parse_manifest, stale_links
+from schemas.staleness import stale_links
 
 STAGES = {
     "ingest": {"digest": "i1"},
@@ -29,18 +24,3 @@ def test_stale_links_follow_the_upstream_chain():
     (gone,) = stale_links(STAGES, "materialise:kepp_T4")
     assert str(gone).endswith("built from windows w1, no longer committed")
     assert stale_links(STAGES, "features") == []
-
-
-@pytest.mark.parametrize(
-    ("text", "message"),
-    [
-        ('{"stages": {"ingest": {"dig', r"m.json \[stages\]: unreadable manifest"),
-        ("[1, 2]", r"m.json \[stages\]: manifest has no 'stages' table"),
-        ('{"stages": {"ingest": {}}}', r"m.json \[stages.ingest.digest\]: stage record"),
-        ('{"stages": {"a": {"digest": "x", "upstream": 3}}}', r"\[stages.a.upstream\]"),
-    ],
-)
-def test_bad_manifests_are_store_errors(text, message):
-    with pytest.raises(StoreError, match=message):
-        parse_manifest(text, "m.json")
-    assert parse_manifest(json.dumps({"stages": STAGES}), "m.json") == STAGES

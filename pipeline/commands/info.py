@@ -6,11 +6,14 @@ import json
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from pipeline.commands.common import store_option, user_errors
+
+if TYPE_CHECKING:
+    from schemas.reader import StoreReader
 
 
 @dataclass(frozen=True)
@@ -49,7 +52,7 @@ class DatasetSummary:
     arrays: tuple[ArraySummary, ...]
 
 
-def summarize(store) -> list[DatasetSummary]:
+def summarize(store: StoreReader) -> list[DatasetSummary]:
     """Every dataset of ``store``: tables, splits and the stages that wrote them."""
     from schemas import StoreError
 
@@ -59,15 +62,13 @@ def summarize(store) -> list[DatasetSummary]:
     return [_summarize_dataset(store, name) for name in names]
 
 
-def _summarize_dataset(store, dataset: str) -> DatasetSummary:
-    import pyarrow.parquet as pq
-
+def _summarize_dataset(store: StoreReader, dataset: str) -> DatasetSummary:
     manifest = store.manifest(dataset)
     names = store.tables(dataset)
     tables = []
     for name in names:
         meta = store.table_metadata(dataset, name)
-        rows = pq.read_metadata(store.table_path(dataset, name), filesystem=store.fs).num_rows
+        rows = store.table_rows(dataset, name)
         tables.append(
             TableSummary(name, rows, meta.get("schema_version", "?"), _writers(manifest, name))
         )
@@ -99,17 +100,19 @@ def _writers(manifest: Mapping[str, Any], table: str) -> tuple[str, ...]:
     )
 
 
-def _arrays(store, dataset: str, manifest: Mapping[str, Any]) -> tuple[ArraySummary, ...]:
+def _arrays(
+    store: StoreReader, dataset: str, manifest: Mapping[str, Any]
+) -> tuple[ArraySummary, ...]:
     """The feature, text and window arrays of the dataset's Zarr group (none before import)."""
-    from schemas import CladDataError, layout
+    from schemas import CladDataError, layout, stages
 
     try:
-        group = store.group(dataset, mode="r")
-    except (CladDataError, FileNotFoundError):  # zarr's GroupNotFoundError is one
+        group = store.read_group(dataset)
+    except CladDataError:
         return ()
     found = []
     if layout.FEATURES in group:
-        report = manifest.get("features", {}).get("report", {})
+        report = manifest.get(stages.FEATURES, {}).get("report", {})
         about = f"{report.get('with_features', '?')}/{report.get('n_videos', '?')} videos"
         found.append((layout.FEATURES, group[layout.FEATURES], about + " with features"))
     if layout.TEXT_GROUP in group:
@@ -196,8 +199,8 @@ def info(store_url: str) -> None:
     Example:
       clad-data info --store features.zarr
     """
-    from pipeline.store import Store
+    from schemas.reader import StoreReader
 
-    store = Store(store_url)
+    store = StoreReader(store_url)
     for line in render(store_url, summarize(store)):
         click.echo(line)

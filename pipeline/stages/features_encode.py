@@ -37,7 +37,7 @@ from pipeline.encoders.visual.base import EncoderOptions, VisualEncoder, get_enc
 from pipeline.encoders.visual.media import VIDEO_SUFFIXES, image_files, read_image
 from pipeline.stages.features_import import STAGE, ImportConfig, import_features
 from pipeline.store import StageRecord, Store
-from schemas import InputError, layout
+from schemas import InputError, layout, stages
 
 MediaKind = Literal["video", "frames", "episode"]
 
@@ -347,8 +347,8 @@ def episode_frames(path: Path, camera: str) -> np.ndarray:
 
 # -- commit --------------------------------------------------------------------------------
 def _upstream(store: Store, dataset: str) -> dict[str, str]:
-    digest = store.stage_digest(dataset, "ingest")
-    return {"ingest": digest} if digest else {}
+    digest = store.stage_digest(dataset, stages.INGEST)
+    return {stages.INGEST: digest} if digest else {}
 
 
 def _result(config: EncodeConfig, report: dict, encoded: int, skipped: bool, dim=None):

@@ -41,9 +41,9 @@ from pipeline.distributed import Runner, SchedulerConfig, runner
 from pipeline.files.feature_steps import StepsReport, merge_file_steps
 from pipeline.files.safe_load import load_feature_file
 from pipeline.store import StageRecord, Store, digest_of
-from schemas import InputError, StoreError, layout
+from schemas import InputError, StoreError, layout, stages
 
-STAGE = "features"
+STAGE = stages.FEATURES
 PROGRESS_ATTR = "clad.import"
 EXTENSIONS = (".npy", ".npz")
 
@@ -178,8 +178,8 @@ def _match_files(source: Path, stems: list[str], allow_missing: bool) -> list[st
 
 
 def _upstream(store: Store, dataset: str) -> dict[str, str]:
-    digest = store.stage_digest(dataset, "ingest")
-    return {"ingest": digest} if digest else {}
+    digest = store.stage_digest(dataset, stages.INGEST)
+    return {stages.INGEST: digest} if digest else {}
 
 
 # -- scan ----------------------------------------------------------------------------------

@@ -25,11 +25,11 @@ import pyarrow.compute as pc
 from pipeline.sources._parse import DATA_DIR
 from pipeline.sources.base import IngestConfig, Ingested, get_source, known_sources
 from pipeline.store import StageRecord, Store, hash_files
-from schemas import InputError, SchemaError
+from schemas import InputError, SchemaError, stages
 from schemas.tables import DROP_RULE_KEY, DROP_RULES, with_metadata
 from schemas.validate import check_dense_index, check_references, validate_table
 
-STAGE = "ingest"
+STAGE = stages.INGEST
 NOTES_KEY = "ingest_notes"  # videos-table metadata: the reader's notes, as a JSON list
 
 

@@ -14,6 +14,7 @@ random batches alike. Features are gathered in blocks of whole chunks, one read 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -21,7 +22,12 @@ import pyarrow.compute as pc
 from tqdm import tqdm
 
 from pipeline.store import StageRecord, Store
-from schemas import SCHEMA_VERSION, SPLITS, StoreError, layout
+from schemas import SCHEMA_VERSION, SPLITS, StoreError, layout, stages
+from schemas.groups import WindowsAttrs
+from schemas.stages import materialise_stage
+
+if TYPE_CHECKING:
+    import zarr
 
 CHUNK_WINDOWS = 256
 BLOCK_CHUNKS = 32  # chunks gathered per features read (8192 windows)
@@ -41,10 +47,6 @@ class MaterialiseResult:
     notes: tuple[str, ...] = ()
 
 
-def materialise_stage(setting: str, horizon: int) -> str:
-    return f"materialise:{layout.windows_name(setting, horizon)}"
-
-
 def materialise_windows(
     store: Store,
     dataset: str,
@@ -61,24 +63,27 @@ def materialise_windows(
         encoder = pick_text_encoder(store, dataset, text_encoder)
         record = _stage_record(store, dataset, setting, horizon, encoder)
         notes = () if encoder else (f"no text stage in {dataset!r}: wrote {name} without text",)
+        where = layout.window_group(setting, horizon)
         if not force and store.is_current(dataset, record):
-            attrs = store.group(dataset, mode="r")[layout.window_group(setting, horizon)].attrs
-            return _result(attrs, notes, skipped=True)
+            stored = store.read_group(dataset, where).attrs
+            return _result(WindowsAttrs.from_attrs(stored, store.path(dataset, where)), notes, True)
         table = layout.windows_table(setting, horizon)
         windows = store.read_table(dataset, table)
         checked = check_materialisable(store, dataset, setting, horizon, windows, encoder)
         store.uncommit(dataset, record.stage)
-        out = store.group(dataset).require_group(layout.window_group(setting, horizon))
-        attrs = _write_arrays(out, store.group(dataset, mode="r"), checked, windows, encoder)
-        out.attrs.update({"dataset": dataset, "setting": setting, "horizon": horizon, **attrs})
-        out.attrs["digest"] = record.digest
-        where = layout.window_group(setting, horizon)
+        out = store.group(dataset).require_group(where)
+        obs_dim, text_dim = _write_arrays(out, store.read_group(dataset), checked, windows, encoder)
+        attrs = WindowsAttrs(
+            dataset, setting, horizon, layout.M_FRAMES, len(checked.rows), obs_dim, encoder,
+            text_dim, SCHEMA_VERSION, record.digest,
+        )  # fmt: skip
+        out.attrs.update(attrs.to_attrs())
         checksums = {
             f"{where}/{array}": store.checksum(dataset, f"{where}/{array}")
             for array in sorted(out.array_keys())
         }
         store.commit(dataset, replace(record, checksums=checksums))
-    return _result(out.attrs, notes, skipped=False)
+    return _result(attrs, notes, skipped=False)
 
 
 @dataclass(frozen=True)
@@ -102,9 +107,9 @@ def check_materialisable(
     stage, when one is used) committed and of the current ingest, every frame row inside its
     video, every action with an embedding, and train windows to fit the min-max scaling on."""
     path = store.table_path(dataset, layout.windows_table(setting, horizon))
-    store.require_fresh(dataset, "features", "clad-data features import")
+    store.require_fresh(dataset, stages.FEATURES, "clad-data features import")
     if encoder:
-        store.require_fresh(dataset, f"text:{encoder}", "clad-data text")
+        store.require_fresh(dataset, stages.text_stage(encoder), "clad-data text")
     rows = frame_rows(store, dataset, windows, path)
     split = _split_codes(windows)
     if not (split == SPLITS.index("train")).any():
@@ -118,8 +123,10 @@ def check_materialisable(
     return Checked(rows, split, actions)
 
 
-def _write_arrays(out, group, checked: Checked, windows: pa.Table, encoder: str | None) -> dict:
-    """Write every window array of ``out``; returns the attrs describing them."""
+def _write_arrays(
+    out: zarr.Group, group: zarr.Group, checked: Checked, windows: pa.Table, encoder: str | None
+) -> tuple[int, int | None]:
+    """Write every window array of ``out``; returns obs_dim and text_dim (None without text)."""
     obs_dim = _write_obs(out, group[layout.FEATURES], checked.rows, checked.split)
     for name, values in (
         ("actions", checked.actions),
@@ -135,24 +142,17 @@ def _write_arrays(out, group, checked: Checked, windows: pa.Table, encoder: str 
         for stale in ("text", "text_min", "text_max"):
             if stale in out:
                 del out[stale]
-    return {
-        "m_frames": layout.M_FRAMES,
-        "n_windows": len(checked.rows),
-        "obs_dim": obs_dim,
-        "text_encoder": encoder,
-        "text_dim": text_dim,
-        "schema_version": SCHEMA_VERSION,
-    }
+    return obs_dim, text_dim
 
 
-def _result(attrs, notes: tuple[str, ...], skipped: bool) -> MaterialiseResult:
+def _result(attrs: WindowsAttrs, notes: tuple[str, ...], skipped: bool) -> MaterialiseResult:
     return MaterialiseResult(
-        dataset=attrs["dataset"],
-        name=layout.windows_name(attrs["setting"], attrs["horizon"]),
-        n_windows=attrs["n_windows"],
-        obs_dim=attrs["obs_dim"],
-        text_encoder=attrs["text_encoder"],
-        text_dim=attrs["text_dim"],
+        dataset=attrs.dataset,
+        name=layout.windows_name(attrs.setting, attrs.horizon),
+        n_windows=attrs.n_windows,
+        obs_dim=attrs.obs_dim,
+        text_encoder=attrs.text_encoder,
+        text_dim=attrs.text_dim,
         skipped=skipped,
         notes=notes,
     )
@@ -160,12 +160,13 @@ def _result(attrs, notes: tuple[str, ...], skipped: bool) -> MaterialiseResult:
 
 def pick_text_encoder(store: Store, dataset: str, requested: str | None) -> str | None:
     """The text embeddings to use: the one named, else the only one present, else None."""
-    present = sorted(s.split(":", 1)[1] for s in store.manifest(dataset) if s.startswith("text:"))
+    present = stages.subjects(store.manifest(dataset), stages.TEXT)
     where = store.path(dataset, layout.MANIFEST)
     if requested is not None:
         if requested not in present:
             listed = ", ".join(present) or "none"
-            raise StoreError(where, f"no text:{requested} stage (present: {listed})", "text")
+            missing = stages.text_stage(requested)
+            raise StoreError(where, f"no {missing} stage (present: {listed})", "text")
         return requested
     if len(present) > 1:
         raise StoreError(where, f"several text encoders ({', '.join(present)}): name one", "text")
@@ -175,12 +176,13 @@ def pick_text_encoder(store: Store, dataset: str, requested: str | None) -> str 
 def _stage_record(
     store: Store, dataset: str, setting: str, horizon: int, encoder: str | None
 ) -> StageRecord:
-    name = layout.windows_name(setting, horizon)
     upstream = {}
-    for stage in (f"windows:{name}", "features") + ((f"text:{encoder}",) if encoder else ()):
+    text = (stages.text_stage(encoder),) if encoder else ()
+    for stage in (stages.windows_stage(setting, horizon), stages.FEATURES, *text):
         digest = store.stage_digest(dataset, stage)
         if digest is None:
-            hint = "clad-data features import" if stage == "features" else "clad-data windows"
+            features = stage == stages.FEATURES
+            hint = "clad-data features import" if features else "clad-data windows"
             raise StoreError(store.path(dataset, layout.MANIFEST), f"run {hint} first", stage)
         upstream[stage] = digest
     return StageRecord(

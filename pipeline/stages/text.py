@@ -15,8 +15,8 @@ import numpy as np
 from pipeline.encoders.text.base import TextConfig, build_encoder
 from pipeline.store import StageRecord, Store
 from schemas import InputError, StoreError, layout
-
-INGEST_STAGE = "ingest"
+from schemas.stages import INGEST as INGEST_STAGE
+from schemas.stages import text_stage
 
 
 @dataclass(frozen=True)
@@ -30,10 +30,6 @@ class TextResult:
     dim: int
     source: str
     skipped: bool  # True when the stored embeddings were already current
-
-
-def text_stage(name: str) -> str:
-    return f"text:{name}"
 
 
 def embed_actions(store: Store, config: TextConfig) -> TextResult:
