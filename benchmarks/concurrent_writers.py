@@ -15,7 +15,6 @@ non-zero if any trial failed.
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import tempfile
@@ -101,10 +100,13 @@ def trial(store: str, horizons: tuple[str, str], wait: str | None) -> tuple[bool
 
 def _missing(store: str, horizons: list[str]) -> list[str]:
     """Stages (and their window arrays) a succeeded run must have left committed."""
-    manifest = json.loads((Path(store) / "crosstask/manifest.json").read_text())["stages"]
+    from schemas.reader import StoreReader
+    from schemas.stages import materialise_stage, windows_stage
+
+    manifest = StoreReader(store).manifest("crosstask")
     missing = []
     for h in horizons:
-        for stage in (f"windows:pdpp_T{h}", f"materialise:pdpp_T{h}"):
+        for stage in (windows_stage("pdpp", int(h)), materialise_stage("pdpp", int(h))):
             if stage not in manifest:
                 missing.append(f"{stage} not committed")
         if not (Path(store) / f"crosstask/windows/pdpp_T{h}/obs/zarr.json").is_file():

@@ -1,7 +1,7 @@
 """The names of the manifest's stages: the one place that spells them.
 
-A dataset's ``manifest.json`` records each committed stage under its name. Two stages stand
-alone (``ingest``, ``features``); the others are ``<kind>:<subject>``, one per array or
+A dataset's ``manifest.json`` records each committed stage under its name. Three stages stand
+alone (``ingest``, ``features``, ``transitions``); the others are ``<kind>:<subject>``, one per array or
 windows name: ``text:<array>`` (the ``text/<array>`` embeddings), ``windows:<setting>_T<N>``
 (the windows table) and ``materialise:<setting>_T<N>`` (the window tensors). Writers commit
 them (``pipeline.stages``); readers look them up (``schemas.reader``, ``clad.data``).
@@ -15,6 +15,7 @@ from schemas.layout import windows_name
 
 INGEST = "ingest"
 FEATURES = "features"
+TRANSITIONS = "transitions"  # the action-pair counts of the train videos (KEPP's graph)
 TEXT = "text"
 WINDOWS = "windows"
 MATERIALISE = "materialise"

@@ -15,8 +15,7 @@ import numpy as np
 from pipeline.encoders.text.base import TextConfig, build_encoder
 from pipeline.store import StageRecord, Store
 from schemas import InputError, StoreError, layout
-from schemas.stages import INGEST as INGEST_STAGE
-from schemas.stages import text_stage
+from schemas.stages import INGEST, text_stage
 
 
 @dataclass(frozen=True)
@@ -36,12 +35,12 @@ def embed_actions(store: Store, config: TextConfig) -> TextResult:
     """Encode every action description of ``config.dataset`` and store the embeddings."""
     stage = text_stage(config.array_name)
     with store.writing(config.dataset, stage):
-        ingest = store.stage_digest(config.dataset, INGEST_STAGE)
+        ingest = store.stage_digest(config.dataset, INGEST)
         if ingest is None:
             raise StoreError(
                 store.path(config.dataset, layout.MANIFEST),
                 f"no ingest stage: run clad-data ingest for {config.dataset!r} first",
-                INGEST_STAGE,
+                INGEST,
             )
         actions = store.read_table(config.dataset, "actions")
         descriptions = actions.column("description").to_pylist()
@@ -50,7 +49,7 @@ def embed_actions(store: Store, config: TextConfig) -> TextResult:
             stage=stage,
             inputs=encoder.inputs(),
             params=config.to_json(),
-            upstream={INGEST_STAGE: ingest},
+            upstream={INGEST: ingest},
             outputs=(layout.text_array(config.array_name),),
         )
         if store.is_current(config.dataset, record):

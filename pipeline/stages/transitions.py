@@ -18,12 +18,10 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.store import StageRecord, Store
-from schemas import StoreError, layout
+from schemas import StoreError, layout, stages
 
-STAGE = "transitions"
+STAGE = stages.TRANSITIONS
 TABLE = "transitions"
-INGEST_STAGE = "ingest"
-FEATURES_STAGE = "features"  # rewrites the steps table where feature files carry steps
 SPLIT = "train"
 
 
@@ -42,17 +40,17 @@ class TransitionsResult:
 def build_transitions(store: Store, dataset: str) -> TransitionsResult:
     """Count the train videos' consecutive action pairs into ``tables/transitions.parquet``."""
     with store.writing(dataset, STAGE):
-        ingest = store.stage_digest(dataset, INGEST_STAGE)
+        ingest = store.stage_digest(dataset, stages.INGEST)
         if ingest is None:
             raise StoreError(
                 store.path(dataset, layout.MANIFEST),
                 f"no ingest stage: run clad-data ingest for {dataset!r} first",
-                INGEST_STAGE,
+                stages.INGEST,
             )
-        upstream = {INGEST_STAGE: ingest}
-        features = store.stage_digest(dataset, FEATURES_STAGE)
+        upstream = {stages.INGEST: ingest}
+        features = store.stage_digest(dataset, stages.FEATURES)
         if features is not None:
-            upstream[FEATURES_STAGE] = features
+            upstream[stages.FEATURES] = features
         record = StageRecord(
             stage=STAGE,
             inputs={},

@@ -22,7 +22,7 @@ import pyarrow.compute as pc
 
 from pipeline.curation import KEPT, RULES_VERSION, Windows, make_windows
 from pipeline.store import StageRecord, Store, hash_files
-from schemas import SPLITS, InputError, SchemaError, StoreError
+from schemas import SPLITS, InputError, SchemaError, StoreError, stages
 from schemas.layout import (
     HORIZONS,
     M_FRAMES,
@@ -62,7 +62,7 @@ class WindowsConfig:
 
     @property
     def stage(self) -> str:
-        return f"windows:{self.name}"
+        return stages.windows_stage(self.setting, self.horizon)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -130,7 +130,9 @@ def run_windows(
     )
 
     dataset, materialise = configs[0].dataset, configs[0].frames is None
-    with store.writing(dataset, "windows:" + ",".join(c.name for c in configs)):
+    with store.writing(
+        dataset, stages.stage_name(stages.WINDOWS, ",".join(c.name for c in configs))
+    ):
         encoder = pick_text_encoder(store, dataset, text_encoder) if materialise else None
         planned = [plan_windows(store, config) for config in configs]
         if materialise:
@@ -194,7 +196,7 @@ def write_windows(store: Store, plan: PlannedWindows) -> WindowsResult:
 
 
 def _stage_record(store: Store, config: WindowsConfig) -> StageRecord:
-    ingest = store.stage_digest(config.dataset, "ingest")
+    ingest = store.stage_digest(config.dataset, stages.INGEST)
     if ingest is None:
         raise StoreError(
             store.path(config.dataset), "dataset not ingested: run `clad-data ingest` first"
@@ -207,16 +209,16 @@ def _stage_record(store: Store, config: WindowsConfig) -> StageRecord:
             f"frames:{k}": v for k, v in hash_files([config.frames], config.frames.parent).items()
         }
         # Upstream even with --frames: the features stage may rewrite the steps table (NIV).
-        features = store.stage_digest(config.dataset, "features")
+        features = store.stage_digest(config.dataset, stages.FEATURES)
     else:  # the lengths come from the features stage: it must be of this ingest
         features = store.require_fresh(
-            config.dataset, "features", "clad-data features import (or pass --frames FILE)"
+            config.dataset, stages.FEATURES, "clad-data features import (or pass --frames FILE)"
         )
     return StageRecord(
         config.stage,
         inputs=inputs,
         params=config.to_json(),
-        upstream={"ingest": ingest, "features": features},
+        upstream={stages.INGEST: ingest, stages.FEATURES: features},
         outputs=config.tables,
     )
 
