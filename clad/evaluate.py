@@ -251,6 +251,7 @@ def evaluate(config: EvalConfig, report: Callable[[str], None] = print) -> EvalR
     first = runs[0].loaded if runs else None
     dataset = first.meta.dataset if first else config.dataset
     setting = first.meta.setting if first else config.setting
+    assert dataset is not None and setting is not None  # EvalConfig requires both without runs
     store_url = config.store or (first.config.data.store if first else DEFAULT_STORE)
     horizons = sorted(set(config.horizons) or {r.horizon for r in runs})
     results, notes, digests = [], [], {}
