@@ -102,14 +102,17 @@ BASE_TABLES: dict[str, pa.Schema] = {
     "actions": ACTIONS,
     "videos": VIDEOS,
     "steps": STEPS,
-    "transitions": TRANSITIONS,
 }
+# tables a later stage adds; validated when present, never required
+STAGE_TABLES: dict[str, pa.Schema] = {"transitions": TRANSITIONS}
 
 
 def schema_for(table_name: str) -> pa.Schema:
     """The contract schema for a table name (``windows_kepp_T3`` maps to ``WINDOWS``)."""
     if table_name in BASE_TABLES:
         return BASE_TABLES[table_name]
+    if table_name in STAGE_TABLES:
+        return STAGE_TABLES[table_name]
     if table_name.startswith("windows_"):
         return WINDOW_DROPS if table_name.endswith("_drops") else WINDOWS
     raise KeyError(f"no schema for table {table_name!r}")
