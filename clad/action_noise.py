@@ -85,13 +85,13 @@ class ActionNoise:
     def _draw(self, batch: int, horizon: int) -> np.ndarray:
         rng = np.random.RandomState(self.seed)  # the legacy generator its code seeds per call
         dim, lay = self.embeddings.shape[1], self.layout
-        draws = []
+        draws: list[np.ndarray] = []
         for _ in range(batch * horizon):  # row-major over (sample, row), as its loops go
             if self.placement == "subsample" and self.mode == "multi_add":
                 draws.append(rng.randint(0, dim, lay.n_actions))
             elif self.placement == "subsample":
-                draws.append(np.int64(rng.randint(0, lay.width - dim)))
+                draws.append(np.asarray(rng.randint(0, lay.width - dim)))
             else:
                 start = lay.n_tasks
-                draws.append(np.int64(rng.randint(start, start + lay.n_actions - dim)))
-        return np.asarray(draws, dtype=np.int64).reshape(batch, horizon, *np.shape(draws[0]))
+                draws.append(np.asarray(rng.randint(start, start + lay.n_actions - dim)))
+        return np.asarray(draws, dtype=np.int64).reshape(batch, horizon, *draws[0].shape)

@@ -49,7 +49,9 @@ class PaddedConvBlock(nn.Module):
         self.conv = nn.Conv1d(c_in, c_out, kernel, padding=1)
         self.norm = nn.GroupNorm(n_groups, c_out)
         self.act = nn.Mish()
-        zeroed = {"none": [], "conv": [self.conv], "all": [self.conv, self.norm]}[zero]
+        zeroed: list[nn.Module] = {"none": [], "conv": [self.conv], "all": [self.conv, self.norm]}[
+            zero
+        ]
         for module in zeroed:
             for p in module.parameters():
                 nn.init.zeros_(p)
