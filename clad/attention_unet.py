@@ -17,11 +17,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import nn
 
 from clad.unet import SinusoidalEmbedding
+
+
+ZeroInit = Literal["none", "conv", "all"]
 
 
 @dataclass(frozen=True)
@@ -44,14 +48,16 @@ class AttentionUNetConfig:
 class PaddedConvBlock(nn.Module):
     """Conv1d (padding 1) → GroupNorm → Mish; ``zero``: "conv" zeroes the conv, "all" the block."""
 
-    def __init__(self, c_in: int, c_out: int, kernel: int, n_groups: int, zero: str = "none"):
+    def __init__(self, c_in: int, c_out: int, kernel: int, n_groups: int, zero: ZeroInit = "none"):
         super().__init__()
         self.conv = nn.Conv1d(c_in, c_out, kernel, padding=1)
         self.norm = nn.GroupNorm(n_groups, c_out)
         self.act = nn.Mish()
-        zeroed: list[nn.Module] = {"none": [], "conv": [self.conv], "all": [self.conv, self.norm]}[
-            zero
-        ]
+        zeroed: list[nn.Module] = []
+        if zero in ("conv", "all"):
+            zeroed.append(self.conv)
+        if zero == "all":
+            zeroed.append(self.norm)
         for module in zeroed:
             for p in module.parameters():
                 nn.init.zeros_(p)
