@@ -24,7 +24,6 @@ from torch import nn
 
 from clad.unet import SinusoidalEmbedding
 
-
 ZeroInit = Literal["none", "conv", "all"]
 
 
