@@ -51,9 +51,10 @@ class WindowsMeta:
     digest: str  # the materialise stage's digest: identifies exactly these tensors
 
     @classmethod
-    def of(cls, attrs: WindowsAttrs, n_tasks: int, n_actions: int) -> WindowsMeta:
+    def of(cls, attrs: WindowsAttrs, dataset: str, n_tasks: int, n_actions: int) -> WindowsMeta:
+        """From the windows group's attributes; ``dataset``: the name the store holds it under."""
         return cls(
-            dataset=attrs.dataset,
+            dataset=dataset,
             setting=attrs.setting,
             horizon=attrs.horizon,
             m_frames=attrs.m_frames,
@@ -105,9 +106,6 @@ class Batch:
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
         return Batch(*(t.to(device, non_blocking=non_blocking) for t in self._tensors()))
-
-    def pin_memory(self) -> Batch:
-        return Batch(*(t.pin_memory() for t in self._tensors()))
 
     def _tensors(self) -> tuple[torch.Tensor, ...]:
         return (self.obs, self.text, self.actions, self.task, self.index)
@@ -166,7 +164,7 @@ class WindowStore:
                 arrays.where, "arrays do not match the manifest: rerun clad-data windows"
             )
         tasks, actions = (reader.read_table(dataset, name) for name in ("tasks", "actions"))
-        meta = WindowsMeta.of(attrs, tasks.num_rows, actions.num_rows)
+        meta = WindowsMeta.of(attrs, dataset, tasks.num_rows, actions.num_rows)
         labels = Labels(
             actions=arrays.load("actions").astype(np.int64),
             task=arrays.load("task").astype(np.int64),
