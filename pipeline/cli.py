@@ -19,6 +19,7 @@ COMMANDS = {
     "windows": "pipeline.commands.windows:windows",
     "features": "pipeline.commands.features:features",
     "text": "pipeline.commands.text:text",
+    "states": "pipeline.commands.states:states",
     "transitions": "pipeline.commands.transitions:transitions",
     "simulate": "pipeline.commands.simulate:simulate",
     "simulate-fmb": "pipeline.commands.fmb:simulate_fmb",

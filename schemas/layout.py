@@ -9,6 +9,9 @@ under ``<store>/<dataset>/tables/`` and whose arrays are:
 ``offsets``             int64   [V + 1]             video i owns ``features[offsets[i]:offsets[i+1]]``
                         (an empty range: no features for that video)
 ``text/<encoder>``      float32 [A, Dt]             one embedding per action description
+``states/<name>``       float32 [A, 6, Dd]          per action, 3 "before" then 3 "after" state
+                        descriptions embedded (SCHEMA); their texts are the table
+                        ``state_descriptions_<name>``
 ``windows/<name>/obs``      float32 [W, 2, M*D]     o_s and o_g, M frames concatenated
 ``windows/<name>/text``     float32 [W, 2, Dt]      N_s and N_g (first / last action texts)
 ``windows/<name>/actions``  int32   [W, T]
@@ -32,6 +35,8 @@ TABLES_DIR = "tables"
 FEATURES = "features"
 OFFSETS = "offsets"
 TEXT_GROUP = "text"
+STATES_GROUP = "states"
+STATE_ROWS = 6  # rows of a states/<name> entry: 3 "before" descriptions, then 3 "after"
 WINDOWS_GROUP = "windows"
 
 WINDOW_ARRAYS = ("obs", "text", "actions", "task", "split")
@@ -75,6 +80,16 @@ def table_path(dataset: str, table: str) -> str:
 def text_array(encoder: str) -> str:
     """Array path of an encoder's action text embeddings, relative to the dataset group."""
     return f"{TEXT_GROUP}/{encoder}"
+
+
+def states_array(name: str) -> str:
+    """Array path of imported state-description embeddings, relative to the dataset group."""
+    return f"{STATES_GROUP}/{name}"
+
+
+def states_table(name: str) -> str:
+    """Table name of the texts behind ``states/<name>`` (``state_descriptions_<name>``)."""
+    return f"state_descriptions_{name}"
 
 
 def window_group(setting: str, horizon: int) -> str:

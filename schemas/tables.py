@@ -91,6 +91,20 @@ TRANSITIONS = pa.schema(
     ]
 )
 
+# The texts behind states/<name> (table state_descriptions_<name>): SCHEMA's per-step "before" and
+# "after" state descriptions and its one-line step description. One row per (action, task-step,
+# kind, position): an action merged from several task-steps keeps the texts of each.
+STATE_KINDS = ("description", "before", "after")
+STATE_DESCRIPTIONS = pa.schema(
+    [
+        pa.field("action_index", pa.int32(), nullable=False),
+        pa.field("task_index", pa.int32(), nullable=False),  # the task of the task-step
+        pa.field("kind", pa.string(), nullable=False),  # one of STATE_KINDS
+        pa.field("position", pa.int8(), nullable=False),  # 0..2 (description: 0)
+        pa.field("text", pa.string(), nullable=False),
+    ]
+)
+
 # Metadata key of the videos table naming the dataset's video drop rule for windows
 # (DESIGN.md section 3): "any_start_beyond" (CrossTask: a step starts at or after n_frames),
 # "last_end_beyond" (COIN: ceil(last end) > n_frames), "none" (only missing features drop).
@@ -115,6 +129,8 @@ def schema_for(table_name: str) -> pa.Schema:
         return STAGE_TABLES[table_name]
     if table_name.startswith("windows_"):
         return WINDOW_DROPS if table_name.endswith("_drops") else WINDOWS
+    if table_name.startswith("state_descriptions_"):  # one per states/<name> (layout)
+        return STATE_DESCRIPTIONS
     raise KeyError(f"no schema for table {table_name!r}")
 
 
