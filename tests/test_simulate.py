@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from pipeline.cli import main
 from pipeline.simulate.crosstask import SimulateConfig, simulate
+from pipeline.simulate.world import build_world, state_descriptions
 from schemas import InputError
 
 TINY = {"tasks": 2, "videos_per_task": 3, "dim": 16}
@@ -78,7 +79,8 @@ def test_same_seed_gives_byte_identical_files(tmp_path: Path) -> None:
     simulate(SimulateConfig(out=tmp_path / "b", seed=3, **TINY))
     simulate(SimulateConfig(out=tmp_path / "c", seed=4, **TINY))
     a, b, c = (_files(tmp_path / name) for name in "abc")
-    assert len(a) == 2 * 3 * 2 + 6 and a == b
+    assert len(a) == 2 * 3 * 2 + 6 + 3 and a == b  # + SCHEMA's three descriptor files
+    assert {"descriptors_sim.json", "state_prompt_features_sim.npy"} < set(a)
     assert a != c
     assert first.n_videos == 6 and sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "c"]
 
@@ -147,6 +149,49 @@ def test_nearest_text_recognises_steps_far_above_chance(release: Path) -> None:
             total += len(inside)
     chance = 1 / len(actions)
     assert hits / total > max(0.5, 10 * chance)
+
+
+def test_descriptor_files_are_in_schemas_released_layout(release: Path) -> None:
+    tasks, _, _ = _read(release)
+    descriptors = json.loads((release / "descriptors_sim.json").read_text())
+    assert list(descriptors) == [t["name"] for t in tasks]
+    labels = []
+    for task in tasks:
+        assert list(descriptors[task["name"]]) == task["steps"]  # grammar order
+        for step, entry in descriptors[task["name"]].items():
+            assert set(entry) == {"description", "before", "after"}
+            assert len(entry["before"]) == len(entry["after"]) == 3
+            labels.append(f"{task['name']}_{step}")
+    index = json.loads((release / "state_indices_sim.json").read_text())
+    assert index["action_idx"] == {label: i + 1 for i, label in enumerate(labels)}
+    features = np.load(release / "state_prompt_features_sim.npy")  # a plain array, no pickle
+    assert features.dtype == np.float16 and features.shape == (len(labels), 6, 512)
+
+
+def test_state_descriptions_say_and_embed_the_grammar_state(tmp_path: Path) -> None:
+    """Without noise, "after" minus "before" is the step's effect on the state, and the state
+    before a step is the one after the step before it (the world's cumulative state)."""
+    config = SimulateConfig(out=tmp_path, text_noise=0.0, **TINY)
+    world = build_world(config, np.random.default_rng(0))
+    states = state_descriptions(config, world, np.random.default_rng(1))
+    features = states.features.astype(np.float64)
+    named = total = 0
+    for t, task in enumerate(world.tasks):
+        scale = config.state_weight / np.sqrt(len(task.steps))
+        state = np.zeros(config.dim)
+        for i, step in enumerate(task.steps):
+            a = world.action_of(t, i)
+            row = features[states.rows[f"{task.name}_{step}"] - 1]
+            look = config.step_weight * world.appearance[a]
+            np.testing.assert_allclose(row[:3], np.tile(look + state, (3, 1)), atol=2e-3)
+            state = state + scale * world.effect[a]
+            np.testing.assert_allclose(row[3:], np.tile(look + state, (3, 1)), atol=2e-3)
+            before = states.descriptors[task.name][step]["before"]
+            assert before[0].startswith(f"'{step}' ")
+            if i:
+                named += before[1].startswith(f"'{task.steps[i - 1]}' ")
+                total += 1
+    assert named / total > 0.7  # the previous step, but for the language model's slips
 
 
 def test_bad_settings_and_an_occupied_out_are_refused(tmp_path: Path) -> None:

@@ -11,8 +11,13 @@ Files under ``out``, in the layouts of the real downloads: ``crosstask_release/`
 ``tasks_primary.txt``, ``videos.csv``, ``videos_val.csv``, ``annotations/<task>_<vid>.csv``),
 ``processed_data/<task>_<vid>.npy`` (a pickled ``{"frames_features": float32 [n_seconds, D]}``
 as in the PDPP release), ``act_lang_emb.npz`` (``ids`` = action index + 1, ``emb`` float32
-[A, D]), ``split.txt`` (a stratified train/test split for ``ingest --split FILE``) and
-``simulation.json`` (the config, the version, the grammars and statistics).
+[A, D]), ``split.txt`` (a stratified train/test split for ``ingest --split FILE``),
+``simulation.json`` (the config, the version, the grammars and statistics), and SCHEMA's state
+descriptions in its released layouts for ``clad-data states``: ``descriptors_sim.json`` (task ->
+step -> description, 3 "before", 3 "after"), ``state_prompt_features_sim.npy`` (float16 [S, 6, D],
+one row per task-step) and ``state_indices_sim.json`` (``action_idx``: "<Task>_<step>" -> 1-based
+row, as ``crosstask_idices.json``). They come from a seventh child of the ``SeedSequence``, so
+the other files are those a release without them had.
 """
 
 from __future__ import annotations
@@ -31,10 +36,12 @@ from tqdm import tqdm
 from pipeline import __version__
 from pipeline.simulate.world import (
     SimulateConfig,
+    StateDescriptions,
     Video,
     World,
     build_world,
     sample_video,
+    state_descriptions,
     text_embeddings,
 )
 from schemas import InputError
@@ -44,6 +51,9 @@ FEATURES_DIR = "processed_data"
 TEXT_FILE = "act_lang_emb.npz"
 RECORD_FILE = "simulation.json"
 SPLIT_FILE = "split.txt"
+DESCRIPTORS_FILE = "descriptors_sim.json"
+STATE_FEATURES_FILE = "state_prompt_features_sim.npy"
+STATE_INDICES_FILE = "state_indices_sim.json"
 ID_ALPHABET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789"
 
 
@@ -55,6 +65,9 @@ class SimulateResult:
     release_dir: Path  # pass to ``clad-data ingest crosstask --raw``
     features_dir: Path  # pass to ``clad-data features import --from``
     text_file: Path  # pass to ``clad-data text --encoder import --from``
+    descriptors_file: Path  # pass to ``clad-data states --from``
+    state_features_file: Path  # ... with ``--features``
+    state_indices_file: Path  # ... and ``--indices``
     n_tasks: int
     n_actions: int  # merged vocabulary size A
     n_task_steps: int  # (task, step) pairs, >= n_actions
@@ -72,6 +85,7 @@ def simulate(config: SimulateConfig) -> SimulateResult:
         raise InputError(out, "exists and is not empty (--overwrite replaces it)", "out")
     root = np.random.SeedSequence(config.seed)
     world_seq, text_seq, ids_seq, val_seq, split_seq, videos_seq = root.spawn(6)
+    (states_seq,) = root.spawn(1)  # after the six: the files above keep their draws
     world = build_world(config, np.random.default_rng(world_seq))
     ids = _video_ids(config, np.random.default_rng(ids_seq))
     stage = out.parent / f".{out.name}.{uuid.uuid4().hex[:8]}.tmp"
@@ -83,6 +97,8 @@ def simulate(config: SimulateConfig) -> SimulateResult:
         emb = text_embeddings(config, world, np.random.default_rng(text_seq))
         _write_split(config, world, videos, stage / SPLIT_FILE, np.random.default_rng(split_seq))
         _write_npz(stage / TEXT_FILE, ids=np.arange(1, len(emb) + 1, dtype=np.int64), emb=emb)
+        states = state_descriptions(config, world, np.random.default_rng(states_seq))
+        _write_states(stage, states)
         result = _result(config, world, videos, val)
         _write_record(stage / RECORD_FILE, config, world, result)
         if out.exists():
@@ -179,6 +195,15 @@ def _write_split(
     path.write_text("# simulated release: a stratified random split\n" + "".join(lines))
 
 
+def _write_states(stage: Path, states: StateDescriptions) -> None:
+    """SCHEMA's three files (``simulation.json`` lists no file, so it is unchanged by them)."""
+    (stage / DESCRIPTORS_FILE).write_text(json.dumps(states.descriptors, indent=4) + "\n")
+    task_idx = {task: i for i, task in enumerate(states.descriptors)}
+    index = {"action_idx": states.rows, "task_idx": task_idx}
+    (stage / STATE_INDICES_FILE).write_text(json.dumps(index, indent=4) + "\n")
+    np.save(stage / STATE_FEATURES_FILE, states.features, allow_pickle=False)
+
+
 def _write_npz(path: Path, **arrays: np.ndarray) -> None:
     """Like ``np.savez`` but byte-reproducible: zip entries carry a fixed timestamp."""
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as archive:
@@ -202,6 +227,9 @@ def _result(
         release_dir=config.out / RELEASE_DIR,
         features_dir=config.out / FEATURES_DIR,
         text_file=config.out / TEXT_FILE,
+        descriptors_file=config.out / DESCRIPTORS_FILE,
+        state_features_file=config.out / STATE_FEATURES_FILE,
+        state_indices_file=config.out / STATE_INDICES_FILE,
         n_tasks=len(world.tasks),
         n_actions=len(world.actions),
         n_task_steps=sum(len(t.steps) for t in world.tasks),

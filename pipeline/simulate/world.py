@@ -11,7 +11,9 @@ The world has structure, so that planning is learnable and language helps:
   progress, the cumulative *state* of the distinct actions completed so far, the task's *scene*,
   a *video* nuisance, and per-second noise (every vector has norm about 1 before its weight);
 - the action text embeddings are the step appearances plus noise: video and text share one space,
-  as S3D's joint video-text space does.
+  as S3D's joint video-text space does;
+- SCHEMA's state descriptions ("before"/"after" texts of each task-step, and their embeddings)
+  say and embed the cumulative state before and after the step in grammar order, with noise.
 
 The action order is CrossTask's merged-vocabulary rule (that of ``actions_one_hot.json``): step
 names in order of first appearance, tasks in ``tasks_primary.txt`` order, steps in list order.
@@ -257,3 +259,81 @@ def text_embeddings(config: SimulateConfig, world: World, rng: np.random.Generat
     """float32 [A, D]: each action's appearance plus noise (one shared video-text space)."""
     noise = config.text_noise * _unit(rng, len(world.actions), config.dim)
     return (world.appearance + noise).astype(np.float32)
+
+
+# -- SCHEMA-style state descriptions ------------------------------------------------------
+# How the texts are phrased; a description picks one at random (the language model's variety)
+DONE = ("is done", "has been completed", "is finished")
+NOT_DONE = ("has not been done yet", "is still to do", "is not finished")
+P_WRONG = 0.1  # chance that a text names a wrong step or count (the language model's slips)
+
+
+@dataclass(frozen=True)
+class StateDescriptions:
+    """SCHEMA's files for the world: texts and embeddings per (task, step) of the grammars."""
+
+    descriptors: dict[str, dict[str, dict[str, Any]]]  # task -> step -> description/before/after
+    features: np.ndarray  # float16 [S, 6, D]: rows 0-2 "before", 3-5 "after"; S task-steps
+    rows: dict[str, int]  # "<Task name>_<step name>" -> 1-based row of ``features``
+
+
+def state_descriptions(
+    config: SimulateConfig, world: World, rng: np.random.Generator
+) -> StateDescriptions:
+    """The "before"/"after" of every task-step, from the state the world's features carry.
+
+    A task's typical state before its step i is the grammar's steps 0..i-1 done (the cumulative
+    state term of ``_features``); after it, step i is done too. Texts say so in words, with
+    random phrasings and, with chance ``P_WRONG``, a wrong neighbour step or count. Embeddings
+    are that state vector plus the step's appearance (what a frame at the step's start or end
+    shows) plus ``text_noise``, as the action texts are made; one row per task-step, tasks in
+    order, steps in grammar order (CrossTask's 133-row layout).
+    """
+    descriptors: dict[str, dict[str, dict[str, Any]]] = {}
+    vectors, rows = [], {}
+    for t, task in enumerate(world.tasks):
+        descriptors[task.name] = {}
+        scale = config.state_weight / np.sqrt(len(task.steps))
+        done = np.zeros(config.dim)
+        for i, step in enumerate(task.steps):
+            descriptors[task.name][step] = _describe(task, i, rng)
+            a = world.action_of(t, i)
+            look = config.step_weight * world.appearance[a]
+            after = done + scale * world.effect[a]
+            vectors.append([look + done] * 3 + [look + after] * 3)
+            done = after
+            rows[f"{task.name}_{step}"] = len(rows) + 1
+    clean = np.asarray(vectors)  # [S, 6, D]
+    noise = config.text_noise * _unit(rng, clean.shape[0] * clean.shape[1], config.dim)
+    features = (clean + noise.reshape(clean.shape)).astype(np.float16)
+    return StateDescriptions(descriptors, features, rows)
+
+
+def _describe(task: Task, i: int, rng: np.random.Generator) -> dict[str, Any]:
+    """Step ``i``'s one-line description and its 3 "before" and 3 "after" states."""
+    n, step = len(task.steps), task.steps[i]
+
+    def named(j: int) -> str:  # step j, or with chance P_WRONG another one of the task
+        return task.steps[int(rng.integers(n))] if rng.random() < P_WRONG else task.steps[j]
+
+    def count(k: int) -> int:
+        return k + int(rng.choice((-1, 1))) if rng.random() < P_WRONG else k
+
+    def said(phrases: tuple[str, ...]) -> str:
+        return phrases[int(rng.integers(len(phrases)))]
+
+    prev = f"'{named(i - 1)}' {said(DONE)}." if i else "Nothing has been done yet."
+    following = f"'{named(i + 1)}' {said(NOT_DONE)}." if i + 1 < n else "The task is complete."
+    return {
+        "description": f"{step.capitalize()} to {task.name.lower()}",
+        "before": [
+            f"'{step}' {said(NOT_DONE)}.",
+            prev,
+            f"{count(i)} of the {n} steps of {task.name.lower()} are done.",
+        ],
+        "after": [
+            f"'{step}' {said(DONE)}.",
+            following,
+            f"{count(i + 1)} of the {n} steps of {task.name.lower()} are done.",
+        ],
+    }
