@@ -172,7 +172,7 @@ def test_a_truncated_npy_is_one_line(run, obs_files, tmp_path):
 
 def test_a_checkpoint_with_a_wrong_shape_is_one_line(run, obs_files, tmp_path):
     payload = torch.load(run / "checkpoints" / "best.pt", weights_only=True)
-    payload["ema"]["unet.final.1.weight"] = torch.zeros(2, 2, 2)
+    payload["ema"]["model.unet.final.1.weight"] = torch.zeros(2, 2, 2)
     torch.save(payload, tmp_path / "edited.pt")
     args = ["--run", str(tmp_path / "edited.pt"), "--start", str(obs_files[0]),
             "--goal", str(obs_files[1]), "--start-text", "step 1", "--goal-text", "step 3",
@@ -180,5 +180,5 @@ def test_a_checkpoint_with_a_wrong_shape_is_one_line(run, obs_files, tmp_path):
     result = CliRunner().invoke(plan_command, args)
     assert result.exit_code == 1
     assert result.output.startswith(
-        f"Error: {tmp_path / 'edited.pt'} [ema.unet.final.1.weight]: shape [2, 2, 2], the run's "
+        f"Error: {tmp_path / 'edited.pt'} [ema.model.unet.final.1.weight]: shape [2, 2, 2], the "
     )
