@@ -10,6 +10,8 @@ registry. NIV: the fixture csvs zipped and its features, both given with ``--fro
 from __future__ import annotations
 
 import math
+import threading
+import time
 import zipfile
 from pathlib import Path
 
@@ -23,6 +25,7 @@ from pipeline.cli import main
 from pipeline.fetch.download import DownloadOptions
 from pipeline.fetch.prepare import PrepareConfig, prepare_dataset
 from pipeline.store import Store
+from schemas import InputError
 
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
 RELEASE = FIXTURES / "crosstask" / "crosstask_release"
@@ -141,7 +144,12 @@ def test_prepare_ingest_counts_are_the_readmes(prepared):
     assert (splits.count("train"), splits.count("test"), splits.count("val")) == (1943, 805, 2)
     assert [s.name for s in result.stages][:4] == ["fetch", "ingest", "features import", "text"]
     assert all(s.written for s in result.stages) and not result.up_to_date
-    assert any(line.startswith("[windows kepp T=6] windows_kepp_T6: ") for line in lines)
+    assert [s.name for s in result.stages][4:] == [
+        "windows pdpp T=3,4,5,6",
+        "windows kepp T=3,4,5,6",
+    ]
+    [kepp] = [line for line in lines if line.startswith("[windows kepp T=3,4,5,6] ")]
+    assert kepp.index("windows_kepp_T3: ") < kepp.index("; windows_kepp_T6: ")
 
 
 def test_a_rerun_is_a_no_op_that_says_so(prepared, crosstask):
@@ -165,7 +173,48 @@ def test_a_rerun_is_a_no_op_that_says_so(prepared, crosstask):
     assert (work / "raw" / "clad-sources.lock").is_file()
 
 
-def test_prepare_niv_offline_from_archives_on_disk(tmp_path):
+def rerun_args(result, crosstask) -> list[str]:
+    server, _, work = crosstask
+    return [
+        "prepare", "crosstask", "--raw-dir", str(work / "raw"), "--store", result.store,
+        "--text-encoder", "import", "--text-embeddings", str(EMB), "--mirror", server.base,
+        "--no-progress",
+    ]  # fmt: skip
+
+
+def test_prepare_waits_for_another_writer_only_with_wait(prepared, crosstask):
+    result, _ = prepared
+    args = rerun_args(result, crosstask)
+    with Store(result.store).writing("crosstask", "text:other"):
+        for extra, said in (
+            ([], "--wait SECONDS to wait"),
+            (["--wait", "0.2"], "after waiting 0.2 s"),
+        ):
+            refused = CliRunner().invoke(main, [*args, *extra])
+            assert refused.exit_code == 1 and "Traceback" not in refused.output
+            last = refused.output.strip().splitlines()[-1]
+            assert "another writer holds the lock: pid" in last and "stage text:other" in last
+            assert said in last
+    held, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        with Store(result.store).writing("crosstask", "text:other"):
+            held.set()
+            release.wait(10)
+            time.sleep(0.3)
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    held.wait(10)
+    release.set()  # the holder lets go 0.3 s later: --wait 30 gets the lock then
+    waited = CliRunner().invoke(main, [*args, "--wait", "30"])
+    holder.join()
+    assert waited.exit_code == 0, waited.output
+    assert "crosstask: nothing to do, every stage is up to date in" in waited.output
+
+
+def niv_offline(tmp_path: Path) -> PrepareConfig:
+    """The NIV fixture csvs and simulated features as archives on disk (``--from``)."""
     offline = tmp_path / "offline"
     offline.mkdir()
     with zipfile.ZipFile(offline / "niv_annotations.zip", "w") as zf:
@@ -176,14 +225,39 @@ def test_prepare_niv_offline_from_archives_on_disk(tmp_path):
     zip_dir(offline / "NIV_s3d.zip", features, "processed_data", zipfile.ZIP_STORED)
     emb = tmp_path / "emb.npz"
     np.savez(emb, ids=np.arange(1, 49), emb=np.random.default_rng(0).random((48, 8)))
-    config = PrepareConfig(
+    return PrepareConfig(
         "niv", raw_dir=tmp_path / "raw", store=str(tmp_path / "s.zarr"), text_encoder="import",
         text_embeddings=emb, sources=(offline,), download=FAST, workers=1,
     )  # fmt: skip
-    result = prepare_dataset(config, say=lambda _: None)
+
+
+def test_prepare_niv_offline_from_archives_on_disk(tmp_path):
+    result = prepare_dataset(niv_offline(tmp_path), say=lambda _: None)
     assert sorted(result.windows) == [
         "windows_kepp_T3", "windows_kepp_T4", "windows_pdpp_T3", "windows_pdpp_T4",
     ]  # fmt: skip
     assert result.next_command.endswith("--set model.diffusion.n_steps=50")
     videos = Store(result.store).read_table("niv", "videos")
     assert videos.num_rows == 148
+
+
+def test_a_horizon_that_cannot_be_materialised_stops_its_setting_before_any_write(
+    tmp_path, monkeypatch
+):
+    from pipeline.stages import materialise
+
+    def refuse_t4(store, dataset, setting, horizon, *rest):
+        if horizon == 4:
+            raise InputError(f"windows_{setting}_T4", "no train windows (stand-in)")
+        return real(store, dataset, setting, horizon, *rest)
+
+    real = materialise.check_materialisable
+    monkeypatch.setattr(materialise, "check_materialisable", refuse_t4)
+    config = niv_offline(tmp_path)
+    with pytest.raises(InputError, match="no train windows"):
+        prepare_dataset(config, say=lambda _: None)
+    store = Store(config.store)
+    assert not [
+        t for t in store.tables("niv") if t.startswith("windows")
+    ]  # T3 checked, not written
+    assert not [s for s in store.manifest("niv") if "windows" in s]

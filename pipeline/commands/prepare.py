@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from pipeline.commands.common import store_option, user_errors
+from pipeline.commands.common import store_option, user_errors, wait_option
 from pipeline.commands.fetch import DEFAULT_RAW, fetch_settings, source_options
 
 
@@ -21,6 +21,7 @@ from pipeline.commands.fetch import DEFAULT_RAW, fetch_settings, source_options
     help="The fetch download directory (fetched into when not there yet).",
 )
 @store_option
+@wait_option
 @click.option(
     "--text-encoder",
     type=click.Choice(["minilm", "s3d", "import"]),
@@ -40,6 +41,7 @@ def prepare(
     dataset: str,
     raw_dir: Path,
     store_url: str,
+    wait: float,
     text_encoder: str,
     text_embeddings: Path | None,
     workers: int | None,
@@ -50,7 +52,7 @@ def prepare(
     Runs fetch -> ingest (PDPP split) -> features import -> text -> windows and their arrays
     for both settings (pdpp, kepp) and the paper's horizons (CrossTask T = 3..6, COIN and NIV
     T = 3..4), then prints the clad-train command. Every stage is a no-op when up to date, so a
-    re-run only says so.
+    re-run only says so. Only one writer per dataset at a time: --wait SECONDS waits for another.
 
     \b
     Examples:
@@ -66,6 +68,7 @@ def prepare(
         text_encoder=text_encoder,
         text_embeddings=text_embeddings,
         workers=workers,
+        wait=wait,
         **fetch_settings(kw),
     )
     result = prepare_dataset(config, say=click.echo)

@@ -5,7 +5,10 @@ The stages are the ones a user would chain by hand, called as library functions:
 ``text`` -> ``windows`` + the materialised arrays, for both settings (pdpp, kepp) and the
 paper's horizons of the dataset (the registry's: CrossTask T = 3..6, COIN and NIV T = 3..4).
 Each stage keeps its own idempotence (manifest digests), so a re-run redoes only what changed
-and, when nothing did, says so.
+and, when nothing did, says so. A setting's horizons go through one ``run_windows`` call, as
+``clad-data windows --T 3-6`` does: every horizon's preconditions are checked before the first
+write. Each stage takes the dataset's writer lock, waiting up to ``wait`` seconds for another
+writer.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ class PrepareConfig:
     settings: tuple[str, ...] = SETTINGS
     horizons: tuple[int, ...] | None = None  # None: the registry's (the paper's) horizons
     workers: int | None = None  # features import threads; None: one per core
+    wait: float = 0.0  # seconds a stage waits for another writer's lock, then refuses
     mirrors: tuple[str, ...] = ()
     sources: tuple[Path, ...] = ()  # --from
     lock: Path | None = None
@@ -92,7 +96,7 @@ def prepare_dataset(config: PrepareConfig, say: Callable[[str], None] = print) -
     if sources.raw_marker is None:
         raise InputError(config.dataset, "holds model weights, not a dataset: use fetch", "DATASET")
     horizons = config.horizons or sources.horizons
-    store = Store(config.store)
+    store = Store(config.store, wait=config.wait)
     stages: list[StageRun] = []
 
     def run(name: str, step: Callable[..., tuple[bool, str]], *args) -> None:
@@ -113,9 +117,8 @@ def prepare_dataset(config: PrepareConfig, say: Callable[[str], None] = print) -
     run("text", _text, store, config, text_name, say)
     windows: dict[str, int] = {}
     for setting in config.settings:
-        for horizon in horizons:
-            name = f"windows {setting} T={horizon}"
-            run(name, _windows, store, config, setting, horizon, text_name[0], windows)
+        name = f"windows {setting} T={','.join(map(str, horizons))}"
+        run(name, _windows, store, config, setting, horizons, text_name[0], windows)
     result = PrepareResult(
         config.dataset, config.store, tuple(stages), windows, _next_command(config, horizons)
     )
@@ -175,16 +178,18 @@ def _text(store, config: PrepareConfig, name_out: list, say) -> tuple[bool, str]
     return not result.skipped, f"text/{result.name}: {result.n_actions} x {result.dim}"
 
 
-def _windows(store, config: PrepareConfig, setting: str, horizon: int, text: str, out: dict):
-    from pipeline.stages.materialise import materialise_windows
-    from pipeline.stages.windows import WindowsConfig, build_windows
+def _windows(store, config: PrepareConfig, setting: str, horizons, text: str, out: dict):
+    """Every horizon of ``setting`` in one ``run_windows`` call (all checked, then written)."""
+    from pipeline.stages.windows import WindowsConfig, run_windows
 
-    result = build_windows(store, WindowsConfig(config.dataset, setting, horizon))
-    arrays = materialise_windows(store, config.dataset, setting, horizon, text_encoder=text)
-    out[result.table] = result.n_windows
-    splits = ", ".join(f"{s} {v.windows}" for s, v in result.splits.items())
-    written = not result.up_to_date or not arrays.skipped
-    return written, f"{result.table}: {result.n_windows} windows ({splits})"
+    configs = [WindowsConfig(config.dataset, setting, horizon) for horizon in horizons]
+    written, parts = False, []
+    for result, arrays in run_windows(store, configs, text_encoder=text):
+        out[result.table] = result.n_windows
+        splits = ", ".join(f"{s} {v.windows}" for s, v in result.splits.items())
+        parts.append(f"{result.table}: {result.n_windows} windows ({splits})")
+        written |= not result.up_to_date or (arrays is not None and not arrays.skipped)
+    return written, "; ".join(parts)
 
 
 def _next_command(config: PrepareConfig, horizons: tuple[int, ...]) -> str:
