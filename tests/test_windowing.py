@@ -22,7 +22,7 @@ from pipeline.cli import main
 from pipeline.stages.windows import WindowsConfig, build_windows
 from pipeline.store import StageRecord, Store
 from schemas import InputError, SchemaError, StoreError
-from schemas.tables import DROP_RULE_KEY, STEPS, VIDEOS
+from schemas.tables import ACTIONS, DROP_RULE_KEY, STEPS, TASKS, VIDEOS
 
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
 needs_fixtures = pytest.mark.skipif(not FIXTURES.is_dir(), reason="no shared fixtures")
@@ -91,7 +91,7 @@ def fixture_videos():
 
 
 def _ingest(store: Store, dataset: str, videos: list, rule: str) -> None:
-    """Write the videos and steps tables and commit an ingest stage, as ``ingest`` would."""
+    """Write the four base tables and commit an ingest stage, as ``ingest`` would."""
     ids = [v[0] for v in videos]
     video_table = pa.table(
         {
@@ -109,9 +109,21 @@ def _ingest(store: Store, dataset: str, videos: list, rule: str) -> None:
     rows = [(v[0], i, *row) for v in videos for i, row in enumerate(v[3])]
     columns = list(zip(*rows, strict=True)) if rows else [[]] * 5
     steps = pa.table(dict(zip(STEPS.names, columns, strict=True)), schema=STEPS)
+    n_tasks = max(v[1] for v in videos) + 1
+    n_actions = max((row[0] for v in videos for row in v[3]), default=-1) + 1
+    tasks = pa.table(
+        {"task_index": range(n_tasks), "task_key": [f"t{i}" for i in range(n_tasks)],
+         "name": [f"task {i}" for i in range(n_tasks)]},
+        schema=TASKS,
+    )  # fmt: skip
+    actions = pa.table(
+        {"action_index": range(n_actions), "description": [f"step {i}" for i in range(n_actions)],
+         "task_index": [[0]] * n_actions, "keys": [[str(i)] for i in range(n_actions)]},
+        schema=ACTIONS,
+    )  # fmt: skip
     store.write_tables(
         dataset,
-        {"videos": video_table, "steps": steps},
+        {"tasks": tasks, "actions": actions, "videos": video_table, "steps": steps},
         extra_metadata={"videos": {DROP_RULE_KEY: rule}},
     )
     store.commit(dataset, StageRecord("ingest", inputs={}, params={"fixture": dataset}))
