@@ -24,8 +24,7 @@ from schemas.validate import validate_table
 if TYPE_CHECKING:
     import zarr
     import zarr.storage
-    from zarr import Array as Array  # re-exported: readers type their handles without zarr
-    from zarr import Group as Group
+    from zarr import Array as Array  # re-exported: clad types its handles without zarr
 
 Manifest = dict[str, dict[str, Any]]  # stage name -> its record, as ``pipeline.store`` writes it
 T = TypeVar("T")
