@@ -27,6 +27,12 @@ class ConfigError(ValueError):
 
 VAEInputs = Literal["both", "visual", "language"]
 Sampler = Literal["ddpm", "ddim"]
+# DDIM timesteps: "trailing" from N-1 (199, 179, ..., 19); "uniform", the peers' (180, ..., 20, 0)
+DdimSpacing = Literal["trailing", "uniform"]
+# checkpoint selection: a carved validation split; the peers' (best test SR every eval_every
+# steps, which reads the test split while training); or the last weights
+Select = Literal["val", "test-peer", "last"]
+SELECTS: tuple[str, ...] = typing.get_args(Select)
 Device = Literal["auto", "cpu", "cuda"]
 DEVICES: tuple[str, ...] = typing.get_args(Device)
 
@@ -38,6 +44,7 @@ class UNetConfig:
     kernel_size: int = 3  # temporal conv of the residual blocks
     updown_kernel: int = 1  # 1: length stays T (paper); 2: PDPP's T -> T-1 per level
     n_groups: int = 32  # GroupNorm groups
+    zero_final: bool = False  # zero-initialise the final conv block's conv (the peers' code does)
 
     def __post_init__(self) -> None:
         _at_least(self, 1, "dim", "kernel_size", "n_groups")
@@ -58,6 +65,8 @@ class VAEConfig:
     hidden: int = 512  # one hidden layer in the encoder and in the decoder
     latent: int = 128
     kl_weight: float = 1.0
+    # z_s, z_g when sampling a plan: the posterior mean, or a draw (the paper's Eq. 6)
+    test_latent: Literal["mean", "sample"] = "mean"
 
     def __post_init__(self) -> None:
         _at_least(self, 1, "hidden", "latent")
@@ -80,12 +89,24 @@ class DiffusionConfig:
     end_action_weight: float = 10.0  # loss weight of the first and last rows' action entries
     sampler: Sampler = "ddim"  # used for validation
     sample_steps: int = 10  # DDIM steps (DDPM always takes all N)
+    ddim_spacing: DdimSpacing = "trailing"  # which timesteps DDIM visits
 
     def __post_init__(self) -> None:
         _at_least(self, 1, "n_steps", "sample_steps")
         _at_least(self, 0, "end_action_weight", "cosine_s")
         n, k = self.n_steps, self.sample_steps
         _require(k <= n, "sample_steps", f"must be <= n_steps ({n}), got {k}")
+
+
+@dataclass(frozen=True)
+class KeppConfig:
+    """KEPP's plan model (``clad.planners.kepp``); its step model weighs its ends by
+    ``diffusion.end_action_weight`` (10, PDPP's), both use ``unet`` and ``diffusion``."""
+
+    plan_end_weight: float = 5.0  # plan model: loss weight of the first and last rows' actions
+
+    def __post_init__(self) -> None:
+        _at_least(self, 0, "plan_end_weight")
 
 
 @dataclass(frozen=True)
@@ -97,6 +118,7 @@ class ModelConfig:
     vae: VAEConfig = field(default_factory=VAEConfig)
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    kepp: KeppConfig = field(default_factory=KeppConfig)
 
     def __post_init__(self) -> None:
         _at_least(self, 1, "constraint_hidden")
@@ -109,7 +131,8 @@ class StageConfig:
     steps: int = 1000
     lr: float = 5e-4
     weight_decay: float = 0.0
-    warmup_steps: int = 100  # linear warm-up from lr / 100
+    warmup_steps: int = 100  # linear warm-up from warmup_start * lr
+    warmup_start: float = 0.01  # lr factor at step 0 (the peers' warm-up starts from 0)
     decay_every: int = 0  # multiply lr by decay_gamma every this many steps; 0: never
     decay_gamma: float = 0.5
 
@@ -120,6 +143,11 @@ class StageConfig:
         _require(
             0 < self.decay_gamma <= 1, "decay_gamma", f"must be in (0, 1], got {self.decay_gamma!r}"
         )
+        _require(
+            0 <= self.warmup_start <= 1,
+            "warmup_start",
+            f"must be in [0, 1], got {self.warmup_start!r}",
+        )
 
 
 @dataclass(frozen=True)
@@ -128,6 +156,10 @@ class TrainConfig:
     vae: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, lr=1e-3))
     classifier: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, lr=1e-4))
     diffusion: StageConfig = field(
+        default_factory=lambda: StageConfig(steps=24000, warmup_steps=2000, decay_every=8000)
+    )
+    # KEPP's step model (its plan model trains in ``diffusion``)
+    step: StageConfig = field(
         default_factory=lambda: StageConfig(steps=24000, warmup_steps=2000, decay_every=8000)
     )
     grad_clip: float = 1.0
@@ -141,6 +173,7 @@ class TrainConfig:
     seed: int = 0
     device: Device = "auto"
     amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)
+    select: Select = "val"  # which weights best.pt keeps (SELECTS); recorded in run.json
     compile: bool = False  # torch.compile the networks
 
     def __post_init__(self) -> None:
@@ -254,6 +287,7 @@ def _small() -> RunConfig:
             vae=replace(stage, steps=400),
             classifier=replace(stage, steps=400),
             diffusion=replace(stage, steps=1500, decay_every=1000),
+            step=replace(stage, steps=1500, decay_every=1000),
             ema_start=200,
             checkpoint_every=500,
             eval_every=500,
@@ -279,6 +313,7 @@ def _tiny() -> RunConfig:
             vae=stage,
             classifier=stage,
             diffusion=replace(stage, steps=6),
+            step=stage,
             ema_every=2,
             ema_start=2,
             checkpoint_every=3,
@@ -296,10 +331,22 @@ def _pdpp() -> RunConfig:
     return replace(paper, method="pdpp", preset="pdpp", model=model)
 
 
+def _kepp() -> RunConfig:
+    """KEPP's CrossTask T = 4 recipe, the same for its step and plan models (their
+    ``utils/args.py``): PDPP's U-Net, N = 200, lr 5e-4 warmed up from 0 over 4,000 steps then
+    halved every 6,000, 24,000 steps, batch 256, EMA as PDPP, no gradient clipping."""
+    paper = RunConfig()
+    model = replace(paper.model, unet=UNetConfig(dim=256, dim_mults=(1, 2, 4), updown_kernel=2))
+    stage = StageConfig(steps=24000, warmup_steps=4000, warmup_start=0.0, decay_every=6000)
+    train = replace(paper.train, step=stage, diffusion=stage, grad_clip=0.0)
+    return replace(paper, method="kepp", preset="kepp", model=model, train=train)
+
+
 PRESETS = {
     "tiny": _tiny,
     "small": _small,
     "pdpp": _pdpp,
+    "kepp": _kepp,
     "paper": RunConfig,
 }
 PRESET_NAMES: tuple[str, ...] = tuple(PRESETS)

@@ -71,13 +71,20 @@ class CLAD(nn.Module):
         return self
 
     def constraint_code(
-        self, obs: torch.Tensor, text: torch.Tensor, sample: bool
+        self,
+        obs: torch.Tensor,
+        text: torch.Tensor,
+        sample: bool,
+        generator: torch.Generator | None = None,
     ) -> torch.Tensor | None:
-        """z_c [B, mid_dim] from obs [B, 2, O], text [B, 2, Dt]; None without the branch."""
+        """z_c [B, mid_dim] from obs [B, 2, O], text [B, 2, Dt]; None without the branch.
+
+        ``sample``: z_s, z_g are reparameterised draws (from ``generator``), else the means.
+        """
         if self.vae is None or self.constraint is None:
             return None
         with torch.no_grad():
-            z = self.vae.latents(obs, text, sample=sample)
+            z = self.vae.latents(obs, text, sample=sample, generator=generator)
         return self.constraint(z)
 
     def forward(
@@ -121,11 +128,12 @@ class CLAD(nn.Module):
         """
         horizon = horizon or self.dims.horizon
         condition = self.layout.condition(obs, task_index, horizon)
-        z_c = self.constraint_code(obs, text, sample=False)
+        draw = self.cfg.vae.test_latent == "sample"  # the paper's Eq. 6; default: the mean
+        z_c = self.constraint_code(obs, text, sample=draw, generator=generator)
         shape = (obs.shape[0], horizon, self.layout.width)
         x = torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)
         x = self.layout.project(x, condition)
-        timesteps = self.schedule.timesteps(sampler, steps)
+        timesteps = self.schedule.timesteps(sampler, steps, self.cfg.diffusion.ddim_spacing)
         for i, t in enumerate(timesteps):
             t_batch = torch.full((shape[0],), t, device=obs.device, dtype=torch.long)
             x0_pred = self.layout.project(self.unet(x, t_batch, z_c).to(x.dtype), condition)

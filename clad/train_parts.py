@@ -50,11 +50,13 @@ class EMA:
 
 
 def lr_factor(stage: StageConfig) -> Callable[[int], float]:
-    """Linear warm-up from 1 % to the full rate, then ×decay_gamma every decay_every steps."""
+    """Linear warm-up from ``warmup_start`` (1 %; the peers': 0) to the full rate, then
+    ×decay_gamma every decay_every steps counted from the warm-up's end (PDPP's lambda)."""
+    start = stage.warmup_start
 
     def factor(step: int) -> float:
         if step < stage.warmup_steps:
-            return 0.01 + 0.99 * step / stage.warmup_steps
+            return start + (1.0 - start) * step / stage.warmup_steps
         if stage.decay_every <= 0:
             return 1.0
         return stage.decay_gamma ** ((step - stage.warmup_steps) // stage.decay_every)

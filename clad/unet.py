@@ -109,9 +109,9 @@ class TemporalUNet(nn.Module):
             Level(c_out * 2, c_in, time_dim, cfg, _up(c_in, k))
             for c_in, c_out in reversed(pairs[1:])
         )
-        self.final = nn.Sequential(
-            ConvBlock(cfg.dim, cfg.dim, cfg.kernel_size, cfg.n_groups), nn.Conv1d(cfg.dim, width, 1)
-        )
+        # zero_final: the peers' final block starts at zero (its conv), ours at PyTorch's init
+        final = ConvBlock(cfg.dim, cfg.dim, cfg.kernel_size, cfg.n_groups, cfg.zero_final)
+        self.final = nn.Sequential(final, nn.Conv1d(cfg.dim, width, 1))
         self.mid_dim = mid
 
     def forward(
