@@ -13,6 +13,8 @@ from typing import Literal
 
 import torch
 
+from clad.config import DdimSpacing
+
 
 def cosine_betas(n_steps: int, s: float = 0.008) -> torch.Tensor:
     """The cosine schedule as the temporal-U-Net planners (diffuser, PDPP) compute it.
@@ -57,17 +59,28 @@ class NoiseSchedule:
         a = self._alphas_cumprod_as[key][t].reshape(-1, *([1] * (x0.dim() - 1)))
         return a.sqrt() * x0 + (1 - a).sqrt() * noise
 
-    def timesteps(self, sampler: Literal["ddpm", "ddim"], steps: int | None = None) -> list[int]:
+    def timesteps(
+        self,
+        sampler: Literal["ddpm", "ddim"],
+        steps: int | None = None,
+        spacing: DdimSpacing = "trailing",
+    ) -> list[int]:
         """The timestep indices a sampler visits, noisiest first.
 
-        DDPM visits every index N-1..0. DDIM visits ``steps`` indices spaced evenly from N-1
-        ("trailing" spacing, so sampling starts at the noisiest step).
+        DDPM visits every index N-1..0. DDIM visits ``steps`` indices: "trailing" spaces them
+        evenly from N-1, so sampling starts at the noisiest step; "uniform" takes the first
+        ``steps`` of 0, c, 2c, ... with c = N // steps (PDPP's and ActionDiffusion's code:
+        180, 160, ..., 0 for N = 200), so it starts ``c - 1`` steps below the noisiest.
         """
         if sampler == "ddpm":
             return list(range(self.n_steps - 1, -1, -1))
         if sampler != "ddim":
             raise ValueError(f"unknown sampler {sampler!r}")
         steps = min(steps or self.n_steps, self.n_steps)
+        if spacing == "uniform":
+            return list(range(0, self.n_steps, self.n_steps // steps))[:steps][::-1]
+        if spacing != "trailing":
+            raise ValueError(f"unknown DDIM spacing {spacing!r}")
         ratio = self.n_steps / steps
         return [round(self.n_steps - i * ratio) - 1 for i in range(steps)]
 

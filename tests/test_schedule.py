@@ -38,6 +38,14 @@ def test_timesteps():
         s.timesteps("euler", 10)
 
 
+def test_uniform_ddim_timesteps_are_the_peers():
+    """PDPP's and ActionDiffusion's code: the first ``steps`` of range(0, N, N // steps)."""
+    assert NoiseSchedule(200).timesteps("ddim", 10, "uniform") == list(range(180, -1, -20))
+    assert NoiseSchedule(50).timesteps("ddim", 10, "uniform") == list(range(45, -1, -5))
+    assert NoiseSchedule(25).timesteps("ddim", 10, "uniform") == list(range(18, -1, -2))
+    assert NoiseSchedule(200).timesteps("ddim", 10) == list(range(199, 0, -20))  # the default
+
+
 def test_add_noise_matches_closed_form():
     s = NoiseSchedule(200)
     x0, noise = torch.randn(3, 4, 5), torch.randn(3, 4, 5)
