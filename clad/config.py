@@ -215,6 +215,7 @@ class RunConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     out_dir: str = ""  # the run directory; "" lets clad-train name it
+    recipe: str = ""  # the recipe applied over the preset (clad.recipes); "" for none
 
 
 @dataclass(frozen=True)
@@ -370,6 +371,12 @@ def to_dict(config: Any) -> dict[str, Any]:
 def from_dict(cls: type, data: Mapping[str, Any], where: str = "") -> Any:
     """Rebuild ``cls`` from a (possibly partial) dict; unknown keys or wrong types raise."""
     return _merge(cls(), data, where)
+
+
+def merge(config: Any, data: Mapping[str, Any], where: str = "") -> Any:
+    """``config`` with ``data``'s (possibly partial) tables over it, checked as a file's are;
+    ``where`` prefixes every error (a file's path, ``"recipe NAME: "``)."""
+    return _merge(config, data, where)
 
 
 def _merge(base: Any, data: Mapping[str, Any], where: str) -> Any:

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import click
 
-from clad.config import DEVICES, PRESET_NAMES, PRESETS
+from clad.config import DEVICES, PRESET_NAMES, PRESETS, SELECTS
 from clad.planners import PLANNERS
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType
 from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
+
+if TYPE_CHECKING:
+    from clad.resolve import Resolved
 
 
 @click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
@@ -40,6 +45,14 @@ from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
     default=None,
     help="Sizes. paper: the paper's; small: minutes on a CPU; tiny: tests; pdpp: PDPP's "
     "paper sizes [default: the method's: pdpp for --method pdpp, else paper].",
+)
+@click.option(
+    "--recipe",
+    default=None,
+    metavar="NAME|FILE|none",
+    help="The method's training recipe for a dataset (clad/recipes: pdpp-coin, clad-niv, ...) "
+    "or a recipe file; none: the preset alone [default: METHOD-DATASET for the full-size "
+    "presets when it exists, none for tiny and small].",
 )
 @click.option(
     "--config",
@@ -76,6 +89,21 @@ from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
 )
 @click.option("--seed", type=int, default=None, help="Seed of weights, batches and noise.")
 @click.option(
+    "--select",
+    type=click.Choice(SELECTS),
+    default=None,
+    help="Checkpoint selection: val (a carved validation split), test-peer (the peers' "
+    "protocol: the best test SR every train.eval_every steps; reads the test split), last "
+    "[default: the config's, val].",
+)
+@click.option(
+    "--dry-run",
+    is_flag=True,
+    help="Resolve the config, build the planner, print every value with its source "
+    "(preset / recipe / file / option / --set) and each module's parameters; train nothing.",
+)
+@click.option("--json", "as_json", is_flag=True, help="With --dry-run: print it as JSON.")
+@click.option(
     "--resume/--no-resume",
     default=True,
     show_default=True,
@@ -100,12 +128,16 @@ def train(
     horizon: int,
     method: str | None,
     preset: str | None,
+    recipe: str | None,
     config_file: str | None,
     overrides: tuple[str, ...],
     out_dir: str | None,
     device: str | None,
     compile_: bool | None,
     seed: int | None,
+    select: str | None,
+    dry_run: bool,
+    as_json: bool,
     resume: bool,
     force_resume: bool,
     allow_stale: bool,
@@ -115,10 +147,12 @@ def train(
 
     Sizes (tasks, actions, feature dims) come from the store. A validation split, carved from
     the train videos (10 %, seeded; --set data.val_source=store takes the store's val split),
-    picks best.pt; the test split is never read. Ablations: --set model.vae.inputs=visual
-    (CLAD on visual observations only) or =language (the VAE on language only); --method
-    pdpp (or --preset pdpp) is the PDPP baseline. Multi-GPU: launch with torchrun (only rank 0 writes and
-    prints). Writes RUN_DIR/{config.json, metrics.jsonl, run.json, checkpoints/{last,best}.pt}.
+    picks best.pt; the test split is never read (unless --select test-peer, the peers'
+    protocol). Ablations: --set model.vae.inputs=visual (CLAD on visual observations only) or
+    =language (the VAE on language only); --method pdpp (or --preset pdpp) is the PDPP
+    baseline. The full-size presets take the method's recipe for the dataset
+    (clad/recipes/METHOD-DATASET.toml: the peers' schedules); --dry-run shows what resolved.
+    Multi-GPU: launch with torchrun (only rank 0 writes and prints). Writes RUN_DIR/{config.json, metrics.jsonl, run.json, checkpoints/{last,best}.pt}.
     Run again on RUN_DIR, it resumes (more steps extend it; other changes need --force-resume);
     a store that clad-data validate reports stale is refused unless --allow-stale.
 
@@ -127,6 +161,7 @@ def train(
       clad-train --store features.zarr --dataset crosstask --setting kepp --T 3 --preset paper
       clad-train --dataset sim --preset small --set train.diffusion.steps=500 --device cpu
       clad-train --dataset sim --preset small --method pdpp  # the PDPP baseline
+      clad-train --dataset niv --method pdpp --dry-run  # the pdpp-niv recipe, resolved
       clad-train --dataset sim --preset small --set model.vae.inputs=visual    # ablation
       clad-train --dataset sim --preset small --set model.vae.inputs=language  # ablation
       torchrun --nproc_per_node 4 -m clad.commands.train --dataset crosstask --T 4
@@ -134,7 +169,7 @@ def train(
     from dataclasses import replace
 
     from clad.config import ConfigError
-    from clad.planners import run_config
+    from clad.resolve import resolve
     from schemas import CladDataError
 
     base: dict = {
@@ -144,10 +179,14 @@ def train(
         base["data"]["allow_stale"] = True
     if out_dir:
         base["out_dir"] = out_dir
-    train_options = {"device": device, "compile": compile_, "seed": seed}
+    train_options = {"device": device, "compile": compile_, "seed": seed, "select": select}
     base["train"] = {k: v for k, v in train_options.items() if v is not None}
     try:
-        config = run_config(method, preset, config_file, overrides, base)
+        resolved = resolve(method, preset, recipe, config_file, overrides, base)
+        config = resolved.config
+        if dry_run:
+            _print_dry_run(resolved, as_json)
+            return
         if not config.out_dir:
             name = f"runs/{dataset}_{setting}_T{horizon}_{run_name(config.method, config.preset)}"
             config = replace(config, out_dir=name)
@@ -158,6 +197,15 @@ def train(
         raise click.ClickException(str(exc)) from exc
     if result.is_main:  # under torchrun only rank 0 reports
         click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")
+
+
+def _print_dry_run(resolved: Resolved, as_json: bool) -> None:
+    import json
+
+    from clad.resolve import dry_run, render_dry_run
+
+    info = dry_run(resolved)
+    click.echo(json.dumps(info, indent=2) if as_json else render_dry_run(info))
 
 
 def run_name(method: str, preset: str) -> str:
