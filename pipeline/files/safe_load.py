@@ -23,11 +23,12 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -83,9 +84,7 @@ class FeatureFile:
 def load_feature_file(path: str | Path, data: bytes | None = None) -> FeatureFile:
     """Load and check a feature file (``data``: its bytes, when the caller already read them)."""
     path = str(path)
-    if data is None:
-        data = _read_bytes(path)
-    obj = _parse(path, data, unpickle_ok=True)
+    obj = _parse_file(path, True) if data is None else _parse(path, data, unpickle_ok=True)
     frames, steps = _split(path, obj)
     return FeatureFile(frames=check_frames(path, frames), steps=steps)
 
@@ -95,12 +94,53 @@ def load_object(path: str | Path, data: bytes | None = None, *, unpickle_ok: boo
     (``.npz``) or the unpickled object (raw FMB episodes are pickled dicts of arrays, strings
     and dicts). ``unpickle_ok=False`` refuses pickles: plain ``.npy`` and ``.npz`` only."""
     path = str(path)
-    return _parse(path, _read_bytes(path) if data is None else data, unpickle_ok=unpickle_ok)
+    if data is None:
+        return _parse_file(path, unpickle_ok)
+    return _parse(path, data, unpickle_ok=unpickle_ok)
 
 
-def _read_bytes(path: str) -> bytes:
+class _FileWindow:
+    """Reads of an open file that never ask for more than its ``size`` bytes, as reads of the
+    file's bytes in memory would not: a length a pickle or header declares cannot make the read
+    allocate beyond what the file holds (``BufferedReader.read(n)`` allocates ``n`` first)."""
+
+    def __init__(self, f: BinaryIO, size: int):
+        self._f, self._left = f, size
+
+    def read(self, n: int | None = -1) -> bytes:
+        data = self._f.read(self._left if n is None or n < 0 or n > self._left else n)
+        self._left -= len(data)
+        return data
+
+    def readline(self) -> bytes:
+        data = self._f.readline(self._left)
+        self._left -= len(data)
+        return data
+
+    def readinto(self, buffer: Any) -> int:
+        n = self._f.readinto(memoryview(buffer).cast("B")[: self._left])
+        self._left -= n
+        return n
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+
+def _parse_file(path: str, unpickle_ok: bool) -> Any:
+    """``_parse`` of the file at ``path``, streamed: a ``.npy`` or pickle is read straight from
+    the file (no copy of the whole file in memory first: a third less work per feature file)."""
     try:
-        return Path(path).read_bytes()
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            head = f.read(len(_NPY_MAGIC))
+            f.seek(0)
+            if head.startswith(_ZIP_MAGIC):
+                return _read_npz(path, f.read())
+            if head.startswith(_NPY_MAGIC):
+                return _read_npy(path, _FileWindow(f, size), size, None, unpickle_ok)
+            if not unpickle_ok:
+                raise InputError(path, "not a .npy or .npz file (pickles are not accepted here)")
+            return unpickle(path, _FileWindow(f, size), size)
     except OSError as exc:
         raise InputError(path, f"cannot read ({exc.strerror or type(exc).__name__})") from exc
 

@@ -9,16 +9,18 @@ The run, in order:
 
 0. match: every video needs a file ``<stem>.npy`` or ``.npz`` (a missing one is an error unless
    ``allow_missing``; the missing are listed and counted in the report).
-1. scan: hash every matched file (sha256 of the whole file; ~3 s per 1.7 GB per core); if the
+1. scan: hash every matched file (sha256 of the whole file; ~1.3 s per 1.7 GB per core); if the
    manifest's ``features`` entry has the same digest, stop (a no-op re-run). Else load every
    file once to check shape, dtype, dim and finiteness and to learn its length; nothing is
-   written before every file has passed.
+   written before every file has passed. With no entry to compare with (a first import) or
+   ``force``, one pass does both, reading each file once more instead of twice.
 2. plan: offsets from the lengths; one work unit per shard, listing the file slices that land
    in it. A unit is written by exactly one task, so no two writers ever share a shard.
-3. write: units run on the scheduler; after each, the driver records it in the ``features``
-   array's ``clad.import`` attribute (the progress marker), with the sha256 of the shard it
-   wrote. A re-run after ``kill -9`` finds the marker with the same plan digest and writes
-   only the missing units.
+3. write: units run on the scheduler, each filling its shard's bytes in one buffer and writing
+   them whole (``feature_shards``: zarr-python's bytes, without its per-chunk copies); after
+   each, the driver records it in the ``features`` array's ``clad.import`` attribute (the
+   progress marker), with the sha256 of the shard it wrote. A re-run after ``kill -9`` finds
+   the marker with the same plan digest and writes only the missing units.
 4. commit: ``offsets``, then the videos table (``n_frames``) and, for files that carry steps
    (NIV), the steps table; the manifest entry last, with every shard's checksum (``validate``
    verifies them). Readers trust only committed stages.
@@ -40,6 +42,8 @@ from tqdm import tqdm
 from pipeline.distributed import Runner, SchedulerConfig, runner
 from pipeline.files.feature_steps import StepsReport, merge_file_steps
 from pipeline.files.safe_load import load_feature_file
+from pipeline.stages import feature_shards
+from pipeline.stages.feature_shards import ShardFormat
 from pipeline.store import StageRecord, Store, digest_of
 from schemas import InputError, StoreError, layout, stages
 
@@ -124,10 +128,12 @@ def import_features(store: Store, config: ImportConfig) -> ImportResult:
         stems = videos.column("feature_stem").to_pylist()
         files = _match_files(Path(config.source), stems, config.allow_missing)
         with runner(config.scheduler) as run:
-            hashes = _run_scan(run, files, config, parse=False)
+            # nothing committed to compare with (or --force): hash and check in one pass
+            both = config.force or store.stage_digest(config.dataset, STAGE) is None
+            scans = _run_scan(run, files, config, hash_files=True, parse=both)
             record = StageRecord(
                 STAGE,
-                inputs={Path(p).name: h for p, h in zip(files, hashes, strict=True) if p},
+                inputs={Path(p).name: s.sha256 for p, s in zip(files, scans, strict=True) if p},
                 params=config.params(),
                 upstream=_upstream(store, config.dataset),
                 outputs=(layout.FEATURES, layout.OFFSETS, "videos", "steps"),
@@ -135,7 +141,8 @@ def import_features(store: Store, config: ImportConfig) -> ImportResult:
             if not config.force and store.is_current(config.dataset, record):
                 report = store.manifest(config.dataset)[STAGE]["report"]
                 return _result(config.dataset, report, True)
-            scans = _run_scan(run, files, config, parse=True)
+            if not both:
+                scans = _run_scan(run, files, config, hash_files=False, parse=True)
             lengths, dim = _check_lengths(files, scans, config)
             steps = merge_file_steps(store, config.dataset, videos, files, scans)
             offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
@@ -187,40 +194,50 @@ def _upstream(store: Store, dataset: str) -> dict[str, str]:
 class FileScan:
     """What the scan learns of one file (small, travels back from workers)."""
 
-    sha256: str | None = None  # the hashing pass only
-    n_frames: int = 0
+    sha256: str | None = None  # when hashed
+    n_frames: int = 0  # the rest when parsed
     dim: int = 0
     steps: Any = None  # safe_load.FileSteps or None
 
 
-def _scan_batch(paths: list[str], parse: bool) -> list[FileScan]:
-    """Hash each file or, with ``parse`` (the files already hashed), load and check it."""
+def _scan_batch(paths: list[str], hash_files: bool, parse: bool) -> list[FileScan]:
+    """Per file: its sha256 (``hash_files``) and what loading and checking it learns (``parse``)."""
     scans = []
     for path in paths:
+        digest = _sha256(path) if hash_files else None
         if not parse:
-            scans.append(FileScan(hashlib.sha256(Path(path).read_bytes()).hexdigest()))
+            scans.append(FileScan(digest))
             continue
         loaded = load_feature_file(path)
-        scans.append(FileScan(None, loaded.n_frames, loaded.dim, loaded.steps))
+        scans.append(FileScan(digest, loaded.n_frames, loaded.dim, loaded.steps))
     return scans
 
 
-def _run_scan(run: Runner, files: list[str | None], config: ImportConfig, parse: bool) -> list:
-    """Per video row: a ``FileScan`` (``parse``) or the file's sha256, None where no file."""
+def _sha256(path: str) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()  # through a small reused buffer
+
+
+def _run_scan(
+    run: Runner, files: list[str | None], config: ImportConfig, hash_files: bool, parse: bool
+) -> list[FileScan | None]:
+    """Per video row: the file's ``FileScan``, None where there is no file."""
     present = [p for p in files if p is not None]
     size = config.files_per_task
     batches = [present[i : i + size] for i in range(0, len(present), size)]
     by_path: dict[str, FileScan] = {}
-    label = "checking feature files" if parse else "hashing feature files"
-    with tqdm(total=len(present), desc=label, unit="file", disable=None) as bar:
-        for batch, scans in run.map_unordered(_scan_tagged, batches, parse):
+    label = " and ".join(w for w, on in (("hashing", hash_files), ("checking", parse)) if on)
+    with tqdm(total=len(present), desc=f"{label} feature files", unit="file", disable=None) as bar:
+        for batch, scans in run.map_unordered(_scan_tagged, batches, hash_files, parse):
             by_path.update(zip(batch, scans, strict=True))
             bar.update(len(batch))
-    return [None if p is None else (by_path[p] if parse else by_path[p].sha256) for p in files]
+    return [None if p is None else by_path[p] for p in files]
 
 
-def _scan_tagged(batch: list[str], parse: bool) -> tuple[list[str], list[FileScan]]:
-    return batch, _scan_batch(batch, parse)
+def _scan_tagged(
+    batch: list[str], hash_files: bool, parse: bool
+) -> tuple[list[str], list[FileScan]]:
+    return batch, _scan_batch(batch, hash_files, parse)
 
 
 def _check_lengths(
@@ -258,26 +275,26 @@ def plan_units(files: list[str | None], offsets: np.ndarray, shard_frames: int) 
     return units
 
 
-def write_unit(unit: Unit, store_url: str, dataset: str, dim: int) -> tuple[int, str, str | None]:
-    """Load the unit's file slices and write its rows in one call (runs on a worker).
+def write_unit(
+    unit: Unit, store_url: str, dataset: str, fmt: ShardFormat
+) -> tuple[int, str, str | None]:
+    """Load the unit's file slices into its shard and write the shard whole (runs on a worker).
 
-    Returns the unit's index, its shard's path in the dataset and the shard's checksum.
+    Returns the unit's index, its shard's path in the dataset and the shard's checksum (None:
+    every chunk is fill, nothing stored).
     """
-    import zarr
-
-    buffer = np.empty((unit.stop - unit.start, dim), dtype=np.float32)
+    room = fmt.buffer(unit.stop - unit.start)
+    rows = fmt.rows(room)
     for seg in unit.segments:
         frames = load_feature_file(seg.path).frames
         if frames.shape[0] != seg.n_frames:
             raise InputError(
                 seg.path, f"changed during import: {frames.shape[0]} frames, was {seg.n_frames}"
             )
-        buffer[seg.dst_lo : seg.dst_lo + seg.src_hi - seg.src_lo] = frames[seg.src_lo : seg.src_hi]
-    store = Store(store_url)
-    array = zarr.open_array(store.zarr_store(), path=f"{dataset}/{layout.FEATURES}", mode="r+")
-    array[unit.start : unit.stop] = buffer
-    shard = f"{layout.FEATURES}/{array.metadata.encode_chunk_key((unit.index, 0))}"
-    return unit.index, shard, store.checksum(dataset, shard)
+        rows[seg.dst_lo : seg.dst_lo + seg.src_hi - seg.src_lo] = frames[seg.src_lo : seg.src_hi]
+    shard, path = fmt.encode(room), f"{layout.FEATURES}/{fmt.key(unit.index)}"
+    feature_shards.write(Store(store_url).zarr_store(), f"{dataset}/{path}", shard)
+    return unit.index, path, None if shard is None else feature_shards.checksum(shard)
 
 
 @dataclass(frozen=True)
@@ -302,12 +319,13 @@ def _write_features(
     units = plan_units(files, offsets, config.shard_frames)
     plan = digest_of({"record": record.digest, "offsets": offsets.tolist(), "dim": dim})
     array = _open_or_create(store, config, (int(offsets[-1]), dim), plan)
+    fmt = ShardFormat.of(array)
     marker = array.attrs[PROGRESS_ATTR]
     done, checksums = set(marker["done"]), dict(marker.get("checksums", {}))
     todo = [u for u in units if u.index not in done or str(u.index) not in checksums]
     url = store.root if store.local else store.url
     with tqdm(total=len(units), initial=len(done), desc="writing shards", disable=None) as bar:
-        for index, shard, checksum in run.map_unordered(write_unit, todo, url, config.dataset, dim):
+        for index, shard, checksum in run.map_unordered(write_unit, todo, url, config.dataset, fmt):
             done.add(index)
             checksums[str(index)] = [shard, checksum]
             progress = {"plan": plan, "done": sorted(done), "checksums": checksums}

@@ -1,0 +1,133 @@
+"""One shard of the ``features`` array, encoded here: the bytes zarr-python writes, faster.
+
+Why not ``array[start:stop] = rows``: zarr-python 3.1 encodes a shard of uncompressed chunks by
+copying each inner chunk into a fresh fill-valued buffer, comparing it with the fill value and
+concatenating the chunks; on the 1.7 GB CrossTask-size corpus that took 2 CPU-s plus 2-4 s of
+kernel time (fresh pages), more than half of ``features import`` (benchmarks/store_read.py). An
+uncompressed shard is its rows' own bytes followed by an index, so the import fills one buffer
+per shard, hashes it in memory (the shard checksum ``validate`` verifies) and writes it whole.
+
+The format is the zarr v3 sharding codec with zarr-python's defaults, and the bytes are exactly
+what zarr-python writes for the same rows (tests/test_import_speed_equivalence.py compares them):
+the inner chunks' little-endian bytes in zarr-python's Morton order (row order for this
+``(n, 1)`` chunk grid), a chunk whose bits are all zero (the fill value 0.0; -0.0 is not) left
+out, then the index, ``uint64 [n_chunks, 1, 2]`` (offset, length; 2**64-1 for no chunk), and its
+crc32c. ``ShardFormat.of`` refuses an array whose metadata says anything else.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+
+import google_crc32c
+import numpy as np
+
+from schemas import StoreError
+
+NO_CHUNK = np.iinfo(np.uint64).max
+_LITTLE = {"name": "bytes", "configuration": {"endian": "little"}}
+
+
+@dataclass(frozen=True)
+class ShardFormat:
+    """Rows per inner chunk and per shard of a float32 ``[N, dim]`` array, one chunk wide."""
+
+    chunk_rows: int
+    shard_rows: int
+    dim: int
+
+    @classmethod
+    def of(cls, array) -> ShardFormat:
+        """The format of a zarr ``array``; a ``StoreError`` unless it is the layout encoded here."""
+        shard_rows, dim = array.shards
+        found = json.loads(json.dumps(array.metadata.to_dict(), default=str))  # tuples: lists
+        fmt = cls(array.chunks[0], shard_rows, dim)
+        expected = {
+            "data_type": "float32",
+            "fill_value": 0.0,
+            "chunk_key_encoding": {"name": "default", "configuration": {"separator": "/"}},
+            "codecs": [fmt._codec()],
+        }
+        for key, value in expected.items():
+            if found.get(key) != value or array.chunks[1] != dim:
+                raise StoreError(
+                    str(array.store_path),
+                    f"{key} is {found.get(key)}: the importer writes only uncompressed float32 "
+                    "shards one chunk wide (re-run with --force to recreate the array)",
+                    key,
+                )
+        return fmt
+
+    def _codec(self) -> dict:
+        return {
+            "name": "sharding_indexed",
+            "configuration": {
+                "chunk_shape": [self.chunk_rows, self.dim],
+                "codecs": [_LITTLE],
+                "index_codecs": [_LITTLE, {"name": "crc32c"}],
+                "index_location": "end",
+            },
+        }
+
+    @staticmethod
+    def key(index: int) -> str:
+        """The shard's object name under the array (``default`` chunk keys, ``/``)."""
+        return f"c/{index}/0"
+
+    def buffer(self, n_rows: int) -> np.ndarray:
+        """uint8 room for ``n_rows`` rows (rounded up to whole chunks, the padding zeroed) and the
+        index; ``rows(room)`` is where the rows go."""
+        used = -(-n_rows // self.chunk_rows)
+        room = np.empty(used * self.chunk_rows * self.dim * 4 + self._index_bytes, np.uint8)
+        self.rows(room)[n_rows:] = 0
+        return room
+
+    def rows(self, room: np.ndarray) -> np.ndarray:
+        """The float32 ``[whole chunks x chunk_rows, dim]`` view of ``room`` the rows go into."""
+        return room[: room.size - self._index_bytes].view("<f4").reshape(-1, self.dim)
+
+    def encode(self, room: np.ndarray) -> bytes | np.ndarray | None:
+        """The shard's bytes once ``rows(room)`` holds its rows (None: every chunk is fill).
+
+        The index goes into ``room``'s tail, so in the usual case (no chunk all zero) the shard
+        is ``room`` itself, not a copy.
+        """
+        chunks = self.rows(room).view(np.uint32).reshape(-1, self.chunk_rows * self.dim)
+        present = chunks.any(axis=1)
+        if not present.any():
+            return None
+        size = np.uint64(chunks.shape[1] * 4)
+        index = np.full((self.shard_rows // self.chunk_rows, 2), NO_CHUNK, np.uint64)
+        stored = index[: len(present)]  # the chunks past the array's end stay absent
+        stored[present, 0] = np.arange(int(present.sum()), dtype=np.uint64) * size
+        stored[present, 1] = size
+        tail = index.astype("<u8").tobytes()
+        tail += np.uint32(google_crc32c.value(tail)).astype("<u4").tobytes()
+        if present.all():
+            room[room.size - self._index_bytes :] = np.frombuffer(tail, np.uint8)
+            return room
+        return chunks[present].tobytes() + tail
+
+    @property
+    def _index_bytes(self) -> int:
+        return 16 * (self.shard_rows // self.chunk_rows) + 4
+
+
+def write(zarr_store, key: str, shard: bytes | np.ndarray | None) -> None:
+    """Store ``shard`` at ``key`` through zarr's store (atomic on disk: a ``.partial``, then a
+    rename); None deletes any stored shard, as zarr-python does for an all-fill shard."""
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.sync import sync
+
+    if shard is None:
+        sync(zarr_store.delete(key))
+        return
+    data = shard if isinstance(shard, np.ndarray) else np.frombuffer(shard, np.uint8)
+    sync(zarr_store.set(key, default_buffer_prototype().buffer.from_array_like(data)))
+
+
+def checksum(shard: bytes | np.ndarray) -> str:
+    """``Store.checksum`` of a one-object path holding ``shard``: the sha256 of its bytes."""
+    return hashlib.sha256(shard).hexdigest()
