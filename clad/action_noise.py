@@ -15,21 +15,19 @@ actions the plan holds:
 The embeddings are min-max scaled to [-1, 1] over the whole table. Its code re-seeds numpy's
 legacy generator with the run's seed on every call, so every batch gets the same indices and
 offsets: the pattern is a fixed function of (seed, position in the batch), drawn here once with
-the same generator and draws in the same order, and reused.
+the same generator and draws in the same order, and reused. The table is a buffer, so it moves
+with the planner and its checkpoint holds it; the pattern follows from the seed, so it does not.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Literal
-
 import numpy as np
 import torch
+from torch import nn
 
+from clad.config import NoiseMode
+from clad.config import NoisePlacement as Placement
 from clad.plan_layout import PlanLayout
-
-NoiseMode = Literal["multi_add", "single_add"]
-Placement = Literal["subsample", "slice"]
 
 
 def scale_embeddings(embeddings: torch.Tensor) -> torch.Tensor:
@@ -38,29 +36,42 @@ def scale_embeddings(embeddings: torch.Tensor) -> torch.Tensor:
     return (embeddings - low) / (high - low).clamp_min(1e-12) * 2 - 1
 
 
-@dataclass
-class ActionNoise:
+class ActionNoise(nn.Module):
     """Builds the noise for batches of ground-truth actions; caches the fixed pattern."""
 
-    layout: PlanLayout
-    embeddings: torch.Tensor  # [A, Dt], already scaled
-    mode: NoiseMode = "multi_add"
-    placement: Placement = "subsample"
-    seed: int = 0
-    _pattern: np.ndarray | None = field(default=None, repr=False)
+    embeddings: torch.Tensor  # [A, Dt] buffer, already scaled
 
-    def __post_init__(self) -> None:
-        dim = self.embeddings.shape[1]
-        if self.placement == "slice" and self.layout.n_actions <= dim:
-            raise ValueError(f"slice placement needs A > Dt (A {self.layout.n_actions}, Dt {dim})")
-        if self.placement == "subsample" and self.mode == "single_add" and self.layout.width <= dim:
-            raise ValueError(f"a {dim}-d embedding does not fit a row of {self.layout.width}")
+    def __init__(
+        self,
+        layout: PlanLayout,
+        embeddings: torch.Tensor,
+        mode: NoiseMode = "multi_add",
+        placement: Placement = "subsample",
+        seed: int = 0,
+    ):
+        super().__init__()
+        dim = embeddings.shape[1]
+        if placement == "slice" and layout.n_actions <= dim:
+            raise ValueError(f"slice placement needs A > Dt (A {layout.n_actions}, Dt {dim})")
+        if placement == "subsample" and mode == "single_add" and layout.width <= dim:
+            raise ValueError(f"a {dim}-d embedding does not fit a row of {layout.width}")
+        self.layout, self.mode, self.placement, self.seed = layout, mode, placement, seed
+        self.register_buffer("embeddings", embeddings.clone())
+        self._pattern: np.ndarray | None = None
 
-    def __call__(self, actions: torch.Tensor, gaussian: torch.Tensor) -> torch.Tensor:
+    def set_embeddings(self, embeddings: torch.Tensor) -> None:
+        """Take the store's action text table [A, Dt], scaled to [-1, 1] here."""
+        if embeddings.shape != self.embeddings.shape:
+            raise ValueError(
+                f"action text table {list(embeddings.shape)}, expected {list(self.embeddings.shape)}"
+            )
+        self.embeddings.copy_(scale_embeddings(embeddings.to(self.embeddings)))
+
+    def forward(self, actions: torch.Tensor, gaussian: torch.Tensor) -> torch.Tensor:
         """actions [B, T] int64, gaussian [B, T, W] (the usual noise) -> noise [B, T, W]."""
         batch, horizon = actions.shape
         pattern = torch.as_tensor(self.pattern(batch, horizon), device=actions.device)
-        emb = self.embeddings.to(gaussian.device, gaussian.dtype)[actions]  # [B, T, Dt]
+        emb = self.embeddings.to(gaussian.dtype)[actions]  # [B, T, Dt]
         noise = gaussian.clone()
         if self.placement == "subsample" and self.mode == "multi_add":
             picked = torch.gather(emb, 2, pattern)  # [B, T, A]

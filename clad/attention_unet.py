@@ -16,32 +16,15 @@ U-Net of ``clad.unet`` (``UNetConfig(dim=512, dim_mults=(1, 2, 4))``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Literal
 
 import torch
 from torch import nn
 
+from clad.config import AttentionUNetConfig
 from clad.unet import SinusoidalEmbedding
 
 ZeroInit = Literal["none", "conv", "all"]
-
-
-@dataclass(frozen=True)
-class AttentionUNetConfig:
-    dim: int = 512  # width of the first level (NIV: 256)
-    dim_mults: tuple[int, ...] = (1, 2, 4)  # NIV: (1, 2, 4, 8)
-    heads: int = 4  # attention heads at every level
-    mid_heads: int = 16  # attention heads of the mid block
-    dropout: float = 0.5  # on the residual blocks' skip input
-    n_groups: int = 32
-
-    def __post_init__(self) -> None:
-        for width in (self.dim * m for m in self.dim_mults):
-            if width % self.n_groups or width % self.heads or width % self.mid_heads:
-                raise ValueError(f"unet width {width}: must divide by n_groups and the heads")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout: must be in [0, 1), got {self.dropout}")
 
 
 class PaddedConvBlock(nn.Module):

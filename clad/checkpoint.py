@@ -2,8 +2,9 @@
 
 A checkpoint holds the run config (its ``method`` names the planner), the data sizes, the store
 facts the model depends on (schema version, digest, normalisation statistics, action
-descriptions, task names), the planner's weights (every network of it, one state dict) and their
-EMA, and, when training is not finished, the optimiser and RNG state. It is loaded with
+descriptions and their text embeddings, task names), the planner's weights (every network of
+it, one state dict) and their EMA, and, when training is not finished, the optimiser and RNG
+state. It is loaded with
 ``torch.load(weights_only=True)``: plain containers and tensors only, nothing is unpickled.
 
 Format 2 (the planner interface): ``planner`` and ``ema`` are the planner's state dicts, keyed
@@ -97,12 +98,16 @@ class RunMeta:
     norm: dict[str, list[float]] = field(repr=False)  # obs_min, obs_max, text_min, text_max
     # M frames per observation (O = M * D); checkpoints older than this field had layout's M
     m_frames: int = layout.M_FRAMES
+    # float32 [A, Dt]: the actions' text embeddings (WindowStore.action_text), for planners that
+    # read them (ActionDiffusion's training noise); None without text and in older checkpoints
+    action_text: torch.Tensor | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def from_store(cls, ws: WindowStore) -> RunMeta:
         """From an open ``clad.data.WindowStore``."""
         m = ws.meta
         norm = {k: [float(v) for v in getattr(ws.norm, k)] for k in _NORM_KEYS}
+        text = ws.action_text()
         return cls(
             dataset=m.dataset,
             setting=m.setting,
@@ -114,6 +119,7 @@ class RunMeta:
             task_names=tuple(ws.task_names()),
             norm=norm,
             m_frames=int(m.m_frames),
+            action_text=None if text is None else torch.from_numpy(text),
         )
 
     def normalization(self) -> Normalization:
@@ -276,6 +282,9 @@ def _run_facts(path: Path, payload: dict[str, Any]) -> tuple[RunConfig, DataDims
     for name, value in asdict(dims).items():
         if not isinstance(value, int) or value < 0:
             raise StoreError(path, f"expected a size, got {value!r}", f"dims.{name}")
+    text = meta.action_text
+    if text is not None and (not isinstance(text, torch.Tensor) or text.dim() != 2):
+        raise StoreError(path, "expected an [A, Dt] tensor", "meta.action_text")
     return config, dims, meta
 
 

@@ -35,6 +35,8 @@ Select = Literal["val", "test-peer", "last"]
 SELECTS: tuple[str, ...] = typing.get_args(Select)
 Device = Literal["auto", "cpu", "cuda"]
 DEVICES: tuple[str, ...] = typing.get_args(Device)
+NoiseMode = Literal["multi_add", "single_add"]  # clad.action_noise
+NoisePlacement = Literal["subsample", "slice"]
 
 
 @dataclass(frozen=True)
@@ -110,8 +112,47 @@ class KeppConfig:
 
 
 @dataclass(frozen=True)
+class AttentionUNetConfig:
+    """ActionDiffusion's attention U-Net (``clad.attention_unet``). Its code's widths per dataset:
+    512 x (1, 2, 4) for CrossTask and COIN, 256 x (1, 2, 4, 8) for NIV."""
+
+    dim: int = 512  # width of the first level
+    dim_mults: tuple[int, ...] = (1, 2, 4)  # width multiplier per level; the length never changes
+    heads: int = 4  # attention heads at every level
+    mid_heads: int = 16  # attention heads of the mid block
+    dropout: float = 0.5  # on the residual blocks' skip input
+    n_groups: int = 32  # GroupNorm groups
+
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "dim", "heads", "mid_heads", "n_groups")
+        _require(len(self.dim_mults) > 0, "dim_mults", "needs at least one level")
+        _require(all(m >= 1 for m in self.dim_mults), "dim_mults", "must all be >= 1")
+        for width in (self.dim * m for m in self.dim_mults):
+            _require(width % self.n_groups == 0, "n_groups", f"must divide width {width}")
+            _require(width % self.heads == 0, "heads", f"must divide width {width}")
+        mid = self.dim * self.dim_mults[-1]
+        _require(mid % self.mid_heads == 0, "mid_heads", f"must divide the mid width {mid}")
+        _require(0 <= self.dropout < 1, "dropout", f"must be in [0, 1), got {self.dropout!r}")
+
+
+@dataclass(frozen=True)
+class ActionDiffusionConfig:
+    """ActionDiffusion's training noise (``clad.action_noise``); its DDIM spacing is
+    ``diffusion.ddim_spacing`` ("uniform" in its code)."""
+
+    # multi_add: row j's noise holds the running sum of the GT actions' text embeddings up to j;
+    # single_add: row j's embedding alone
+    noise: NoiseMode = "multi_add"
+    # subsample: A random dims of each embedding fill the action block (its CrossTask and NIV;
+    # single_add: a Dt-wide slice anywhere in the row); slice: a Dt-wide slice of the action
+    # block at a random offset (its COIN: needs A > Dt)
+    placement: NoisePlacement = "subsample"
+
+
+@dataclass(frozen=True)
 class ModelConfig:
-    """The networks of the diffusion planners (``clad``: all of them; ``pdpp``: no VAE, no f)."""
+    """The networks of the diffusion planners (``clad``: all of them but the attention U-Net;
+    ``pdpp``: no VAE, no f; ``actiondiffusion``: the attention U-Net, classifier, diffusion)."""
 
     constraint_hidden: int = 2048  # hidden width of f: 2·latent -> hidden -> mid_dim
     unet: UNetConfig = field(default_factory=UNetConfig)
@@ -119,6 +160,8 @@ class ModelConfig:
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     kepp: KeppConfig = field(default_factory=KeppConfig)
+    attention_unet: AttentionUNetConfig = field(default_factory=AttentionUNetConfig)
+    actiondiffusion: ActionDiffusionConfig = field(default_factory=ActionDiffusionConfig)
 
     def __post_init__(self) -> None:
         _at_least(self, 1, "constraint_hidden")
@@ -282,6 +325,7 @@ def _small() -> RunConfig:
             unet=UNetConfig(dim=64, dim_mults=(1, 2)),
             vae=VAEConfig(hidden=256, latent=32, kl_weight=0.1),
             classifier=ClassifierConfig(hidden=128, wide=256),
+            attention_unet=AttentionUNetConfig(dim=64, dim_mults=(1, 2)),
         ),
         train=TrainConfig(
             batch_size=64,
@@ -308,6 +352,7 @@ def _tiny() -> RunConfig:
             vae=VAEConfig(hidden=32, latent=8),
             classifier=ClassifierConfig(hidden=16, wide=32),
             diffusion=DiffusionConfig(n_steps=20, sample_steps=4),
+            attention_unet=AttentionUNetConfig(dim=16, dim_mults=(1, 2), n_groups=8),
         ),
         train=TrainConfig(
             batch_size=8,
@@ -343,11 +388,28 @@ def _kepp() -> RunConfig:
     return replace(paper, method="kepp", preset="kepp", model=model, train=train)
 
 
+def _actiondiffusion() -> RunConfig:
+    """ActionDiffusion as its code trains on CrossTask (PEERS.md section 2): N = 200, lr 5e-4
+    over 24,000 steps (4,000 of warm-up from 0, halved every 6,000), batch 256, no gradient
+    clipping, the EMA validated every 1,000 steps (its 5 epochs) with all N DDPM steps as its
+    code selects its checkpoint, tested with its 10 uniform DDIM steps. COIN and NIV: their
+    recipes."""
+    paper = RunConfig()
+    stage = StageConfig(steps=24000, lr=5e-4, warmup_steps=4000, warmup_start=0.0, decay_every=6000)
+    train = replace(paper.train, diffusion=stage, grad_clip=0.0, eval_every=1000)
+    diffusion = replace(paper.model.diffusion, sampler="ddpm", ddim_spacing="uniform")
+    model = replace(paper.model, diffusion=diffusion)
+    return replace(
+        paper, method="actiondiffusion", preset="actiondiffusion", model=model, train=train
+    )
+
+
 PRESETS = {
     "tiny": _tiny,
     "small": _small,
     "pdpp": _pdpp,
     "kepp": _kepp,
+    "actiondiffusion": _actiondiffusion,
     "paper": RunConfig,
 }
 PRESET_NAMES: tuple[str, ...] = tuple(PRESETS)

@@ -231,6 +231,14 @@ class WindowStore:
     def task_names(self) -> list[str]:
         return list(self.labels.task_names)
 
+    def action_text(self) -> np.ndarray | None:
+        """float32 [A, Dt]: every action's text embedding, from the array N_s, N_g came from
+        (``text/<encoder>``); None when the windows were materialised without text."""
+        if self.meta.text_encoder is None:
+            return None
+        array = self.reader.read_array(self.dataset, layout.text_array(self.meta.text_encoder))
+        return np.asarray(array[:], dtype=np.float32)
+
     # -- reading -------------------------------------------------------------------------
     def get(self, indices: np.ndarray) -> Batch:
         """The windows at ``indices`` (any order, repeats allowed), in one vectorised read."""

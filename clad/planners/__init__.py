@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 PLANNERS: dict[str, str] = {
     "clad": "clad.planners.clad:CladPlanner",
     "pdpp": "clad.planners.pdpp:PdppPlanner",
+    "actiondiffusion": "clad.planners.actiondiffusion:ActionDiffusionPlanner",
 }
 
 

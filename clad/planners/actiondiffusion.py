@@ -1,0 +1,167 @@
+"""ActionDiffusion (Shi, Bürkner, Bulling) as its code has it (PEERS.md section 3), a baseline.
+
+PDPP's engine (``clad.schedule``, ``clad.plan_layout``: x0 prediction; the task and observation
+blocks projected onto the condition before and after every network call; the end rows' actions
+weighted ``diffusion.end_action_weight`` = 10 in a summed squared error) with its two changes:
+
+- the denoiser is the attention U-Net (``clad.attention_unet``, sized by ``model.attention_unet``);
+- training diffuses x0 with the action-embedding noise (``clad.action_noise``, set by
+  ``model.actiondiffusion``): where the Gaussian noise of the action block was, the running sum
+  of the ground-truth actions' text embeddings (the store's ``text/<encoder>`` table, scaled to
+  [-1, 1] over the table), so the noise itself says which actions the plan holds.
+
+Sampling starts from pure Gaussian noise, as its code's does (the mask its inference builds from
+the ground truth is never used); its DDIM visits the uniform timesteps 180, 160, ..., 0
+(``diffusion.ddim_spacing = "uniform"``). The task block holds the ground-truth task in training
+and the task classifier's ĉ (PDPP's MLP, whose predictions its test files carry) when planning.
+Its stages are that classifier, then the diffusion model with an EMA and validation. The paper
+gives it, as every baseline, the ground-truth first and last actions at test time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import nn
+
+from clad.action_noise import ActionNoise
+from clad.attention_unet import AttentionUNet
+from clad.classifier import TaskClassifier
+from clad.config import ConfigError, DataDims, ModelConfig, RunConfig, SamplerSpec, TrainConfig
+from clad.data import Batch
+from clad.model import LossOutput
+from clad.plan_layout import PlanLayout
+from clad.planners.base import (
+    Conditions,
+    Planner,
+    PlanSample,
+    Stage,
+    StageLoss,
+    format_count,
+    parameter_count,
+)
+from clad.planners.clad import classifier_loss
+from clad.schedule import NoiseSchedule
+
+if TYPE_CHECKING:
+    from clad.checkpoint import RunMeta
+
+NO_TEXT = (
+    "method actiondiffusion: its training noise is made of the actions' text embeddings, and "
+    "these windows have none (run clad-data text, then clad-data windows)"
+)
+
+
+class ActionDiffusionModel(nn.Module):
+    """The attention U-Net, the noise schedule and the embedding noise: its loss and sampler."""
+
+    loss_weights: torch.Tensor  # [T, W] a buffer: the weights of the model's horizon
+
+    def __init__(self, cfg: ModelConfig, dims: DataDims, seed: int):
+        super().__init__()
+        self.cfg, self.horizon = cfg, dims.horizon
+        self.layout = PlanLayout(dims.n_tasks, dims.n_actions, dims.obs_dim)
+        self.unet = AttentionUNet(self.layout.width, cfg.attention_unet)
+        self.schedule = NoiseSchedule(cfg.diffusion.n_steps, cfg.diffusion.cosine_s)
+        table = torch.zeros(dims.n_actions, dims.text_dim)  # the store's: set_embeddings
+        noise = cfg.actiondiffusion
+        self.noise = ActionNoise(self.layout, table, noise.noise, noise.placement, seed)
+        weights = self.layout.action_weights(dims.horizon, cfg.diffusion.end_action_weight)
+        self.register_buffer("loss_weights", weights, persistent=False)
+
+    def forward(self, obs: torch.Tensor, task: torch.Tensor, actions: torch.Tensor) -> LossOutput:
+        """The training loss. obs [B, 2, O], task [B] (the ground truth's), actions [B, T]."""
+        x0 = self.layout.pack(obs, task, actions)
+        condition = self.layout.condition(obs, task, actions.shape[1])
+        t = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), device=x0.device)
+        noise = self.noise(actions, torch.randn_like(x0))
+        x_t = self.layout.project(self.schedule.add_noise(x0, noise, t), condition)
+        pred = self.layout.project(self.unet(x_t, t), condition)
+        error = (pred.float() - x0.float()) ** 2
+        loss = (error * self.loss_weights).sum(dim=(1, 2)).mean()
+        action_error = self.layout.action_scores(error).sum(dim=(1, 2)).mean().detach()
+        return LossOutput(loss, action_error)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        obs: torch.Tensor,
+        task: torch.Tensor,
+        sampler: SamplerSpec,
+        generator: torch.Generator | None = None,
+    ) -> PlanSample:
+        """Plans for obs [B, 2, O], task [B] (ĉ), from pure noise drawn from ``generator``."""
+        condition = self.layout.condition(obs, task, self.horizon)
+        shape = (obs.shape[0], self.horizon, self.layout.width)
+        x = torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)
+        x = self.layout.project(x, condition)
+        spacing = self.cfg.diffusion.ddim_spacing
+        timesteps = self.schedule.timesteps(sampler.kind, sampler.steps, spacing)
+        for i, t in enumerate(timesteps):
+            t_batch = torch.full((shape[0],), t, device=obs.device, dtype=torch.long)
+            x0_pred = self.layout.project(self.unet(x, t_batch).to(x.dtype), condition)
+            if sampler.kind == "ddpm":
+                x = self.schedule.ddpm_step(x0_pred, x, t, generator)
+            else:
+                t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
+                x = self.schedule.ddim_step(x0_pred, x, t, t_prev)
+            x = self.layout.project(x, condition)
+        scores = self.layout.action_scores(x).float()
+        return PlanSample(actions=scores.argmax(dim=-1), action_scores=scores)
+
+
+def diffusion_loss(model: Callable[..., Any], batch: Batch) -> StageLoss:
+    out = model(batch.obs, batch.task, batch.actions)
+    return StageLoss(out.loss, {"action_error": out.action_error})
+
+
+class ActionDiffusionPlanner(Planner):
+    """The task classifier, then the diffusion model (``--method actiondiffusion``)."""
+
+    gt_ends = True
+    default_preset = "actiondiffusion"  # its CrossTask recipe at its sizes
+
+    def __init__(self, config: RunConfig, dims: DataDims):
+        super().__init__(config, dims)
+        if dims.text_dim == 0:
+            raise ConfigError(NO_TEXT)
+        try:
+            self.model = ActionDiffusionModel(config.model, dims, config.train.seed)
+        except ValueError as exc:  # a placement the sizes do not allow
+            raise ConfigError(f"model.actiondiffusion.placement: {exc}") from exc
+        self.classifier = TaskClassifier(config.model.classifier, dims.obs_dim, dims.n_tasks)
+
+    @property
+    def label(self) -> str:
+        return "ActionDiffusion"
+
+    def stages(self, train: TrainConfig) -> list[Stage]:
+        return [
+            Stage("classifier", "classifier", classifier_loss, train.classifier),
+            Stage("diffusion", "model", diffusion_loss, train.diffusion, ema=True, validates=True),
+        ]
+
+    def start_from_store(self, meta: RunMeta) -> None:
+        """The store's action text table becomes the noise's (a buffer: checkpoints keep it)."""
+        if meta.action_text is None:
+            raise ConfigError(NO_TEXT)
+        self.model.noise.set_embeddings(meta.action_text)
+
+    @torch.no_grad()
+    def sample(
+        self, inputs: Conditions, sampler: SamplerSpec, generator: torch.Generator | None
+    ) -> PlanSample:
+        """ĉ from the classifier, then the diffusion model's plan for it."""
+        task = self.classifier.predict(inputs.obs)
+        return replace(self.model.sample(inputs.obs, task, sampler, generator), task=task)
+
+    def sampler_label(self, sampler: SamplerSpec) -> str:
+        return sampler.label(self.config.model.diffusion.n_steps)
+
+    def parameter_summary(self) -> str:
+        classifier = format_count(parameter_count(self.classifier))
+        unet = format_count(parameter_count(self.model.unet))
+        return f"parameters: classifier {classifier}, diffusion model (attention U-Net) {unet}"
