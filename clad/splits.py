@@ -3,7 +3,8 @@
 By default a seeded fraction of the train *videos* (not windows: windows of one video overlap)
 becomes validation; with ``data.val_source = "store"`` the store's own ``val`` split is used when it
 has one. The default carves because a store's ``val`` can be a handful of leftovers (CrossTask's
-two annotated videos in no PDPP list). The test split is never opened here.
+two annotated videos in no PDPP list). The test split is never opened here, but for
+``train.select = "test-peer"``: the peers' protocol, which selects on the whole test split.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from clad.config import DataConfig, DataDims
+from clad.config import DataConfig, DataDims, TrainConfig
 from schemas import StoreError
 
 if TYPE_CHECKING:
@@ -52,6 +53,23 @@ def data_dims(ws: WindowStore) -> DataDims:
         text_dim=int(m.text_dim),
         horizon=int(m.horizon),
     )
+
+
+def select_splits(ws: WindowStore, data: DataConfig, train: TrainConfig) -> TrainSplits:
+    """The splits of ``train.select``: ``val`` carves (:func:`carve_splits`); ``test-peer``
+    trains on every train window and selects on every test window, as the peers' code does;
+    ``last`` trains on every train window and selects nothing."""
+    if train.select == "val":
+        return carve_splits(ws, data, train.val_windows)
+    rows = np.asarray(ws.split("train"))
+    if len(rows) == 0:
+        raise StoreError(data.store, f"{data.dataset}: no train windows", "split")
+    chosen = np.empty(0, np.int64)
+    if train.select == "test-peer":
+        chosen = np.asarray(ws.split("test"))
+        if len(chosen) == 0:
+            raise StoreError(data.store, f"{data.dataset}: --select test-peer needs test windows")
+    return TrainSplits(ws, rows, chosen, chosen, f"test ({train.select})")
 
 
 def carve_splits(ws: WindowStore, data: DataConfig, val_windows: int) -> TrainSplits:

@@ -40,8 +40,9 @@ from clad.checkpoint import (
 from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, to_dict
 from clad.metrics import mean_accuracy, success_rate
 from clad.planners.base import Planner, Stage
+from clad.resolve import text_warnings
 from clad.resume import check_resume, trim_metrics
-from clad.splits import TrainSplits, carve_splits, data_dims, open_windows
+from clad.splits import TrainSplits, data_dims, open_windows, select_splits
 from clad.train_parts import EMA, MetricsLog, autocast, lr_factor
 from schemas import StoreError
 
@@ -51,10 +52,12 @@ class TrainResult:
     run_dir: Path
     last_checkpoint: Path
     best_checkpoint: Path | None  # the best validation SR of the EMA weights
-    selected: str  # "best-val" when best.pt exists, else "last"
-    best_val_sr: float | None
+    selected: str  # "best-val" / "best-test-peer" when best.pt exists, else "last"
+    best_val_sr: float | None  # --select val: the best validation SR
     progress: dict[str, int]
     is_main: bool = True  # rank 0 (or a single process): the one that reports
+    select: str = "val"  # the selection protocol (train.select)
+    best_test_sr: float | None = None  # --select test-peer: the best test SR (the peers')
 
 
 @dataclass
@@ -64,7 +67,8 @@ class RunState:
     planner: Planner
     ema: EMA | None
     progress: dict[str, int]
-    best: dict[str, float] = field(default_factory=dict)  # {"val_sr", "step"} of best.pt
+    # best.pt's {"val_sr", "step"} (--select test-peer: {"test_sr", "test_macc", "step"})
+    best: dict[str, float] = field(default_factory=dict)
     resume: dict[str, Any] = field(default_factory=dict)  # optimiser state of a stage under way
     forced: list[str] = field(default_factory=list)  # what --force-resume let differ, so far
 
@@ -128,7 +132,7 @@ def open_run(
     """Open the data, build or restore the planner, write ``config.json``, print the sizes."""
     torch.manual_seed(config.train.seed)
     ws = open_windows(config.data)
-    splits = carve_splits(ws, config.data, config.train.val_windows)
+    splits = select_splits(ws, config.data, config.train)
     dims, meta = data_dims(ws), RunMeta.from_store(ws)
     if not config.out_dir:
         raise ConfigError("out_dir: a run needs a directory")
@@ -143,14 +147,25 @@ def open_run(
         trim_metrics(files.metrics, state.progress, validated[0] if validated else None)
         for line in ws.stale:
             report(f"warning: training on a stale store (--allow-stale): {line}")
+        for line in text_warnings(config, ws.meta.text_encoder, int(ws.meta.text_dim or 0)):
+            report(f"warning: {line}")
         report(
-            state.planner.parameter_summary() + f" | train {len(splits.train)} val "
-            f"{len(splits.val)} windows ({splits.val_source} val)"
+            state.planner.parameter_summary()
+            + f" | train {len(splits.train)} "
+            + _selection(run_splits=splits, select=config.train.select)
         )
     report_fn = report if ctx.is_main else (lambda _: None)
     batches = StepBatches(ws, splits.train, config, ctx)
     log = MetricsLog(files.metrics, files.tensorboard, enabled=ctx.is_main)
     return Run(config, ctx, dims, meta, splits, batches, files, log, state, report_fn)
+
+
+def _selection(run_splits: TrainSplits, select: str) -> str:
+    if select == "val":
+        return f"val {len(run_splits.val)} windows ({run_splits.val_source} val)"
+    if select == "last":
+        return "windows (--select last: no selection)"
+    return f"windows, selection on {len(run_splits.val_subset)} test windows (--select test-peer)"
 
 
 def train_stage(run: Run, stage: Stage) -> None:
@@ -234,7 +249,8 @@ def _after_step(
         logged: float | None = values["loss"]
     else:
         logged = None
-    if stage.validates and (step % train_cfg.eval_every == 0 or last_step):
+    selects = stage.validates and train_cfg.select != "last"
+    if selects and (step % train_cfg.eval_every == 0 or last_step):
         _validate_and_keep_best(run, sr, step)
     if step % train_cfg.checkpoint_every == 0 or last_step:
         # the optimiser state is kept at a stage's end too, so a run can be extended
@@ -255,11 +271,25 @@ def _validate_and_keep_best(run: Run, sr: StageRun, step: int) -> None:
         return
     state = run.state
     values = validate(state.ema.model if state.ema is not None else state.planner, run)
+    if run.config.train.select == "test-peer":  # the same metrics, named for the split read
+        values = {key.replace("val_", "test_", 1): value for key, value in values.items()}
     run.log.write("val", step, values)
     sr.module.train()
-    if values["val_sr"] > state.best.get("val_sr", -1.0):
-        state.best = {"val_sr": values["val_sr"], "step": float(step)}
+    if _better(values, state.best, run.config.train.select):
+        key = "test" if run.config.train.select == "test-peer" else "val"
+        state.best = {f"{key}_sr": values[f"{key}_sr"], "step": float(step)}
+        if key == "test":
+            state.best["test_macc"] = values["test_macc"]
         _save(run, run.files.best)
+
+
+def _better(values: dict[str, float], best: dict[str, float], select: str) -> bool:
+    """A higher SR; under test-peer an equal SR with a higher mAcc too (the peers' save_max
+    breaks ties on its top-1 action accuracy)."""
+    if select != "test-peer":
+        return values["val_sr"] > best.get("val_sr", -1.0)
+    sr, best_sr = values["test_sr"], best.get("test_sr", -1.0)
+    return sr > best_sr or (sr == best_sr and values["test_macc"] > best.get("test_macc", -1.0))
 
 
 @torch.no_grad()
@@ -349,14 +379,17 @@ def finish(run: Run) -> TrainResult:
         run_dir=files.path,
         last_checkpoint=files.last,
         best_checkpoint=files.best if has_best else None,
-        selected="best-val" if has_best else "last",
+        selected=f"best-{run.config.train.select}" if has_best else "last",
         best_val_sr=state.best.get("val_sr") if has_best else None,
         progress=dict(state.progress),
         is_main=run.ctx.is_main,
+        select=run.config.train.select,
+        best_test_sr=state.best.get("test_sr") if has_best else None,
     )
     if run.ctx.is_main:
         summary = {
             "method": run.config.method,
+            "select": result.select,  # the protocol; "selected": the checkpoint it chose
             "selected": result.selected,
             "checkpoints": {"last": LAST, "best": BEST if has_best else None},
             "best": state.best,
@@ -378,5 +411,7 @@ def finish(run: Run) -> TrainResult:
         }
         files.summary.write_text(json.dumps(summary, indent=2) + "\n")
         best = "" if result.best_val_sr is None else f", best val SR {result.best_val_sr:.1f}"
+        if result.best_test_sr is not None:
+            best = f", best test SR {result.best_test_sr:.1f} (--select test-peer)"
         run.report(f"done: {result.selected} checkpoint{best}")
     return result

@@ -157,3 +157,33 @@ def test_a_recipe_file_with_a_wrong_field_is_one_line(tmp_path):
         resolve(None, None, str(path), base=base)
     with pytest.raises(ConfigError, match="recipe.dataset must be"):
         parse_recipe('[recipe]\nmethod = "clad"\n', "x")
+
+
+@pytest.mark.parametrize("select", ["test-peer", "last"])
+def test_select_is_recorded_and_reads_the_test_split_only_under_test_peer(
+    tmp_path, monkeypatch, select
+):
+    """test-peer: best.pt from the test SR every eval_every steps (train = every train window);
+    last: no selection, no best.pt. The protocol is in run.json and in the printed line."""
+    from train_helpers import windows_store
+
+    store = windows_store(tmp_path / "s")
+    out = tmp_path / "run"
+    argv = ["--store", store, "--dataset", materialise_helpers.DATASET, "--preset", "tiny",
+            "--out", str(out), "--device", "cpu", "--select", select]  # fmt: skip
+    result = CliRunner().invoke(train_command, argv)
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "run.json").read_text())
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    scored = [r for r in records if r["stage"] == "val"]
+    assert summary["select"] == select
+    assert json.loads((out / "config.json").read_text())["train"]["select"] == select
+    if select == "last":
+        assert summary["selected"] == "last" and not scored
+        assert not (out / "checkpoints" / "best.pt").exists()
+        return
+    assert summary["selected"] == "best-test-peer" and "(--select test-peer)" in result.output
+    assert scored and all("test_sr" in r and "val_sr" not in r for r in scored)
+    assert summary["splits"]["val_source"] == "test (test-peer)"
+    assert summary["splits"]["val_subset"] == 40  # the store's one test video: 40 windows
+    assert set(summary["best"]) == {"test_sr", "test_macc", "step"}

@@ -68,7 +68,7 @@ def test_cli_errors_are_one_line(store, tmp_path):
     assert result.exit_code == 1
     assert (
         result.output.strip() == "Error: train.vae.stepz: unknown field (one of steps, lr, "
-        "weight_decay, warmup_steps, decay_every, decay_gamma)"
+        "weight_decay, warmup_steps, warmup_start, decay_every, decay_gamma)"
     )
     assert not out.exists()
     result = CliRunner().invoke(
