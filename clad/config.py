@@ -1,11 +1,11 @@
 """Every setting of a training run, as frozen dataclasses, with presets and overrides.
 
-A run's config is built in one way: a preset (``tiny``, ``small``, ``pdpp``, ``paper``: sizes),
-the method (the planner, ``clad.planners``), then an optional TOML file, then ``--set
-section.field=value`` overrides, each checked against the field's type. A preset names the method
-it is for (``pdpp``: PDPP, the others: CLAD), used when no method is given. Sizes that depend on
-the data (C, A, O, Dt) are not here: they come from the store
-(:class:`DataDims`). The config travels into every artifact (``config.json``, checkpoints).
+A run's config is built in one way: a preset (``tiny``, ``small``, ``paper`` and one per peer,
+``pdpp``, ``kepp``, ...: sizes), the method (the planner, ``clad.planners``), then an optional
+TOML file, then ``--set section.field=value`` overrides, each checked against the field's type. A
+preset names the method it is for (a peer's preset: that peer; the others: CLAD), used when no
+method is given. Sizes that depend on the data (C, A, O, Dt) are not here: they come from the
+store (:class:`DataDims`). The config travels into every artifact (``config.json``, checkpoints).
 """
 
 from __future__ import annotations

@@ -46,11 +46,19 @@ class PlanLayout:
         """
         batch = obs.shape[0]
         task_rows = F.one_hot(task, self.n_tasks).to(obs.dtype)
-        task_rows = task_rows[:, None, :].expand(batch, horizon, self.n_tasks)
+        return self.condition_rows(obs, task_rows[:, None, :].expand(batch, horizon, self.n_tasks))
+
+    def condition_rows(self, obs: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """The fixed blocks of a plan whose first block is given row by row (KEPP's path blocks
+        in place of the task; an empty block for its step model).
+
+        obs [B, 2, O] (o_s, o_g), rows [B, T, C] -> [B, T, C + O] (the action block left out).
+        """
+        batch, horizon = rows.shape[:2]
         obs_rows = obs.new_zeros(batch, horizon, self.obs_dim)
         obs_rows[:, 0] = obs[:, 0]
         obs_rows[:, -1] = obs[:, 1]
-        return torch.cat([task_rows, obs_rows], dim=-1)
+        return torch.cat([rows.to(obs.dtype), obs_rows], dim=-1)
 
     def project(self, plan: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
         """Overwrite the task and obs blocks of ``plan`` with ``condition``; actions untouched.
@@ -64,9 +72,11 @@ class PlanLayout:
 
     def pack(self, obs: torch.Tensor, task: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """x0 of a batch: obs [B, 2, O] f32, task [B] i64, actions [B, T] i64 -> [B, T, W]."""
-        horizon = actions.shape[1]
-        condition = self.condition(obs, task, horizon)
-        action_rows = F.one_hot(actions, self.n_actions).to(obs.dtype)
+        return self.with_actions(self.condition(obs, task, actions.shape[1]), actions)
+
+    def with_actions(self, condition: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """x0 from its fixed blocks: condition [B, T, C + O], actions [B, T] i64 -> [B, T, W]."""
+        action_rows = F.one_hot(actions, self.n_actions).to(condition.dtype)
         return torch.cat(
             [condition[..., : self.n_tasks], action_rows, condition[..., self.n_tasks :]], dim=-1
         )

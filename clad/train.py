@@ -39,7 +39,7 @@ from clad.checkpoint import (
 )
 from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, to_dict
 from clad.metrics import mean_accuracy, success_rate
-from clad.planners.base import Planner, Stage
+from clad.planners.base import Planner, Stage, TrainWindows
 from clad.resolve import text_warnings
 from clad.resume import check_resume, trim_metrics
 from clad.splits import TrainSplits, data_dims, open_windows, select_splits
@@ -180,6 +180,11 @@ def train_stage(run: Run, stage: Stage) -> None:
     start, total = state.progress.get(stage.name, 0), stage.optim.steps
     if start >= total:
         return
+    if stage.prepare is not None:
+        averaged = state.ema.model if state.ema is not None else None
+        train_rows = run.splits.train
+        with autocast(run.config, run.ctx):
+            stage.prepare(TrainWindows(lambda: run.batches.in_order(train_rows), averaged))
     sr = _start_stage(run, stage)
     bar = tqdm(
         range(start, total),

@@ -21,6 +21,7 @@ PLANNERS: dict[str, str] = {
     "clad": "clad.planners.clad:CladPlanner",
     "pdpp": "clad.planners.pdpp:PdppPlanner",
     "actiondiffusion": "clad.planners.actiondiffusion:ActionDiffusionPlanner",
+    "kepp": "clad.planners.kepp:KeppPlanner",
 }
 
 

@@ -8,7 +8,7 @@ training loop (``clad.train``) runs the stages it declares, in order, each on it
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
@@ -64,6 +64,15 @@ StageLossFn = Callable[[Callable[..., Any], "Batch"], StageLoss]
 
 
 @dataclass(frozen=True)
+class TrainWindows:
+    """What a stage's ``prepare`` reads before its first step (KEPP: the step model's ends of
+    every train window, from which its plan model's training paths are retrieved)."""
+
+    batches: Callable[[], Iterator[Batch]]  # every train window once, in order, on the device
+    averaged: Planner | None  # the planner's EMA copy (None while no stage has kept one)
+
+
+@dataclass(frozen=True)
 class Stage:
     """One training stage: an optimiser over one module's trainable parameters, its own loss."""
 
@@ -74,6 +83,8 @@ class Stage:
     ema: bool = False  # keep an EMA copy of the planner in which this module is averaged
     validates: bool = False  # the SR on the validation subset every eval_every steps -> best.pt
     before: Callable[[], None] | None = None  # at the stage's start, e.g. freeze what it reads
+    # after ``before`` when steps remain (again on resume: it must not draw from the global RNG)
+    prepare: Callable[[TrainWindows], None] | None = None
 
 
 class Planner(nn.Module, ABC):

@@ -1,0 +1,298 @@
+"""KEPP (Nagasinghe et al., 2024) as its code has it: a step model, a knowledge graph, a plan model.
+
+1. **Step model** (their ``step/``): PDPP's engine without the task block, x = [A | O]. The
+   projection zeroes all of rows 1..T-2, actions included, and so is the ground truth's middle;
+   the loss keeps the first and last rows' action entries only (× ``diffusion.end_action_weight``,
+   10). The argmax of those two rows is the predicted (a_1, a_T).
+2. **Procedure knowledge graph** (``PKG/``): the store's ``transitions`` table (train videos),
+   out-edges normalised per node (``clad.knowledge_graph``), kept as a buffer so a checkpoint
+   alone rebuilds the planner.
+3. **Retrieval**: the two most probable walks of exactly T actions from â_1 to â_T, with KEPP's
+   fallbacks, for any T (their code: T = 4 only).
+4. **Plan model** (``plan/``): PDPP's engine with the task block replaced by [PKG | LLM], each A
+   wide: row t holds 2/3 at path 1's action and 1/3 at path 2's, as assignments (equal actions
+   give 1/3). No LLM output was released; the LLM block holds the same PKG paths, as their released
+   data does. Projected like the task block; first and last actions × ``kepp.plan_end_weight`` (5).
+
+Training is two stages of one run: ``step``, then ``plan``. The plan model trains on the paths
+retrieved from the step model's (EMA) predictions on the train windows, drawn once before its
+first step: KEPP's ``step/inference.py`` writes ``pred_list`` for the train and the test lists and
+the plan model's train json holds the paths retrieved from them (94 % of its train windows have
+both ends right, not 100 %). At test time the step model predicts the ends, the graph gives the
+paths, the plan model plans. Under the paper's GT-ends protocol (``gt_ends``) the ground-truth
+first and last actions replace the plan's ends after prediction and never reach the retrieval,
+as for every baseline (DESIGN.md section 5; the paper trained the peers with their own code).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import nn
+
+from clad.config import DataDims, ModelConfig, RunConfig, SamplerSpec, TrainConfig
+from clad.knowledge_graph import KnowledgeGraph
+from clad.model import LossOutput
+from clad.plan_layout import PlanLayout
+from clad.planners.base import (
+    Conditions,
+    Planner,
+    PlanSample,
+    Stage,
+    StageLoss,
+    TrainWindows,
+    format_count,
+    parameter_count,
+)
+from clad.schedule import NoiseSchedule
+from clad.unet import TemporalUNet
+from schemas import stages
+from schemas.reader import StoreReader
+
+if TYPE_CHECKING:
+    from clad.checkpoint import RunMeta
+    from clad.data import Batch
+
+PATH_WEIGHTS = (2 / 3, 1 / 3)  # KEPP's soft multi-hot of its two retrieved paths
+
+
+def path_blocks(paths: torch.Tensor, n_actions: int) -> torch.Tensor:
+    """The [PKG | LLM] rows of two paths: paths [B, 2, T] int64 -> [B, T, 2A] float32.
+
+    Path 2's weight is written after path 1's, so where they agree the entry is 1/3 (KEPP's
+    ``one_hot.py`` assigns, it does not add). Both blocks hold the same paths.
+    """
+    batch, _, horizon = paths.shape
+    block = torch.zeros(batch, horizon, n_actions, device=paths.device)
+    for which, weight in enumerate(PATH_WEIGHTS):
+        block.scatter_(-1, paths[:, which, :, None], weight)
+    return torch.cat([block, block], dim=-1)
+
+
+class Engine(nn.Module):
+    """PDPP's x0-predicting diffusion over a plan layout; subclasses say how it is projected."""
+
+    loss_weights: torch.Tensor  # [T, W] a buffer
+
+    def __init__(self, layout: PlanLayout, cfg: ModelConfig, weights: torch.Tensor):
+        super().__init__()
+        self.layout, self.cfg, self.horizon = layout, cfg, int(weights.shape[0])
+        self.unet = TemporalUNet(layout.width, cfg.unet)
+        self.schedule = NoiseSchedule(cfg.diffusion.n_steps, cfg.diffusion.cosine_s)
+        self.register_buffer("loss_weights", weights, persistent=False)
+
+    def project(self, x: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        """x [B, T, W], condition [B, T, C + O] -> [B, T, W] with the fixed blocks written."""
+        return self.layout.project(x, condition)
+
+    def loss(self, x0: torch.Tensor, condition: torch.Tensor) -> LossOutput:
+        """Weighted squared error of the projected x0 prediction: x0 [B, T, W] (projected)."""
+        t = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), device=x0.device)
+        x_t = self.project(self.schedule.add_noise(x0, torch.randn_like(x0), t), condition)
+        pred = self.project(self.unet(x_t, t), condition)
+        error = (pred.float() - x0.float()) ** 2
+        loss = (error * self.loss_weights).sum(dim=(1, 2)).mean()
+        action_error = self.layout.action_scores(error).sum(dim=(1, 2)).mean().detach()
+        return LossOutput(loss, action_error)
+
+    def denoise(
+        self, condition: torch.Tensor, sampler: SamplerSpec, generator: torch.Generator | None
+    ) -> torch.Tensor:
+        """A plan [B, T, W] from pure noise, projected after every step; condition [B, T, C+O]."""
+        shape = (condition.shape[0], condition.shape[1], self.layout.width)
+        x = torch.randn(shape, generator=generator, device=condition.device, dtype=condition.dtype)
+        x = self.project(x, condition)
+        spacing = self.cfg.diffusion.ddim_spacing
+        timesteps = self.schedule.timesteps(sampler.kind, sampler.steps, spacing)
+        for i, t in enumerate(timesteps):
+            t_batch = torch.full((shape[0],), t, device=x.device, dtype=torch.long)
+            x0_pred = self.project(self.unet(x, t_batch).to(x.dtype), condition)
+            if sampler.kind == "ddpm":
+                x = self.schedule.ddpm_step(x0_pred, x, t, generator)
+            else:
+                t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
+                x = self.schedule.ddim_step(x0_pred, x, t, t_prev)
+            x = self.project(x, condition)
+        return x
+
+
+class StepModel(Engine):
+    """KEPP's step model: x = [A | O]; only the first and last rows are ever nonzero."""
+
+    def __init__(self, cfg: ModelConfig, dims: DataDims):
+        layout = PlanLayout(0, dims.n_actions, dims.obs_dim)
+        weights = layout.action_weights(dims.horizon, cfg.diffusion.end_action_weight)
+        weights[1:-1, layout.action] = 0.0  # the middle rows' actions are not learnt
+        super().__init__(layout, cfg, weights)
+
+    def condition(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs [B, 2, O] -> [B, T, O]: o_s, o_g on the end rows (there is no task block)."""
+        rows = obs.new_zeros(obs.shape[0], self.horizon, 0)
+        return self.layout.condition_rows(obs, rows)
+
+    def project(self, x: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        """Write o_s, o_g and zero every middle row, actions included."""
+        x = self.layout.project(x, condition)
+        ends = torch.zeros(x.shape[1], 1, dtype=x.dtype, device=x.device)
+        ends[0], ends[-1] = 1.0, 1.0
+        return x * ends
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> LossOutput:
+        """The training loss. obs [B, 2, O], actions [B, T] (the middle ones are zeroed)."""
+        condition = self.condition(obs)
+        return self.loss(
+            self.project(self.layout.with_actions(condition, actions), condition), condition
+        )
+
+    @torch.no_grad()
+    def predict_ends(
+        self, obs: torch.Tensor, sampler: SamplerSpec, generator: torch.Generator | None
+    ) -> torch.Tensor:
+        """The predicted (a_1, a_T): obs [B, 2, O] -> [B, 2] int64."""
+        scores = self.layout.action_scores(self.denoise(self.condition(obs), sampler, generator))
+        return scores[:, [0, -1]].float().argmax(dim=-1)
+
+
+class PlanModel(Engine):
+    """KEPP's plan model: x = [PKG A | LLM A | actions A | O], the path blocks projected."""
+
+    def __init__(self, cfg: ModelConfig, dims: DataDims):
+        layout = PlanLayout(2 * dims.n_actions, dims.n_actions, dims.obs_dim)
+        weights = layout.action_weights(dims.horizon, cfg.kepp.plan_end_weight)
+        super().__init__(layout, cfg, weights)
+
+    def condition(self, obs: torch.Tensor, paths: torch.Tensor) -> torch.Tensor:
+        """obs [B, 2, O], paths [B, 2, T] int64 -> [B, T, 2A + O]."""
+        return self.layout.condition_rows(obs, path_blocks(paths, self.layout.n_actions))
+
+    def forward(self, obs: torch.Tensor, paths: torch.Tensor, actions: torch.Tensor) -> LossOutput:
+        """The training loss. obs [B, 2, O], paths [B, 2, T], actions [B, T]."""
+        condition = self.condition(obs, paths)
+        return self.loss(self.layout.with_actions(condition, actions), condition)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        obs: torch.Tensor,
+        paths: torch.Tensor,
+        sampler: SamplerSpec,
+        generator: torch.Generator | None,
+    ) -> PlanSample:
+        """Plans [B, T] for obs [B, 2, O] given the retrieved paths [B, 2, T]."""
+        plan = self.denoise(self.condition(obs, paths), sampler, generator)
+        scores = self.layout.action_scores(plan).float()
+        return PlanSample(actions=scores.argmax(dim=-1), action_scores=scores)
+
+
+def step_loss(model: Callable[..., Any], batch: Batch) -> StageLoss:
+    out = model(batch.obs, batch.actions)
+    return StageLoss(out.loss, {"action_error": out.action_error})
+
+
+class KeppPlanner(Planner):
+    """The step model, the knowledge graph (a buffer) and the plan model."""
+
+    gt_ends = True  # a baseline: the paper gives it the GT first and last actions
+    default_preset = "kepp"  # KEPP's CrossTask recipe (clad.config)
+    graph_weights: torch.Tensor  # float64 [A, A], row-normalised out-edges
+
+    def __init__(self, config: RunConfig, dims: DataDims):
+        super().__init__(config, dims)
+        self.step_model = StepModel(config.model, dims)
+        self.plan_model = PlanModel(config.model, dims)
+        self.register_buffer("graph_weights", torch.zeros(dims.n_actions, dims.n_actions).double())
+        self._graph: KnowledgeGraph | None = None  # built from graph_weights when first asked
+        self._paths: dict[tuple[int, int], tuple[tuple[int, ...], tuple[int, ...]]] = {}
+        self._train_paths: torch.Tensor | None = None  # [R, 2, T] by window row (``prepare``)
+
+    @property
+    def label(self) -> str:
+        return "KEPP"
+
+    def stages(self, train: TrainConfig) -> list[Stage]:
+        return [
+            Stage("step", "step_model", step_loss, train.step, ema=True),
+            Stage(
+                "plan",
+                "plan_model",
+                self._plan_loss,
+                train.diffusion,
+                ema=True,
+                validates=True,
+                prepare=self._retrieve_train_paths,
+            ),
+        ]
+
+    def start_from_store(self, meta: RunMeta) -> None:
+        """The graph from the store's transitions table (one line when it is missing)."""
+        reader = StoreReader(self.config.data.store)
+        command = f"clad-data transitions --dataset {meta.dataset}"
+        reader.require_fresh(meta.dataset, stages.TRANSITIONS, command)
+        table = reader.read_table(meta.dataset, "transitions")
+        columns = (table.column(n).to_pylist() for n in ("from_action", "to_action", "count"))
+        graph = KnowledgeGraph.from_counts(*columns, n_actions=self.dims.n_actions)
+        self.graph_weights.copy_(torch.from_numpy(graph.weights))
+        self._forget_graph()
+
+    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
+        self._forget_graph()  # another graph: the cached walks are not its walks
+        return super().load_state_dict(state_dict, strict, assign)
+
+    def _forget_graph(self) -> None:
+        self._graph, self._paths = None, {}
+
+    def retrieve(self, ends: torch.Tensor) -> torch.Tensor:
+        """KEPP's two paths of the model's horizon per (start, end): [B, 2] -> [B, 2, T] int64."""
+        if self._graph is None:
+            self._graph = KnowledgeGraph(self.graph_weights.cpu().numpy())
+        found = []
+        for start, end in ends.tolist():
+            if (start, end) not in self._paths:
+                self._paths[start, end] = self._graph.paths(start, end, self.dims.horizon)
+            found.append(self._paths[start, end])
+        return torch.tensor(found, dtype=torch.long, device=ends.device).view(
+            -1, 2, self.dims.horizon
+        )
+
+    def _retrieve_train_paths(self, windows: TrainWindows) -> None:
+        """The paths of every train window from the (EMA) step model's ends, sampled once as
+        KEPP's ``step/inference.py`` does (DDIM), with a generator of its own so that a resumed
+        run draws the same ones."""
+        source = windows.averaged if windows.averaged is not None else self
+        sampler = SamplerSpec("ddim", self.config.model.diffusion.sample_steps)  # its if_jump
+        generator, rows, ends = None, [], []
+        for batch in windows.batches():
+            if generator is None:
+                generator = torch.Generator(batch.obs.device).manual_seed(self.config.train.seed)
+            rows.append(batch.index)
+            ends.append(source.step_model.predict_ends(batch.obs, sampler, generator))
+        index = torch.cat(rows)
+        table = index.new_zeros(int(index.max()) + 1, 2, self.dims.horizon)
+        table[index] = self.retrieve(torch.cat(ends))
+        self._train_paths = table
+
+    def _plan_loss(self, model: Callable[..., Any], batch: Batch) -> StageLoss:
+        assert self._train_paths is not None, "the plan stage's prepare retrieves the paths"
+        out = model(batch.obs, self._train_paths[batch.index], batch.actions)
+        return StageLoss(out.loss, {"action_error": out.action_error})
+
+    @torch.no_grad()
+    def sample(
+        self, inputs: Conditions, sampler: SamplerSpec, generator: torch.Generator | None
+    ) -> PlanSample:
+        """The step model's ends, their two paths, the plan model's plan (one generator)."""
+        ends = self.step_model.predict_ends(inputs.obs, sampler, generator)
+        return self.plan_model.sample(inputs.obs, self.retrieve(ends), sampler, generator)
+
+    def sampler_label(self, sampler: SamplerSpec) -> str:
+        return sampler.label(self.config.model.diffusion.n_steps)
+
+    def parameter_summary(self) -> str:
+        edges = int((self.graph_weights > 0).sum())
+        return (
+            f"parameters: step model {format_count(parameter_count(self.step_model))}, plan "
+            f"model {format_count(parameter_count(self.plan_model))}; knowledge graph {edges} "
+            f"edges over {self.dims.n_actions} actions"
+        )
