@@ -60,6 +60,11 @@ class KnowledgeGraph:
 
     def top_walks(self, start: int, end: int, length: int, k: int = TOP_K) -> list[Walk]:
         """The ``k`` most probable walks of exactly ``length`` actions from ``start`` to ``end``."""
+        return self.walks_from(start, length, k).get(end, [])
+
+    def walks_from(self, start: int, length: int, k: int = TOP_K) -> dict[int, list[Walk]]:
+        """The ``k`` most probable walks of exactly ``length`` actions from ``start`` to every
+        action they can end at: one search serves every end (a planner caches it per start)."""
         if length < 1:
             raise ValueError(f"length: a walk has at least one action, got {length}")
         successors = [np.flatnonzero(row) for row in self.weights]
@@ -73,21 +78,27 @@ class KnowledgeGraph:
                         Walk((*w.actions, int(v)), w.probability * weight) for w in walks
                     )
             beams = {v: _best(walks, k) for v, walks in grown.items()}
-        return beams.get(end, [])
+        return beams
 
     def paths(self, start: int, end: int, length: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
-        """KEPP's two retrieved paths, with its fallbacks.
+        """KEPP's two retrieved paths, with its fallbacks (:func:`kepp_paths`)."""
+        return kepp_paths(self.top_walks(start, end, length, TOP_K), start, end, length)
 
-        No walk: ``[s, s, …, e, e]`` (the first ceil(T/2) actions ``s``, the rest ``e``) for
-        both; one walk: that walk twice.
-        """
-        walks = self.top_walks(start, end, length, TOP_K)
-        if not walks:
-            half = (length + 1) // 2
-            fallback = (start,) * half + (end,) * (length - half)
-            return fallback, fallback
-        first = walks[0].actions
-        return first, (walks[1].actions if len(walks) > 1 else first)
+
+def kepp_paths(
+    walks: list[Walk], start: int, end: int, length: int
+) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The two paths KEPP retrieves from the best ``walks`` from ``start`` to ``end``.
+
+    No walk: ``[s, s, …, e, e]`` (the first ceil(T/2) actions ``s``, the rest ``e``) for both;
+    one walk: that walk twice.
+    """
+    if not walks:
+        half = (length + 1) // 2
+        fallback = (start,) * half + (end,) * (length - half)
+        return fallback, fallback
+    first = walks[0].actions
+    return first, (walks[1].actions if len(walks) > 1 else first)
 
 
 def _best(walks: list[Walk], k: int) -> list[Walk]:

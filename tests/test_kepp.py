@@ -139,6 +139,19 @@ def test_shapes_and_the_step_models_zeroed_middle(horizon):
     assert planner.plan_model.layout.width == 2 * 6 + 6 + 10
 
 
+@pytest.mark.parametrize("horizon", [3, 4, 5, 6])
+def test_retrieval_is_the_graphs_two_paths_for_every_pair(horizon):
+    planner = hand_planner(horizon, n_actions=7)
+    rng = np.random.default_rng(horizon)
+    counts = rng.integers(0, 2, (7, 7)) * rng.integers(1, 5, (7, 7))
+    graph = KnowledgeGraph.from_counts(*np.nonzero(counts), counts[np.nonzero(counts)], 7)
+    planner.graph_weights.copy_(torch.from_numpy(graph.weights))
+    planner._forget_graph()
+    pairs = torch.cartesian_prod(torch.arange(7), torch.arange(7))
+    expected = [graph.paths(int(s), int(e), horizon) for s, e in pairs]
+    assert planner.retrieve(pairs).tolist() == [[list(a), list(b)] for a, b in expected]
+
+
 def test_the_train_paths_come_from_the_averaged_step_models_ends():
     planner, averaged = hand_planner(4), hand_planner(4)
     obs = torch.randn(3, 2, 10)

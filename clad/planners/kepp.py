@@ -33,7 +33,7 @@ import torch
 from torch import nn
 
 from clad.config import DataDims, ModelConfig, RunConfig, SamplerSpec, TrainConfig
-from clad.knowledge_graph import KnowledgeGraph
+from clad.knowledge_graph import KnowledgeGraph, Walk, kepp_paths
 from clad.model import LossOutput
 from clad.plan_layout import PlanLayout
 from clad.planners.base import (
@@ -204,7 +204,7 @@ class KeppPlanner(Planner):
         self.plan_model = PlanModel(config.model, dims)
         self.register_buffer("graph_weights", torch.zeros(dims.n_actions, dims.n_actions).double())
         self._graph: KnowledgeGraph | None = None  # built from graph_weights when first asked
-        self._paths: dict[tuple[int, int], tuple[tuple[int, ...], tuple[int, ...]]] = {}
+        self._walks: dict[int, dict[int, list[Walk]]] = {}  # start -> end -> its best walks
         self._train_paths: torch.Tensor | None = None  # [R, 2, T] by window row (``prepare``)
 
     @property
@@ -231,8 +231,10 @@ class KeppPlanner(Planner):
         command = f"clad-data transitions --dataset {meta.dataset}"
         reader.require_fresh(meta.dataset, stages.TRANSITIONS, command)
         table = reader.read_table(meta.dataset, "transitions")
-        columns = (table.column(n).to_pylist() for n in ("from_action", "to_action", "count"))
-        graph = KnowledgeGraph.from_counts(*columns, n_actions=self.dims.n_actions)
+        src, dst, count = (
+            table.column(n).to_pylist() for n in ("from_action", "to_action", "count")
+        )
+        graph = KnowledgeGraph.from_counts(src, dst, count, self.dims.n_actions)
         self.graph_weights.copy_(torch.from_numpy(graph.weights))
         self._forget_graph()
 
@@ -241,26 +243,24 @@ class KeppPlanner(Planner):
         return super().load_state_dict(state_dict, strict, assign)
 
     def _forget_graph(self) -> None:
-        self._graph, self._paths = None, {}
+        self._graph, self._walks = None, {}
 
     def retrieve(self, ends: torch.Tensor) -> torch.Tensor:
         """KEPP's two paths of the model's horizon per (start, end): [B, 2] -> [B, 2, T] int64."""
         if self._graph is None:
             self._graph = KnowledgeGraph(self.graph_weights.cpu().numpy())
-        found = []
+        horizon, found = self.dims.horizon, []
         for start, end in ends.tolist():
-            if (start, end) not in self._paths:
-                self._paths[start, end] = self._graph.paths(start, end, self.dims.horizon)
-            found.append(self._paths[start, end])
-        return torch.tensor(found, dtype=torch.long, device=ends.device).view(
-            -1, 2, self.dims.horizon
-        )
+            if start not in self._walks:  # one search from a start serves all its ends
+                self._walks[start] = self._graph.walks_from(start, horizon)
+            found.append(kepp_paths(self._walks[start].get(end, []), start, end, horizon))
+        return torch.tensor(found, dtype=torch.long, device=ends.device).view(-1, 2, horizon)
 
     def _retrieve_train_paths(self, windows: TrainWindows) -> None:
         """The paths of every train window from the (EMA) step model's ends, sampled once as
         KEPP's ``step/inference.py`` does (DDIM), with a generator of its own so that a resumed
         run draws the same ones."""
-        source = windows.averaged if windows.averaged is not None else self
+        source = windows.averaged if isinstance(windows.averaged, KeppPlanner) else self
         sampler = SamplerSpec("ddim", self.config.model.diffusion.sample_steps)  # its if_jump
         generator, rows, ends = None, [], []
         for batch in windows.batches():
