@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up a virtual environment (once, and again when pyproject.toml changes), then:
-#   ./dev.sh demo [ARGS]   simulate -> ingest -> features -> text -> windows -> train -> eval
+#   ./dev.sh demo [ARGS]   clad-exp run demo: simulate -> store -> train CLAD and PDPP (2 seeds)
+#                          -> evaluate beside the baselines; prints its tables (ARGS: clad-exp run's)
 #   ./dev.sh test [ARGS]   the test suite (pytest ARGS)
 #   ./dev.sh setup         only the environment
 # TORCH_SPEC picks the torch build: the default is the CPU build; GPU users set TORCH_SPEC=torch
@@ -39,6 +40,6 @@ cmd="${1:-}"
 case "$cmd" in
     setup) setup ;;
     test) setup; exec "$VENV/bin/python" -m pytest "$@" ;;
-    demo) setup; exec "$VENV/bin/clad-demo" "$@" ;;
+    demo) setup; exec "$VENV/bin/clad-exp" run demo "$@" ;;
     *) echo "usage: ./dev.sh demo|test|setup [ARGS]" >&2; exit 2 ;;
 esac

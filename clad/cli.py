@@ -1,4 +1,4 @@
-"""Entry points of ``clad-train``, ``clad-eval``, ``clad-plan`` and ``clad-demo``.
+"""Entry points of ``clad-train``, ``clad-eval``, ``clad-plan``, ``clad-demo`` and ``clad-exp``.
 
 Each command lives in its own module so torch loads only when a command runs.
 """
@@ -28,3 +28,9 @@ def demo_main() -> None:
     from clad.commands.demo import demo
 
     demo()
+
+
+def exp_main() -> None:
+    from clad.commands.exp import exp
+
+    exp()

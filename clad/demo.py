@@ -83,9 +83,22 @@ def banner(stage: int, total: int, title: str, say: Callable[[str], None]) -> No
 
 def run_demo(config: DemoConfig, say: Callable[[str], None] = print) -> DemoResult:
     """Build the store from a simulated release, train CLAD and PDPP on it, evaluate them."""
+    total = 7
+    release, store_url, counts = build_store(config, say, total)
+    banner(6, total, f"train CLAD and PDPP ({config.preset} preset, CPU)", say)
+    runs = [_train(config, store_url, name, h, say) for h in HORIZONS for name in MODELS]
+    banner(7, total, "evaluate on the test split", say)
+    report = _evaluate(config, store_url, runs, say)
+    return DemoResult(release=release, store=store_url, windows=counts, report=report)
+
+
+def build_store(
+    config: DemoConfig, say: Callable[[str], None] = print, total: int = 5
+) -> tuple[Path, str, dict[int, int]]:
+    """Stages 1-5: the simulated release, then its store ``<out>/features.zarr`` with windows
+    at T = 3 and 4 (``clad-exp run demo`` builds it so too); (release, store URL, T -> windows)."""
     from pipeline.store import Store
 
-    total = 7
     banner(1, total, "simulate the default dataset", say)
     sim = simulate(config.world())
     say(f"{sim.n_tasks} tasks, {sim.n_actions} actions, {sim.n_videos} videos -> {sim.out}")
@@ -99,11 +112,7 @@ def run_demo(config: DemoConfig, say: Callable[[str], None] = print) -> DemoResu
     _text(store, sim.text_file, say)
     banner(5, total, f"windows ({SETTING}, T = {', '.join(map(str, HORIZONS))})", say)
     counts = {h: _windows(store, h, say) for h in HORIZONS}
-    banner(6, total, f"train CLAD and PDPP ({config.preset} preset, CPU)", say)
-    runs = [_train(config, store_url, name, h, say) for h in HORIZONS for name in MODELS]
-    banner(7, total, "evaluate on the test split", say)
-    report = _evaluate(config, store_url, runs, say)
-    return DemoResult(release=sim.release_dir, store=store_url, windows=counts, report=report)
+    return sim.release_dir, store_url, counts
 
 
 def _train(

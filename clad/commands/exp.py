@@ -1,0 +1,96 @@
+"""``clad-exp``: run an experiment spec's cells, list their states, render the paper's tables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, GuardedGroup
+
+OUT_HELP = "Experiment directory [default: experiments/<spec name>]."
+
+
+@click.group(cls=GuardedGroup, context_settings=CONTEXT_SETTINGS)
+def exp() -> None:
+    """Experiments from a spec: clad-exp run SPEC, clad-exp status, clad-exp report.
+
+    \b
+    Example:
+      clad-exp run demo                # the simulated default, CPU: CLAD, PDPP, baselines
+      clad-exp run paper-crosstask --store features.zarr --jobs 4
+      clad-exp status --out experiments/demo
+      clad-exp report --out experiments/demo --readme
+    """
+
+
+@exp.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
+@click.argument("spec_name", metavar="SPEC")
+@click.option("--store", "store_url", default=None, help="Store (not for a simulate spec).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None, help=OUT_HELP)
+@click.option("--jobs", type=click.IntRange(1), default=1, show_default=True,
+              help="Cells at once (local processes, each with cores / jobs torch threads).")  # fmt: skip
+@click.option("--scheduler", type=click.Choice(["local", "distributed"]), default="local",
+              show_default=True, help="distributed: a dask cluster, one cell per GPU resource.")  # fmt: skip
+@click.option("--address", default=None, help="The dask scheduler, tcp://HOST:PORT.")
+def run(spec_name, store_url, out_dir, jobs, scheduler, address) -> None:
+    """Train and evaluate every cell of SPEC (a shipped name or a TOML file), then report.
+
+    A finished cell is skipped, an interrupted one resumes, a changed store or recipe is a new
+    cell. Writes OUT/experiment.json, OUT/cells/*, OUT/tables.{md,json}, OUT/plots/.
+
+    \b
+    Example:
+      clad-exp run demo
+      clad-exp run ablations --store features.zarr --scheduler distributed --address tcp://h:8786
+    """
+    from clad.experiments.report import run_experiment
+
+    out = run_experiment(spec_name, store_url, out_dir, jobs, scheduler, address, click.echo)
+    click.echo((out / "tables.md").read_text())
+    click.echo(f"report: {out}/tables.md, {out}/tables.json, {out}/plots/")
+
+
+@exp.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="experiments/demo",
+              show_default=True, help="The experiment directory.")  # fmt: skip
+def status(out_dir: str) -> None:
+    """List the cells of an experiment: done, running, interrupted, failed (with the error
+    line) or pending.
+
+    \b
+    Example:
+      clad-exp status --out experiments/paper-crosstask
+    """
+    from clad.experiments.report import cell_states
+
+    for key, state in cell_states(Path(out_dir)):
+        error = f": {state['error']}" if state.get("error") else ""
+        click.echo(f"{state['state']:<12} {key}{error}")
+
+
+@exp.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="experiments/demo",
+              show_default=True, help="The experiment directory.")  # fmt: skip
+@click.option("--readme", is_flag=True, help="Print the README's results section instead.")
+@click.option("--json", "as_json", is_flag=True, help="Print tables.json.")
+def report(out_dir: str, readme: bool, as_json: bool) -> None:
+    """Render OUT/tables.{md,json} and plots from the finished cells, in the paper's layout.
+
+    \b
+    Example:
+      clad-exp report --out experiments/demo --readme
+    """
+    from clad.experiments.report import report_experiment
+    from clad.experiments.tables import render_readme, render_tables
+
+    tables = report_experiment(Path(out_dir))
+    if as_json:
+        click.echo(json.dumps(tables, indent=2))
+    else:
+        click.echo(render_readme(tables) if readme else render_tables(tables))
+
+
+if __name__ == "__main__":
+    exp()

@@ -1,0 +1,92 @@
+"""The library behind ``clad-exp``: run a spec into a directory, list its cells, report it.
+
+``OUT/experiment.json`` records the spec, the store and the cells of the last ``run`` (their
+directories under ``OUT/cells``); ``status`` and ``report`` read it, so they need neither the spec
+nor the store.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from clad.config import ConfigError
+from clad.experiments.cells import expand, read_state
+from clad.experiments.runner import Scheduler, run_cells
+from clad.experiments.spec import ExperimentSpec, load_spec
+from clad.experiments.tables import build_tables, spec_digest, write_report
+
+EXPERIMENT = "experiment.json"
+
+
+def prepare_store(spec: ExperimentSpec, store: str | None, out: Path, say: Callable) -> str:
+    """The spec's store: the simulated default built under ``OUT/store`` (as ``clad-demo``
+    builds it: every stage a no-op when done), or ``--store``."""
+    if spec.simulated:
+        if store:
+            raise ConfigError(f"spec {spec.name}: builds its own store (store = 'simulate')")
+        from clad.demo import DemoConfig, build_store
+
+        _, url, _ = build_store(DemoConfig(out=out / "store"), say)
+        return url
+    if not store:
+        raise ConfigError(f"spec {spec.name}: needs --store")
+    return store
+
+
+def run_experiment(
+    spec_name: str,
+    store: str | None,
+    out_dir: str | None,
+    jobs: int = 1,
+    scheduler: Scheduler = "local",
+    address: str | None = None,
+    say: Callable[[str], None] = print,
+    threads: int | None = None,
+) -> Path:
+    """Run every cell of the spec that has no result, then write the report; the directory."""
+    spec = load_spec(spec_name)
+    out = Path(out_dir or f"experiments/{spec.name}")
+    out.mkdir(parents=True, exist_ok=True)
+    url = prepare_store(spec, store, out, say)
+    cells = expand(spec, url)
+    experiment = {
+        "spec": spec.name,
+        "simulated": spec.simulated,
+        "store": url,
+        "spec_digest": spec_digest(cells),
+        "cells": [{"key": c.key, "dir": str(c.path(out).relative_to(out))} for c in cells],
+    }
+    (out / EXPERIMENT).write_text(json.dumps(experiment, indent=2) + "\n")
+    run_cells(cells, out, jobs, scheduler, address, threads, say)
+    report_experiment(out)
+    return out
+
+
+def _experiment(out: Path) -> dict[str, Any]:
+    path = out / EXPERIMENT
+    if not path.is_file():
+        raise ConfigError(f"{path}: no experiment here (clad-exp run SPEC --out {out})")
+    data: dict[str, Any] = json.loads(path.read_text())
+    return data
+
+
+def cell_states(out: Path) -> list[tuple[str, dict[str, Any]]]:
+    """(key, state) of every cell of the last run, in the spec's order."""
+    return [(c["key"], read_state(out / c["dir"])) for c in _experiment(out)["cells"]]
+
+
+def report_experiment(out: Path) -> dict[str, Any]:
+    """Build and write ``tables.json``, ``tables.md`` and the plots from the finished cells."""
+    experiment = _experiment(out)
+    records = []
+    for cell in experiment["cells"]:
+        result = out / cell["dir"] / "result.json"
+        records.append(json.loads(result.read_text()) if result.is_file() else {"state": "-"})
+    tables = build_tables(
+        experiment["spec"], experiment["simulated"], records, experiment["spec_digest"]
+    )
+    write_report(tables, out)
+    return tables

@@ -1,0 +1,122 @@
+"""Experiment specs: what to train and evaluate, parsed from TOML into frozen dataclasses.
+
+A spec names ``datasets``, a ``setting``, ``horizons``, ``training_seeds``, the evaluation
+protocol (``sampling_seeds``, ``sampler``, ``checkpoint``) and ``[methods.NAME]`` tables: a
+planner (``method``, default NAME) with an optional ``recipe``, ``preset`` and ``set`` overrides,
+``select`` and ``gt_ends``; or a baseline (``random``, ``nearest-neighbour``), trained by nobody.
+``store = "simulate"`` builds the simulated default (what ``demo`` does); any other spec takes
+``--store``. Shipped specs live in ``specs/`` (``clad-exp run demo``).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from clad.config import SELECTS, ConfigError, SamplerSpec
+from clad.evaluate import BASELINES
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One row of the tables: a planner with its settings, or a baseline."""
+
+    name: str  # the row's key in the spec (``clad-visual``)
+    method: str  # a planner of clad.planners, or one of clad.evaluate.BASELINES
+    recipe: str | None = None  # None: the method's recipe for the dataset (clad.recipes)
+    preset: str | None = None
+    overrides: tuple[str, ...] = ()  # --set KEY=VALUE, after the recipe
+    select: str = "val"  # checkpoint selection (train.select)
+    gt_ends: bool = True  # the paper's protocol: baselines get the GT first and last actions
+    datasets: tuple[str, ...] = ()  # only these of the spec's datasets; () for all
+
+    @property
+    def is_baseline(self) -> bool:
+        return self.method in BASELINES
+
+
+@dataclass(frozen=True)
+class ExperimentSpec:
+    name: str
+    datasets: tuple[str, ...]
+    horizons: tuple[int, ...]
+    methods: tuple[MethodSpec, ...]
+    setting: str = "kepp"
+    store: str | None = None  # "simulate": build the simulated default; None: --store
+    training_seeds: tuple[int, ...] = (0,)
+    sampling_seeds: int = 5
+    sampler: str = "ddim:10"
+    checkpoint: str = "best"  # best.pt (falls back to last.pt) or last.pt
+    device: str = "auto"
+    about: str = ""
+
+    @property
+    def simulated(self) -> bool:
+        return self.store == "simulate"
+
+
+SPEC_KEYS = {
+    "name", "about", "datasets", "horizons", "methods", "setting", "store", "training_seeds",
+    "sampling_seeds", "sampler", "checkpoint", "device",
+}  # fmt: skip
+METHOD_KEYS = {"method", "recipe", "preset", "set", "select", "gt_ends", "datasets"}
+
+
+def spec_names() -> list[str]:
+    files = resources.files(__package__).joinpath("specs")
+    return sorted(e.name.removesuffix(".toml") for e in files.iterdir() if e.name.endswith(".toml"))
+
+
+def load_spec(name_or_file: str) -> ExperimentSpec:
+    """A shipped spec by name (``demo``, ``paper-crosstask``) or a spec file by path."""
+    shipped = resources.files(__package__).joinpath("specs", f"{name_or_file}.toml")
+    if shipped.is_file():
+        return parse_spec(shipped.read_text(), name_or_file)
+    path = Path(name_or_file)
+    if not path.is_file():
+        raise ConfigError(f"spec: no file {name_or_file!r} (shipped: {', '.join(spec_names())})")
+    return parse_spec(path.read_text(), str(path))
+
+
+def parse_spec(text: str, where: str) -> ExperimentSpec:
+    """Parse and check a spec; every problem is one line naming ``where`` and the key."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"spec {where}: {exc}") from exc
+    unknown = set(data) - SPEC_KEYS
+    if unknown:
+        raise ConfigError(f"spec {where}: unknown key {sorted(unknown)[0]!r}")
+    methods = tuple(_method(name, table, where) for name, table in data.get("methods", {}).items())
+    if not methods or not data.get("datasets") or not data.get("horizons"):
+        raise ConfigError(f"spec {where}: needs datasets, horizons and [methods.NAME] tables")
+    try:
+        SamplerSpec.parse(data.get("sampler", "ddim:10"))
+    except ValueError as exc:
+        raise ConfigError(f"spec {where}: {exc}") from exc
+    keys = ("datasets", "horizons", "training_seeds")
+    lists = {k: tuple(data[k]) for k in keys if k in data}
+    scalars = {k: data[k] for k in SPEC_KEYS - set(keys) - {"methods"} if k in data}
+    return ExperimentSpec(**{"name": Path(where).stem, **scalars, **lists, "methods": methods})
+
+
+def _method(name: str, table: dict[str, Any], where: str) -> MethodSpec:
+    unknown = set(table) - METHOD_KEYS
+    if unknown:
+        raise ConfigError(f"spec {where}: methods.{name}: unknown key {sorted(unknown)[0]!r}")
+    select = table.get("select", "val")
+    if select not in SELECTS:
+        raise ConfigError(f"spec {where}: methods.{name}.select: {select!r} not in {SELECTS}")
+    return MethodSpec(
+        name=name,
+        method=table.get("method", name),
+        recipe=table.get("recipe"),
+        preset=table.get("preset"),
+        overrides=tuple(table.get("set", ())),
+        select=select,
+        gt_ends=bool(table.get("gt_ends", True)),
+        datasets=tuple(table.get("datasets", ())),
+    )

@@ -1,0 +1,167 @@
+"""The report of an experiment: ``tables.json`` (the numbers) and ``tables.md`` (rendered from
+it), in the paper's layout, with a plot of SR per horizon.
+
+A row is one method on one dataset. With training seeds, each seed's value is its cell's mean
+over the sampling seeds, and the row gives the mean and a 95 % t-interval over the training
+seeds (sampling seeds nested); a baseline has no training, so its interval is over sampling
+seeds. Every row says which, and its checkpoint selection. For real datasets the paper's
+published numbers stand in their own ``paper`` columns; for simulated data a sentence says that
+no published number is comparable.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+from clad.experiments.published import LAYOUT, TITLES, published
+from clad.intervals import mean_interval
+from clad.metrics import METRIC_NAMES
+
+METRICS = ("sr", "macc", "msiou")
+SIMULATED = (
+    "These numbers are on simulated data: no published CrossTask, COIN, NIV or FMB number "
+    "(the paper's included) is comparable with them."
+)
+README_BEGIN = "<!-- clad-exp report --readme: begin (tests/test_exp.py keeps it in agreement) -->"
+README_END = "<!-- clad-exp report --readme: end -->"
+
+
+def build_tables(
+    spec: str, simulated: bool, records: list[dict[str, Any]], spec_digest: str
+) -> dict[str, Any]:
+    """tables.json's content from the cells' records (failed or unfinished cells left out)."""
+    done = [r for r in records if r.get("state") == "done"]
+    tables = []
+    for dataset in dict.fromkeys(r["dataset"] for r in done):
+        mine = [r for r in done if r["dataset"] == dataset]
+        horizons = sorted({r["horizon"] for r in mine})
+        metrics = {t: list(LAYOUT.get(dataset, {}).get(t, METRICS)) for t in horizons}
+        names = dict.fromkeys(r["name"] for r in mine)
+        rows = [_row(dataset, [r for r in mine if r["name"] == n], simulated) for n in names]
+        title = TITLES.get(dataset, dataset) + (" (simulated)" if simulated else "")
+        tables.append({"title": title, "dataset": dataset, "horizons": horizons,
+                       "metrics": {str(t): m for t, m in metrics.items()}, "rows": rows})  # fmt: skip
+    engine = {r["name"]: r["engine"] for r in done if r.get("engine")}
+    return {
+        "spec": spec,
+        "spec_digest": spec_digest,
+        "simulated": simulated,
+        "cells": {r["key"]: r["digest"] for r in done},
+        "tables": tables,
+        "engine": engine,
+        "notes": [SIMULATED] if simulated else [],
+    }
+
+
+def _row(dataset: str, records: list[dict[str, Any]], simulated: bool) -> dict[str, Any]:
+    first = records[0]["result"]
+    values: dict[str, dict[str, Any]] = {}
+    for horizon in sorted({r["horizon"] for r in records}):
+        at = [r for r in records if r["horizon"] == horizon]
+        values[str(horizon)] = {m: _interval(at, m) for m in METRICS}
+    seeds = sorted({r["seed"] for r in records if r["seed"] is not None})
+    n_sampling = len(first["seeds"])
+    over = (
+        f"training seeds {seeds}, each the mean of {n_sampling} sampling seeds"
+        if seeds
+        else f"{n_sampling} sampling seeds (no training)"
+    )
+    paper = {} if simulated else published(dataset, first["method"])
+    return {
+        "name": records[0]["name"],
+        "method": first["method"],
+        "gt_ends": first["gt_ends"],
+        "select": records[0]["select"],
+        "recipe": records[0]["recipe"],
+        "sampler": first["sampler"],
+        "interval_over": over,
+        "values": values,
+        "paper": {str(t): v for t, v in paper.items()},
+    }
+
+
+def _interval(records: list[dict[str, Any]], metric: str) -> dict[str, Any]:
+    if records[0]["seed"] is None:  # a baseline: its own interval over sampling seeds
+        iv = records[0]["result"]["metrics"][metric]
+        return {"mean": iv["mean"], "half_width": iv["half_width"], "n": iv["n_seeds"]}
+    interval = mean_interval([r["result"]["metrics"][metric]["mean"] for r in records])
+    half = None if interval.n == 1 else interval.half_width
+    return {"mean": interval.mean, "half_width": half, "n": interval.n}
+
+
+def spec_digest(cells: list[Any]) -> str:
+    """One digest of every cell's config digest (the store left out): it changes with any
+    setting the spec or the code decides, so a stale README table fails its test."""
+    keys = sorted(f"{c.key}:{c.config_digest}" for c in cells)
+    return hashlib.sha256("\n".join(keys).encode()).hexdigest()
+
+
+def _fmt(v: dict[str, Any] | None) -> str:
+    if v is None:
+        return "-"
+    return f"{v['mean']:.1f}" + ("" if v["half_width"] is None else f" ± {v['half_width']:.1f}")
+
+
+def render_tables(tables: dict[str, Any], heading: str = "##") -> str:
+    """Markdown of ``tables.json``: one table per dataset, ours then the paper's columns."""
+    lines = []
+    for table in tables["tables"]:
+        cols = [(t, m) for t in table["horizons"] for m in table["metrics"][str(t)]]
+        paper = any(row["paper"] for row in table["rows"])
+        head = [f"{METRIC_NAMES[m]} T={t}" for t, m in cols]
+        head += [f"paper: {METRIC_NAMES[m]} T={t}" for t, m in cols] if paper else []
+        lines += [f"{heading} {table['title']}", "",
+                  "| method | GT a1/aT | selection | " + " | ".join(head) + " | interval over |",
+                  "|---|---|---|" + "---:|" * len(head) + "---|"]  # fmt: skip
+        for row in table["rows"]:
+            ours = [_fmt(row["values"].get(str(t), {}).get(m)) for t, m in cols]
+            theirs = [str(row["paper"].get(str(t), {}).get(m, "-")) for t, m in cols]
+            cells = [row["method"], "yes" if row["gt_ends"] else "no", row["select"], *ours]
+            lines.append(
+                "| " + " | ".join(cells + (theirs if paper else []) + [row["interval_over"]]) + " |"
+            )
+        lines.append("")
+    lines += [*tables["notes"], ""] if tables["notes"] else []
+    return "\n".join(lines)
+
+
+def render_readme(tables: dict[str, Any]) -> str:
+    """The README's results section body: the tables, between the markers the test reads."""
+    return "\n".join([README_BEGIN, "", render_tables(tables, "####").rstrip(), "", README_END])
+
+
+def write_report(tables: dict[str, Any], out: Path) -> list[Path]:
+    """``tables.json``, ``tables.md`` and ``plots/sr_per_horizon_<dataset>.png`` under ``out``."""
+    (out / "plots").mkdir(parents=True, exist_ok=True)
+    (out / "tables.json").write_text(json.dumps(tables, indent=2) + "\n")
+    (out / "tables.md").write_text(render_tables(tables))
+    paths = [out / "tables.json", out / "tables.md"]
+    for table in tables["tables"]:
+        paths.append(out / "plots" / f"sr_per_horizon_{table['dataset']}.png")
+        _plot(table, paths[-1])
+    return paths
+
+
+def _plot(table: dict[str, Any], path: Path) -> None:
+    """SR against T, one line per method, error bars = the row's 95 % interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for row in table["rows"]:
+        ts = [t for t in table["horizons"] if str(t) in row["values"]]
+        srs = [row["values"][str(t)]["sr"] for t in ts]
+        err = [v["half_width"] or 0.0 for v in srs]
+        label = row["method"] + (" (GT ends)" if row["gt_ends"] else "")
+        ax.errorbar(ts, [v["mean"] for v in srs], yerr=err, marker="o", capsize=4, label=label)
+    ax.set_xticks(table["horizons"])
+    ax.set(xlabel="horizon T", ylabel="SR (%)", title=table["title"])
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
