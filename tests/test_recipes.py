@@ -187,3 +187,32 @@ def test_select_is_recorded_and_reads_the_test_split_only_under_test_peer(
     assert summary["splits"]["val_source"] == "test (test-peer)"
     assert summary["splits"]["val_subset"] == 40  # the store's one test video: 40 windows
     assert set(summary["best"]) == {"test_sr", "test_macc", "step"}
+
+
+@pytest.mark.parametrize(
+    ("method", "dataset", "horizon", "expected"),
+    [  # PEERS.md section 2: (N, lr, warm-up, halving period, steps, U-Net width and levels)
+        ("actiondiffusion", "crosstask", 3, (200, 5e-4, 4000, 6000, 24000, 512, (1, 2, 4))),
+        ("actiondiffusion", "coin", 3, (200, 1e-5, 4000, 10000, 160000, 512, (1, 2, 4))),
+        ("actiondiffusion", "niv", 3, (50, 1e-4, 4500, 6000, 6500, 256, (1, 2, 4, 8))),
+        ("actiondiffusion", "niv", 4, (50, 3e-4, 4500, 6000, 6500, 256, (1, 2, 4, 8))),
+        ("kepp", "crosstask", 4, (200, 5e-4, 4000, 6000, 24000, 256, (1, 2, 4))),
+    ],
+)
+def test_the_other_planners_recipes_are_the_peers(method, dataset, horizon, expected):
+    base = {"data": {"dataset": dataset, "horizon": horizon}}
+    config = resolve(method, None, None, base=base).config
+    n, lr, warmup, decay, steps, dim, mults = expected
+    unet = config.model.attention_unet if method == "actiondiffusion" else config.model.unet
+    stages = [config.train.diffusion] + ([config.train.step] if method == "kepp" else [])
+    assert config.recipe == f"{method}-{dataset}" and config.model.diffusion.n_steps == n
+    for stage in stages:
+        assert (stage.lr, stage.warmup_steps, stage.decay_every, stage.steps) == (
+            lr,
+            warmup,
+            decay,
+            steps,
+        )
+        assert stage.warmup_start == 0.0
+    assert (unet.dim, unet.dim_mults) == (dim, mults)
+    assert (config.train.grad_clip, config.train.amp) == (0.0, False)
