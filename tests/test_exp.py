@@ -1,0 +1,99 @@
+"""clad-exp on a tiny grid of the toy store: cells, skipping, a changed recipe or store, a dask
+cluster of two workers equal to the sequential run, status with failed cells, the report's
+intervals over training seeds and the selection of every row."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from materialise_helpers import DATASET
+from run_helpers import build_store
+
+from clad.commands.exp import exp
+from clad.experiments.cells import expand
+from clad.experiments.report import run_experiment
+from clad.experiments.spec import load_spec, parse_spec
+
+GRID = f"""
+datasets = ["{DATASET}"]
+horizons = [3, 4]
+training_seeds = [0, 1]
+sampling_seeds = 2
+device = "cpu"
+[methods.clad]
+preset = "tiny"
+[methods.random]
+"""
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory) -> tuple[Path, str, Path]:
+    """The tiny grid (4 CLAD cells, 2 random ones) run once in this process."""
+    tmp = tmp_path_factory.mktemp("exp")
+    store = str(build_store(tmp))
+    spec = tmp / "grid.toml"
+    spec.write_text(GRID)
+    out = tmp / "seq"
+    run_experiment(str(spec), store, str(out), say=lambda _: None, threads=1)
+    return spec, store, out
+
+
+def test_the_report_gives_intervals_over_training_seeds_and_the_selection(grid):
+    _, _, out = grid
+    tables = json.loads((out / "tables.json").read_text())
+    (table,) = tables["tables"]
+    clad, random = table["rows"]
+    assert clad["method"] == "CLAD" and clad["select"] == "val" and not clad["gt_ends"]
+    assert clad["interval_over"] == "training seeds [0, 1], each the mean of 2 sampling seeds"
+    assert clad["values"]["3"]["sr"]["n"] == 2 and clad["values"]["4"]["sr"]["half_width"] >= 0
+    assert random["interval_over"] == "2 sampling seeds (no training)" and random["gt_ends"]
+    assert clad["paper"] == {} and random["paper"] == {}  # the toy dataset is in no paper table
+    md = (out / "tables.md").read_text()
+    assert "| CLAD | no | val |" in md and (out / f"plots/sr_per_horizon_{DATASET}.png").is_file()
+
+
+def test_a_second_run_trains_nothing_and_a_changed_recipe_is_a_new_cell(grid, tmp_path):
+    spec, store, out = grid
+    before = (out / "tables.json").read_text()
+    lines: list[str] = []
+    run_experiment(str(spec), store, str(out), say=lines.append, threads=1)
+    assert "6 cells: 6 done, 0 to run" in lines and (out / "tables.json").read_text() == before
+    changed = parse_spec(
+        GRID.replace('preset = "tiny"', 'preset = "tiny"\nset = ["train.diffusion.lr=2e-3"]'), "g"
+    )
+    old, new = expand(load_spec(str(spec)), store), expand(changed, store)
+    for a, b in zip(old, new, strict=True):  # the random cells unchanged, CLAD's new
+        assert (a.digest == b.digest) == ("random" in a.key)
+    other = expand(load_spec(str(spec)), store, windows_of=lambda *_: "another store")
+    assert all(a.digest != b.digest for a, b in zip(old, other, strict=True))
+    result = CliRunner().invoke(exp, ["status", "--out", str(out)])
+    assert result.exit_code == 0 and result.output.count("done") == 6
+
+
+def test_a_dask_cluster_of_two_workers_equals_the_sequential_run(grid, tmp_path):
+    from distributed import LocalCluster
+
+    spec, store, out = grid
+    with LocalCluster(n_workers=2, threads_per_worker=1, resources={"GPU": 1}) as cluster:
+        run_experiment(str(spec), store, str(tmp_path / "dask"), scheduler="distributed",
+                       address=cluster.scheduler_address, say=lambda _: None, threads=1)  # fmt: skip
+    ours = json.loads((tmp_path / "dask" / "tables.json").read_text())
+    assert ours["tables"] == json.loads((out / "tables.json").read_text())["tables"]
+
+
+def test_a_failed_cell_is_listed_with_its_error_line(grid, tmp_path):
+    spec, store, _ = grid
+    bad = tmp_path / "bad.toml"
+    bad.write_text(GRID.replace("training_seeds = [0, 1]", "training_seeds = [0]").replace(
+        'preset = "tiny"', 'preset = "tiny"\nset = ["train.diffusion.lr=1e30"]'))  # fmt: skip
+    out = tmp_path / "bad"
+    run_experiment(str(bad), store, str(out), say=lambda _: None, threads=1)
+    result = CliRunner().invoke(exp, ["status", "--out", str(out)])
+    assert result.exit_code == 0
+    lines = result.output.splitlines()
+    assert sum(line.startswith("done") for line in lines) == 2  # random
+    failed = [line for line in lines if line.startswith("failed")]
+    assert len(failed) == 2 and all("FloatingPointError" in line for line in failed)
