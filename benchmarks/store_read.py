@@ -6,8 +6,11 @@ Simulated S3D-format files (pickled dicts with ``frames_features`` [n, 512] floa
 ``--seconds``; 2750 x 300 s is about 1.7 GB) and CrossTask-like tables (18 tasks, 105 actions,
 4-12 steps per video). One run measures:
 
-- ``features import`` (hash, check, write) with ``--workers`` processes, then the windows and
-  materialise stages (pdpp, T=3);
+- ``features import`` (hash, check, write) with ``--workers`` processes against a raw copy of
+  the same files (each file's bytes read and appended to one file, one process): the floor no
+  import can beat, since every byte must be read and written once, here with no parsing, no
+  checks, no hashing and no shard layout. ``--repeat`` rounds alternate the two (median each;
+  the ratio is of the medians), then the windows and materialise stages (pdpp, T=3);
 - random batches of 256 windows (o_s, o_g: 2 x 3 x 512 floats each) from
   the PDPP-style loader (``np.load`` of one pickled per-video file per window, then slice),
   the raw concatenated ``features`` array in the store (one ``oindex`` read per batch),
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import statistics
 import tempfile
@@ -62,6 +66,7 @@ class BenchConfig:
     batches: int = 50  # batches timed for the other paths
     seed: int = 0
     torch_threads: int = 0  # intra-op threads (0: torch's default; the reader must not care)
+    reads: int = 1  # 0: the import rows only (no windows, no read paths)
 
 
 # -- the corpus ----------------------------------------------------------------------------
@@ -205,6 +210,85 @@ def epoch_rate(ws, indices: np.ndarray, repeat: int, shuffle: bool) -> float:
     return n / statistics.median(times)
 
 
+# -- the import ----------------------------------------------------------------------------
+def raw_copy(paths: list[Path], out: Path) -> tuple[float, float]:
+    """Seconds and CPU seconds to read every feature file and append its bytes to ``out``."""
+    start, cpu = time.perf_counter(), _cpu()
+    with open(out, "wb") as f:
+        for path in paths:
+            f.write(path.read_bytes())
+    elapsed = time.perf_counter() - start, _cpu() - cpu
+    out.unlink()
+    return elapsed
+
+
+def _cpu() -> float:
+    """User + system seconds of this process and its finished children (the import's workers)."""
+    own, children = (
+        resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+    )
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+@dataclass(frozen=True)
+class ImportTimes:
+    raw: list[tuple[float, float]]  # (seconds, CPU seconds) per raw copy
+    imports: list[tuple[float, float]]  # the same per ``features import`` into a fresh store
+    frames: int
+
+
+def time_imports(config: BenchConfig, work: Path, base: Store, paths: list[Path]):
+    """Alternate raw copies and imports (each into a copy of ``base``); the last store stays.
+
+    Each timed path starts right after the previous one's 1.7 GB was deleted, and an untimed raw
+    copy goes first: on this project's VMs, writing 1.7 GB took 0.4 s of kernel time right
+    after 1.7 GB was deleted and 3.9-4.4 s on memory the guest had not touched for seconds (or
+    ever), so whichever path ran first would otherwise pay that alone. CPU seconds (this
+    process and its workers) are printed beside the wall time: on 2 cores shared with other
+    jobs they vary less.
+    """
+    sched = SchedulerConfig("processes", workers=config.workers)
+    source = work / "processed_data"
+    raw_copy(paths, work / "raw.bin")
+    raw, imports, store = [], [], None
+    for round_ in range(config.repeat):
+        if store is not None:
+            shutil.rmtree(store.root)
+        store = Store(work / f"store_{round_}.zarr")
+        shutil.copytree(base.root, store.root)
+        raw.append(raw_copy(paths, work / "raw.bin"))
+        t0, cpu = time.perf_counter(), _cpu()
+        imported = import_features(
+            store, ImportConfig(DATASET, source, chunk_frames=config.chunk_frames, scheduler=sched)
+        )
+        imports.append((time.perf_counter() - t0, _cpu() - cpu))
+    return store, ImportTimes(raw, imports, imported.total_frames)
+
+
+def _print_imports(config: BenchConfig, times: ImportTimes, size_gb: float) -> None:
+    raw = statistics.median(t for t, _ in times.raw)
+    raw_cpu = statistics.median(c for _, c in times.raw)
+    print(
+        f"\n{times.frames} frames, {size_gb:.2f} GB; medians of {config.repeat}; "
+        f"load {os.getloadavg()[0]:.1f}"
+    )
+    head = f"{'s':>6s} {'GB/s':>5s} {'x raw':>5s} {'CPU s':>6s} {'x raw':>5s}"
+    print(f"{'import path':40s} {head}  runs (s)")
+    for name, runs in (
+        ("raw copy: read files, write one file", times.raw),
+        (f"features import, {config.workers} processes", times.imports),
+    ):
+        value, cpu = statistics.median(t for t, _ in runs), statistics.median(c for _, c in runs)
+        every = " ".join(f"{t:.2f}" for t, _ in runs)
+        print(
+            f"{name:40s} {value:6.2f} {size_gb / value:5.2f} {value / raw:5.2f} {cpu:6.2f} "
+            f"{cpu / raw_cpu:5.2f}  {every}"
+        )
+    imported = statistics.median(t for t, _ in times.imports)
+    ok = imported <= 3 * raw
+    print(f"{'PASS' if ok else 'FAIL'}  import within 3x of the raw copy: {imported / raw:.2f}x")
+
+
 # -- the run -------------------------------------------------------------------------------
 def run(config: BenchConfig, work: Path) -> None:
     import torch
@@ -220,23 +304,16 @@ def run(config: BenchConfig, work: Path) -> None:
     print(
         f"corpus: {config.videos} files, {size_gb:.2f} GB, written in {time.perf_counter() - t0:.1f} s"
     )
-    sched = SchedulerConfig("processes", workers=config.workers)
-    t0 = time.perf_counter()
-    imported = import_features(
-        store,
-        ImportConfig(
-            DATASET, work / "processed_data", chunk_frames=config.chunk_frames, scheduler=sched
-        ),
-    )
-    import_s = time.perf_counter() - t0
+    store, imports = time_imports(config, work, store, paths)
+    _print_imports(config, imports, size_gb)
+    if not config.reads:
+        return
+    import_s = statistics.median(t for t, _ in imports.imports)
     t0 = time.perf_counter()
     build_windows(store, WindowsConfig(DATASET, "pdpp", 3))
     materialise_windows(store, DATASET, "pdpp", 3)
     windows_s = time.perf_counter() - t0
-    print(
-        f"import: {imported.total_frames} frames in {import_s:.1f} s ({config.workers} processes); "
-        f"windows + materialise: {windows_s:.1f} s"
-    )
+    print(f"windows + materialise: {windows_s:.1f} s")
 
     frames = window_frames(store, paths)
     n = len(frames.files)
