@@ -17,12 +17,13 @@ import clad.train
 from clad import planners
 from clad.action_noise import scale_embeddings
 from clad.checkpoint import RunMeta, build_planner, load_checkpoint
-from clad.config import ConfigError, DataDims, SamplerSpec, build_config
+from clad.config import ActionDiffusionConfig, ConfigError, DataDims, SamplerSpec, build_config
 from clad.data import WindowStore
 from clad.evaluate import EvalConfig, evaluate
 from clad.plan import Planner as PlanRunner
 from clad.planners.actiondiffusion import ActionDiffusionPlanner
 from clad.planners.base import PlanInputs
+from clad.resolve import resolve
 from clad.train import train
 
 CROSSTASK = DataDims(n_tasks=18, n_actions=105, obs_dim=1536, text_dim=512, horizon=3)
@@ -57,6 +58,35 @@ def test_method_and_preset_imply_each_other():
     assert planners.run_config(None, "actiondiffusion") == config
     assert config.model.diffusion.ddim_spacing == "uniform" and config.train.grad_clip == 0
     assert config.train.diffusion.warmup_start == 0 and config.model.diffusion.sampler == "ddpm"
+
+
+# its code per dataset (train.sh, model/helpers.py, main_distributed_act.py; PEERS.md section 2):
+# N, lr, warm-up, halving period, steps, U-Net widths, the noise's placement, validation period
+ITS_CODE = {
+    ("crosstask", 3): (200, 5e-4, 4000, 6000, 24000, (512, (1, 2, 4)), "subsample", 1000),
+    ("coin", 3): (200, 1e-5, 4000, 10000, 160000, (512, (1, 2, 4)), "slice", 1000),
+    ("niv", 3): (50, 1e-4, 4500, 6000, 6500, (256, (1, 2, 4, 8)), "subsample", 250),
+    ("niv", 4): (50, 3e-4, 4500, 6000, 6500, (256, (1, 2, 4, 8)), "subsample", 250),
+}
+
+
+@pytest.mark.parametrize(("dataset", "horizon"), list(ITS_CODE))
+def test_its_recipe_per_dataset_is_its_codes(dataset, horizon):
+    base = {"data": {"dataset": dataset, "horizon": horizon}}
+    config = resolve("actiondiffusion", None, base=base).config
+    n, lr, warmup, decay, steps, widths, placement, every = ITS_CODE[dataset, horizon]
+    stage, model = config.train.diffusion, config.model
+    assert config.recipe == f"actiondiffusion-{dataset}" and model.diffusion.n_steps == n
+    assert (stage.lr, stage.warmup_steps, stage.decay_every, stage.steps) == (
+        lr,
+        warmup,
+        decay,
+        steps,
+    )
+    assert (model.attention_unet.dim, model.attention_unet.dim_mults) == widths
+    assert model.actiondiffusion == ActionDiffusionConfig("multi_add", placement)
+    assert (config.train.eval_every, config.train.grad_clip, stage.warmup_start) == (every, 0, 0)
+    assert (model.diffusion.ddim_spacing, model.diffusion.sampler) == ("uniform", "ddpm")
 
 
 @pytest.mark.parametrize("horizon", [3, 4, 5, 6])
