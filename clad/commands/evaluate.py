@@ -68,9 +68,10 @@ def evaluate(
     """Evaluate runs on the test split beside random and nearest-neighbour baselines.
 
     Every metric (SR, mAcc, mSIoU, the peers' batch mIoU, first/last-step accuracy) is the mean
-    over sampling seeds with a 95 % t-interval. Baselines (PDPP runs, random, nearest
-    neighbour) get the ground-truth first and last actions unless --no-gt-ends; CLAD never
-    does. Writes OUT/report.md, OUT/report.json and OUT/plots/*.png.
+    over sampling seeds with a 95 % t-interval. Baselines (PDPP, ActionDiffusion and KEPP runs,
+    random, nearest neighbour) get the ground-truth first and last actions unless --no-gt-ends,
+    and their rows say so; CLAD never does. Writes OUT/report.md, OUT/report.json and
+    OUT/plots/*.png.
 
     \b
     Example:
