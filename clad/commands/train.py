@@ -37,14 +37,16 @@ if TYPE_CHECKING:
     "--method",
     type=click.Choice(tuple(PLANNERS)),
     default=None,
-    help="The planner [default: the preset's: pdpp for --preset pdpp, else clad].",
+    help="The planner [default: the preset's: the method a method-named preset (pdpp, kepp, "
+    "actiondiffusion, ...) is for, else clad].",
 )
 @click.option(
     "--preset",
     type=click.Choice(PRESET_NAMES),
     default=None,
-    help="Sizes. paper: the paper's; small: minutes on a CPU; tiny: tests; pdpp: PDPP's "
-    "paper sizes [default: the method's: pdpp for --method pdpp, else paper].",
+    help="Sizes. paper: the paper's; small: minutes on a CPU; tiny: tests; a method's name "
+    "(pdpp, kepp, actiondiffusion, ...): its paper sizes [default: the method's own: pdpp for "
+    "--method pdpp, ..., paper for clad].",
 )
 @click.option(
     "--recipe",
