@@ -163,6 +163,7 @@ def train(
       clad-train --store features.zarr --dataset crosstask --setting kepp --T 3 --preset paper
       clad-train --dataset sim --preset small --set train.diffusion.steps=500 --device cpu
       clad-train --dataset sim --preset small --method pdpp  # the PDPP baseline
+      clad-train --dataset sim --preset small --method actiondiffusion  # ActionDiffusion
       clad-train --dataset niv --method pdpp --dry-run  # the pdpp-niv recipe, resolved
       clad-train --dataset sim --preset small --set model.vae.inputs=visual    # ablation
       clad-train --dataset sim --preset small --set model.vae.inputs=language  # ablation
