@@ -81,8 +81,8 @@ def _cell(spec, m, dataset, horizon, seed, store, windows, config) -> Cell:
         "device": spec.device,
     }
     # the store's URL is not in the digest: a moved store with the same windows is the same cell
-    content = {"method": asdict(m), "config": _portable(config), "evaluation": evaluation}
-    content |= {"cell": [dataset, spec.setting, horizon, seed]}
+    content: dict[str, Any] = {"method": asdict(m), "config": _portable(config)}
+    content |= {"evaluation": evaluation, "cell": [dataset, spec.setting, horizon, seed]}
     config_digest = _sha(content)
     digest = _sha({**content, "windows": windows})
     key = f"{dataset}_{spec.setting}_T{horizon}_{m.name}" + ("" if seed is None else f"_s{seed}")
