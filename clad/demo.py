@@ -112,6 +112,7 @@ def build_store(
     _text(store, sim.text_file, say)
     banner(5, total, f"windows ({SETTING}, T = {', '.join(map(str, HORIZONS))})", say)
     counts = {h: _windows(store, h, say) for h in HORIZONS}
+    _transitions(store, say)
     return sim.release_dir, store_url, counts
 
 
@@ -184,6 +185,14 @@ def _text(store, embeddings: Path, say: Callable[[str], None]) -> None:
     config = TextConfig(dataset=DATASET, encoder="import", name=TEXT_NAME, embeddings=embeddings)
     result = embed_actions(store, config)
     say(f"text/{result.name}: {result.n_actions} actions x {result.dim}")
+
+
+def _transitions(store, say: Callable[[str], None]) -> None:
+    """The train videos' action pairs (KEPP's graph), as ``clad-data windows`` builds them."""
+    from pipeline.stages.transitions import build_transitions
+
+    done = build_transitions(store, DATASET)
+    say(f"transitions: {done.n_pairs} pairs, {done.n_self_loops} self-loops")
 
 
 def _windows(store, horizon: int, say: Callable[[str], None]) -> int:
