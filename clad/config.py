@@ -101,6 +101,30 @@ class DiffusionConfig:
 
 
 @dataclass(frozen=True)
+class SchemaConfig:
+    """SCHEMA's networks (``clad.schema_net``), at its scripts' sizes for every dataset."""
+
+    states: str = "sim"  # the store's states/<name>: the description features it reads
+    d_model: int = 128  # its embed_dim
+    heads: int = 32  # its attn_heads (head width 4 at d 128)
+    layers: int = 2  # per decoder
+    mlp_ratio: int = 2
+    dropout: float = 0.2  # decoders, classifier and task head
+    encoder_dropout: float = 0.4  # on the state encoder's inputs
+    state_task: bool = True  # task logits in the state decoder's queries (NIV's script: false)
+    state_decode_weight: float = 0.1  # of the state-decoding MSE in the total loss
+
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "d_model", "heads", "layers", "mlp_ratio")
+        _require(self.d_model % self.heads == 0, "heads", f"must divide d_model {self.d_model}")
+        _require(self.d_model % 2 == 0, "d_model", "must be even (sinusoidal positions)")
+        for name in ("dropout", "encoder_dropout"):
+            value = getattr(self, name)
+            _require(0 <= value < 1, name, f"must be in [0, 1), got {value!r}")
+        _at_least(self, 0, "state_decode_weight")
+
+
+@dataclass(frozen=True)
 class KeppConfig:
     """KEPP's plan model (``clad.planners.kepp``); its step model weighs its ends by
     ``diffusion.end_action_weight`` (10, PDPP's), both use ``unet`` and ``diffusion``."""
@@ -160,6 +184,7 @@ class ModelConfig:
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     kepp: KeppConfig = field(default_factory=KeppConfig)
+    schema: SchemaConfig = field(default_factory=SchemaConfig)
     attention_unet: AttentionUNetConfig = field(default_factory=AttentionUNetConfig)
     actiondiffusion: ActionDiffusionConfig = field(default_factory=ActionDiffusionConfig)
 
@@ -194,6 +219,38 @@ class StageConfig:
 
 
 @dataclass(frozen=True)
+class EpochStageConfig:
+    """A stage counted in epochs of the run's train windows, with a step decay per epochs
+    (SCHEMA's AdamW + StepLR, its CrossTask script; COIN 5e-3, NIV 3e-3). Steps per epoch are
+    ceil(train windows / batch_size), as its loader without drop_last has them."""
+
+    epochs: int = 500
+    lr: float = 4e-3
+    weight_decay: float = 0.01  # AdamW's default: its --weight_decay never reaches the optimiser
+    decay_epochs: int = 40  # its StepLR step_size
+    decay_gamma: float = 0.65
+
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "epochs", "decay_epochs")
+        _at_least(self, 0, "weight_decay")
+        _require(self.lr > 0, "lr", f"must be > 0, got {self.lr!r}")
+        _require(
+            0 < self.decay_gamma <= 1, "decay_gamma", f"must be in (0, 1], got {self.decay_gamma!r}"
+        )
+
+    def stage(self, steps_per_epoch: int) -> StageConfig:
+        """The same schedule in optimiser steps: no warm-up, x gamma every decay_epochs."""
+        return StageConfig(
+            steps=self.epochs * steps_per_epoch,
+            lr=self.lr,
+            weight_decay=self.weight_decay,
+            warmup_steps=0,
+            decay_every=self.decay_epochs * steps_per_epoch,
+            decay_gamma=self.decay_gamma,
+        )
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     batch_size: int = 256  # global batch, split over DDP ranks
     vae: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, lr=1e-3))
@@ -205,6 +262,7 @@ class TrainConfig:
     step: StageConfig = field(
         default_factory=lambda: StageConfig(steps=24000, warmup_steps=2000, decay_every=8000)
     )
+    schema: EpochStageConfig = field(default_factory=EpochStageConfig)  # SCHEMA's one stage
     grad_clip: float = 1.0
     ema_decay: float = 0.995
     ema_every: int = 10
@@ -295,6 +353,8 @@ class DataDims:
     obs_dim: int  # O = M * D
     text_dim: int  # Dt
     horizon: int  # T
+    m_frames: int = 3  # M frames per observation (checkpoints before this field: layout's 3)
+    states_dim: int = 0  # Dd of the state descriptions a planner reads (SCHEMA), 0: none
 
 
 def _require(ok: bool, name: str, problem: str) -> None:
@@ -352,10 +412,12 @@ def _tiny() -> RunConfig:
             vae=VAEConfig(hidden=32, latent=8),
             classifier=ClassifierConfig(hidden=16, wide=32),
             diffusion=DiffusionConfig(n_steps=20, sample_steps=4),
+            schema=SchemaConfig(d_model=16, heads=4, layers=1),
             attention_unet=AttentionUNetConfig(dim=16, dim_mults=(1, 2), n_groups=8),
         ),
         train=TrainConfig(
             batch_size=8,
+            schema=EpochStageConfig(epochs=2, decay_epochs=1),
             vae=stage,
             classifier=stage,
             diffusion=replace(stage, steps=6),
@@ -375,6 +437,15 @@ def _pdpp() -> RunConfig:
     paper = RunConfig()
     model = replace(paper.model, unet=UNetConfig(dim=256, dim_mults=(1, 2, 4), updown_kernel=2))
     return replace(paper, method="pdpp", preset="pdpp", model=model)
+
+
+def _schema() -> RunConfig:
+    """SCHEMA as its scripts train it (PEERS.md section 2): AdamW lr 4e-3 (CrossTask; COIN 5e-3,
+    NIV 3e-3 with model.schema.state_task = false), x0.65 every 40 epochs, 500 epochs of batch
+    256, seed 3407, fp32, no gradient clipping, no EMA; validated every 500 steps."""
+    paper = RunConfig()
+    train = replace(paper.train, grad_clip=0.0, amp=False, seed=3407, eval_every=500)
+    return replace(paper, method="schema", preset="schema", train=train)
 
 
 def _kepp() -> RunConfig:
@@ -409,6 +480,7 @@ PRESETS = {
     "small": _small,
     "pdpp": _pdpp,
     "kepp": _kepp,
+    "schema": _schema,
     "actiondiffusion": _actiondiffusion,
     "paper": RunConfig,
 }

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from schemas import SPLITS, StoreError, layout
+from schemas import SPLITS, StoreError, layout, stages
 from schemas.groups import WindowsAttrs
 from schemas.reader import StoreReader
 from schemas.stages import materialise_stage
@@ -216,6 +216,31 @@ class WindowStore:
         if name not in SPLITS:
             raise ValueError(f"unknown split {name!r}: expected one of {', '.join(SPLITS)}")
         return np.flatnonzero(self.labels.split == SPLITS.index(name)).astype(np.int64)
+
+    def transitions(self) -> np.ndarray:
+        """int64 [A, A]: how often action b directly follows a in the train videos (the
+        ``transitions`` stage; refused when missing or built on an older ingest)."""
+        command = f"clad-data transitions --dataset {self.dataset}"
+        self.reader.require_fresh(self.dataset, stages.TRANSITIONS, command)
+        table = self.reader.read_table(self.dataset, "transitions").to_pydict()
+        counts = np.zeros((self.meta.n_actions, self.meta.n_actions), np.int64)
+        np.add.at(counts, (table["from_action"], table["to_action"]), table["count"])
+        return counts
+
+    def states(self, name: str) -> np.ndarray:
+        """float32 [A, 6, Dd]: ``states/<name>``, each action's 3 "before" and 3 "after"
+        description features (the ``states:<name>`` stage, current with the ingest)."""
+        command = f"clad-data states --dataset {self.dataset} --name {name} --from ..."
+        self.reader.require_fresh(self.dataset, stages.states_stage(name), command)
+        array = np.asarray(self.reader.read_array(self.dataset, layout.states_array(name))[:])
+        want = (self.meta.n_actions, layout.STATE_ROWS)
+        if array.ndim != 3 or array.shape[:2] != want or not np.isfinite(array).all():
+            raise StoreError(
+                self.reader.path(self.dataset, layout.states_array(name)),
+                f"shape {list(array.shape)}: expected finite [{want[0]}, {want[1]}, Dd]",
+                "states",
+            )
+        return array.astype(np.float32)
 
     def video_ids(self) -> np.ndarray:
         """The video of every window (to carve a validation split by video)."""

@@ -157,22 +157,34 @@ class EvalWindows:
 def model_plans(
     run: ModelRun, windows: EvalWindows, config: EvalConfig, device: str
 ) -> dict[int, np.ndarray]:
-    """Plans int64 [N, T] per seed: one sampling pass of the planner per seed.
+    """Plans int64 [N, T] per seed: one sampling pass of the planner per seed."""
+    return labelled_plans(run, windows, config, device)[""]
+
+
+def labelled_plans(
+    run: ModelRun, windows: EvalWindows, config: EvalConfig, device: str
+) -> dict[str, dict[int, np.ndarray]]:
+    """Plans int64 [N, T] per label and seed: "" the planner's, then its ``variants``.
 
     Each seed has one generator for the whole pass (never re-seeded per batch), so a seed's
     plans depend only on the window order and the batch size.
     """
     planner, spec = run.loaded.planner, config.sampler
     generators = {s: torch.Generator(device=device).manual_seed(s) for s in range(config.seeds)}
-    plans: dict[int, list[np.ndarray]] = {s: [] for s in generators}
+    plans: dict[str, dict[int, list[np.ndarray]]] = {}
     starts = range(0, len(windows), config.batch_size)
     for lo in tqdm(starts, desc=f"{run.method} T={run.horizon}", leave=False):
         part = slice(lo, lo + config.batch_size)
         inputs = PlanInputs(windows.batch.obs[part].to(device), windows.batch.text[part].to(device))
         for seed, generator in generators.items():
             sample = planner.sample(inputs, spec, generator)
-            plans[seed].append(sample.actions.cpu().numpy().astype(np.int64))
-    return {seed: np.concatenate(parts) for seed, parts in plans.items()}
+            for label, actions in {"": sample.actions, **sample.variants}.items():
+                parts = plans.setdefault(label, {}).setdefault(seed, [])
+                parts.append(actions.cpu().numpy().astype(np.int64))
+    return {
+        label: {seed: np.concatenate(parts) for seed, parts in seeds.items()}
+        for label, seeds in plans.items()
+    }
 
 
 def nearest_neighbour_plans(windows: EvalWindows, config: EvalConfig) -> np.ndarray:
@@ -212,18 +224,21 @@ def _summarize(method: str, plans, windows: EvalWindows, config: EvalConfig, **k
     )
 
 
-def run_result(
+def run_results(
     run: ModelRun, windows: EvalWindows, config: EvalConfig, device: str
-) -> MethodResult:
-    """A model's plans per seed, the GT ends applied when it is a baseline (PDPP)."""
-    plans = model_plans(run, windows, config, device)
+) -> list[MethodResult]:
+    """A model's row, then one per variant of its plans ("SCHEMA (argmax)"), from its plans
+    per seed, the GT ends applied when it is a baseline (PDPP)."""
     gt_ends = config.gt_ends and run.is_baseline
-    if gt_ends:
-        plans = {s: with_gt_ends(p, windows.actions) for s, p in plans.items()}
     sampler = run.loaded.planner.sampler_label(config.sampler)
-    return _summarize(
-        run.method, plans, windows, config, gt_ends=gt_ends, sampler=sampler, run=str(run.run_dir)
-    )
+    rows = []
+    for label, plans in labelled_plans(run, windows, config, device).items():
+        if gt_ends:
+            plans = {s: with_gt_ends(p, windows.actions) for s, p in plans.items()}
+        method = f"{run.method} ({label})" if label else run.method
+        common = dict(gt_ends=gt_ends, sampler=label or sampler, run=str(run.run_dir))
+        rows.append(_summarize(method, plans, windows, config, **common))
+    return rows
 
 
 def _check_fits(run: ModelRun, windows: EvalWindows) -> list[str]:
@@ -261,8 +276,10 @@ def evaluate(config: EvalConfig, report: Callable[[str], None] = print) -> EvalR
         notes += [f"T={horizon} windows are stale: {link}." for link in windows.store.stale]
         for run in (r for r in runs if r.horizon == horizon):
             notes += _check_fits(run, windows)
-            results.append(run_result(run, windows, config, device))
-            report(f"T={horizon} {run.method}: SR {results[-1].metrics['sr'].format()}")
+            rows = run_results(run, windows, config, device)
+            results += rows
+            for row in rows:
+                report(f"T={horizon} {row.method}: SR {row.metrics['sr'].format()}")
         results += baseline_results(windows, config)
     task_names = tuple(windows.store.task_names())
     out = EvalReport(

@@ -28,6 +28,7 @@ RESUMABLE = frozenset(
         "train.vae.steps",
         "train.classifier.steps",
         "train.diffusion.steps",
+        "train.schema.epochs",  # SCHEMA: more epochs, the same StepLR
         "data.store",
         "data.memory_limit_bytes",
         "data.allow_stale",  # the store's staleness is checked again on every start

@@ -52,6 +52,7 @@ def data_dims(ws: WindowStore) -> DataDims:
         obs_dim=int(m.obs_dim),
         text_dim=int(m.text_dim),
         horizon=int(m.horizon),
+        m_frames=int(m.m_frames),
     )
 
 

@@ -39,6 +39,7 @@ from clad.checkpoint import (
 )
 from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, to_dict
 from clad.metrics import mean_accuracy, success_rate
+from clad.planners import planner_class
 from clad.planners.base import Planner, Stage, TrainWindows
 from clad.resolve import text_warnings
 from clad.resume import check_resume, trim_metrics
@@ -133,11 +134,12 @@ def open_run(
     torch.manual_seed(config.train.seed)
     ws = open_windows(config.data)
     splits = select_splits(ws, config.data, config.train)
-    dims, meta = data_dims(ws), RunMeta.from_store(ws)
+    dims = planner_class(config.method).store_dims(config, data_dims(ws), ws)
+    meta = RunMeta.from_store(ws)
     if not config.out_dir:
         raise ConfigError("out_dir: a run needs a directory")
     files = RunDir(Path(config.out_dir))
-    state = _initial_state(config, dims, meta, files, ctx, resume, force_resume)
+    state = _initial_state(config, dims, meta, splits, files, ctx, resume, force_resume)
     if not _restore_rng(state.resume, ctx):  # a fresh run, or another number of ranks
         ddp.seed_everything(config.train.seed + 7919 * ctx.rank + sum(state.progress.values()))
     if ctx.is_main:
@@ -339,6 +341,7 @@ def _initial_state(
     config: RunConfig,
     dims: DataDims,
     meta: RunMeta,
+    splits: TrainSplits,
     files: RunDir,
     ctx: ddp.DistContext,
     resume: bool,
@@ -351,6 +354,7 @@ def _initial_state(
     if not files.last.is_file():
         planner = build_planner(config, dims)
         planner.start_from_store(meta)
+        planner.read_store(splits)
         planner.to(ctx.device)
         return RunState(planner, None, {})
     loaded = load_checkpoint(files.last, map_location=ctx.device, weights="raw")

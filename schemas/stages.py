@@ -19,6 +19,7 @@ TRANSITIONS = "transitions"  # the action-pair counts of the train videos (KEPP'
 TEXT = "text"
 WINDOWS = "windows"
 MATERIALISE = "materialise"
+STATES = "states"  # states:<name> writes states/<name> (SCHEMA's description features)
 
 
 def stage_name(kind: str, subject: str) -> str:
@@ -35,6 +36,11 @@ def split_stage(stage: str) -> tuple[str, str | None]:
 def text_stage(array: str) -> str:
     """The stage that writes ``text/<array>``."""
     return stage_name(TEXT, array)
+
+
+def states_stage(name: str) -> str:
+    """The stage that writes ``states/<name>`` and the table ``state_descriptions_<name>``."""
+    return stage_name(STATES, name)
 
 
 def windows_stage(setting: str, horizon: int) -> str:

@@ -110,8 +110,8 @@ def _reshape_tensor(payload):
         ),
         (lambda p: p.pop("planner"), r"edited.pt \[planner\]: missing from the checkpoint"),
         (
-            lambda p: p["config"].update(method="schema"),
-            r"edited.pt \[config.method\]: method: unknown 'schema' \(one of clad, pdpp",
+            lambda p: p["config"].update(method="nope"),
+            r"edited.pt \[config.method\]: method: unknown 'nope' \(one of clad, pdpp",
         ),
         (
             lambda p: p.update(format_version=1),

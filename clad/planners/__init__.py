@@ -22,6 +22,7 @@ PLANNERS: dict[str, str] = {
     "pdpp": "clad.planners.pdpp:PdppPlanner",
     "actiondiffusion": "clad.planners.actiondiffusion:ActionDiffusionPlanner",
     "kepp": "clad.planners.kepp:KeppPlanner",
+    "schema": "clad.planners.schema:SchemaPlanner",
 }
 
 

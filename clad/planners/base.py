@@ -19,7 +19,8 @@ from clad.config import DataDims, RunConfig, SamplerSpec, StageConfig, TrainConf
 
 if TYPE_CHECKING:
     from clad.checkpoint import RunMeta
-    from clad.data import Batch
+    from clad.data import Batch, WindowStore
+    from clad.splits import TrainSplits
 
 
 class Conditions(Protocol):
@@ -57,6 +58,9 @@ class PlanSample:
     actions: torch.Tensor  # [B, T] int64, argmax of the scores (ties -> lowest index)
     action_scores: torch.Tensor  # [B, T, A]
     task: torch.Tensor | None = None  # [B] int64: the task it planned for (ĉ), when it has one
+    # other plans [B, T] of the same call, by label; clad-eval reports each as a row of its own,
+    # "<method> (<label>)" with <label> as its sampler (SCHEMA: "argmax", without Viterbi)
+    variants: dict[str, torch.Tensor] = field(default_factory=dict)
 
 
 # the module of the stage (or its DDP / torch.compile wrapper) and a batch on its device
@@ -117,8 +121,20 @@ class Planner(nn.Module, ABC):
     def sampler_label(self, sampler: SamplerSpec) -> str:
         """How it sampled, for tables: ``ddim:10``, ``ddpm:200``."""
 
+    @classmethod
+    def store_dims(cls, config: RunConfig, dims: DataDims, ws: WindowStore) -> DataDims:
+        """The sizes a fresh planner is built with: the windows' ``dims``, with those of what
+        the method alone reads (SCHEMA: its descriptions' Dd); checkpoints keep them. A store
+        the method cannot plan on is refused here, in one line."""
+        return dims
+
     def start_from_store(self, meta: RunMeta) -> None:  # noqa: B027 - most planners need nothing
         """Take the store facts a fresh planner needs before training (not when loaded)."""
+
+    def read_store(self, splits: TrainSplits) -> None:  # noqa: B027 - most planners need nothing
+        """Copy into buffers what a fresh planner reads from the store beyond ``RunMeta``
+        (SCHEMA: its descriptions, the train transitions, how many windows train), so that a
+        checkpoint alone rebuilds it; never called on a loaded planner."""
 
     def parameter_summary(self) -> str:
         """One line of parameter counts, printed when training starts."""

@@ -45,17 +45,11 @@ from pipeline.encoders.text.states import (
 from pipeline.files.descriptors import Descriptor, Key, match_key, read_descriptors
 from pipeline.store import StageRecord, Store
 from schemas import InputError, StoreError, layout
-from schemas.stages import INGEST, stage_name
+from schemas.stages import INGEST, states_stage
 from schemas.tables import STATE_DESCRIPTIONS
 
 ENCODERS = ("import", "minilm")
 VOCABULARIES = ("merged", "per-task")
-STATES = "states"  # the stage kind: states:<name> writes states/<name>
-
-
-def states_stage(name: str) -> str:
-    """The stage that writes ``states/<name>`` and ``state_descriptions_<name>``."""
-    return stage_name(STATES, name)
 
 
 @dataclass(frozen=True)

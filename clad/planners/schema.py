@@ -1,0 +1,139 @@
+"""SCHEMA: state changes matter (Niu et al., ICLR 2024), the one non-diffusion baseline.
+
+The networks are ``clad.schema_net``, the losses ``clad.schema_loss``; this module composes them
+with what SCHEMA reads besides the windows, and decodes.
+
+**Observations.** Its code's start and end features are the means of the 512-d frames
+[t-1, t+2) around the first action's start second and the last action's end second (M = 2 in
+its loader). The store's windows hold o_s and o_g as M = 3 consecutive frames concatenated,
+[2, 3·D]; the start state is the mean of o_s's 3 frames and the end state the mean of o_g's.
+In the ``kepp`` setting these are exactly its frames (KEPP's windows are [s-1, s+2) and
+[e-1, e+2)); in the ``pdpp`` setting ([s, s+3) and [e-2, e+1)) they are one second later at
+the start and one earlier at the end.
+
+**From the store** (``read_store``, into buffers, so a checkpoint alone rebuilds the planner):
+the description features ``states/<model.schema.states>`` [A, 6, Dd] (``clad-data states``;
+their Dd is ``dims.states_dim``), the train videos' transition counts (the ``transitions``
+table), row-normalised, and how many windows train (its epochs: ceil(windows / batch) steps).
+
+**Training.** One stage, ``schema``: the four losses, AdamW (weight decay 0.01) with its StepLR
+(×0.65 every 40 epochs), no warm-up, no EMA; the ``schema`` preset turns gradient clipping
+and bf16 off as its code has neither. The action decoder is given the ground-truth task.
+
+**Planning.** The task head's ĉ replaces the task; the action logits' softmax is decoded by
+``clad.viterbi`` with the transitions and a uniform prior (the README's numbers of its
+repository are these). The argmax of the softmax is returned beside it as the variant
+``argmax`` (a row of its own in ``clad-eval``). At evaluation it is a baseline: the paper's
+protocol gives it the ground-truth first and last actions (``gt_ends``). FMB has no state
+descriptions, and the paper leaves SCHEMA out of it: refused.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from functools import partial
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, TrainConfig
+from clad.data import Batch
+from clad.planners.base import (
+    Conditions,
+    Planner,
+    PlanSample,
+    Stage,
+    StageLoss,
+    format_count,
+    parameter_count,
+)
+from clad.schema_loss import schema_losses
+from clad.schema_net import SchemaNet
+from clad.viterbi import row_normalise, viterbi
+
+if TYPE_CHECKING:
+    from clad.data import WindowStore
+    from clad.splits import TrainSplits
+
+GREEDY = "argmax"  # the variant without Viterbi
+
+
+def schema_loss(net: Any, batch: Batch, decode_weight: float) -> StageLoss:
+    out = net(batch.obs, batch.task)
+    losses = schema_losses(out, batch.actions, batch.task, decode_weight)
+    hits = (out.action_logits.argmax(-1) == batch.actions).float().mean()
+    return StageLoss(losses.total, {**losses.parts(), "action_accuracy": hits})
+
+
+class SchemaPlanner(Planner):
+    gt_ends = True
+    default_preset = "schema"
+    transitions: torch.Tensor  # float64 [A, A], row-normalised train transitions
+    train_windows: torch.Tensor  # int64 [], how many windows train (the epoch's length)
+
+    def __init__(self, config: RunConfig, dims: DataDims):
+        super().__init__(config, dims)
+        if dims.horizon < 2:
+            raise ConfigError(f"data.horizon: SCHEMA plans T >= 2 actions, got {dims.horizon}")
+        self.net = SchemaNet(config.model.schema, dims)
+        n = dims.n_actions
+        self.register_buffer("transitions", torch.zeros(n, n, dtype=torch.float64))
+        self.register_buffer("train_windows", torch.zeros((), dtype=torch.int64))
+
+    @property
+    def label(self) -> str:
+        return "SCHEMA"
+
+    @classmethod
+    def store_dims(cls, config: RunConfig, dims: DataDims, ws: WindowStore) -> DataDims:
+        if ws.meta.setting == "fmb":
+            raise ConfigError(
+                "method: schema reads state descriptions, which FMB has not (the paper leaves "
+                "SCHEMA out of FMB)"
+            )
+        states = ws.states(config.model.schema.states)
+        return replace(dims, states_dim=int(states.shape[2]))
+
+    def read_store(self, splits: TrainSplits) -> None:
+        ws = splits.ws
+        states = torch.from_numpy(ws.states(self.config.model.schema.states))
+        self.net.descriptions.copy_(states)
+        self.transitions.copy_(torch.from_numpy(row_normalise(ws.transitions())))
+        self.train_windows.fill_(len(splits.train))
+
+    def stages(self, train: TrainConfig) -> list[Stage]:
+        per_epoch = max(1, math.ceil(int(self.train_windows) / train.batch_size))
+        loss = partial(schema_loss, decode_weight=self.config.model.schema.state_decode_weight)
+        return [Stage("schema", "net", loss, train.schema.stage(per_epoch), validates=True)]
+
+    @torch.no_grad()
+    def sample(
+        self, inputs: Conditions, sampler: SamplerSpec, generator: torch.Generator | None
+    ) -> PlanSample:
+        """Deterministic: Viterbi over the softmax, its argmax as the ``argmax`` variant."""
+        out = self.net(inputs.obs)
+        probs = out.action_logits.float().softmax(-1)  # [B, T, A]
+        transitions = self.transitions.cpu().numpy()
+        plans = viterbi(probs.cpu().numpy().astype(np.float64), transitions)
+        return PlanSample(
+            actions=torch.from_numpy(plans).to(probs.device),
+            action_scores=probs,
+            task=out.task_logits.argmax(-1),
+            variants={GREEDY: probs.argmax(-1)},
+        )
+
+    def sampler_label(self, sampler: SamplerSpec) -> str:
+        return "viterbi"
+
+    def parameter_summary(self) -> str:
+        net = self.net
+        parts = {
+            "state encoder": net.encoder,
+            "task head": net.task_head,
+            "state decoder": net.state_decoder,
+            "action decoder": net.action_decoder,
+        }
+        counts = ", ".join(f"{k} {format_count(parameter_count(m))}" for k, m in parts.items())
+        return f"parameters: SCHEMA {format_count(parameter_count(net))} ({counts})"
