@@ -151,8 +151,8 @@ def dry_run(resolved: Resolved) -> dict[str, Any]:
 
     config = resolved.config
     ws = open_windows(config.data)
-    dims = data_dims(ws)
     cls, built_on = planner_class(config.method), "meta"
+    dims = cls.store_dims(config, data_dims(ws), ws)  # SCHEMA: its descriptions' Dd too
     try:  # the meta device allocates nothing: the paper's 165 M parameters cost no memory
         with torch.device("meta"):
             planner = cls(config, dims)
