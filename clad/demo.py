@@ -113,6 +113,7 @@ def build_store(
     banner(5, total, f"windows ({SETTING}, T = {', '.join(map(str, HORIZONS))})", say)
     counts = {h: _windows(store, h, say) for h in HORIZONS}
     _transitions(store, say)
+    _states(store, sim, say)
     return sim.release_dir, store_url, counts
 
 
@@ -193,6 +194,21 @@ def _transitions(store, say: Callable[[str], None]) -> None:
 
     done = build_transitions(store, DATASET)
     say(f"transitions: {done.n_pairs} pairs, {done.n_self_loops} self-loops")
+
+
+def _states(store, sim, say: Callable[[str], None]) -> None:
+    """The world's before/after state descriptions (SCHEMA reads ``states/sim``)."""
+    from pipeline.stages.states import StatesConfig, import_states
+
+    config = StatesConfig(
+        dataset=DATASET,
+        descriptors=sim.descriptors_file,
+        features=sim.state_features_file,
+        indices=sim.state_indices_file,
+        name=TEXT_NAME,
+    )
+    done = import_states(store, config)
+    say(f"states/{done.name}: {done.n_actions} actions x 6 x {done.dim}")
 
 
 def _windows(store, horizon: int, say: Callable[[str], None]) -> int:
