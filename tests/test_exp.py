@@ -16,6 +16,7 @@ from clad.commands.exp import exp
 from clad.experiments.cells import expand
 from clad.experiments.report import run_experiment
 from clad.experiments.spec import load_spec, parse_spec
+from clad.experiments.tables import README_BEGIN, README_END, render_readme, spec_digest
 
 GRID = f"""
 datasets = ["{DATASET}"]
@@ -27,6 +28,8 @@ device = "cpu"
 preset = "tiny"
 [methods.random]
 """
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -97,3 +100,18 @@ def test_a_failed_cell_is_listed_with_its_error_line(grid, tmp_path):
     assert sum(line.startswith("done") for line in lines) == 2  # random
     failed = [line for line in lines if line.startswith("failed")]
     assert len(failed) == 2 and all("FloatingPointError" in line for line in failed)
+
+
+def test_the_readme_results_are_the_demo_tables():
+    """The README section between the markers is render_readme(demo tables.json), and that
+    tables.json was made by the current demo spec (its config digest, no store needed)."""
+    tables = json.loads((ROOT / "tests/data/demo_tables.json").read_text())
+    readme = (ROOT / "README.md").read_text()
+    assert README_BEGIN in readme and README_END in readme
+    start = readme.index(README_BEGIN)
+    section = readme[start : readme.index(README_END) + len(README_END)]
+    assert section == render_readme(tables)
+    cells = expand(load_spec("demo"), "-", windows_of=lambda *_: "")
+    assert tables["spec"] == "demo" and tables["spec_digest"] == spec_digest(cells)
+    names = {row["method"] for row in tables["tables"][0]["rows"]}
+    assert {"CLAD", "PDPP", "random", "nearest neighbour (cosine)"} <= names
