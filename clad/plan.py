@@ -87,7 +87,7 @@ class TextEmbedder:
         self.stored = stored
         self.index = {d: i for i, d in reversed(list(enumerate(descriptions)))}  # first wins
         self.dataset = dataset
-        self._encoder = None
+        self._encoder: Any = None  # MiniLM, loaded on the first new description
 
     def __call__(self, texts: Sequence[str]) -> np.ndarray:
         return np.stack([self._one(t) for t in texts]).astype(np.float32)
@@ -302,13 +302,13 @@ class Planner:
     def observation(self, value: ObsInput, which: str = "start") -> np.ndarray:
         """float32 [O] from an array, a feature file, M images or one clip."""
         dims = self.loaded.dims
-        paths = [Path(value)] if isinstance(value, str | os.PathLike) else None
-        if not isinstance(value, np.ndarray) and paths is None:
-            paths = [Path(v) for v in value]
-        if paths is None or (len(paths) == 1 and paths[0].suffix.lower() in FEATURE_SUFFIXES):
-            source = value if paths is None else paths[0]
-            obs = load_features(source, self.m_frames, dims.obs_dim)
-            return check_finite(obs, "array" if paths is None else paths[0], which)
+        if isinstance(value, np.ndarray):
+            obs = load_features(value, self.m_frames, dims.obs_dim)
+            return check_finite(obs, "array", which)
+        paths = [Path(value)] if isinstance(value, str | os.PathLike) else [Path(v) for v in value]
+        if len(paths) == 1 and paths[0].suffix.lower() in FEATURE_SUFFIXES:
+            obs = load_features(paths[0], self.m_frames, dims.obs_dim)
+            return check_finite(obs, paths[0], which)
         if self._encoder is None:
             self._encoder = build_encoder(
                 self.visual_encoder, self.encoder_weights, self.device, paths[0]
