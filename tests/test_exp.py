@@ -115,3 +115,26 @@ def test_the_readme_results_are_the_demo_tables():
     assert tables["spec"] == "demo" and tables["spec_digest"] == spec_digest(cells)
     names = {row["method"] for row in tables["tables"][0]["rows"]}
     assert {"CLAD", "PDPP", "random", "nearest neighbour (cosine)"} <= names
+
+
+def _record(name: str, method: str, seed: int, sr: float) -> dict:
+    metric = {"mean": sr, "half_width": 0.0, "n_seeds": 1}
+    result = {"method": method, "gt_ends": True, "sampler": "viterbi", "seeds": [0],
+              "metrics": {m: metric for m in ("sr", "macc", "msiou")}}  # fmt: skip
+    return {"key": f"{name}_s{seed}", "state": "done", "digest": "d", "name": name,
+            "dataset": "crosstask", "setting": "kepp", "horizon": 3, "seed": seed,
+            "select": "val", "recipe": "", "engine": [], "result": result}  # fmt: skip
+
+
+def test_a_planners_variants_are_rows_of_their_own():
+    from clad.experiments.tables import build_tables
+
+    records = [_record("schema", "SCHEMA", s, 30.0 + s) for s in (0, 1)]
+    for seed, record in enumerate(records):
+        record["variants"] = [{**record["result"], "method": "SCHEMA (argmax)",
+                               "metrics": {m: {"mean": 10.0 + seed, "half_width": 0.0,
+                                               "n_seeds": 1} for m in ("sr", "macc", "msiou")}}]  # fmt: skip
+    rows = build_tables("x", True, records, "digest")["tables"][0]["rows"]
+    assert [r["method"] for r in rows] == ["SCHEMA", "SCHEMA (argmax)"]
+    assert rows[0]["values"]["3"]["sr"]["mean"] == 30.5
+    assert rows[1]["values"]["3"]["sr"]["mean"] == 10.5

@@ -178,7 +178,8 @@ def _train_and_evaluate(cell: Cell, path: Path) -> dict[str, Any]:
             train(run, report=say)
             engine = engine_lines(run)
             config = EvalConfig(runs=(run.out_dir,), store=cell.store, baselines=(), **common)
-        (result,) = evaluate(config, report=say).results
+        # a planner's row first, then one per variant of its plans ("SCHEMA (argmax)")
+        result, *variants = evaluate(config, report=say).results
     finally:
         log.close()
     select = "-" if cell.config is None else cell.config["train"]["select"]
@@ -187,4 +188,5 @@ def _train_and_evaluate(cell: Cell, path: Path) -> dict[str, Any]:
         "dataset": cell.dataset, "setting": cell.setting, "horizon": cell.horizon,
         "seed": cell.seed, "select": select, "recipe": (cell.config or {}).get("recipe", ""),
         "engine": engine, "result": result.to_json(),
+        "variants": [v.to_json() for v in variants],
     }  # fmt: skip

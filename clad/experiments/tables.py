@@ -33,7 +33,7 @@ def build_tables(
     spec: str, simulated: bool, records: list[dict[str, Any]], spec_digest: str
 ) -> dict[str, Any]:
     """tables.json's content from the cells' records (failed or unfinished cells left out)."""
-    done = [r for r in records if r.get("state") == "done"]
+    done = [row for r in records if r.get("state") == "done" for row in _rows_of(r)]
     tables = []
     for dataset in dict.fromkeys(r["dataset"] for r in done):
         mine = [r for r in done if r["dataset"] == dataset]
@@ -54,6 +54,13 @@ def build_tables(
         "engine": engine,
         "notes": [SIMULATED] if simulated else [],
     }
+
+
+def _rows_of(record: dict[str, Any]) -> list[dict[str, Any]]:
+    """A cell's record, then one per variant of its plans, each a row of its own."""
+    variants = record.get("variants", [])
+    extra = [{**record, "name": f"{record['name']}:{v['method']}", "result": v} for v in variants]
+    return [record, *extra]
 
 
 def _row(dataset: str, records: list[dict[str, Any]], simulated: bool) -> dict[str, Any]:
