@@ -8,23 +8,18 @@ condition before the network, after it, and after every sampling step (DESIGN.md
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from functools import partial
 
 import torch
 from torch import nn
 
 from clad.config import DataDims, ModelConfig, Sampler
+from clad.diffusion import LossOutput, denoise, weighted_loss
 from clad.plan_layout import PlanLayout
 from clad.planners.base import PlanSample
 from clad.schedule import NoiseSchedule
 from clad.unet import TemporalUNet
 from clad.vae import VAE
-
-
-@dataclass
-class LossOutput:
-    loss: torch.Tensor  # scalar: weighted squared error, summed over a plan, mean over the batch
-    action_error: torch.Tensor  # scalar, detached: unweighted squared error of the action block
 
 
 class ConstraintMLP(nn.Module):
@@ -98,16 +93,13 @@ class CLAD(nn.Module):
         pred = self.layout.project(
             self.unet(x_t, t, self.constraint_code(obs, text, sample=True)), condition
         )
-        error = (pred.float() - x0.float()) ** 2
         weights = self.loss_weights
         if actions.shape[1] != weights.shape[0]:  # a horizon other than the model's
             weights = self.layout.action_weights(
                 actions.shape[1], self.cfg.diffusion.end_action_weight
             )
-            weights = weights.to(error.device)
-        loss = (error * weights).sum(dim=(1, 2)).mean()
-        action_error = self.layout.action_scores(error).sum(dim=(1, 2)).mean().detach()
-        return LossOutput(loss, action_error)
+            weights = weights.to(pred.device)
+        return weighted_loss(pred, x0, weights, self.layout)
 
     @torch.no_grad()
     def sample(
@@ -132,16 +124,15 @@ class CLAD(nn.Module):
         z_c = self.constraint_code(obs, text, sample=draw, generator=generator)
         shape = (obs.shape[0], horizon, self.layout.width)
         x = torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)
-        x = self.layout.project(x, condition)
         timesteps = self.schedule.timesteps(sampler, steps, self.cfg.diffusion.ddim_spacing)
-        for i, t in enumerate(timesteps):
-            t_batch = torch.full((shape[0],), t, device=obs.device, dtype=torch.long)
-            x0_pred = self.layout.project(self.unet(x, t_batch, z_c).to(x.dtype), condition)
-            if sampler == "ddpm":
-                x = self.schedule.ddpm_step(x0_pred, x, t, generator)
-            else:
-                t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
-                x = self.schedule.ddim_step(x0_pred, x, t, t_prev)
-            x = self.layout.project(x, condition)
+        x = denoise(
+            x,
+            self.schedule,
+            timesteps,
+            lambda x_t, t: self.unet(x_t, t, z_c),
+            partial(self.layout.project, condition=condition),
+            sampler,
+            generator,
+        )
         scores = self.layout.action_scores(x).float()
         return PlanSample(actions=scores.argmax(dim=-1), action_scores=scores)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -32,7 +33,7 @@ from clad.attention_unet import AttentionUNet
 from clad.classifier import TaskClassifier
 from clad.config import ConfigError, DataDims, ModelConfig, RunConfig, SamplerSpec, TrainConfig
 from clad.data import Batch
-from clad.model import LossOutput
+from clad.diffusion import LossOutput, denoise, weighted_loss
 from clad.plan_layout import PlanLayout
 from clad.planners.base import (
     Conditions,
@@ -80,10 +81,7 @@ class ActionDiffusionModel(nn.Module):
         noise = self.noise(actions, torch.randn_like(x0))
         x_t = self.layout.project(self.schedule.add_noise(x0, noise, t), condition)
         pred = self.layout.project(self.unet(x_t, t), condition)
-        error = (pred.float() - x0.float()) ** 2
-        loss = (error * self.loss_weights).sum(dim=(1, 2)).mean()
-        action_error = self.layout.action_scores(error).sum(dim=(1, 2)).mean().detach()
-        return LossOutput(loss, action_error)
+        return weighted_loss(pred, x0, self.loss_weights, self.layout)
 
     @torch.no_grad()
     def sample(
@@ -97,18 +95,10 @@ class ActionDiffusionModel(nn.Module):
         condition = self.layout.condition(obs, task, self.horizon)
         shape = (obs.shape[0], self.horizon, self.layout.width)
         x = torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)
-        x = self.layout.project(x, condition)
         spacing = self.cfg.diffusion.ddim_spacing
         timesteps = self.schedule.timesteps(sampler.kind, sampler.steps, spacing)
-        for i, t in enumerate(timesteps):
-            t_batch = torch.full((shape[0],), t, device=obs.device, dtype=torch.long)
-            x0_pred = self.layout.project(self.unet(x, t_batch).to(x.dtype), condition)
-            if sampler.kind == "ddpm":
-                x = self.schedule.ddpm_step(x0_pred, x, t, generator)
-            else:
-                t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
-                x = self.schedule.ddim_step(x0_pred, x, t, t_prev)
-            x = self.layout.project(x, condition)
+        project = partial(self.layout.project, condition=condition)
+        x = denoise(x, self.schedule, timesteps, self.unet, project, sampler.kind, generator)
         scores = self.layout.action_scores(x).float()
         return PlanSample(actions=scores.argmax(dim=-1), action_scores=scores)
 

@@ -27,14 +27,15 @@ as for every baseline (DESIGN.md section 5; the paper trained the peers with the
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
 
 from clad.config import DataDims, ModelConfig, RunConfig, SamplerSpec, TrainConfig
+from clad.diffusion import LossOutput, denoise, weighted_loss
 from clad.knowledge_graph import KnowledgeGraph, Walk, kepp_paths
-from clad.model import LossOutput
 from clad.plan_layout import PlanLayout
 from clad.planners.base import (
     Conditions,
@@ -92,10 +93,7 @@ class Engine(nn.Module):
         t = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), device=x0.device)
         x_t = self.project(self.schedule.add_noise(x0, torch.randn_like(x0), t), condition)
         pred = self.project(self.unet(x_t, t), condition)
-        error = (pred.float() - x0.float()) ** 2
-        loss = (error * self.loss_weights).sum(dim=(1, 2)).mean()
-        action_error = self.layout.action_scores(error).sum(dim=(1, 2)).mean().detach()
-        return LossOutput(loss, action_error)
+        return weighted_loss(pred, x0, self.loss_weights, self.layout)
 
     def denoise(
         self, condition: torch.Tensor, sampler: SamplerSpec, generator: torch.Generator | None
@@ -103,19 +101,10 @@ class Engine(nn.Module):
         """A plan [B, T, W] from pure noise, projected after every step; condition [B, T, C+O]."""
         shape = (condition.shape[0], condition.shape[1], self.layout.width)
         x = torch.randn(shape, generator=generator, device=condition.device, dtype=condition.dtype)
-        x = self.project(x, condition)
         spacing = self.cfg.diffusion.ddim_spacing
         timesteps = self.schedule.timesteps(sampler.kind, sampler.steps, spacing)
-        for i, t in enumerate(timesteps):
-            t_batch = torch.full((shape[0],), t, device=x.device, dtype=torch.long)
-            x0_pred = self.project(self.unet(x, t_batch).to(x.dtype), condition)
-            if sampler.kind == "ddpm":
-                x = self.schedule.ddpm_step(x0_pred, x, t, generator)
-            else:
-                t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
-                x = self.schedule.ddim_step(x0_pred, x, t, t_prev)
-            x = self.project(x, condition)
-        return x
+        project = partial(self.project, condition=condition)
+        return denoise(x, self.schedule, timesteps, self.unet, project, sampler.kind, generator)
 
 
 class StepModel(Engine):

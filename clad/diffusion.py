@@ -1,0 +1,61 @@
+"""The steps every x0-predicting planner shares: its weighted loss and its projected sampling loop.
+
+CLAD, PDPP, ActionDiffusion and KEPP's two models differ in their network and in what they
+project onto a plan (``clad.plan_layout``); they all score a projected x0 prediction by the
+weighted squared error, and all sample by alternating the network's x0 prediction, a DDPM or
+DDIM step (``clad.schedule``) and the projection. Written once here so the loop's order of
+operations (and so every random draw) is the same for all of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from clad.plan_layout import PlanLayout
+from clad.schedule import NoiseSchedule
+
+
+@dataclass
+class LossOutput:
+    loss: torch.Tensor  # scalar: weighted squared error, summed over a plan, mean over the batch
+    action_error: torch.Tensor  # scalar, detached: unweighted squared error of the action block
+
+
+def weighted_loss(
+    pred: torch.Tensor, x0: torch.Tensor, weights: torch.Tensor, layout: PlanLayout
+) -> LossOutput:
+    """pred, x0 [B, T, W] (both projected), weights [T, W] -> the loss and its action error."""
+    error = (pred.float() - x0.float()) ** 2
+    loss = (error * weights).sum(dim=(1, 2)).mean()
+    action_error = layout.action_scores(error).sum(dim=(1, 2)).mean().detach()
+    return LossOutput(loss, action_error)
+
+
+def denoise(
+    x: torch.Tensor,
+    schedule: NoiseSchedule,
+    timesteps: Sequence[int],
+    predict_x0: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    project: Callable[[torch.Tensor], torch.Tensor],
+    kind: str,
+    generator: torch.Generator | None,
+) -> torch.Tensor:
+    """From noise x [B, T, W]: project, then per timestep predict x0, step, project again.
+
+    ``predict_x0(x_t [B, T, W], t [B] int64)`` is the network; ``kind`` "ddpm" draws from
+    ``generator``, "ddim" is deterministic. Returns the final plan [B, T, W].
+    """
+    x = project(x)
+    for i, t in enumerate(timesteps):
+        t_batch = torch.full((x.shape[0],), t, device=x.device, dtype=torch.long)
+        x0_pred = project(predict_x0(x, t_batch).to(x.dtype))
+        if kind == "ddpm":
+            x = schedule.ddpm_step(x0_pred, x, t, generator)
+        else:
+            t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
+            x = schedule.ddim_step(x0_pred, x, t, t_prev)
+        x = project(x)
+    return x
