@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from clad.viterbi import row_normalise
+
 TOP_K = 2  # KEPP keeps the two most probable walks
 
 
@@ -50,9 +52,12 @@ class KnowledgeGraph:
         np.add.at(
             counts, (np.asarray(from_action), np.asarray(to_action)), np.asarray(count, np.float64)
         )
-        totals = counts.sum(axis=1, keepdims=True)
-        weights = np.divide(counts, totals, out=np.zeros_like(counts), where=totals > 0)
-        return cls(weights)
+        return cls.from_matrix(counts)
+
+    @classmethod
+    def from_matrix(cls, counts: np.ndarray) -> KnowledgeGraph:
+        """From counts [A, A] (row a: how often each action follows a), normalised per row."""
+        return cls(row_normalise(counts))
 
     @property
     def n_actions(self) -> int:

@@ -49,12 +49,10 @@ from clad.planners.base import (
 )
 from clad.schedule import NoiseSchedule
 from clad.unet import TemporalUNet
-from schemas import stages
-from schemas.reader import StoreReader
 
 if TYPE_CHECKING:
-    from clad.checkpoint import RunMeta
     from clad.data import Batch
+    from clad.splits import TrainSplits
 
 PATH_WEIGHTS = (2 / 3, 1 / 3)  # KEPP's soft multi-hot of its two retrieved paths
 
@@ -214,16 +212,9 @@ class KeppPlanner(Planner):
             ),
         ]
 
-    def start_from_store(self, meta: RunMeta) -> None:
+    def read_store(self, splits: TrainSplits) -> None:
         """The graph from the store's transitions table (one line when it is missing)."""
-        reader = StoreReader(self.config.data.store)
-        command = f"clad-data transitions --dataset {meta.dataset}"
-        reader.require_fresh(meta.dataset, stages.TRANSITIONS, command)
-        table = reader.read_table(meta.dataset, "transitions")
-        src, dst, count = (
-            table.column(n).to_pylist() for n in ("from_action", "to_action", "count")
-        )
-        graph = KnowledgeGraph.from_counts(src, dst, count, self.dims.n_actions)
+        graph = KnowledgeGraph.from_matrix(splits.ws.transitions())
         self.graph_weights.copy_(torch.from_numpy(graph.weights))
         self._forget_graph()
 
