@@ -19,10 +19,10 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from clad.checkpoint import resolve_device
 from clad.config import SamplerSpec
-from clad.evaluate import EvalConfig, EvalWindows, load_runs, model_plans
-from clad.metrics import mean_accuracy, success_rate
+from clad.evaluation.evaluate import EvalConfig, EvalWindows, load_runs, model_plans
+from clad.evaluation.metrics import mean_accuracy, success_rate
+from clad.training.checkpoint import resolve_device
 
 
 def _subset(windows: EvalWindows, n: int) -> EvalWindows:

@@ -14,9 +14,9 @@ Simulated S3D-format files (pickled dicts with ``frames_features`` [n, 512] floa
 - random batches of 256 windows (o_s, o_g: 2 x 3 x 512 floats each) from
   the PDPP-style loader (``np.load`` of one pickled per-video file per window, then slice),
   the raw concatenated ``features`` array in the store (one ``oindex`` read per batch),
-  ``clad.data.WindowStore`` in memory and streamed (memory limit below the tensor's size),
+  ``clad.data.windows.WindowStore`` in memory and streamed (memory limit below the tensor's size),
   and a plain numpy gather from the same window bytes already in memory;
-- full epochs as ``clad.batches`` plans them (in memory and streamed): a shuffled training epoch
+- full epochs as ``clad.data.batches`` plans them (in memory and streamed): a shuffled training epoch
   (``WindowStore.get`` per batch of a permutation) and a validation pass in store order
   (``WindowStore.read``, each chunk read whole once).
 
@@ -193,7 +193,7 @@ def rate(fn: Callable[[np.ndarray], object], batches: list[np.ndarray], repeat: 
 
 
 def epoch_rate(ws, indices: np.ndarray, repeat: int, shuffle: bool) -> float:
-    from clad.batches import in_order
+    from clad.data.batches import in_order
 
     def one_epoch(seed: int) -> int:
         if not shuffle:
@@ -293,7 +293,7 @@ def _print_imports(config: BenchConfig, times: ImportTimes, size_gb: float) -> N
 def run(config: BenchConfig, work: Path) -> None:
     import torch
 
-    from clad.data import WindowStore
+    from clad.data.windows import WindowStore
 
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)

@@ -2,7 +2,7 @@
 
 Builds a windows store of CrossTask's action and feature sizes (A = 105, O = 1536, Dt = 512;
 C = 2) in a temporary directory through the real writers, then times diffusion-stage training
-steps of each preset (batches read by ``StepBatches`` exactly as ``clad.train`` reads them). The baseline is the
+steps of each preset (batches read by ``StepBatches`` exactly as ``clad.training.loop`` reads them). The baseline is the
 ``pdpp`` preset's step, measured in the same run. The data share must stay under 5 %.
 
     python benchmarks/train_step.py [--steps 5] [--presets tiny,small,pdpp,paper]
@@ -49,16 +49,16 @@ def _sync(device: torch.device) -> None:
 
 def time_preset(name: str, url: str, steps: int, device: torch.device) -> tuple[float, float]:
     """(seconds per step, fraction of the step spent getting the batch)."""
-    from clad import ddp
-    from clad.batches import StepBatches
     from clad.config import build_config
-    from clad.splits import carve_splits, data_dims, open_windows
+    from clad.data.batches import StepBatches
+    from clad.data.splits import carve_splits, data_dims, open_windows
+    from clad.training import ddp
 
     config = build_config(name, base={"data": {"store": url, "dataset": "toy"}, "out_dir": "x"})
     ws = open_windows(config.data)
     ctx = ddp.DistContext(0, 1, 0, device)
     batches = StepBatches(ws, carve_splits(ws, config.data, 0).train, config, ctx)
-    from clad.checkpoint import build_planner
+    from clad.training.checkpoint import build_planner
 
     model = build_planner(config, data_dims(ws)).model  # the diffusion model (CLAD or PDPP)
     model.to(device)

@@ -35,7 +35,7 @@ Select = Literal["val", "test-peer", "last"]
 SELECTS: tuple[str, ...] = typing.get_args(Select)
 Device = Literal["auto", "cpu", "cuda"]
 DEVICES: tuple[str, ...] = typing.get_args(Device)
-NoiseMode = Literal["multi_add", "single_add"]  # clad.action_noise
+NoiseMode = Literal["multi_add", "single_add"]  # clad.planners.actiondiffusion.noise
 NoisePlacement = Literal["subsample", "slice"]
 
 
@@ -102,7 +102,7 @@ class DiffusionConfig:
 
 @dataclass(frozen=True)
 class SchemaConfig:
-    """SCHEMA's networks (``clad.schema_net``), at its scripts' sizes for every dataset."""
+    """SCHEMA's networks (``clad.planners.schema.net``), at its scripts' sizes for every dataset."""
 
     states: str = "sim"  # the store's states/<name>: the description features it reads
     d_model: int = 128  # its embed_dim
@@ -126,7 +126,7 @@ class SchemaConfig:
 
 @dataclass(frozen=True)
 class KeppConfig:
-    """KEPP's plan model (``clad.planners.kepp``); its step model weighs its ends by
+    """KEPP's plan model (``clad.planners.kepp.planner``); its step model weighs its ends by
     ``diffusion.end_action_weight`` (10, PDPP's), both use ``unet`` and ``diffusion``."""
 
     plan_end_weight: float = 5.0  # plan model: loss weight of the first and last rows' actions
@@ -137,7 +137,7 @@ class KeppConfig:
 
 @dataclass(frozen=True)
 class AttentionUNetConfig:
-    """ActionDiffusion's attention U-Net (``clad.attention_unet``). Its code's widths per dataset:
+    """ActionDiffusion's attention U-Net (``clad.planners.actiondiffusion.net``). Its code's widths per dataset:
     512 x (1, 2, 4) for CrossTask and COIN, 256 x (1, 2, 4, 8) for NIV."""
 
     dim: int = 512  # width of the first level
@@ -161,7 +161,7 @@ class AttentionUNetConfig:
 
 @dataclass(frozen=True)
 class ActionDiffusionConfig:
-    """ActionDiffusion's training noise (``clad.action_noise``); its DDIM spacing is
+    """ActionDiffusion's training noise (``clad.planners.actiondiffusion.noise``); its DDIM spacing is
     ``diffusion.ddim_spacing`` ("uniform" in its code)."""
 
     # multi_add: row j's noise holds the running sum of the GT actions' text embeddings up to j;

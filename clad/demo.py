@@ -122,7 +122,7 @@ def _train(
 ) -> Path:
     """Train one model at one horizon into ``<out>/runs/<name>_T<horizon>`` (resumes)."""
     from clad.config import build_config
-    from clad.train import train
+    from clad.training.loop import train
 
     run_dir = config.out / "runs" / f"{name}_T{horizon}"
     data = {"store": store_url, "dataset": DATASET, "setting": SETTING, "horizon": horizon}
@@ -145,8 +145,8 @@ def _evaluate(
     config: DemoConfig, store_url: str, runs: list[Path], say: Callable[[str], None]
 ) -> Path:
     """CLAD, PDPP and the baselines on the test windows: the table and plots."""
-    from clad.evaluate import EvalConfig, evaluate
-    from clad.report import render_markdown
+    from clad.evaluation.evaluate import EvalConfig, evaluate
+    from clad.evaluation.report import render_markdown
 
     out_dir = config.out / "eval"
     eval_config = EvalConfig(

@@ -99,7 +99,7 @@ def _layers(
 def engine_lines(config: RunConfig) -> list[str]:
     """The engine details that can move numbers, each saying whether the peers' code agrees
     (PEERS.md section 1: PDPP, ActionDiffusion and KEPP share one engine)."""
-    from clad.schedule import NoiseSchedule
+    from clad.diffusion.schedule import NoiseSchedule
 
     diffusion, train = config.model.diffusion, config.train
     steps = NoiseSchedule(diffusion.n_steps).timesteps(
@@ -146,8 +146,8 @@ def dry_run(resolved: Resolved) -> dict[str, Any]:
 
     import torch
 
+    from clad.data.splits import data_dims, open_windows
     from clad.planners import planner_class
-    from clad.splits import data_dims, open_windows
 
     config = resolved.config
     ws = open_windows(config.data)

@@ -1,7 +1,7 @@
 """The attributes of the store's Zarr groups, as frozen dataclasses parsed at the boundary.
 
 ``pipeline.stages.materialise`` writes :class:`WindowsAttrs` with ``to_attrs`` on each
-``windows/<setting>_T<N>`` group once its arrays are written; ``clad.data`` reads it back with
+``windows/<setting>_T<N>`` group once its arrays are written; ``clad.data.windows`` reads it back with
 ``from_attrs``, which names the group and the attribute when one is missing or of the wrong type.
 """
 

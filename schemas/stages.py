@@ -4,7 +4,7 @@ A dataset's ``manifest.json`` records each committed stage under its name. Three
 alone (``ingest``, ``features``, ``transitions``); the others are ``<kind>:<subject>``, one per array or
 windows name: ``text:<array>`` (the ``text/<array>`` embeddings), ``windows:<setting>_T<N>``
 (the windows table) and ``materialise:<setting>_T<N>`` (the window tensors). Writers commit
-them (``pipeline.stages``); readers look them up (``schemas.reader``, ``clad.data``).
+them (``pipeline.stages``); readers look them up (``schemas.reader``, ``clad.data.windows``).
 """
 
 from __future__ import annotations

@@ -10,10 +10,10 @@ from __future__ import annotations
 import os
 import signal
 
-import clad.train
+import clad.training.loop
 from clad.commands.train import train
 
-_after_step = clad.train._after_step
+_after_step = clad.training.loop._after_step
 
 
 def _after_step_then_die(run, stage_run, step, *args) -> float | None:
@@ -25,5 +25,5 @@ def _after_step_then_die(run, stage_run, step, *args) -> float | None:
 
 
 if __name__ == "__main__":
-    clad.train._after_step = _after_step_then_die
+    clad.training.loop._after_step = _after_step_then_die
     train()

@@ -1,7 +1,7 @@
 """Tiny trained runs for the evaluation and planning tests, made by the real writers and trainer.
 
 A toy store (``materialise_helpers.toy_store``) with windows at T = 3 and T = 4, materialised by
-``pipeline.stages.materialise``, and ``tiny``-preset runs trained on it by ``clad.train.train``: CLAD and,
+``pipeline.stages.materialise``, and ``tiny``-preset runs trained on it by ``clad.training.loop.train``: CLAD and,
 with ``method = "pdpp"``, PDPP. A few optimiser steps each: seconds on a CPU.
 """
 
@@ -13,7 +13,7 @@ from pathlib import Path
 from materialise_helpers import DATASET, toy_store, write_windows
 
 from clad.config import build_config
-from clad.train import train
+from clad.training.loop import train
 from pipeline.stages.materialise import materialise_windows
 
 LENGTHS = [20, 25, 30, 35, 40, 45]

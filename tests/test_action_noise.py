@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from clad.action_noise import ActionNoise, scale_embeddings
-from clad.plan_layout import PlanLayout
+from clad.diffusion.layout import PlanLayout
+from clad.planners.actiondiffusion.noise import ActionNoise, scale_embeddings
 
 LAYOUT = PlanLayout(n_tasks=2, n_actions=4, obs_dim=3)  # W = 9
 EMB = torch.tensor([[0.0, 1.0, 2.0], [10.0, 11.0, 12.0], [20.0, 21.0, 22.0], [30.0, 31.0, 32.0]])

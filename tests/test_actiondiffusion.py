@@ -13,18 +13,18 @@ import torch.nn.functional as F
 from materialise_helpers import DATASET
 from run_helpers import build_store
 
-import clad.train
+import clad.training.loop
 from clad import planners
-from clad.action_noise import scale_embeddings
-from clad.checkpoint import RunMeta, build_planner, load_checkpoint
 from clad.config import ActionDiffusionConfig, ConfigError, DataDims, SamplerSpec, build_config
-from clad.data import WindowStore
-from clad.evaluate import EvalConfig, evaluate
-from clad.plan import Planner as PlanRunner
-from clad.planners.actiondiffusion import ActionDiffusionPlanner
+from clad.data.windows import WindowStore
+from clad.evaluation.evaluate import EvalConfig, evaluate
+from clad.inference import TrainedPlanner as PlanRunner
+from clad.planners.actiondiffusion.noise import scale_embeddings
+from clad.planners.actiondiffusion.planner import ActionDiffusionPlanner
 from clad.planners.base import PlanInputs
 from clad.resolve import resolve
-from clad.train import train
+from clad.training.checkpoint import RunMeta, build_planner, load_checkpoint
+from clad.training.loop import train
 
 CROSSTASK = DataDims(n_tasks=18, n_actions=105, obs_dim=1536, text_dim=512, horizon=3)
 SMALL = DataDims(n_tasks=3, n_actions=7, obs_dim=12, text_dim=6, horizon=3)
@@ -203,7 +203,7 @@ class Crash(Exception):
 
 def test_a_killed_or_extended_run_resumes_to_the_same_weights(trained, tmp_path, monkeypatch):
     store, run = trained
-    after_step = clad.train._after_step
+    after_step = clad.training.loop._after_step
 
     def crash_after_diffusion_step_5(run_, stage_run, step, *args):
         logged = after_step(run_, stage_run, step, *args)
@@ -211,7 +211,7 @@ def test_a_killed_or_extended_run_resumes_to_the_same_weights(trained, tmp_path,
             raise Crash
         return logged
 
-    monkeypatch.setattr(clad.train, "_after_step", crash_after_diffusion_step_5)
+    monkeypatch.setattr(clad.training.loop, "_after_step", crash_after_diffusion_step_5)
     with pytest.raises(Crash):
         train(_config(store, tmp_path / "cut"), report=lambda _: None)
     monkeypatch.undo()

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clad.attention_unet import AttentionBlock, AttentionUNet, AttentionUNetConfig
 from clad.config import UNetConfig
-from clad.unet import TemporalUNet
+from clad.diffusion.unet import TemporalUNet
+from clad.planners.actiondiffusion.net import AttentionBlock, AttentionUNet, AttentionUNetConfig
 
 CROSSTASK_WIDTH = 18 + 105 + 1536  # C + A + O
 TINY = AttentionUNetConfig(dim=32, dim_mults=(1, 2), n_groups=8)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clad.baselines import NearestNeighbourPlanner, random_plans, with_gt_ends
-from clad.metrics import success_rate
+from clad.evaluation.metrics import success_rate
+from clad.evaluation.untrained import NearestNeighbourPlanner, random_plans, with_gt_ends
 
 
 def test_random_plans_are_seeded_uniform_and_in_range():

@@ -7,10 +7,10 @@ import pytest
 import torch
 from materialise_helpers import DATASET, toy_store
 
-from clad.batches import StepBatches, in_order, stage_stream
 from clad.config import RunConfig, build_config
-from clad.data import WindowStore
-from clad.ddp import DistContext
+from clad.data.batches import StepBatches, in_order, stage_stream
+from clad.data.windows import WindowStore
+from clad.training.ddp import DistContext
 from pipeline.stages.materialise import materialise_windows
 
 

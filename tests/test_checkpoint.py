@@ -5,10 +5,16 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clad.checkpoint import RunDir, RunMeta, build_planner, load_checkpoint, save_checkpoint
 from clad.config import DataDims, SamplerSpec, build_config
 from clad.planners.base import PlanInputs
-from clad.train_parts import EMA
+from clad.training.checkpoint import (
+    RunDir,
+    RunMeta,
+    build_planner,
+    load_checkpoint,
+    save_checkpoint,
+)
+from clad.training.parts import EMA
 from schemas import StoreError
 
 DIMS = DataDims(n_tasks=3, n_actions=7, obs_dim=12, text_dim=6, horizon=4)

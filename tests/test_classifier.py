@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clad.classifier import TaskClassifier
 from clad.config import ClassifierConfig, preset
+from clad.diffusion.classifier import TaskClassifier
 
 
 def test_shapes_and_predict():

@@ -9,7 +9,7 @@ import pytest
 import torch
 from materialise_helpers import DATASET, N_ACTIONS, toy_store
 
-from clad.data import WindowStore
+from clad.data.windows import WindowStore
 from pipeline.stages.materialise import materialise_windows
 from pipeline.store import StageRecord
 from schemas import SPLITS, StoreError, layout

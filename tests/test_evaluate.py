@@ -10,11 +10,11 @@ import torch
 from click.testing import CliRunner
 from run_helpers import tiny_runs
 
-from clad.baselines import random_plans, with_gt_ends
 from clad.commands.evaluate import evaluate as eval_command
 from clad.config import SamplerSpec
-from clad.evaluate import EvalConfig, EvalWindows, evaluate
-from clad.metrics import success_rate
+from clad.evaluation.evaluate import EvalConfig, EvalWindows, evaluate
+from clad.evaluation.metrics import success_rate
+from clad.evaluation.untrained import random_plans, with_gt_ends
 
 
 @pytest.fixture(scope="module")

@@ -184,7 +184,7 @@ def test_generated_fmb_goes_through_ingest_encode_windows_train_eval(tmp_path):
     pytest.importorskip("sentence_transformers")
     from clad.commands.evaluate import evaluate
     from clad.config import build_config
-    from clad.train import train
+    from clad.training.loop import train
 
     store, raw = str(tmp_path / "s.zarr"), str(tmp_path / "raw")
     steps = [
@@ -223,13 +223,13 @@ def _plan_from_images(store: Store, tmp_path: Path) -> None:
     from matplotlib.image import imsave
 
     from clad.commands.plan import plan as plan_command
-    from clad.plan import Planner
+    from clad.inference import TrainedPlanner
 
     video = store.read_table("fmb", "videos").to_pylist()[0]
     frames = np.load(Path(tmp_path / "raw") / video["source"], allow_pickle=True).item()
     imsave(tmp_path / "first.png", frames["obs/side_1"][0])
     imsave(tmp_path / "last.png", frames["obs/side_1"][-1])
-    planner = Planner.from_checkpoint(tmp_path / "run", device="cpu")
+    planner = TrainedPlanner.from_checkpoint(tmp_path / "run", device="cpu")
     assert planner.visual_encoder.name == "efficientnet-lite0"
     assert planner.visual_encoder.image_size == 32
     stored = store.group("fmb", mode="r")["features"][0]  # frame 0 of video 0

@@ -10,7 +10,7 @@ What counts:
   ``schemas`` (the contract) imports neither ``pipeline`` nor ``clad``; ``pipeline`` never
   imports ``clad``; ``clad`` reads the store only through ``schemas``: it imports no store
   library (zarr, fsspec, pyarrow.parquet/dataset) and from ``pipeline`` only what
-  ``CLAD_USES_PIPELINE`` lets a module use: ``clad.plan`` the encoders (to encode a new
+  ``CLAD_USES_PIPELINE`` lets a module use: ``clad.inference`` the encoders (to encode a new
   observation or step text as the store's features were), ``clad.demo`` every stage (it chains
   clad-data's stages to build its store, as a user would).
 """
@@ -27,7 +27,7 @@ PACKAGES = ("schemas", "pipeline", "clad")
 STORE_LIBRARIES = ("zarr", "fsspec", "pyarrow.parquet", "pyarrow.dataset")
 # clad module -> the pipeline modules (and their submodules) it may import
 CLAD_USES_PIPELINE = {
-    "clad.plan": ("pipeline.encoders",),
+    "clad.inference": ("pipeline.encoders",),
     "clad.demo": ("pipeline",),
 }
 
@@ -38,7 +38,7 @@ class Import:
 
     target: str
     module_level: bool  # False: inside a function or under ``if TYPE_CHECKING:``
-    where: str  # "clad/plan.py:113"
+    where: str  # "clad/inference.py:113"
 
 
 def modules(root: Path, packages: tuple[str, ...] = PACKAGES) -> dict[str, Path]:
@@ -203,9 +203,12 @@ def test_function_local_and_type_checking_imports_make_no_cycle(tmp_path):
 
 def test_the_layering_rules_catch_each_kind_of_import(tmp_path):
     edges = {
-        "pipeline.x": [Import("clad.train", False, "pipeline/x.py:9")],
-        "clad.data": [Import("zarr", True, "clad/data.py:3"), Import("schemas", True, "")],
-        "clad.plan": [
+        "pipeline.x": [Import("clad.training.loop", False, "pipeline/x.py:9")],
+        "clad.data.windows": [
+            Import("zarr", True, "clad/data/windows.py:3"),
+            Import("schemas", True, ""),
+        ],
+        "clad.inference": [
             Import("pipeline.encoders.text", False, ""),
             Import("pipeline.store", True, "p"),
         ],
@@ -213,9 +216,9 @@ def test_the_layering_rules_catch_each_kind_of_import(tmp_path):
         "schemas.reader": [Import("pipeline.store", True, "schemas/reader.py:1")],
     }
     assert _violations(edges) == [
-        "clad/data.py:3: clad.data reads the store itself (zarr)",
-        "p: clad.plan imports pipeline.store",
-        "pipeline/x.py:9: pipeline imports clad.train",
+        "clad/data/windows.py:3: clad.data.windows reads the store itself (zarr)",
+        "p: clad.inference imports pipeline.store",
+        "pipeline/x.py:9: pipeline imports clad.training.loop",
         "schemas/reader.py:1: schemas imports pipeline.store",
     ]
     root = tmp_path / "r"

@@ -18,16 +18,16 @@ from click.testing import CliRunner
 from run_helpers import build_store
 
 from clad import planners
-from clad.checkpoint import load_checkpoint
 from clad.commands.train import train as train_command
 from clad.config import DataDims, SamplerSpec, UNetConfig, build_config
-from clad.data import WindowStore
-from clad.evaluate import EvalConfig, evaluate
-from clad.knowledge_graph import KnowledgeGraph
-from clad.plan import Planner as PlanRunner
+from clad.data.windows import WindowStore
+from clad.evaluation.evaluate import EvalConfig, evaluate
+from clad.inference import TrainedPlanner as PlanRunner
 from clad.planners.base import PlanInputs, TrainWindows
-from clad.planners.kepp import KeppPlanner, path_blocks
-from clad.train import train
+from clad.planners.kepp.graph import KnowledgeGraph
+from clad.planners.kepp.planner import KeppPlanner, path_blocks
+from clad.training.checkpoint import load_checkpoint
+from clad.training.loop import train
 
 DATASET = "crosstask"  # the simulated release is in CrossTask's layout
 

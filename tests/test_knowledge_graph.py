@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from clad.knowledge_graph import KnowledgeGraph, Walk
+from clad.planners.kepp.graph import KnowledgeGraph, Walk
 
 
 def brute_force(graph: KnowledgeGraph, start: int, end: int, length: int, k: int) -> list[Walk]:

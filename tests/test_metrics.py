@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from clad import metrics
-from clad.intervals import mean_interval, t_critical_95
+from clad.evaluation import metrics
+from clad.evaluation.intervals import mean_interval, t_critical_95
 
 # three windows of T = 3; the hand-computed values are in each test
 GT = np.array([[1, 2, 3], [4, 4, 5], [7, 8, 9]])

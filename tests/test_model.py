@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from clad.config import DataDims, preset
-from clad.model import CLAD
-from clad.plan_layout import PlanLayout
+from clad.diffusion.layout import PlanLayout
 from clad.planners.base import parameter_count
+from clad.planners.clad.model import CLAD
 
 C, A, OBS, DT = 3, 7, 12, 6
 
@@ -124,7 +124,7 @@ def test_paper_preset_sizes_on_crosstask():
 def test_ablations_read_only_their_inputs(inputs, label):
     from dataclasses import replace
 
-    from clad.planners.clad import CladPlanner
+    from clad.planners.clad.planner import CladPlanner
 
     config = preset("tiny")
     cfg = replace(config.model, vae=replace(config.model.vae, inputs=inputs))

@@ -1,4 +1,4 @@
-"""clad-plan and Planner on a tiny trained run: features in, step descriptions out."""
+"""clad-plan and TrainedPlanner on a tiny trained run: features in, step descriptions out."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from matplotlib.image import imsave
 from run_helpers import build_store, train_tiny
 
 from clad.commands.plan import plan as plan_command
-from clad.plan import EncoderSpec, Planner, StoredText, TextEmbedder, load_features
+from clad.inference import EncoderSpec, StoredText, TextEmbedder, TrainedPlanner, load_features
 from schemas import InputError
 
 OBS_DIM, M, D = 24, 3, 8  # the toy store: M = 3 frames of D = 8
@@ -35,7 +35,7 @@ def obs_files(tmp_path):
 
 
 def test_python_plan_is_a_plan_of_known_actions(run, obs_files):
-    planner = Planner.from_checkpoint(run, device="cpu")
+    planner = TrainedPlanner.from_checkpoint(run, device="cpu")
     descriptions = planner.loaded.meta.action_descriptions
     result = planner.plan(*obs_files, "step 1", "step 3", seed=1)
     assert len(result.actions) == planner.horizon == 3
@@ -48,7 +48,7 @@ def test_python_plan_is_a_plan_of_known_actions(run, obs_files):
 
 
 def test_known_description_takes_the_stored_embedding(run):
-    planner = Planner.from_checkpoint(run / "checkpoints" / "last.pt", device="cpu")
+    planner = TrainedPlanner.from_checkpoint(run / "checkpoints" / "last.pt", device="cpu")
     stored = planner.text.stored
     assert stored.encoder == "import" and stored.embeddings.shape == (5, 6)
     np.testing.assert_array_equal(planner.text(["step 2"])[0], stored.embeddings[2])
@@ -108,7 +108,7 @@ def test_minilm_embeds_new_text():
 
 
 def test_m_frames_come_from_the_checkpoint(run):
-    planner = Planner.from_checkpoint(run, device="cpu")
+    planner = TrainedPlanner.from_checkpoint(run, device="cpu")
     assert planner.loaded.meta.m_frames == planner.m_frames == M  # recorded from the windows
     planner.loaded.meta = replace(planner.loaded.meta, m_frames=4)  # a store with M = 4, D = 6
     frames = np.arange(OBS_DIM, dtype=np.float32)
@@ -155,7 +155,7 @@ def test_nan_or_inf_observations_are_refused_naming_the_input(run, obs_files, tm
     assert result.output == (
         f"Error: {tmp_path / 'goal_bad.npy'} [goal]: 1 of 24 values are NaN or inf (first: 10)\n"
     )
-    planner = Planner.from_checkpoint(run, device="cpu")
+    planner = TrainedPlanner.from_checkpoint(run, device="cpu")
     with pytest.raises(InputError, match=r"array \[start\]: 1 of 24 values are NaN or inf"):
         planner.plan(goal, np.load(obs_files[0]), "step 1", "step 3")
 

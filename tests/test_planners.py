@@ -21,14 +21,14 @@ from materialise_helpers import DATASET
 from run_helpers import build_store
 
 from clad import planners
-from clad.checkpoint import load_checkpoint
 from clad.commands.train import train as train_command
 from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, TrainConfig, build_config
-from clad.data import Batch
-from clad.evaluate import EvalConfig, evaluate
-from clad.plan import Planner as PlanRunner
+from clad.data.windows import Batch
+from clad.evaluation.evaluate import EvalConfig, evaluate
+from clad.inference import TrainedPlanner as PlanRunner
 from clad.planners.base import Conditions, Planner, PlanSample, Stage, StageLoss
-from clad.train import train
+from clad.training.checkpoint import load_checkpoint
+from clad.training.loop import train
 
 
 def plan_loss(net: Callable[..., Any], batch: Batch) -> StageLoss:

@@ -18,7 +18,7 @@ from clad.commands.train import train as train_command
 from clad.config import ConfigError, StageConfig
 from clad.recipes import load_recipe, parse_recipe, recipe_names
 from clad.resolve import resolve
-from clad.train_parts import lr_factor
+from clad.training.parts import lr_factor
 from pipeline.stages.materialise import materialise_windows
 
 # PEERS.md section 2, as (N, lr, warm-up, halving period, total steps) per (method, dataset, T)

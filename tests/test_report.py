@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from clad.baselines import random_plans, with_gt_ends
-from clad.report import EvalReport, render_markdown, summarize_plans, write_report
+from clad.evaluation.report import EvalReport, render_markdown, summarize_plans, write_report
+from clad.evaluation.untrained import random_plans, with_gt_ends
 
 N_TASKS, N_ACTIONS = 3, 6
 

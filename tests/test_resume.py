@@ -1,11 +1,11 @@
-"""clad.resume: which config fields may differ on resume, and the metrics log cut back."""
+"""clad.training.resume: which config fields may differ on resume, and the metrics log cut back."""
 
 from __future__ import annotations
 
 import json
 
 from clad.config import build_config
-from clad.resume import differences, trim_metrics
+from clad.training.resume import differences, trim_metrics
 
 
 def test_differences_skip_the_fields_a_resume_may_change():

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from clad.schedule import NoiseSchedule, cosine_betas
+from clad.diffusion.schedule import NoiseSchedule, cosine_betas
 
 
 def test_cosine_betas_pinned_values():

@@ -20,17 +20,17 @@ from materialise_helpers import DATASET, N_ACTIONS
 from run_helpers import build_store
 
 from clad import planners
-from clad.checkpoint import load_checkpoint
 from clad.commands.train import train as train_command
 from clad.config import DataDims, SamplerSpec, SchemaConfig
-from clad.data import WindowStore
-from clad.evaluate import EvalConfig, evaluate
-from clad.plan import Planner as PlanRunner
-from clad.planners.schema import SchemaPlanner
-from clad.schema_loss import schema_losses, state_targets
-from clad.schema_net import Attention, SchemaNet, SchemaOutputs
-from clad.train import train
-from clad.viterbi import row_normalise
+from clad.data.windows import WindowStore
+from clad.evaluation.evaluate import EvalConfig, evaluate
+from clad.inference import TrainedPlanner as PlanRunner
+from clad.planners.schema.loss import schema_losses, state_targets
+from clad.planners.schema.net import Attention, SchemaNet, SchemaOutputs
+from clad.planners.schema.planner import SchemaPlanner
+from clad.planners.schema.viterbi import row_normalise
+from clad.training.checkpoint import load_checkpoint
+from clad.training.loop import train
 from pipeline.stages.materialise import materialise_windows
 from pipeline.stages.states import StatesConfig, import_states
 from pipeline.stages.transitions import build_transitions

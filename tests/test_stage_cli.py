@@ -127,7 +127,7 @@ def _crash_before_commit(monkeypatch, stage_prefix: str) -> None:
 def test_a_crash_before_commit_reads_as_not_done_and_a_rerun_equals_a_clean_run(
     sim, tmp_path, monkeypatch, command, stage, uncommitted
 ):
-    from clad.data import WindowStore
+    from clad.data.windows import WindowStore
 
     clean_url, url = str(tmp_path / "clean.zarr"), str(tmp_path / "s.zarr")
     build(sim, clean_url)

@@ -17,13 +17,13 @@ from click.testing import CliRunner
 from materialise_helpers import DATASET
 from train_helpers import windows_store
 
-import clad.train
-from clad.checkpoint import load_checkpoint
+import clad.training.loop
 from clad.commands.train import train as train_command
 from clad.config import ConfigError, build_config
-from clad.data import WindowStore
-from clad.splits import carve_splits
-from clad.train import train
+from clad.data.splits import carve_splits
+from clad.data.windows import WindowStore
+from clad.training.checkpoint import load_checkpoint
+from clad.training.loop import train
 from schemas import StoreError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,7 +110,7 @@ def test_a_crash_mid_stage_resumes_with_the_log_of_an_uninterrupted_run(
     store, tmp_path, monkeypatch
 ):
     whole = train(_config(store, tmp_path / "whole"), report=lambda _: None)
-    after_step = clad.train._after_step
+    after_step = clad.training.loop._after_step
 
     def crash_after_diffusion_step_5(run, stage_run, step, *args):
         logged = after_step(run, stage_run, step, *args)
@@ -118,7 +118,7 @@ def test_a_crash_mid_stage_resumes_with_the_log_of_an_uninterrupted_run(
             raise Crash
         return logged
 
-    monkeypatch.setattr(clad.train, "_after_step", crash_after_diffusion_step_5)
+    monkeypatch.setattr(clad.training.loop, "_after_step", crash_after_diffusion_step_5)
     with pytest.raises(Crash):
         train(_config(store, tmp_path / "cut"), report=lambda _: None)
     monkeypatch.undo()
@@ -265,8 +265,8 @@ def test_ddp_with_two_gloo_processes(store, tmp_path):
 
 
 def test_a_batch_smaller_than_the_ranks_is_a_config_error(store, tmp_path):
-    from clad.batches import StepBatches
-    from clad.ddp import DistContext
+    from clad.data.batches import StepBatches
+    from clad.training.ddp import DistContext
 
     ctx = DistContext(rank=0, world_size=16, local_rank=0, device=torch.device("cpu"))
     config = _config(store, tmp_path / "run")  # tiny: 8 windows a step

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from clad.config import UNetConfig, preset
-from clad.unet import TemporalUNet
+from clad.diffusion.unet import TemporalUNet
 
 SMALL = UNetConfig(dim=16, dim_mults=(1, 2, 4), n_groups=8)
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from clad.config import VAEConfig, preset
-from clad.vae import VAE, Normalization, vae_input_dim
+from clad.planners.clad.vae import VAE, Normalization, vae_input_dim
 
 OBS, DT = 12, 6
 

@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from clad.viterbi import row_normalise, viterbi
+from clad.planners.schema.viterbi import row_normalise, viterbi
 
 
 def brute_force(emission: np.ndarray, transition: np.ndarray) -> list[tuple[int, ...]]:

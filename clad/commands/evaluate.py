@@ -80,9 +80,9 @@ def evaluate(
       clad-eval --store features.zarr --dataset sim --setting kepp --T 3-4   # baselines only
     """
     from clad.config import ConfigError, SamplerSpec
-    from clad.evaluate import EvalConfig
-    from clad.evaluate import evaluate as run_evaluation
-    from clad.report import render_markdown
+    from clad.evaluation.evaluate import EvalConfig
+    from clad.evaluation.evaluate import evaluate as run_evaluation
+    from clad.evaluation.report import render_markdown
     from schemas import CladDataError
 
     try:  # settings first: a bad option is a one-line error before anything loads

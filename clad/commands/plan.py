@@ -82,7 +82,7 @@ def plan(
         --start-text "grasp the round peg" --goal-text "insert the round peg"
     """
     from clad.config import ConfigError, SamplerSpec
-    from clad.plan import Planner
+    from clad.inference import TrainedPlanner
     from schemas import CladDataError
 
     try:
@@ -90,7 +90,7 @@ def plan(
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--sampler") from exc
     try:
-        planner = Planner.from_checkpoint(
+        planner = TrainedPlanner.from_checkpoint(
             run_path,
             device=device,
             store=store_url,

@@ -193,7 +193,7 @@ def train(
         if not config.out_dir:
             name = f"runs/{dataset}_{setting}_T{horizon}_{run_name(config.method, config.preset)}"
             config = replace(config, out_dir=name)
-        from clad.train import train as run_training
+        from clad.training.loop import train as run_training
 
         result = run_training(config, resume=resume, force_resume=force_resume, report=click.echo)
     except (ConfigError, CladDataError) as exc:

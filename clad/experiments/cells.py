@@ -101,7 +101,7 @@ def _portable(config: dict[str, Any] | None) -> dict[str, Any] | None:
 
 def windows_digest(store: str, dataset: str, setting: str, horizon: int) -> str:
     """The digest of the materialised windows a cell trains and is evaluated on."""
-    from clad.data import WindowStore
+    from clad.data.windows import WindowStore
 
     return WindowStore.open(store, dataset, setting, horizon, allow_stale=True).meta.digest
 
@@ -155,9 +155,9 @@ def run_cell(cell: Cell, out: str, threads: int) -> dict[str, Any]:
 
 def _train_and_evaluate(cell: Cell, path: Path) -> dict[str, Any]:
     from clad.config import RunConfig, SamplerSpec, from_dict
-    from clad.evaluate import EvalConfig, evaluate
+    from clad.evaluation.evaluate import EvalConfig, evaluate
     from clad.resolve import engine_lines
-    from clad.train import train
+    from clad.training.loop import train
 
     log = open(path / "log.txt", "a")  # noqa: SIM115 - closed below, written by two calls
 

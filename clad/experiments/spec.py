@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from clad.config import SELECTS, ConfigError, SamplerSpec
-from clad.evaluate import BASELINES
+from clad.evaluation.evaluate import BASELINES
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,7 @@ class MethodSpec:
     """One row of the tables: a planner with its settings, or a baseline."""
 
     name: str  # the row's key in the spec (``clad-visual``)
-    method: str  # a planner of clad.planners, or one of clad.evaluate.BASELINES
+    method: str  # a planner of clad.planners, or one of clad.evaluation.evaluate.BASELINES
     recipe: str | None = None  # None: the method's recipe for the dataset (clad.recipes)
     preset: str | None = None
     overrides: tuple[str, ...] = ()  # --set KEY=VALUE, after the recipe

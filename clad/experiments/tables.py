@@ -16,9 +16,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+from clad.evaluation.intervals import mean_interval
+from clad.evaluation.metrics import METRIC_NAMES
 from clad.experiments.published import LAYOUT, TITLES, published
-from clad.intervals import mean_interval
-from clad.metrics import METRIC_NAMES
 
 METRICS = ("sr", "macc", "msiou")
 SIMULATED = (

@@ -18,11 +18,11 @@ if TYPE_CHECKING:
     from clad.planners.base import Planner
 
 PLANNERS: dict[str, str] = {
-    "clad": "clad.planners.clad:CladPlanner",
-    "pdpp": "clad.planners.pdpp:PdppPlanner",
-    "actiondiffusion": "clad.planners.actiondiffusion:ActionDiffusionPlanner",
-    "kepp": "clad.planners.kepp:KeppPlanner",
-    "schema": "clad.planners.schema:SchemaPlanner",
+    "clad": "clad.planners.clad.planner:CladPlanner",
+    "pdpp": "clad.planners.pdpp.planner:PdppPlanner",
+    "actiondiffusion": "clad.planners.actiondiffusion.planner:ActionDiffusionPlanner",
+    "kepp": "clad.planners.kepp.planner:KeppPlanner",
+    "schema": "clad.planners.schema.planner:SchemaPlanner",
 }
 
 

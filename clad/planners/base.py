@@ -1,7 +1,7 @@
 """What every planner is: its stages, its loss per stage, how it samples a plan, what it needs.
 
 A planner is an ``nn.Module`` holding all its networks, so one state dict is its checkpoint. The
-training loop (``clad.train``) runs the stages it declares, in order, each on its own loss;
+training loop (``clad.training.loop``) runs the stages it declares, in order, each on its own loss;
 ``clad-eval`` and ``clad-plan`` call :meth:`Planner.sample` and read :attr:`Planner.gt_ends`.
 """
 
@@ -18,13 +18,13 @@ from torch import nn
 from clad.config import DataDims, RunConfig, SamplerSpec, StageConfig, TrainConfig
 
 if TYPE_CHECKING:
-    from clad.checkpoint import RunMeta
-    from clad.data import Batch, WindowStore
-    from clad.splits import TrainSplits
+    from clad.data.splits import TrainSplits
+    from clad.data.windows import Batch, WindowStore
+    from clad.training.checkpoint import RunMeta
 
 
 class Conditions(Protocol):
-    """What a plan is conditioned on: a ``clad.data.Batch``, or :class:`PlanInputs`."""
+    """What a plan is conditioned on: a ``clad.data.windows.Batch``, or :class:`PlanInputs`."""
 
     @property
     def obs(self) -> torch.Tensor: ...  # [B, 2, O] start and goal observations
@@ -80,7 +80,7 @@ class TrainWindows:
 class Stage:
     """One training stage: an optimiser over one module's trainable parameters, its own loss."""
 
-    name: str  # in progress, metrics.jsonl and the batch stream (clad.batches.stage_stream)
+    name: str  # in progress, metrics.jsonl and the batch stream (clad.data.batches.stage_stream)
     module: str  # the submodule it trains, a path in the planner ("" for the whole planner)
     loss: StageLossFn
     optim: StageConfig  # steps, lr, warm-up and decay (a section of train)

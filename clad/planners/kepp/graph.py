@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clad.viterbi import row_normalise
+from clad.planners.schema.viterbi import row_normalise
 
 TOP_K = 2  # KEPP keeps the two most probable walks
 

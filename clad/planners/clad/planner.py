@@ -1,6 +1,6 @@
 """CLAD: the VAE, then the task classifier, then the diffusion model on the frozen VAE.
 
-The diffusion model (``clad.model.CLAD``: ``unet.py``, ``schedule.py``, ``plan_layout.py``) is
+The diffusion model (``clad.planners.clad.model.CLAD``: ``unet.py``, ``schedule.py``, ``plan_layout.py``) is
 conditioned on the classifier's ĉ and on the VAE's latent constraint of (o_s ⊕ N_s, o_g ⊕ N_g).
 The planner never sees the ground-truth first and last actions.
 """
@@ -14,10 +14,9 @@ from typing import TYPE_CHECKING, Any
 import torch
 import torch.nn.functional as F
 
-from clad.classifier import TaskClassifier
 from clad.config import DataDims, RunConfig, SamplerSpec, TrainConfig
-from clad.data import Batch
-from clad.model import CLAD
+from clad.data.windows import Batch
+from clad.diffusion.classifier import TaskClassifier
 from clad.planners.base import (
     Conditions,
     Planner,
@@ -27,9 +26,10 @@ from clad.planners.base import (
     format_count,
     parameter_count,
 )
+from clad.planners.clad.model import CLAD
 
 if TYPE_CHECKING:
-    from clad.checkpoint import RunMeta
+    from clad.training.checkpoint import RunMeta
 
 ABLATIONS = {
     "both": "CLAD",

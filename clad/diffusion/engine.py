@@ -1,9 +1,9 @@
 """The steps every x0-predicting planner shares: its weighted loss and its projected sampling loop.
 
 CLAD, PDPP, ActionDiffusion and KEPP's two models differ in their network and in what they
-project onto a plan (``clad.plan_layout``); they all score a projected x0 prediction by the
+project onto a plan (``clad.diffusion.layout``); they all score a projected x0 prediction by the
 weighted squared error, and all sample by alternating the network's x0 prediction, a DDPM or
-DDIM step (``clad.schedule``) and the projection. Written once here so the loop's order of
+DDIM step (``clad.diffusion.schedule``) and the projection. Written once here so the loop's order of
 operations (and so every random draw) is the same for all of them.
 """
 
@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import torch
 
-from clad.plan_layout import PlanLayout
-from clad.schedule import NoiseSchedule
+from clad.diffusion.layout import PlanLayout
+from clad.diffusion.schedule import NoiseSchedule
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 The constraint branch (``constraint=True``) is the frozen VAE plus ``f``: the latents of
 (o_s ⊕ N_s, o_g ⊕ N_g) go through ``f`` to ``z_c``, which the U-Net adds at its mid block. Without
-it the model is PDPP's (``clad.planners.pdpp``). The network predicts x0; the task and obs blocks are projected onto the
+it the model is PDPP's (``clad.planners.pdpp.planner``). The network predicts x0; the task and obs blocks are projected onto the
 condition before the network, after it, and after every sampling step (DESIGN.md section 5).
 """
 
@@ -14,12 +14,12 @@ import torch
 from torch import nn
 
 from clad.config import DataDims, ModelConfig, Sampler
-from clad.diffusion import LossOutput, denoise, weighted_loss
-from clad.plan_layout import PlanLayout
+from clad.diffusion.engine import LossOutput, denoise, weighted_loss
+from clad.diffusion.layout import PlanLayout
+from clad.diffusion.schedule import NoiseSchedule
+from clad.diffusion.unet import TemporalUNet
 from clad.planners.base import PlanSample
-from clad.schedule import NoiseSchedule
-from clad.unet import TemporalUNet
-from clad.vae import VAE
+from clad.planners.clad.vae import VAE
 
 
 class ConstraintMLP(nn.Module):

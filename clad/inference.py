@@ -1,4 +1,4 @@
-"""Planning for new inputs: ``Planner.from_checkpoint(path).plan(start, goal, start_text, ...)``.
+"""Planning for new inputs: ``TrainedPlanner.from_checkpoint(path).plan(start, goal, start_text, ...)``.
 
 Observations are feature vectors as the store holds them: ``[O]`` or ``[M, D]`` (M frames of D,
 concatenated), from arrays or ``.npy``/``.npz`` files. Images (M files, or one held for M
@@ -30,7 +30,7 @@ from schemas import InputError, StoreError, layout, stages
 from schemas.reader import StoreReader
 
 if TYPE_CHECKING:
-    from clad.checkpoint import LoadedRun
+    from clad.training.checkpoint import LoadedRun
 
 FEATURE_SUFFIXES = (".npy", ".npz")
 ObsInput = np.ndarray | str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
@@ -240,7 +240,7 @@ def encode_media(
     return np.concatenate([encoder.encode(item[None])[0] for item in items]).astype(np.float32)
 
 
-class Planner:
+class TrainedPlanner:
     """A trained run, ready to plan from one start and goal at a time."""
 
     def __init__(
@@ -266,7 +266,7 @@ class Planner:
         store: str | None = None,
         visual_encoder: str | None = None,
         encoder_weights: str | os.PathLike[str] | None = None,
-    ) -> Planner:
+    ) -> TrainedPlanner:
         """From a ``.pt`` file or a run directory (its best.pt, else last.pt).
 
         ``store`` (default: the run's) provides the stored action text embeddings and the
@@ -274,7 +274,7 @@ class Planner:
         and clips unless ``visual_encoder`` names another. ``encoder_weights``: a weights file
         for encoders without packaged weights (s3d).
         """
-        from clad.checkpoint import RunDir, load_checkpoint, resolve_device
+        from clad.training.checkpoint import RunDir, load_checkpoint, resolve_device
 
         path = Path(path)
         checkpoint = RunDir(path).find_checkpoint("best") if path.is_dir() else path

@@ -1,6 +1,6 @@
 """SCHEMA: state changes matter (Niu et al., ICLR 2024), the one non-diffusion baseline.
 
-The networks are ``clad.schema_net``, the losses ``clad.schema_loss``; this module composes them
+The networks are ``clad.planners.schema.net``, the losses ``clad.planners.schema.loss``; this module composes them
 with what SCHEMA reads besides the windows, and decodes.
 
 **Observations.** Its code's start and end features are the means of the 512-d frames
@@ -21,7 +21,7 @@ table), row-normalised, and how many windows train (its epochs: ceil(windows / b
 and bf16 off as its code has neither. The action decoder is given the ground-truth task.
 
 **Planning.** The task head's ĉ replaces the task; the action logits' softmax is decoded by
-``clad.viterbi`` with the transitions and a uniform prior (the README's numbers of its
+``clad.planners.schema.viterbi`` with the transitions and a uniform prior (the README's numbers of its
 repository are these). The argmax of the softmax is returned beside it as the variant
 ``argmax`` (a row of its own in ``clad-eval``). At evaluation it is a baseline: the paper's
 protocol gives it the ground-truth first and last actions (``gt_ends``). FMB has no state
@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, TrainConfig
-from clad.data import Batch
+from clad.data.windows import Batch
 from clad.planners.base import (
     Conditions,
     Planner,
@@ -49,13 +49,13 @@ from clad.planners.base import (
     format_count,
     parameter_count,
 )
-from clad.schema_loss import schema_losses
-from clad.schema_net import SchemaNet
-from clad.viterbi import row_normalise, viterbi
+from clad.planners.schema.loss import schema_losses
+from clad.planners.schema.net import SchemaNet
+from clad.planners.schema.viterbi import row_normalise, viterbi
 
 if TYPE_CHECKING:
-    from clad.data import WindowStore
-    from clad.splits import TrainSplits
+    from clad.data.splits import TrainSplits
+    from clad.data.windows import WindowStore
 
 GREEDY = "argmax"  # the variant without Viterbi
 

@@ -22,16 +22,16 @@ import torch
 from tqdm import tqdm
 
 from clad import __version__
-from clad.baselines import NearestNeighbourPlanner, random_plans, with_gt_ends
-from clad.checkpoint import LoadedRun, RunDir, load_checkpoint, resolve_device
 from clad.config import SamplerSpec
+from clad.evaluation.report import EvalReport, MethodResult, summarize_plans, write_report
+from clad.evaluation.untrained import NearestNeighbourPlanner, random_plans, with_gt_ends
 from clad.planners.base import PlanInputs
-from clad.report import EvalReport, MethodResult, summarize_plans, write_report
+from clad.training.checkpoint import LoadedRun, RunDir, load_checkpoint, resolve_device
 from schemas import SCHEMA_VERSION, StoreError
 from schemas.layout import DEFAULT_STORE
 
 if TYPE_CHECKING:
-    from clad.data import Batch, WindowStore
+    from clad.data.windows import Batch, WindowStore
 
 BASELINES = ("random", "nearest-neighbour")
 
@@ -133,7 +133,7 @@ class EvalWindows:
     def open(
         cls, store_url: str, dataset: str, setting: str, horizon: int, split: str
     ) -> EvalWindows:
-        from clad.data import WindowStore
+        from clad.data.windows import WindowStore
 
         # staleness is clad-train's gate (the checkpoint's store digest is checked against these)
         ws = WindowStore.open(store_url, dataset, setting, horizon, allow_stale=True)

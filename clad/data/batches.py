@@ -15,9 +15,9 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from clad import ddp
 from clad.config import ConfigError, RunConfig
-from clad.data import Batch, WindowStore
+from clad.data.windows import Batch, WindowStore
+from clad.training import ddp
 
 # the batch streams of the first planners' stages: part of every run's data order, never renumber
 _STREAMS = {"vae": 0, "classifier": 1, "diffusion": 2}

@@ -10,7 +10,7 @@ conv brings them back to T; attention therefore also attends to one padded posit
 kept because it is what the published numbers were trained with. The final conv block is
 zero-initialised. ActionDiffusion also keeps an unused task-label embedding (A × dim, 0.05 M at
 CrossTask sizes); it is left out here. With the attention blocks removed this is the paper-size
-U-Net of ``clad.unet`` (``UNetConfig(dim=512, dim_mults=(1, 2, 4))``).
+U-Net of ``clad.diffusion.unet`` (``UNetConfig(dim=512, dim_mults=(1, 2, 4))``).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from clad.config import AttentionUNetConfig
-from clad.unet import SinusoidalEmbedding
+from clad.diffusion.unet import SinusoidalEmbedding
 
 ZeroInit = Literal["none", "conv", "all"]
 

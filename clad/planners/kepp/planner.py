@@ -5,7 +5,7 @@
    the loss keeps the first and last rows' action entries only (× ``diffusion.end_action_weight``,
    10). The argmax of those two rows is the predicted (a_1, a_T).
 2. **Procedure knowledge graph** (``PKG/``): the store's ``transitions`` table (train videos),
-   out-edges normalised per node (``clad.knowledge_graph``), kept as a buffer so a checkpoint
+   out-edges normalised per node (``clad.planners.kepp.graph``), kept as a buffer so a checkpoint
    alone rebuilds the planner.
 3. **Retrieval**: the two most probable walks of exactly T actions from â_1 to â_T, with KEPP's
    fallbacks, for any T (their code: T = 4 only).
@@ -34,9 +34,10 @@ import torch
 from torch import nn
 
 from clad.config import DataDims, ModelConfig, RunConfig, SamplerSpec, TrainConfig
-from clad.diffusion import LossOutput, denoise, weighted_loss
-from clad.knowledge_graph import KnowledgeGraph, Walk, kepp_paths
-from clad.plan_layout import PlanLayout
+from clad.diffusion.engine import LossOutput, denoise, weighted_loss
+from clad.diffusion.layout import PlanLayout
+from clad.diffusion.schedule import NoiseSchedule
+from clad.diffusion.unet import TemporalUNet
 from clad.planners.base import (
     Conditions,
     Planner,
@@ -47,12 +48,11 @@ from clad.planners.base import (
     format_count,
     parameter_count,
 )
-from clad.schedule import NoiseSchedule
-from clad.unet import TemporalUNet
+from clad.planners.kepp.graph import KnowledgeGraph, Walk, kepp_paths
 
 if TYPE_CHECKING:
-    from clad.data import Batch
-    from clad.splits import TrainSplits
+    from clad.data.splits import TrainSplits
+    from clad.data.windows import Batch
 
 PATH_WEIGHTS = (2 / 3, 1 / 3)  # KEPP's soft multi-hot of its two retrieved paths
 

@@ -7,9 +7,9 @@ sampling on a fixed subset) and keep the best as ``best.pt``. ``last.pt`` is wri
 ``checkpoint_every`` steps and at each stage's end; a run started again on the same directory
 resumes from it. Batches are a pure function of (seed, stage, step), so a resumed run sees the
 data it would have; ``last.pt`` keeps every rank's RNG state, so it draws the noise it would have
-too (``clad.ddp``), and ``metrics.jsonl`` is cut back to the checkpoint (``clad.resume``). A run
+too (``clad.training.ddp``), and ``metrics.jsonl`` is cut back to the checkpoint (``clad.training.resume``). A run
 directory holds one run: resuming with another config is refused unless forced
-(``clad.resume.check_resume``). Its files: ``clad.checkpoint.RunDir``.
+(``clad.training.resume.check_resume``). Its files: ``clad.training.checkpoint.RunDir``.
 """
 
 from __future__ import annotations
@@ -26,9 +26,15 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from clad import ddp
-from clad.batches import StepBatches
-from clad.checkpoint import (
+from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, to_dict
+from clad.data.batches import StepBatches
+from clad.data.splits import TrainSplits, data_dims, open_windows, select_splits
+from clad.evaluation.metrics import mean_accuracy, success_rate
+from clad.planners import planner_class
+from clad.planners.base import Planner, Stage, TrainWindows
+from clad.resolve import text_warnings
+from clad.training import ddp
+from clad.training.checkpoint import (
     BEST,
     LAST,
     RunDir,
@@ -37,14 +43,8 @@ from clad.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, to_dict
-from clad.metrics import mean_accuracy, success_rate
-from clad.planners import planner_class
-from clad.planners.base import Planner, Stage, TrainWindows
-from clad.resolve import text_warnings
-from clad.resume import check_resume, trim_metrics
-from clad.splits import TrainSplits, data_dims, open_windows, select_splits
-from clad.train_parts import EMA, MetricsLog, autocast, lr_factor
+from clad.training.parts import EMA, MetricsLog, autocast, lr_factor
+from clad.training.resume import check_resume, trim_metrics
 from schemas import StoreError
 
 

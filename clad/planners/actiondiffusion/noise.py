@@ -27,7 +27,7 @@ from torch import nn
 
 from clad.config import NoiseMode
 from clad.config import NoisePlacement as Placement
-from clad.plan_layout import PlanLayout
+from clad.diffusion.layout import PlanLayout
 
 
 def scale_embeddings(embeddings: torch.Tensor) -> torch.Tensor:

@@ -25,11 +25,11 @@ import torch
 from clad import __version__
 from clad.config import ConfigError, DataDims, RunConfig, from_dict, to_dict
 from clad.planners import planner_class
-from clad.vae import Normalization
+from clad.planners.clad.vae import Normalization
 from schemas import StoreError, layout
 
 if TYPE_CHECKING:
-    from clad.data import WindowStore
+    from clad.data.windows import WindowStore
     from clad.planners.base import Planner
 
 FORMAT = "clad-checkpoint"
@@ -104,7 +104,7 @@ class RunMeta:
 
     @classmethod
     def from_store(cls, ws: WindowStore) -> RunMeta:
-        """From an open ``clad.data.WindowStore``."""
+        """From an open ``clad.data.windows.WindowStore``."""
         m = ws.meta
         norm = {k: [float(v) for v in getattr(ws.norm, k)] for k in _NORM_KEYS}
         text = ws.action_text()
@@ -146,7 +146,7 @@ class LoadedRun:
 
 def resolve_device(device: str) -> str:
     """``auto``: CUDA when there is a GPU; ``cuda`` without one is a one-line ``ConfigError``."""
-    from clad.ddp import resolve_device as resolve
+    from clad.training.ddp import resolve_device as resolve
 
     resolved = resolve(device, option="--device")
     return "cuda" if resolved.type == "cuda" else str(resolved)

@@ -1,11 +1,11 @@
 """ActionDiffusion (Shi, Bürkner, Bulling) as its code has it (PEERS.md section 3), a baseline.
 
-PDPP's engine (``clad.schedule``, ``clad.plan_layout``: x0 prediction; the task and observation
+PDPP's engine (``clad.diffusion.schedule``, ``clad.diffusion.layout``: x0 prediction; the task and observation
 blocks projected onto the condition before and after every network call; the end rows' actions
 weighted ``diffusion.end_action_weight`` = 10 in a summed squared error) with its two changes:
 
-- the denoiser is the attention U-Net (``clad.attention_unet``, sized by ``model.attention_unet``);
-- training diffuses x0 with the action-embedding noise (``clad.action_noise``, set by
+- the denoiser is the attention U-Net (``clad.planners.actiondiffusion.net``, sized by ``model.attention_unet``);
+- training diffuses x0 with the action-embedding noise (``clad.planners.actiondiffusion.noise``, set by
   ``model.actiondiffusion``): where the Gaussian noise of the action block was, the running sum
   of the ground-truth actions' text embeddings (the store's ``text/<encoder>`` table, scaled to
   [-1, 1] over the table), so the noise itself says which actions the plan holds.
@@ -28,13 +28,14 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from clad.action_noise import ActionNoise
-from clad.attention_unet import AttentionUNet
-from clad.classifier import TaskClassifier
 from clad.config import ConfigError, DataDims, ModelConfig, RunConfig, SamplerSpec, TrainConfig
-from clad.data import Batch
-from clad.diffusion import LossOutput, denoise, weighted_loss
-from clad.plan_layout import PlanLayout
+from clad.data.windows import Batch
+from clad.diffusion.classifier import TaskClassifier
+from clad.diffusion.engine import LossOutput, denoise, weighted_loss
+from clad.diffusion.layout import PlanLayout
+from clad.diffusion.schedule import NoiseSchedule
+from clad.planners.actiondiffusion.net import AttentionUNet
+from clad.planners.actiondiffusion.noise import ActionNoise
 from clad.planners.base import (
     Conditions,
     Planner,
@@ -44,11 +45,10 @@ from clad.planners.base import (
     format_count,
     parameter_count,
 )
-from clad.planners.clad import classifier_loss
-from clad.schedule import NoiseSchedule
+from clad.planners.clad.planner import classifier_loss
 
 if TYPE_CHECKING:
-    from clad.checkpoint import RunMeta
+    from clad.training.checkpoint import RunMeta
 
 NO_TEXT = (
     "method actiondiffusion: its training noise is made of the actions' text embeddings, and "

@@ -5,7 +5,7 @@ written by ``clad-data windows`` after the features import, through ``schemas.re
 never opens a store any other way). The window tensors are loaded into memory when they fit
 under a limit (a CrossTask tensor is ~135 MB, DESIGN section 8), and read from Zarr otherwise.
 
-Which windows make a batch is ``clad.batches``'s plan; this module reads them: ``get`` any rows in
+Which windows make a batch is ``clad.data.batches``'s plan; this module reads them: ``get`` any rows in
 one vectorised read, ``read`` a sequence of batches (a streamed store reads each chunk whole, so
 batches in store order read every chunk once). Zarr handles are opened lazily in the process that
 reads and dropped when the store is pickled, so a forked or unpickled copy opens its own.

@@ -6,7 +6,7 @@ as every baseline, the ground-truth first and last actions.
 
 from __future__ import annotations
 
-from clad.planners.clad import CladPlanner
+from clad.planners.clad.planner import CladPlanner
 
 
 class PdppPlanner(CladPlanner):

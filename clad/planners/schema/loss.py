@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from clad.schema_net import HALF, SchemaOutputs
+from clad.planners.schema.net import HALF, SchemaOutputs
 
 
 @dataclass

@@ -18,7 +18,7 @@ from clad.config import DataConfig, DataDims, TrainConfig
 from schemas import StoreError
 
 if TYPE_CHECKING:
-    from clad.data import WindowStore
+    from clad.data.windows import WindowStore
 
 
 @dataclass(frozen=True)
@@ -32,7 +32,7 @@ class TrainSplits:
 
 def open_windows(data: DataConfig) -> WindowStore:
     """Open the windows of ``data`` (dataset, setting, horizon) in the store."""
-    from clad.data import WindowStore
+    from clad.data.windows import WindowStore
 
     return WindowStore.open(
         data.store,

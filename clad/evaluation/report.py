@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from clad.intervals import Interval, mean_interval
-from clad.metrics import METRIC_NAMES, confusion, per_task_success_rate, plan_metrics
+from clad.evaluation.intervals import Interval, mean_interval
+from clad.evaluation.metrics import METRIC_NAMES, confusion, per_task_success_rate, plan_metrics
 
 
 @dataclass(frozen=True, eq=False)

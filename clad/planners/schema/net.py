@@ -19,7 +19,7 @@ Instructional Videos", ICLR 2024), as its code (WenliangGuo/SCHEMA ``models/``) 
 The unused parameters of its code (the decoders' ``logit_scale``, the action decoder's ``proj``)
 are not built. Its start and end features are means of the frames around the first action's
 start and the last action's end; :class:`SchemaNet` takes the store's observations
-[B, 2, M·D] and averages their M frames (the mapping: ``clad.planners.schema``).
+[B, 2, M·D] and averages their M frames (the mapping: ``clad.planners.schema.planner``).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The training loop's helpers, each testable alone: EMA, LR schedule, metrics log, autocast.
 
-They live beside ``clad.train`` rather than in it to keep the loop's file under ~350 lines.
+They live beside ``clad.training.loop`` rather than in it to keep the loop's file under ~350 lines.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from clad import ddp
 from clad.config import RunConfig, StageConfig
 from clad.planners.base import Planner
+from clad.training import ddp
 
 
 class EMA:

@@ -1,0 +1,1 @@
+"""clad-eval's library: metrics, intervals, the untrained baselines and the report."""

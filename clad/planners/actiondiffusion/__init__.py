@@ -1,0 +1,1 @@
+"""ActionDiffusion: the attention U-Net and its action-embedding noise (docs/planners/actiondiffusion.md)."""

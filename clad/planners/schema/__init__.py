@@ -1,0 +1,1 @@
+"""SCHEMA: state changes matter, the non-diffusion baseline (docs/planners/schema.md)."""

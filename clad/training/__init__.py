@@ -1,0 +1,1 @@
+"""Training: the stage loop, its helpers (EMA, learning rate, metrics log), DDP, resume and checkpoints."""
