@@ -98,8 +98,9 @@ def test_layout_matches_the_crosstask_release(release: Path) -> None:
     split = [line.split(",") for line in release.joinpath("split.txt").read_text().splitlines()[1:]]
     assert len(split) == 72 and sum(s == "test" for _, s in split) == 6 * 4
     key, vid = videos[0].split(",")[:2]
-    data = np.load(release / "processed_data" / f"{key}_{vid}.npy", allow_pickle=True).item()
-    assert list(data) == ["frames_features"]
+    # read as PDPP's and SCHEMA's loaders read the released files: a dict straight from np.load
+    data = np.load(release / "processed_data" / f"{key}_{vid}.npy", allow_pickle=True)
+    assert isinstance(data, dict) and list(data) == ["frames_features"]
     frames = data["frames_features"]
     assert frames.dtype == np.float32 and frames.shape[1] == 512
     last_end = float(
@@ -141,7 +142,7 @@ def test_nearest_text_recognises_steps_far_above_chance(release: Path) -> None:
     hits = total = 0
     for task, vid, rows in videos:
         path = release / "processed_data" / f"{tasks[task]['key']}_{vid}.npy"
-        frames = np.load(path, allow_pickle=True).item()["frames_features"]
+        frames = np.load(path, allow_pickle=True)["frames_features"]
         for step, start, end in rows:
             inside = [i for i in range(len(frames)) if start <= i + 0.5 < end]
             guess = np.argmax(frames[inside] @ emb.T, axis=1)
@@ -261,7 +262,7 @@ def test_release_goes_through_ingest_features_text_and_windows(tmp_path: Path) -
     )
     group = store.group("crosstask", mode="r")
     paths = [sim / "processed_data" / f"{stem[row['video_id']]}.npy" for row in table]
-    frames = [np.load(p, allow_pickle=True).item()["frames_features"] for p in paths]
+    frames = [np.load(p, allow_pickle=True)["frames_features"] for p in paths]
     np.testing.assert_array_equal(group["features"][:], np.concatenate(frames))
     n_frames, n_actions = sum(len(f) for f in frames), len(actions)
     assert f"features             {n_frames} x 32 float32  12/12 videos with features" in info

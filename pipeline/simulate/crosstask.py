@@ -10,7 +10,8 @@ gives byte-identical files.
 Files under ``out``, in the layouts of the real downloads: ``crosstask_release/`` (
 ``tasks_primary.txt``, ``videos.csv``, ``videos_val.csv``, ``annotations/<task>_<vid>.csv``),
 ``processed_data/<task>_<vid>.npy`` (a pickled ``{"frames_features": float32 [n_seconds, D]}``
-as in the PDPP release), ``act_lang_emb.npz`` (``ids`` = action index + 1, ``emb`` float32
+in the byte format of the released archives, ``pipeline.files.released``, so the peers' own
+loaders read it), ``act_lang_emb.npz`` (``ids`` = action index + 1, ``emb`` float32
 [A, D]), ``split.txt`` (a stratified train/test split for ``ingest --split FILE``),
 ``simulation.json`` (the config, the version, the grammars and statistics), and SCHEMA's state
 descriptions in its released layouts for ``clad-data states``: ``descriptors_sim.json`` (task ->
@@ -34,6 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline import __version__
+from pipeline.files.released import write_feature_file
 from pipeline.simulate.world import (
     SimulateConfig,
     StateDescriptions,
@@ -136,7 +138,7 @@ def _write_videos(
     for (t, v), seed in tqdm(list(zip(jobs, seeds, strict=True)), desc="simulate", unit="video"):
         video = sample_video(config, world, t, ids[t][v], np.random.default_rng(seed))
         path = stage / FEATURES_DIR / f"{world.tasks[t].key}_{video.video_id}.npy"
-        np.save(path, {"frames_features": video.features}, allow_pickle=True)
+        write_feature_file(path, video.features)
         videos.append(video)
     return videos
 
