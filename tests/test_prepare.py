@@ -124,7 +124,8 @@ def test_prepare_gives_the_manual_stages_tables_and_windows(prepared, manual, cr
     for table in store.tables("crosstask"):
         assert ours.read_table("crosstask", table).equals(store.read_table("crosstask", table))
     assert {t: result.windows[t] for t in counts} == counts
-    assert len(result.windows) == 8 and len(ours.tables("crosstask")) == 4 + 2 * 8
+    assert len(result.windows) == 8 and len(ours.tables("crosstask")) == 5 + 2 * 8
+    assert ours.has_table("crosstask", "transitions")  # KEPP and SCHEMA read it
     for name in ("kepp_T3", "pdpp_T6"):
         for array in ("obs", "text", "actions", "task", "split"):
             path = f"windows/{name}/{array}"
@@ -147,6 +148,7 @@ def test_prepare_ingest_counts_are_the_readmes(prepared):
     assert [s.name for s in result.stages][4:] == [
         "windows pdpp T=3,4,5,6",
         "windows kepp T=3,4,5,6",
+        "transitions",
     ]
     [kepp] = [line for line in lines if line.startswith("[windows kepp T=3,4,5,6] ")]
     assert kepp.index("windows_kepp_T3: ") < kepp.index("; windows_kepp_T6: ")

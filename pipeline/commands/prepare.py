@@ -9,6 +9,40 @@ import click
 
 from pipeline.commands.common import store_option, user_errors, wait_option
 from pipeline.commands.fetch import DEFAULT_RAW, fetch_settings, source_options
+from schemas.cli import HorizonType, horizons_of
+
+existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
+
+
+def states_options(func):
+    """``--states-from`` and its companions: SCHEMA's descriptions into ``states/<name>``."""
+    options = [
+        click.option(
+            "--states-from",
+            "states_from",
+            type=existing_file,
+            help="SCHEMA's descriptors JSON (task -> step -> before/after): adds the states "
+            "stage, as clad-data states --from.",
+        ),
+        click.option(
+            "--states-features",
+            type=existing_file,
+            help="states: the embedded descriptions, .npy [R, 6, D] (else MiniLM embeds them).",
+        ),
+        click.option(
+            "--states-indices",
+            type=existing_file,
+            help="states: rows by '<Task>_<step>' (SCHEMA's crosstask_idices.json).",
+        ),
+        click.option(
+            "--states-name",
+            help="states: store states/NAME (default: the encoder's name); clad-train "
+            "--method schema reads it with --set model.schema.states=NAME.",
+        ),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
 
 
 @click.command()
@@ -31,9 +65,24 @@ from pipeline.commands.fetch import DEFAULT_RAW, fetch_settings, source_options
 )
 @click.option(
     "--text-embeddings",
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    type=existing_file,
     help="import: .npz with ids (action index + 1) and emb.",
 )
+@click.option(
+    "--setting",
+    "settings",
+    type=click.Choice(["pdpp", "kepp"]),
+    multiple=True,
+    help="Window setting(s), repeatable (default: both).",
+)
+@click.option(
+    "--T",
+    "horizons",
+    type=HorizonType(),
+    multiple=True,
+    help="Horizon(s): T, A-B or A,B, repeatable (default: the paper's for DATASET).",
+)
+@states_options
 @click.option("--workers", type=int, default=None, help="features import threads (default: cores).")
 @source_options
 @user_errors
@@ -44,6 +93,12 @@ def prepare(
     wait: float,
     text_encoder: str,
     text_embeddings: Path | None,
+    settings: tuple[str, ...],
+    horizons: tuple[tuple[int, ...], ...],
+    states_from: Path | None,
+    states_features: Path | None,
+    states_indices: Path | None,
+    states_name: str | None,
     workers: int | None,
     **kw: Any,
 ) -> None:
@@ -51,25 +106,45 @@ def prepare(
 
     Runs fetch -> ingest (PDPP split) -> features import -> text -> windows and their arrays
     for both settings (pdpp, kepp) and the paper's horizons (CrossTask T = 3..6, COIN and NIV
-    T = 3..4), then prints the clad-train command. Every stage is a no-op when up to date, so a
-    re-run only says so. Only one writer per dataset at a time: --wait SECONDS waits for another.
+    T = 3..4) -> transitions (KEPP's graph, SCHEMA's matrix) and, with --states-from, SCHEMA's
+    state descriptions; then prints the clad-train command. Every stage is a no-op when up to
+    date, so a re-run only says so. Only one writer per dataset at a time: --wait SECONDS waits
+    for another.
 
     \b
     Examples:
       clad-data prepare crosstask --store features.zarr
       clad-data prepare niv --from ~/Downloads --text-encoder s3d
+      clad-data prepare crosstask --states-from SCHEMA/data/crosstask_cot_description.json \\
+          --states-features SCHEMA/data/state_description_features/crosstask_state_prompt_features.npy \\
+          --states-indices SCHEMA/data/crosstask_idices.json --states-name clip
     """
-    from pipeline.fetch.prepare import PrepareConfig, prepare_dataset
+    from pipeline.fetch.prepare import SETTINGS, PrepareConfig
+    from pipeline.fetch.prepare import prepare_dataset as run
+    from pipeline.stages.states import StatesConfig
 
+    states = None
+    if states_from is not None:
+        states = StatesConfig(
+            dataset, states_from, features=states_features, indices=states_indices,
+            name=states_name,
+        )  # fmt: skip
+    elif states_features or states_indices or states_name:
+        raise click.UsageError(
+            "--states-features, --states-indices and --states-name need --states-from"
+        )
     config = PrepareConfig(
         dataset,
         raw_dir=raw_dir,
         store=store_url,
         text_encoder=text_encoder,
         text_embeddings=text_embeddings,
+        settings=settings or SETTINGS,
+        horizons=horizons_of(horizons) if horizons else None,
+        states=states,
         workers=workers,
         wait=wait,
         **fetch_settings(kw),
     )
-    result = prepare_dataset(config, say=click.echo)
+    result = run(config, say=click.echo)
     click.echo(f"\nnext: {result.next_command}")

@@ -61,22 +61,21 @@ def windows(
       clad-data windows --dataset crosstask --setting kepp --T 3-6
       clad-data windows --dataset coin --setting pdpp --T 3 --T 4 --frames n_frames.json
     """
-    from pipeline.stages.transitions import build_transitions
-    from pipeline.stages.windows import WindowsConfig, run_windows
+    from pipeline.build import transitions_summary, windows_stage
+    from pipeline.stages.windows import WindowsConfig
     from pipeline.store import Store
 
     configs = [
         WindowsConfig(dataset, setting, horizon, frames=frames, force=force)
         for horizon in horizons_of(horizons)
     ]
-    store = Store(store_url, wait=wait)
-    for result, arrays in run_windows(store, configs, text_encoder):
+    done = windows_stage(Store(store_url, wait=wait), configs, text_encoder)
+    for result, arrays in done.windows:
         _report(result)
         if arrays is not None:
             _report_arrays(arrays)
-    done = build_transitions(store, dataset)  # the planners' graph of the same train videos
-    state = "up to date" if done.skipped else "written"
-    click.echo(f"transitions: {done.n_pairs} pairs, {done.n_self_loops} self-loops ({state})")
+    state = "up to date" if done.transitions.skipped else "written"
+    click.echo(f"{transitions_summary(done.transitions)} ({state})")
 
 
 def _report(result) -> None:
