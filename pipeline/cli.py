@@ -2,16 +2,14 @@
 
 Each command lives in ``pipeline/commands/<name>.py`` as a thin layer: parse options into a
 frozen config, call one library function, report. Library errors (``schemas.CladDataError``)
-become one-line ``click.ClickException``s there.
+become one-line ``click.ClickException``s in the group (``schemas.cli``), not in the commands.
 """
 
 from __future__ import annotations
 
-import importlib
-
 import click
 
-from schemas.cli import CONTEXT_SETTINGS, GuardedGroup
+from schemas.cli import CONTEXT_SETTINGS, LazyGroup
 
 # command name -> "module:attribute"; modules are imported only when the command runs
 COMMANDS = {
@@ -30,20 +28,7 @@ COMMANDS = {
 }
 
 
-class LazyGroup(GuardedGroup):
-    """A group whose subcommands are imported on first use."""
-
-    def list_commands(self, ctx: click.Context) -> list[str]:
-        return sorted(COMMANDS)
-
-    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
-        if cmd_name not in COMMANDS:
-            return None
-        module_name, attribute = COMMANDS[cmd_name].split(":")
-        return getattr(importlib.import_module(module_name), attribute)
-
-
-@click.group(cls=LazyGroup, context_settings=CONTEXT_SETTINGS)
+@click.group(cls=LazyGroup, lazy_commands=COMMANDS, context_settings=CONTEXT_SETTINGS)
 @click.version_option(package_name="clad")
 def main() -> None:
     """Turn procedure-planning datasets into a versioned feature store.

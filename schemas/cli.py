@@ -1,19 +1,22 @@
-"""The command-line boundary shared by ``clad-data`` and ``clad-train/-eval/-plan``.
+"""The command-line boundary shared by ``clad-data`` and ``clad`` (``clad-train``, ``clad-eval``, ...).
 
-Every command class here turns what a user can cause into one line on stderr and exit 1:
-data errors (``CladDataError``), OS errors (a read-only store, a full disk, a path that is a
-file), memory errors (an absurd shape) and, as a last resort, any other exception, which
-prints its type and message plus a hint to re-run with ``--debug`` (or ``CLAD_DEBUG=1``) for
-the traceback. ``--debug`` is accepted anywhere on the command line.
+This is the one place where errors become what a user reads. Every command class here turns
+what a user can cause into one line on stderr and exit 1: data and settings errors
+(``CladDataError``, ``ConfigError`` among them), OS errors (a read-only store, a full disk, a
+path that is a file), memory errors (an absurd shape) and, as a last resort, any other
+exception, which prints its type and message plus a hint to re-run with ``--debug`` (or
+``CLAD_DEBUG=1``) for the traceback. ``--debug`` is accepted anywhere on the command line.
+Options that make no valid settings are a usage error (exit 2) through ``settings``.
 """
 
 from __future__ import annotations
 
 import errno
+import importlib
 import os
 import sys
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, ParamSpec, TypeVar
 
 import click
 
@@ -27,6 +30,9 @@ CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
 
 # Click's own control flow: never rewrap these
 _PASS_THROUGH = (click.exceptions.ClickException, click.exceptions.Abort, click.exceptions.Exit)
+
+P = ParamSpec("P")
+T = TypeVar("T")
 
 
 def one_line_error(exc: BaseException) -> str:
@@ -82,6 +88,37 @@ class GuardedCommand(_Guarded, click.Command):
 
 class GuardedGroup(_Guarded, click.Group):
     """A ``click.Group`` whose subcommands' failures are one line."""
+
+
+class LazyGroup(GuardedGroup):
+    """A guarded group whose subcommands are imported on first use, so ``--help`` stays fast.
+
+    ``lazy_commands`` maps a command name to ``"module:attribute"``.
+    """
+
+    def __init__(self, *args: Any, lazy_commands: Mapping[str, str], **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.lazy_commands = dict(lazy_commands)
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(self.lazy_commands)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in self.lazy_commands:
+            return None
+        module_name, attribute = self.lazy_commands[cmd_name].split(":")
+        command: click.Command = getattr(importlib.import_module(module_name), attribute)
+        return command
+
+
+def settings(factory: Callable[P, T], /, *args: P.args, **kwargs: P.kwargs) -> T:
+    """A command's settings from its options: ``factory(*args, **kwargs)``, usually a frozen
+    config validated in ``__post_init__``; its ``ValueError`` is a usage error (exit 2, the
+    message after the usage line), as a bad option value is."""
+    try:
+        return factory(*args, **kwargs)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from exc
 
 
 class HorizonType(click.ParamType):

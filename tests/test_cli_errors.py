@@ -10,8 +10,15 @@ import pytest
 from click.testing import CliRunner
 
 from pipeline.cli import main
-from schemas import InputError
-from schemas.cli import GuardedCommand, HorizonType, horizons_of, one_line_error, parse_horizons
+from schemas import CladDataError, ConfigError, InputError
+from schemas.cli import (
+    GuardedCommand,
+    HorizonType,
+    horizons_of,
+    one_line_error,
+    parse_horizons,
+    settings,
+)
 
 
 def _failing(exc: BaseException) -> click.Command:
@@ -43,6 +50,33 @@ def test_failures_are_one_line(exc: BaseException, expected: str) -> None:
 def test_debug_anywhere_gives_the_traceback() -> None:
     result = CliRunner().invoke(_failing(ZeroDivisionError("x")), ["--debug"])
     assert isinstance(result.exception, ZeroDivisionError)
+
+
+def test_debug_gives_the_traceback_of_a_data_error_too() -> None:
+    result = CliRunner().invoke(_failing(InputError("a.csv", "bad")), ["--debug"])
+    assert isinstance(result.exception, InputError)
+
+
+def test_a_config_error_is_a_data_error_and_still_a_value_error() -> None:
+    error = ConfigError("train.lr: must be > 0, got 0")
+    assert isinstance(error, CladDataError) and isinstance(error, ValueError)
+    result = CliRunner().invoke(_failing(error), [])
+    assert result.exit_code == 1
+    assert result.output == "Error: train.lr: must be > 0, got 0\n"
+
+
+def test_settings_that_fail_their_validation_are_a_usage_error() -> None:
+    def refuse(seeds: int) -> int:
+        raise ValueError(f"seeds: need at least 1, got {seeds}")
+
+    @click.command(cls=GuardedCommand)
+    @click.option("--seeds", type=int, default=0)
+    def command(seeds: int) -> None:
+        settings(refuse, seeds)
+
+    result = CliRunner().invoke(command, [])
+    assert result.exit_code == 2 and result.output.startswith("Usage: ")
+    assert result.output.endswith("Error: seeds: need at least 1, got 0\n")
 
 
 def test_unexpected_error_names_the_debug_flag() -> None:

@@ -6,9 +6,10 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors, wait_option
+from pipeline.commands.common import store_option, wait_option
 from pipeline.commands.features_encode import encode
 from pipeline.distributed import SCHEDULERS
+from schemas.cli import settings
 
 SHOW_MISSING = 10  # missing videos named on the terminal; the manifest lists them all
 
@@ -52,7 +53,6 @@ def features() -> None:
 @click.option(
     "--force", is_flag=True, help="Rewrite even when up to date (validate found a bad shard)."
 )
-@user_errors
 def import_(
     dataset: str,
     source: Path,
@@ -84,20 +84,17 @@ def import_(
     from pipeline.stages.features_import import ImportConfig, import_features
     from pipeline.store import Store
 
-    try:
-        sched = SchedulerConfig(scheduler, address=address, workers=workers)
-        config = ImportConfig(
-            dataset,
-            source,
-            dim=dim,
-            chunk_frames=chunk_frames,
-            shard_frames=shard_frames,
-            scheduler=sched,
-            allow_missing=allow_missing,
-            force=force,
-        )
-    except ValueError as exc:
-        raise click.UsageError(str(exc)) from exc
+    config = settings(
+        ImportConfig,
+        dataset,
+        source,
+        dim=dim,
+        chunk_frames=chunk_frames,
+        shard_frames=shard_frames,
+        scheduler=settings(SchedulerConfig, scheduler, address=address, workers=workers),
+        allow_missing=allow_missing,
+        force=force,
+    )
     result = import_features(Store(store_url, wait=wait), config)
     if result.skipped:
         click.echo(f"{dataset}: features are up to date (nothing written)")

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors, wait_option
+from pipeline.commands.common import store_option, wait_option
 from pipeline.distributed import SCHEDULERS
+from schemas.cli import settings
 
 ENCODER_NAMES = ("efficientnet-lite0", "s3d")  # pipeline.encoders.visual.base.ENCODERS (lazy here)
 
@@ -58,7 +59,6 @@ ENCODER_NAMES = ("efficientnet-lite0", "s3d")  # pipeline.encoders.visual.base.E
 @click.option(
     "--allow-missing", is_flag=True, help="Encode although some videos have no media (counted)."
 )
-@user_errors
 def encode(
     dataset: str,
     source: Path,
@@ -95,21 +95,19 @@ def encode(
     from pipeline.stages.features_encode import EncodeConfig, encode_features
     from pipeline.store import Store
 
-    try:
-        config = EncodeConfig(
-            dataset,
-            source,
-            encoder=encoder,
-            options=EncoderOptions(weights=weights, device=device, image_size=image_size),
-            camera=camera,
-            batch_size=batch_size,
-            videos_per_task=videos_per_task,
-            work_dir=work_dir,
-            scheduler=SchedulerConfig(scheduler, address=address, workers=workers),
-            allow_missing=allow_missing,
-        )
-    except ValueError as exc:
-        raise click.UsageError(str(exc)) from exc
+    config = settings(
+        EncodeConfig,
+        dataset,
+        source,
+        encoder=encoder,
+        options=settings(EncoderOptions, weights=weights, device=device, image_size=image_size),
+        camera=camera,
+        batch_size=batch_size,
+        videos_per_task=videos_per_task,
+        work_dir=work_dir,
+        scheduler=settings(SchedulerConfig, scheduler, address=address, workers=workers),
+        allow_missing=allow_missing,
+    )
     result = encode_features(Store(store_url, wait=wait), config)
     if result.skipped:
         click.echo(f"{dataset}: {encoder} features are up to date (nothing written)")

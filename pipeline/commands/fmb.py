@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import user_errors
+from schemas.cli import settings
 
 
 @click.command("simulate-fmb")
@@ -30,7 +30,6 @@ from pipeline.commands.common import user_errors
     help="Timesteps per primitive run, MIN MAX (10 Hz).",
 )
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists and is not empty.")
-@user_errors
 def simulate_fmb(
     out: Path,
     episodes: int,
@@ -56,19 +55,17 @@ def simulate_fmb(
     """
     from pipeline.simulate.fmb import CAMERAS, FmbGenerateConfig, generate_fmb
 
-    try:
-        config = FmbGenerateConfig(
-            out=out,
-            seed=seed,
-            episodes=episodes,
-            image_size=image_size,
-            cameras=cameras or CAMERAS,
-            depth=not no_depth,
-            run_steps=run_steps,
-            overwrite=overwrite,
-        )
-    except ValueError as exc:
-        raise click.BadParameter(str(exc)) from exc
+    config = settings(
+        FmbGenerateConfig,
+        out=out,
+        seed=seed,
+        episodes=episodes,
+        image_size=image_size,
+        cameras=cameras or CAMERAS,
+        depth=not no_depth,
+        run_steps=run_steps,
+        overwrite=overwrite,
+    )
     result = generate_fmb(config)
     click.echo(
         f"wrote {len(result.episodes)} episodes ({result.timesteps} timesteps at 10 Hz) to {out}"

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
-from pipeline.commands.common import store_option, user_errors
+from pipeline.commands.common import store_option
 
 if TYPE_CHECKING:
     from schemas.reader import StoreReader
@@ -186,7 +186,6 @@ def render(store_url: str, datasets: list[DatasetSummary]) -> list[str]:
 
 @click.command()
 @store_option
-@user_errors
 def info(store_url: str) -> None:
     """Summarise a store: datasets, table sizes, splits, schema versions, provenance.
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors, wait_option
+from pipeline.commands.common import store_option, wait_option
 
 
 @click.command()
@@ -31,7 +31,6 @@ from pipeline.commands.common import store_option, user_errors, wait_option
     default=None,
     help="CrossTask only: merge steps by name (105 actions, the default) or keep 133.",
 )
-@user_errors
 def ingest(
     dataset: str, raw: Path, store_url: str, wait: float, split: str, vocabulary: str | None
 ) -> None:

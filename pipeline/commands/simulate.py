@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from dataclasses import fields
 from pathlib import Path
+from typing import Any
 
 import click
 
-from pipeline.commands.common import user_errors
 from pipeline.simulate.crosstask import SimulateConfig
 from pipeline.simulate.crosstask import simulate as run_simulate
+from schemas.cli import settings
 
 _DEFAULTS = {f.name: f.default for f in fields(SimulateConfig) if f.name != "out"}
 
@@ -50,8 +51,7 @@ def _option(name: str, help_text: str, **kwargs: object):
 @_option("val_fraction", "Share of each task's videos listed in videos_val.csv.")
 @_option("test_fraction", "Share of each task's videos marked test in split.txt.")
 @_option("overwrite", "Replace OUT if it exists and is not empty.", is_flag=True)
-@user_errors
-def simulate(out: Path, **settings: object) -> None:
+def simulate(out: Path, **options: Any) -> None:
     """Write a simulated CrossTask-like release: annotations, S3D-format features, text.
 
     OUT gets crosstask_release/ (tasks_primary.txt, videos.csv, videos_val.csv,
@@ -68,11 +68,8 @@ def simulate(out: Path, **settings: object) -> None:
           --embeddings sim/act_lang_emb.npz
       clad-data windows --dataset crosstask --setting kepp --T 3-4 --text-encoder sim
     """
-    settings = {k: tuple(v) if isinstance(v, list | tuple) else v for k, v in settings.items()}
-    try:
-        config = SimulateConfig(out=out, **settings)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc)) from exc
+    options = {k: tuple(v) if isinstance(v, list | tuple) else v for k, v in options.items()}
+    config = settings(SimulateConfig, out=out, **options)
     result = run_simulate(config)
     low, high, mean = result.steps_per_video
     click.echo(

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors, wait_option
+from pipeline.commands.common import store_option, wait_option
 
 existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 
@@ -46,7 +46,6 @@ existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 @click.option("--device", default="cpu", show_default=True, help="minilm: torch device.")
 @store_option
 @wait_option
-@user_errors
 def states(
     dataset: str,
     descriptors: Path,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors, wait_option
+from pipeline.commands.common import store_option, wait_option
 
 ENCODERS = ("minilm", "s3d", "import")
 existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
@@ -31,7 +31,6 @@ existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 @click.option("--device", default="cpu", show_default=True, help="Torch device.")
 @store_option
 @wait_option
-@user_errors
 def text(
     dataset: str,
     encoder: str,

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import click
 
-from pipeline.commands.common import store_option, user_errors, wait_option
+from pipeline.commands.common import store_option, wait_option
 
 
 @click.command()
 @click.option("--dataset", required=True, help="Dataset name in the store.")
 @store_option
 @wait_option
-@user_errors
 def transitions(dataset: str, store_url: str, wait: float) -> None:
     """Count how often each action follows another in DATASET's train videos.
 

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import click
 
-from pipeline.commands.common import store_option, user_errors
+from pipeline.commands.common import store_option
 
 
 @click.command()
 @store_option
 @click.option("--dataset", "datasets", multiple=True, help="Check only this dataset (repeatable).")
 @click.option("--quick", is_flag=True, help="Skip reading every stored object for its checksum.")
-@user_errors
 def validate(store_url: str, datasets: tuple[str, ...], quick: bool) -> None:
     """Check every table, array and manifest stage of a store; list each problem.
 
