@@ -90,6 +90,29 @@ TRANSITIONS = pa.schema(
         pa.field("count", pa.int64(), nullable=False),  # >= 1; absent pairs have no row
     ]
 )
+# Which train videos a transitions table counts (its metadata key ``clad.videos``): "train" all
+# of them; "features" those with features (SCHEMA's matrix: its loader skips a video whose
+# feature file is missing); "kept" those with features that the dataset's drop rule keeps, i.e.
+# the videos that have windows under DESIGN.md section 3 (KEPP's graph: 1,921 of CrossTask's
+# 1,943 PDPP train videos). A table without the key counted "train".
+TRANSITION_VIDEOS_KEY = "videos"
+TRANSITION_VIDEOS = ("train", "features", "kept")
+
+# Optional columns, added after schema 1.0. A table written before them lacks them and stays
+# valid (each comment says how a reader falls back); when present they are checked like the rest.
+# videos.list_position: the video's position in the published split list that assigned it
+# (PDPP's train_list.json, ...), null where no list did. KEPP builds its graph by scanning its
+# train list in this order; without the column the videos table's order stands in.
+LIST_POSITION = pa.field("list_position", pa.int32(), nullable=True)
+# transitions.first_seen: 0-based rank of the pair's first occurrence, scanning the counted
+# videos in list order and each video's steps in file order. KEPP's search visits an action's
+# successors in the order their edges were first seen, so its ties between equally probable
+# walks follow this rank. Without the column: (from_action, to_action) order.
+FIRST_SEEN = pa.field("first_seen", pa.int64(), nullable=False)
+OPTIONAL_COLUMNS: dict[str, tuple[pa.Field, ...]] = {
+    "videos": (LIST_POSITION,),
+    "transitions": (FIRST_SEEN,),
+}
 
 # The texts behind states/<name> (table state_descriptions_<name>): SCHEMA's per-step "before" and
 # "after" state descriptions and its one-line step description. One row per (action, task-step,
@@ -119,6 +142,11 @@ BASE_TABLES: dict[str, pa.Schema] = {
 }
 # tables a later stage adds; validated when present, never required
 STAGE_TABLES: dict[str, pa.Schema] = {"transitions": TRANSITIONS}
+
+
+def optional_columns(table_name: str) -> tuple[pa.Field, ...]:
+    """The optional columns of a table name (none for most)."""
+    return OPTIONAL_COLUMNS.get(table_name, ())
 
 
 def schema_for(table_name: str) -> pa.Schema:

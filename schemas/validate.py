@@ -6,13 +6,21 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from schemas.errors import SchemaError
-from schemas.tables import META_DATASET, META_VERSION, SCHEMA_VERSION, SPLITS, schema_for
+from schemas.tables import (
+    META_DATASET,
+    META_VERSION,
+    SCHEMA_VERSION,
+    SPLITS,
+    optional_columns,
+    schema_for,
+)
 
 
 def validate_table(table: pa.Table, name: str, path: str, dataset: str | None = None) -> None:
-    """Raise ``SchemaError`` naming ``path`` and the field if ``table`` breaks its contract."""
-    expected = schema_for(name)
-    for field in expected:
+    """Raise ``SchemaError`` naming ``path`` and the field if ``table`` breaks its contract
+    (optional columns are checked when present)."""
+    optional = [f for f in optional_columns(name) if f.name in table.schema.names]
+    for field in [*schema_for(name), *optional]:
         if field.name not in table.schema.names:
             raise SchemaError(path, "missing column", field.name)
         actual = table.schema.field(field.name).type

@@ -45,7 +45,12 @@ def test_ingest_writes_tables_manifest_and_drop_rule(raw, tmp_path):
     assert store.read_table("crosstask", "videos").column("split").to_pylist().count("test") == 2
     assert store.table_metadata("crosstask", "videos")[DROP_RULE_KEY] == "any_start_beyond"
     record = store.manifest("crosstask")["ingest"]
-    assert record["params"] == {"dataset": "crosstask", "split": "official", "options": {}}
+    assert record["params"] == {
+        "dataset": "crosstask",
+        "split": "official",
+        "options": {},
+        "tables_version": 2,
+    }
     assert set(record["inputs"]) == {
         "tasks_primary.txt",
         "videos_val.csv",

@@ -29,8 +29,11 @@ def test_count_pairs_by_hand():
     order = np.array([1, 2, 0, 1, 0, 0, 1])
     actions = np.array([2, 1, 0, 1, 2, 0, 0])
     # a: 0 1 1 -> (0,1), (1,1); b: 2 2 -> (2,2); c is not counted
-    pairs = count_pairs(videos, order, actions, {"a", "b"}, n_actions=3)
-    assert pairs.tolist() == [[0, 1, 1], [1, 1, 1], [2, 2, 1]]
+    pairs = count_pairs(videos, order, actions, ["a", "b"], n_actions=3)
+    assert pairs.tolist() == [[0, 1, 1, 0], [1, 1, 1, 1], [2, 2, 1, 2]]
+    # scanned b first, its pair is seen first; the rows stay sorted by (from, to)
+    pairs = count_pairs(videos, order, actions, ["b", "a"], n_actions=3)
+    assert pairs.tolist() == [[0, 1, 1, 1], [1, 1, 1, 2], [2, 2, 1, 0]]
 
 
 @pytest.mark.skipif(not CROSSTASK.is_dir(), reason="needs ../shared/fixtures")

@@ -22,7 +22,7 @@ import pyarrow as pa
 
 from pipeline.sources.base import Ingested
 from schemas import SPLITS, InputError
-from schemas.tables import ACTIONS, STEPS, TASKS, VIDEOS
+from schemas.tables import ACTIONS, LIST_POSITION, STEPS, TASKS, VIDEOS
 
 DATA_DIR = Path(__file__).parent / "data"  # PDPP split lists shipped with the package
 FPS = 1.0  # the released S3D features are one frame per second
@@ -157,6 +157,8 @@ class SplitAssignment:
     splits: Mapping[str, str]
     files: tuple[Path, ...] = ()
     notes: tuple[str, ...] = ()
+    # video id -> position in the published list that assigned it (videos.list_position)
+    positions: Mapping[str, int] = field(default_factory=dict)
 
 
 NamedSplit = Callable[[Sequence[Video]], SplitAssignment]
@@ -249,6 +251,7 @@ def listed_split(
     """
     lookup = {v.feature_stem: v.video_id for v in videos} | {v.video_id: v.video_id for v in videos}
     splits: dict[str, str] = {}
+    positions: dict[str, int] = {}
     for split, names in lists.items():
         missing = [name for name in names if name not in lookup]
         if missing:
@@ -259,6 +262,8 @@ def listed_split(
                 split,
             )
         splits.update({lookup[name]: split for name in names})
+        for i, name in enumerate(names):
+            positions.setdefault(lookup[name], i)  # a list naming a video twice: its first
     unlisted = sorted(v.video_id for v in videos if v.video_id not in splits)
     notes = ()
     if unlisted:
@@ -267,7 +272,7 @@ def listed_split(
             f"{len(unlisted)} annotated videos are in no published split list; "
             f"they are kept with split 'val': {', '.join(unlisted)}",
         )
-    return SplitAssignment(splits, notes=notes)
+    return SplitAssignment(splits, notes=notes, positions=positions)
 
 
 # -- tables -------------------------------------------------------------------------------
@@ -340,8 +345,9 @@ def _videos_table(videos: Sequence[Video], assignment: SplitAssignment, fps: flo
             "duration_s": [v.duration_s for v in videos],
             "source": [v.source for v in videos],
             "feature_stem": [v.feature_stem for v in videos],
+            LIST_POSITION.name: [assignment.positions.get(v.video_id) for v in videos],
         },
-        schema=VIDEOS,
+        schema=VIDEOS.append(LIST_POSITION),
     )
 
 

@@ -207,9 +207,14 @@ class CoinSource:
 
     @staticmethod
     def _pdpp_split(records: Sequence[Record]) -> SplitAssignment:
-        """Each video's split is the PDPP file it came from."""
+        """Each video's split is the PDPP file it came from; its position, its place there."""
         split_of = {name: split for split, name in PDPP_FILES.items()}
-        return SplitAssignment({r.video.video_id: split_of[r.path.name] for r in records})
+        splits = {r.video.video_id: split_of[r.path.name] for r in records}
+        positions: dict[str, int] = {}
+        for name in PDPP_FILES.values():
+            listed = [r.video.video_id for r in records if r.path.name == name]
+            positions.update({vid: i for i, vid in enumerate(listed)})
+        return SplitAssignment(splits, positions=positions)
 
     @staticmethod
     def _official(videos: Sequence[Video], records: dict[str, Record]) -> SplitAssignment:

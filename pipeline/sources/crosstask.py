@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 from tqdm import tqdm
@@ -177,7 +178,7 @@ class CrossTaskSource:
             lists[split] = stems
             files.append(path)
         listed = _parse.listed_split(lists, videos, "PDPP split lists (package data)")
-        return SplitAssignment(listed.splits, tuple(files), listed.notes)
+        return replace(listed, files=tuple(files))
 
     @staticmethod
     def _official(raw: Path, videos: Sequence[Video]) -> SplitAssignment:

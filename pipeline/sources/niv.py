@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 from pipeline.sources import _parse
@@ -128,4 +129,4 @@ class NivSource:
             lists[split] = stems
             files.append(path)
         listed = _parse.listed_split(lists, videos, files[0].parent)
-        return SplitAssignment(listed.splits, tuple(files), listed.notes)
+        return replace(listed, files=tuple(files))

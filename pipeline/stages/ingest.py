@@ -30,6 +30,9 @@ from schemas.tables import DROP_RULE_KEY, DROP_RULES, with_metadata
 from schemas.validate import check_dense_index, check_references, validate_table
 
 STAGE = stages.INGEST
+# Bump when what the readers write changes for the same inputs (recorded in the params, so an
+# older store's ingest is out of date). 2: videos.list_position.
+TABLES_VERSION = 2
 NOTES_KEY = "ingest_notes"  # videos-table metadata: the reader's notes, as a JSON list
 
 
@@ -109,7 +112,7 @@ def check_ingested(ingested: Ingested, dataset: str) -> None:
 def _params(config: IngestConfig) -> dict:
     """The config as recorded: a split file by name (its content is hashed with the inputs), so
     the same inputs in another directory are still up to date."""
-    params = config.to_json()
+    params = {**config.to_json(), "tables_version": TABLES_VERSION}
     if Path(config.split).is_file():
         params["split"] = f"file:{Path(config.split).name}"
     return params

@@ -171,7 +171,7 @@ def plan_windows(store: Store, config: WindowsConfig) -> PlannedWindows:
     videos = store.read_table(ds, "videos")
     steps = store.read_table(ds, "steps")
     n_frames = _n_frames(config, videos)
-    rule = _drop_rule(store, ds)
+    rule = drop_rule(store, ds)
     windows = _apply_rules(store, ds, videos, steps, n_frames, rule, config)
     n_clamped = int(windows.end_clamped.sum())
     meta = {**config.to_json(), "drop_rule": rule, "n_clamped_ends": n_clamped}
@@ -223,7 +223,8 @@ def _stage_record(store: Store, config: WindowsConfig) -> StageRecord:
     )
 
 
-def _drop_rule(store: Store, dataset: str) -> str:
+def drop_rule(store: Store, dataset: str) -> str:
+    """The dataset's video drop rule, from the videos table's metadata."""
     rule = store.table_metadata(dataset, "videos").get(DROP_RULE_KEY)
     path = store.table_path(dataset, "videos")
     if rule is None:
@@ -256,6 +257,36 @@ def read_frames_file(path: Path) -> dict[str, int]:
     return mapping
 
 
+@dataclass(frozen=True)
+class StepLists:
+    """Every video's steps in file order, as CSR: video ``v`` owns rows ``offsets[v]:offsets[v+1]``
+    (videos in the videos table's order); times in feature frames (``seconds_to_frames``)."""
+
+    offsets: np.ndarray  # int64 [V+1]
+    start: np.ndarray  # float64 [S]
+    end: np.ndarray  # float64 [S]
+    action: np.ndarray  # int [S]
+
+
+def step_lists(store: Store, dataset: str, videos: pa.Table, steps: pa.Table) -> StepLists:
+    """Group the steps table by video in file order; a step of an unknown video is an error."""
+    position = pc.index_in(steps.column("video_id"), value_set=videos.column("video_id"))
+    if position.null_count:
+        unknown = steps.column("video_id").filter(pc.is_null(position))[0].as_py()
+        path = store.table_path(dataset, "steps")
+        raise SchemaError(path, f"video {unknown!r} is not in the videos table", "video_id")
+    position = position.to_numpy()
+    order = np.lexsort((steps.column("order").to_numpy(), position))
+    counts = np.bincount(position, minlength=videos.num_rows)
+    fps = videos.column("fps").to_numpy().astype(np.float64)[position[order]]
+    return StepLists(
+        offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        start=seconds_to_frames(steps.column("start_s").to_numpy()[order], fps),
+        end=seconds_to_frames(steps.column("end_s").to_numpy()[order], fps),
+        action=steps.column("action_index").to_numpy()[order],
+    )
+
+
 def _apply_rules(
     store: Store,
     dataset: str,
@@ -266,21 +297,12 @@ def _apply_rules(
     config: WindowsConfig,
 ) -> Windows:
     """Group the steps by video in file order (CSR) and run the pure rules."""
-    position = pc.index_in(steps.column("video_id"), value_set=videos.column("video_id"))
-    if position.null_count:
-        unknown = steps.column("video_id").filter(pc.is_null(position))[0].as_py()
-        path = store.table_path(dataset, "steps")
-        raise SchemaError(path, f"video {unknown!r} is not in the videos table", "video_id")
-    position = position.to_numpy()
-    order = np.lexsort((steps.column("order").to_numpy(), position))
-    counts = np.bincount(position, minlength=videos.num_rows)
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    fps = videos.column("fps").to_numpy().astype(np.float64)[position[order]]
+    lists = step_lists(store, dataset, videos, steps)
     return make_windows(
-        offsets,
-        seconds_to_frames(steps.column("start_s").to_numpy()[order], fps),
-        seconds_to_frames(steps.column("end_s").to_numpy()[order], fps),
-        steps.column("action_index").to_numpy()[order],
+        lists.offsets,
+        lists.start,
+        lists.end,
+        lists.action,
         n_frames,
         rule,
         config.setting,
