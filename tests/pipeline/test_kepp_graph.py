@@ -147,3 +147,11 @@ def test_kept_needs_the_feature_lengths(tmp_path):
         build_transitions(Store(root), "crosstask", videos="kept")
     assert not Store(root).has_table("crosstask", "transitions")
     assert build_transitions(Store(root), "crosstask").n_videos == 1943
+
+
+def test_cli_counts_the_kept_videos(store):
+    args = ["transitions", "--dataset", "crosstask", "--videos", "kept", "--store", store.url]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "755 pairs (89 self-loops) over 105 actions from 1921 train videos" in result.output
+    assert "(videos: kept; " in result.output
