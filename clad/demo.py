@@ -13,7 +13,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from pipeline.simulate.crosstask import SimulateConfig, simulate
+from pipeline.build import BuildConfig, build
+from pipeline.simulate.crosstask import SimulateConfig, SimulateResult, simulate
+from schemas.layout import windows_table
 
 DATASET = "crosstask"  # the simulated release is in CrossTask's layout
 TEXT_NAME = "sim"  # the imported text embeddings' array name
@@ -83,38 +85,48 @@ def banner(stage: int, total: int, title: str, say: Callable[[str], None]) -> No
 
 def run_demo(config: DemoConfig, say: Callable[[str], None] = print) -> DemoResult:
     """Build the store from a simulated release, train CLAD and PDPP on it, evaluate them."""
-    total = 7
+    total = 4
     release, store_url, counts = build_store(config, say, total)
-    banner(6, total, f"train CLAD and PDPP ({config.preset} preset, CPU)", say)
+    banner(3, total, f"train CLAD and PDPP ({config.preset} preset, CPU)", say)
     runs = [_train(config, store_url, name, h, say) for h in HORIZONS for name in MODELS]
-    banner(7, total, "evaluate on the test split", say)
+    banner(4, total, "evaluate on the test split", say)
     report = _evaluate(config, store_url, runs, say)
     return DemoResult(release=release, store=store_url, windows=counts, report=report)
 
 
 def build_store(
-    config: DemoConfig, say: Callable[[str], None] = print, total: int = 5
+    config: DemoConfig, say: Callable[[str], None] = print, total: int = 2
 ) -> tuple[Path, str, dict[int, int]]:
-    """Stages 1-5: the simulated release, then its store ``<out>/features.zarr`` with windows
-    at T = 3 and 4 (``clad-exp run demo`` builds it so too); (release, store URL, T -> windows)."""
+    """Stages 1-2: the simulated release, then its store ``<out>/features.zarr`` through
+    ``pipeline.build`` (``clad-exp run demo`` builds it so too); (release, store URL, T -> windows)."""
     from pipeline.store import Store
 
     banner(1, total, "simulate the default dataset", say)
     sim = simulate(config.world())
     say(f"{sim.n_tasks} tasks, {sim.n_actions} actions, {sim.n_videos} videos -> {sim.out}")
     store_url = str(config.out / "features.zarr")
-    store = Store(store_url)
-    banner(2, total, "ingest crosstask (split.txt: stratified 70/30)", say)
-    _ingest(store, sim.release_dir, sim.out / "split.txt", say)
-    banner(3, total, "features import", say)
-    _features(store, sim.features_dir, say)
-    banner(4, total, "text --encoder import", say)
-    _text(store, sim.text_file, say)
-    banner(5, total, f"windows ({SETTING}, T = {', '.join(map(str, HORIZONS))})", say)
-    counts = {h: _windows(store, h, say) for h in HORIZONS}
-    _transitions(store, say)
-    _states(store, sim, say)
+    banner(2, total, "build the store: ingest -> features -> text -> windows -> states", say)
+    built = build(Store(store_url), store_config(sim), say)
+    counts = {h: built.windows[windows_table(SETTING, h)] for h in HORIZONS}
     return sim.release_dir, store_url, counts
+
+
+def store_config(sim: SimulateResult) -> BuildConfig:
+    """The demo store's chain: ingest with the world's split.txt (stratified 70/30), its
+    features (2 threads), its text embeddings as text/sim, kepp windows at T = 3 and 4, the
+    transitions and its state descriptions as states/sim (SCHEMA reads them)."""
+    from pipeline.encoders.text.base import TextConfig
+    from pipeline.stages.states import StatesConfig
+
+    text = TextConfig(DATASET, "import", name=TEXT_NAME, embeddings=sim.text_file)
+    states = StatesConfig(
+        DATASET, sim.descriptors_file, features=sim.state_features_file,
+        indices=sim.state_indices_file, name=TEXT_NAME,
+    )  # fmt: skip
+    return BuildConfig(
+        DATASET, sim.release_dir, sim.features_dir, text, horizons=HORIZONS, settings=(SETTING,),
+        split=str(sim.out / "split.txt"), states=states, workers=2,
+    )  # fmt: skip
 
 
 def _train(
@@ -156,67 +168,3 @@ def _evaluate(
     say(render_markdown(evaluate(eval_config, report=say)))
     say(f"report: {out_dir / 'report.md'}, plots: {out_dir / 'plots'}")
     return out_dir
-
-
-def _ingest(store, raw: Path, split: Path, say: Callable[[str], None]) -> None:
-    from pipeline.sources.base import IngestConfig
-    from pipeline.stages.ingest import run_ingest
-
-    result = run_ingest(store, IngestConfig(dataset=DATASET, raw=raw, split=str(split)))
-    splits = ", ".join(f"{k} {v}" for k, v in sorted(result.splits.items()))
-    counts = ", ".join(f"{v} {k}" for k, v in result.counts.items())
-    say(f"{counts} (videos: {splits}){' - up to date' if result.up_to_date else ''}")
-
-
-def _features(store, source: Path, say: Callable[[str], None]) -> None:
-    from pipeline.distributed import SchedulerConfig
-    from pipeline.stages.features_import import ImportConfig, import_features
-
-    sched = SchedulerConfig("threads", workers=2)
-    result = import_features(store, ImportConfig(dataset=DATASET, source=source, scheduler=sched))
-    say(
-        f"{result.with_features}/{result.n_videos} videos, {result.total_frames} frames x {result.dim}"
-    )
-
-
-def _text(store, embeddings: Path, say: Callable[[str], None]) -> None:
-    from pipeline.encoders.text.base import TextConfig
-    from pipeline.stages.text import embed_actions
-
-    config = TextConfig(dataset=DATASET, encoder="import", name=TEXT_NAME, embeddings=embeddings)
-    result = embed_actions(store, config)
-    say(f"text/{result.name}: {result.n_actions} actions x {result.dim}")
-
-
-def _transitions(store, say: Callable[[str], None]) -> None:
-    """The train videos' action pairs (KEPP's graph), as ``clad-data windows`` builds them."""
-    from pipeline.stages.transitions import build_transitions
-
-    done = build_transitions(store, DATASET)
-    say(f"transitions: {done.n_pairs} pairs, {done.n_self_loops} self-loops")
-
-
-def _states(store, sim, say: Callable[[str], None]) -> None:
-    """The world's before/after state descriptions (SCHEMA reads ``states/sim``)."""
-    from pipeline.stages.states import StatesConfig, import_states
-
-    config = StatesConfig(
-        dataset=DATASET,
-        descriptors=sim.descriptors_file,
-        features=sim.state_features_file,
-        indices=sim.state_indices_file,
-        name=TEXT_NAME,
-    )
-    done = import_states(store, config)
-    say(f"states/{done.name}: {done.n_actions} actions x 6 x {done.dim}")
-
-
-def _windows(store, horizon: int, say: Callable[[str], None]) -> int:
-    from pipeline.stages.materialise import materialise_windows
-    from pipeline.stages.windows import WindowsConfig, build_windows
-
-    result = build_windows(store, WindowsConfig(DATASET, SETTING, horizon))
-    parts = ", ".join(f"{s} {v.windows}" for s, v in result.splits.items())
-    say(f"{result.table}: {result.n_windows} windows ({parts})")
-    materialise_windows(store, DATASET, SETTING, horizon, text_encoder=TEXT_NAME)
-    return result.n_windows
