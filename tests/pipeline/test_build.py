@@ -86,6 +86,51 @@ def test_the_chain_builds_windows_transitions_and_states(built):
     assert {"transitions", "states:sim", "materialise:kepp_T4", "text:sim"} <= stages
 
 
+def by_hand(sim: SimulateResult, root: Path) -> Store:
+    """The demo's store as its stage calls built it before ``pipeline.build``."""
+    from pipeline.distributed import SchedulerConfig
+    from pipeline.sources.base import IngestConfig
+    from pipeline.stages.features_import import ImportConfig, import_features
+    from pipeline.stages.ingest import run_ingest
+    from pipeline.stages.materialise import materialise_windows
+    from pipeline.stages.states import import_states
+    from pipeline.stages.text import embed_actions
+    from pipeline.stages.transitions import build_transitions
+    from pipeline.stages.windows import WindowsConfig, build_windows
+
+    config, store = sim_config(sim), Store(root)
+    run_ingest(store, IngestConfig(DATASET, sim.release_dir, split=str(sim.out / "split.txt")))
+    scheduler = SchedulerConfig("threads", workers=1)
+    import_features(store, ImportConfig(DATASET, sim.features_dir, scheduler=scheduler))
+    embed_actions(store, config.text)
+    for horizon in (3, 4):
+        build_windows(store, WindowsConfig(DATASET, "kepp", horizon))
+        materialise_windows(store, DATASET, "kepp", horizon, text_encoder="sim")
+    build_transitions(store, DATASET)
+    assert config.states is not None
+    import_states(store, config.states)
+    return store
+
+
+def test_the_chain_writes_what_the_stages_write_by_hand(built, world, tmp_path):
+    ours, theirs = Store(built[0]), by_hand(world, tmp_path / "by_hand.zarr")
+    tables = sorted(theirs.tables(DATASET))
+    assert tables == sorted(t for t in ours.tables(DATASET) if "pdpp" not in t)
+    for table in tables:
+        assert ours.read_table(DATASET, table).equals(theirs.read_table(DATASET, table)), table
+    for array in (
+        "features",
+        "text/sim",
+        "states/sim",
+        "windows/kepp_T3/obs",
+        "windows/kepp_T4/text",
+    ):
+        mine, other = ours.group(DATASET, mode="r")[array], theirs.group(DATASET, mode="r")[array]
+        np.testing.assert_array_equal(mine[:], other[:])
+    digests = {s: e["digest"] for s, e in theirs.manifest(DATASET).items()}
+    assert {s: ours.manifest(DATASET)[s]["digest"] for s in digests} == digests
+
+
 def test_a_second_build_is_up_to_date_and_writes_nothing(built, world):
     root, _, _ = built
     before = snapshot(root)
