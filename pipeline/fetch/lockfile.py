@@ -7,7 +7,9 @@ download directory by default (``<to>/clad-sources.lock``); ``--lock PATH`` poin
 one, e.g. a copy committed beside an experiment so collaborators verify the same bytes.
 
 The format is JSON with sorted keys and no timestamps, so a committed lock only changes when an
-artifact is seen for the first time.
+artifact is seen for the first time. Fetches of different datasets may share one lock: a
+record re-reads it under a short ``filelock`` (``.<name>.flock`` beside it) and adds its entry
+to what is there, so two first sightings at once both stay.
 """
 
 from __future__ import annotations
@@ -58,16 +60,28 @@ class LockFile:
 
     def record(self, key: str, entry: LockEntry) -> None:
         """Add the first verified copy of artifact ``key`` and rewrite the lock."""
-        self.entries[key] = entry
-        document = {
-            "version": LOCK_VERSION,
-            "note": "sizes and sha256 of the artifacts clad-data fetch verified; commit and share",
-            "artifacts": {k: vars(e) for k, e in sorted(self.entries.items())},
-        }
+        import filelock
+
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        staged = self.path.with_name(self.path.name + ".tmp")
-        staged.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n")
-        os.replace(staged, self.path)
+        with filelock.FileLock(str(self.path.with_name(f".{self.path.name}.flock"))):
+            current = self._read() if self.path.exists() else {}
+            seen = current.get(key)
+            if seen is not None and seen.sha256 != entry.sha256:
+                raise ChecksumError(
+                    key,
+                    f"{entry.file} has sha256 {entry.sha256}, but {self.path} now records "
+                    f"{seen.sha256} (another fetch recorded it meanwhile): re-run to verify",
+                    "sha256",
+                )
+            self.entries = {**current, key: seen or entry}
+            document = {
+                "version": LOCK_VERSION,
+                "note": "sizes and sha256 of the artifacts clad-data fetch verified; commit and share",
+                "artifacts": {k: vars(e) for k, e in sorted(self.entries.items())},
+            }
+            staged = self.path.with_name(self.path.name + ".tmp")
+            staged.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n")
+            os.replace(staged, self.path)
 
 
 def check_digest(

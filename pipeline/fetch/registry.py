@@ -11,6 +11,7 @@ the pipeline in the extracted tree: ``raw_marker`` (a file whose directory is th
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -20,6 +21,9 @@ from schemas import InputError
 
 REGISTRY_FILE = "remote_sources.json"
 KINDS = ("zip", "tar", "file")  # an archive to extract, or one file used as is
+# dataset and artifact names become folder and file names under the download directory
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+RESERVED = {"downloads"}  # the download directory's own folder
 
 
 @dataclass(frozen=True)
@@ -98,12 +102,14 @@ def parse_registry(data: Any, where: str) -> Registry:
 
 def _dataset(name: str, entry: Any, where: str) -> DatasetSources:
     key = f"datasets.{name}"
+    _check_name(name, where, key)
     entry = _expect(entry, dict, where, key)
     items = _expect(entry.get("artifacts"), list, where, f"{key}.artifacts")
     artifacts = tuple(_artifact(name, i, item, where) for i, item in enumerate(items))
-    files = [a.file for a in artifacts]
-    if len(set(files)) != len(files):
-        raise InputError(where, "two artifacts share a file name", f"{key}.artifacts")
+    for what in ("file", "name"):
+        values = [getattr(a, what) for a in artifacts]
+        if len(set(values)) != len(values):
+            raise InputError(where, f"two artifacts share a {what}", f"{key}.artifacts")
     horizons = _expect(entry.get("horizons", []), list, where, f"{key}.horizons")
     return DatasetSources(
         name=name,
@@ -122,8 +128,12 @@ def _artifact(dataset: str, index: int, item: Any, where: str) -> Artifact:
             raise InputError(where, "missing or not a string", f"{key}.{field}")
     if item["kind"] not in KINDS:
         raise InputError(where, f"kind {item['kind']!r} not in {KINDS}", f"{key}.kind")
-    if Path(item["file"]).name != item["file"]:
+    _check_name(item["name"], where, f"{key}.name")
+    if Path(item["file"]).name != item["file"] or item["file"] in (".", ".."):
         raise InputError(where, "a file name, not a path", f"{key}.file")
+    size = item.get("size")
+    if size is not None and (type(size) is not int or size < 0):
+        raise InputError(where, "not a byte count (an integer >= 0)", f"{key}.size")
     sha = item.get("sha256")
     if sha is not None and (len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha)):
         raise InputError(where, "not a lower-case hex sha256", f"{key}.sha256")
@@ -134,11 +144,18 @@ def _artifact(dataset: str, index: int, item: Any, where: str) -> Artifact:
         kind=item["kind"],
         urls=tuple(_expect(item.get("urls", []), list, where, f"{key}.urls")),
         manual=tuple(item.get("manual", [])),
-        size=item.get("size"),
+        size=size,
         sha256=sha,
         holds=item.get("holds", ""),
         verified=tuple(item.get("verified", [])),
     )
+
+
+def _check_name(name: str, where: str, key: str) -> None:
+    if not NAME.fullmatch(name) or name in RESERVED:
+        raise InputError(
+            where, f"{name!r} is not a plain name (letters, digits, _ . -; not downloads)", key
+        )
 
 
 def _expect(value: Any, kind: type, where: str, key: str) -> Any:
