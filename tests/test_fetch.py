@@ -91,7 +91,7 @@ def test_a_download_cut_off_half_way_resumes_with_a_range_request(tmp_path, serv
     server.cut_once.add("toy.zip")
     _fetch(tmp_path, registry)
     ranges = [r for name, r in server.requests if name == "toy.zip"]
-    assert ranges == [None, f"bytes={CHUNK}-"]  # the whole chunks received before the cut
+    assert ranges == [None, f"bytes={len(ARCHIVE) // 2}-"]  # every byte received before the cut
     assert (tmp_path / "raw" / "downloads" / "toy.zip").read_bytes() == ARCHIVE
     assert not (tmp_path / "raw" / "downloads" / "toy.zip.part").exists()
 
@@ -200,7 +200,7 @@ def test_from_uses_archives_on_disk_without_any_network(tmp_path):
     lock = json.loads((tmp_path / "raw" / "clad-sources.lock").read_text())["artifacts"]
     assert lock["toy/release"]["url"] == "file:toy.zip"
     (offline / "toy.zip").write_bytes(make_zip({"x": b"other"}))
-    (tmp_path / "raw" / "toy" / ".clad-fetch.json").unlink()
+    (tmp_path / "raw" / ".clad-fetch" / "toy.json").unlink()
     with pytest.raises(ChecksumError, match="toy/release"):
         _fetch(tmp_path, registry, sources=(offline / "toy.zip", offline))
 
@@ -220,7 +220,11 @@ def test_a_web_page_instead_of_the_archive_is_named(tmp_path, served):
     server.files["toy.zip"] = b"<!DOCTYPE html><html><body>moved</body></html>"
     result = _cli("toy", "--to", str(tmp_path / "raw"), "--registry", str(registry))
     assert result.exit_code == 1
-    assert "toy/release: toy.zip is an HTML page: the URL may have moved" in result.output
+    assert result.output.strip().splitlines()[-1] == (
+        f"Error: toy/release: every URL failed: {server.url('toy.zip')} (an HTML page, not a "
+        "zip archive); try --mirror URL or --from FILE"
+    )
+    assert not (tmp_path / "raw" / "downloads" / "toy.zip.part").exists()
 
 
 def test_unknown_dataset_lists_the_known_ones(tmp_path):

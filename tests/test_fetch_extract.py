@@ -1,4 +1,4 @@
-"""Safe extraction: zip-slip, links, devices and bombs are refused, and the target stays as it was."""
+"""Safe extraction: zip-slip, links, devices and bombs are refused, and nothing stays behind."""
 
 from __future__ import annotations
 
@@ -42,29 +42,58 @@ def tar_member(name: str, kind: bytes = tarfile.REGTYPE, link: str = "") -> tarf
 
 @pytest.fixture
 def target(tmp_path) -> Path:
-    """A target that already holds a file, which a refused archive must leave alone."""
+    """A staging folder to extract into, in a folder holding a file that must stay alone."""
     out = tmp_path / "out"
     out.mkdir()
     (out / "kept.txt").write_text("before")
-    return out
+    return out / "staging"
 
 
 def _unchanged(target: Path, tmp_path: Path) -> None:
-    assert sorted(p.name for p in target.iterdir()) == ["kept.txt"]
-    assert (target / "kept.txt").read_text() == "before"
+    assert sorted(p.name for p in target.parent.iterdir()) == ["kept.txt"]  # staging removed
+    assert (target.parent / "kept.txt").read_text() == "before"
     assert not (tmp_path / "evil.txt").exists()
 
 
-def test_zip_and_tar_extract_and_merge(tmp_path, target):
+def test_zip_and_tar_extract_into_a_fresh_folder(tmp_path, target):
     write_zip(tmp_path / "a.zip", {"rel/a.csv": b"1,2\n", "rel/sub/": b"", "top.txt": b"t"})
+    target.mkdir()
+    (target / "stale.txt").write_text("left by a killed run")
     assert extract(tmp_path / "a.zip", "zip", target, "toy/a") == 2
+    assert sorted(str(p.relative_to(target)) for p in target.rglob("*")) == [
+        "rel", "rel/a.csv", "rel/sub", "top.txt",
+    ]  # fmt: skip
     info = [tar_member("rel/b.csv"), tar_member("feats/v.npy")]
     write_tar(tmp_path / "b.tar.gz", info, {"rel/b.csv": b"3,4\n", "feats/v.npy": b"x" * 10})
-    assert extract(tmp_path / "b.tar.gz", "tar", target, "toy/b") == 2
-    assert (target / "rel" / "a.csv").read_bytes() == b"1,2\n"  # folders merged
-    assert (target / "rel" / "b.csv").read_bytes() == b"3,4\n"
-    assert (target / "rel" / "sub").is_dir() and (target / "feats" / "v.npy").is_file()
-    assert not [p for p in target.iterdir() if p.name.startswith(".staging")]
+    other = target.parent / "other"
+    assert extract(tmp_path / "b.tar.gz", "tar", other, "toy/b") == 2
+    assert (other / "rel" / "b.csv").read_bytes() == b"3,4\n"
+    assert (other / "feats" / "v.npy").read_bytes() == b"x" * 10
+
+
+@pytest.mark.parametrize(
+    ("members", "problem"),
+    [
+        ({"a": b"1", "a/b": b"2"}, "member 'a' is both a file and a folder"),
+        ({"a/": b"", "a": b"1"}, "member 'a' is both a file and a folder"),
+    ],
+)
+def test_a_path_that_is_two_things_is_refused(tmp_path, target, members, problem):
+    archive = write_zip(tmp_path / "two.zip", members)
+    with pytest.raises(UnsafeArchiveError, match=problem):
+        extract(archive, "zip", target, "toy/a")
+    _unchanged(target, tmp_path)
+
+
+def test_a_file_twice_is_refused(tmp_path, target):
+    info = [tar_member("a.txt"), tar_member("./a.txt")]
+    with tarfile.open(tmp_path / "twice.tar", "w") as tf:
+        for member, data in zip(info, (b"shown", b"hidden"), strict=True):
+            member.size = len(data)
+            tf.addfile(member, io.BytesIO(data))
+    with pytest.raises(UnsafeArchiveError, match="member 'a.txt' appears twice"):
+        extract(tmp_path / "twice.tar", "tar", target, "toy/a")
+    _unchanged(target, tmp_path)
 
 
 @pytest.mark.parametrize("name", ["../evil.txt", "rel/../../evil.txt", "/tmp/evil.txt", "C:/x"])
@@ -140,3 +169,18 @@ def test_not_an_archive(tmp_path, target):
         extract(tmp_path / "x.zip", "zip", target, "toy/a")
     with pytest.raises(UnsafeArchiveError, match="x.zip is not a tar archive"):
         extract(tmp_path / "x.zip", "tar", target, "toy/a")
+
+
+@pytest.mark.parametrize("kind", ["zip", "tar"])
+def test_a_damaged_member_is_one_line(tmp_path, target, kind):
+    data = bytes(range(256)) * 64
+    if kind == "zip":
+        archive = write_zip(tmp_path / "bad.zip", {"a.bin": data})
+    else:
+        archive = write_tar(tmp_path / "bad.tar.gz", [tar_member("a.bin")], {"a.bin": data})
+    raw = bytearray(archive.read_bytes())
+    raw[60] ^= 0xFF  # inside the compressed data
+    archive.write_bytes(bytes(raw))
+    with pytest.raises(UnsafeArchiveError, match=f"toy/a: {archive.name} is (damaged|not a)"):
+        extract(archive, kind, target, "toy/a")
+    _unchanged(target, tmp_path)

@@ -8,7 +8,7 @@ from typing import Any
 
 import click
 
-from pipeline.commands.common import user_errors
+from pipeline.commands.common import user_errors, wait_option
 
 DEFAULT_RAW = Path("clad-raw")
 
@@ -45,6 +45,28 @@ def source_options(func: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--retries", default=4, show_default=True, help="Retries per URL."),
         click.option("--timeout", default=60.0, show_default=True, help="Seconds of silence."),
         click.option(
+            "--deadline",
+            default=86400.0,
+            show_default=True,
+            metavar="SECONDS",
+            help="Give up an artifact's download after this long, every try included "
+            "(the .part is kept: a re-run resumes).",
+        ),
+        click.option(
+            "--min-rate",
+            default=1.0,
+            show_default=True,
+            metavar="KB/S",
+            help="Give up a try that stays slower than this for a minute, then retry (0: no minimum).",
+        ),
+        click.option(
+            "--max-download-gb",
+            default=64.0,
+            show_default=True,
+            help="Stop a download past this size when neither registry nor lock knows the "
+            "artifact's size (otherwise that size is the cap).",
+        ),
+        click.option(
             "--max-extract-gb",
             default=64.0,
             show_default=True,
@@ -62,10 +84,19 @@ def fetch_settings(kw: dict[str, Any]) -> dict[str, Any]:
     from pipeline.fetch.download import DownloadOptions
     from pipeline.fetch.extract import Limits
 
-    if kw["retries"] < 0 or kw["timeout"] <= 0 or kw["max_extract_gb"] <= 0:
-        raise click.UsageError("--retries must be >= 0, --timeout and --max-extract-gb > 0")
+    positive = ("timeout", "deadline", "max_download_gb", "max_extract_gb")
+    if kw["retries"] < 0 or kw["min_rate"] < 0 or min(kw[k] for k in positive) <= 0:
+        raise click.UsageError(
+            "--retries and --min-rate must be >= 0; --timeout, --deadline, --max-download-gb "
+            "and --max-extract-gb > 0"
+        )
     download = DownloadOptions(
-        retries=kw["retries"], timeout=kw["timeout"], progress=not kw["no_progress"]
+        retries=kw["retries"],
+        timeout=kw["timeout"],
+        deadline=kw["deadline"],
+        min_rate=kw["min_rate"] * 1024,
+        max_bytes=int(kw["max_download_gb"] * 2**30),
+        progress=not kw["no_progress"],
     )
     return {
         "mirrors": tuple(kw["mirrors"]),
@@ -86,15 +117,19 @@ def fetch_settings(kw: dict[str, Any]) -> dict[str, Any]:
     show_default=True,
     help="Download directory: archives in downloads/, the dataset unpacked in DATASET/.",
 )
+@wait_option
 @source_options
 @user_errors
-def fetch(dataset: str, to: Path, **kw: Any) -> None:
+def fetch(dataset: str, to: Path, wait: float, **kw: Any) -> None:
     """Download DATASET's archives (crosstask, coin, niv, or s3d for the S3D weights).
 
-    Downloads resume (HTTP range requests into <file>.part) and retry with backoff; every
-    file is checked against the sha256 in clad-sources.lock, where the first download records
-    it. Archives are unpacked safely (no paths outside the target, no links or devices, size
-    and compression-ratio limits). A re-run with everything in place does nothing.
+    Downloads resume (HTTP range requests into <file>.part) and retry with backoff; a web page
+    or another format in place of an artifact is refused, and no download grows past the size
+    the lock records. Every file is checked against the sha256 in clad-sources.lock, where the
+    first download records it. Archives are unpacked safely (no paths outside the target, no
+    links or devices, size and compression-ratio limits), each on its own, never over another
+    artifact's files. One fetch of a dataset at a time: --wait SECONDS waits for another. A
+    re-run with everything in place does nothing.
 
     \b
     Examples:
@@ -104,7 +139,7 @@ def fetch(dataset: str, to: Path, **kw: Any) -> None:
     """
     from pipeline.fetch.fetcher import FetchConfig, fetch_dataset
 
-    config = FetchConfig(dataset, to=to, **fetch_settings(kw))
+    config = FetchConfig(dataset, to=to, wait=wait, **fetch_settings(kw))
     result = fetch_dataset(config, say=click.echo)
     for artifact in result.artifacts:
         where = f" from {artifact.origin}" if artifact.origin else ""

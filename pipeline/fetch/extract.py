@@ -1,21 +1,24 @@
-"""Safe extraction of zip and tar(.gz/.bz2/.xz) archives.
+"""Safe extraction of zip and tar(.gz/.bz2/.xz) archives into a directory of their own.
 
 An archive from the internet is untrusted input. Before anything is written, every member is
 checked: its path must stay inside the target (no absolute paths, no ``..``, no drive letters:
 zip-slip), it must be a regular file or a directory (no symlinks, hardlinks, devices or FIFOs),
 and the sizes it declares must stay under ``max_bytes`` in all and under ``max_ratio`` times
 the compressed size (zip bombs), and fit on the disk. While copying, the bytes actually
-written are counted too, since a member can lie about its size. Extraction goes to a staging
-folder inside the target, merged into the target only once the whole archive came out, so a
-refused or interrupted archive leaves the target as it was.
+written are counted too, since a member can lie about its size. Extraction goes to a new
+staging directory, removed again if anything is refused or fails; ``pipeline.fetch.place``
+then decides whether, and moves, the staged tree into the dataset.
 """
 
 from __future__ import annotations
 
+import gzip
+import lzma
 import shutil
 import stat
 import tarfile
 import zipfile
+import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -24,11 +27,14 @@ from typing import IO, Any
 
 from schemas import CladDataError
 
-STAGING_PREFIX = ".staging-"
 CHUNK = 1 << 20
+DAMAGED = (  # what reading a corrupt member raises
+    zipfile.BadZipFile, tarfile.TarError, zlib.error, EOFError, gzip.BadGzipFile,
+    lzma.LZMAError, NotImplementedError,
+)  # fmt: skip
 RATIO_MIN_BYTES = 1 << 20  # a member's own ratio is judged from this size up (tiny files vary)
 
-Opener = Callable[["Member"], IO[bytes]]
+Opener = Callable[["Member"], IO[bytes] | None]  # None: a tar member without data
 
 
 class UnsafeArchiveError(CladDataError):
@@ -54,22 +60,30 @@ class Member:
     ref: Any = field(compare=False, repr=False)  # the ZipInfo / TarInfo
 
 
-def extract(archive: Path, kind: str, target: Path, key: str, limits: Limits = Limits()) -> int:
-    """Extract ``archive`` (``zip`` or ``tar``) into ``target``; return the files written."""
-    target.mkdir(parents=True, exist_ok=True)
-    staging = target / f"{STAGING_PREFIX}{archive.name}"
-    shutil.rmtree(staging, ignore_errors=True)
+def extract(archive: Path, kind: str, dest: Path, key: str, limits: Limits = Limits()) -> int:
+    """Extract ``archive`` (``zip`` or ``tar``) into ``dest``, a new directory; return the files.
+
+    ``dest`` is removed first if it exists (a staging directory left by a killed run), and
+    removed again when the archive is refused or extraction fails.
+    """
+    shutil.rmtree(dest, ignore_errors=True)
+    dest.mkdir(parents=True)
     opened = _open_zip(archive, key) if kind == "zip" else _open_tar(archive, key)
     try:
         with opened as (members, open_member):
+            _check_tree(members, key)
             _check_sizes(members, archive, key, limits)
-            _check_space(members, target, key)
+            _check_space(members, dest, key)
             budget = [limits.max_bytes]
             for member in members:
-                _write_member(member, open_member, staging, key, budget)
-        _merge(staging, target)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+                _write_member(member, open_member, dest, key, budget)
+    except DAMAGED as exc:
+        shutil.rmtree(dest, ignore_errors=True)
+        problem = f"{archive.name} is damaged ({type(exc).__name__}: {exc})"
+        raise UnsafeArchiveError(key, " ".join(problem.split())) from None
+    except BaseException:
+        shutil.rmtree(dest, ignore_errors=True)
+        raise
     return sum(not m.is_dir for m in members)
 
 
@@ -127,6 +141,22 @@ def _kind(mode: int) -> str:
     return "device or special file"
 
 
+def _check_tree(members: list[Member], key: str) -> None:
+    """Every path is one thing: no file twice, no file that is also a folder of other members."""
+    files: set[str] = set()
+    folders = {m.name for m in members if m.is_dir}
+    for m in members:
+        folders.update("/".join(m.name.split("/")[:i]) for i in range(1, m.name.count("/") + 1))
+    for m in members:
+        if m.is_dir:
+            continue
+        if m.name in files:
+            raise UnsafeArchiveError(key, f"member {m.name!r} appears twice")
+        if m.name in folders:
+            raise UnsafeArchiveError(key, f"member {m.name!r} is both a file and a folder")
+        files.add(m.name)
+
+
 def _check_sizes(members: list[Member], archive: Path, key: str, limits: Limits) -> None:
     total = sum(m.size for m in members)
     if total > limits.max_bytes:
@@ -164,25 +194,14 @@ def _write_member(m: Member, open_member: Opener, staging: Path, key: str, budge
         path.mkdir(parents=True, exist_ok=True)
         return
     path.parent.mkdir(parents=True, exist_ok=True)
+    source = open_member(m)
+    if source is None:
+        raise UnsafeArchiveError(key, f"member {m.name!r} has no data to read")
     written = 0
-    with open_member(m) as src, open(path, "wb") as out:
+    with source as src, open(path, "wb") as out:
         while chunk := src.read(CHUNK):
             written += len(chunk)
             budget[0] -= len(chunk)
             if written > m.size or budget[0] < 0:
                 raise UnsafeArchiveError(key, f"member {m.name!r} holds more than it declares")
             out.write(chunk)
-
-
-def _merge(src: Path, dst: Path) -> None:
-    """Move the staged tree into ``dst``: folders merge, files replace."""
-    if not src.exists():
-        return
-    for entry in src.iterdir():
-        target = dst / entry.name
-        if entry.is_dir() and target.is_dir():
-            _merge(entry, target)
-            continue
-        if target.is_dir():
-            shutil.rmtree(target)
-        entry.replace(target)

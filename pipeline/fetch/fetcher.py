@@ -3,36 +3,39 @@
 Layout under the download directory ``to`` (``--to``, or ``prepare --raw-dir``)::
 
     to/clad-sources.lock        size + sha256 of every artifact seen (unless --lock elsewhere)
-    to/downloads/<file>[.part]  downloaded archives (kept: they are what the lock vouches for)
-    to/<dataset>/               the extracted archives and plain files, merged
-    to/<dataset>/.clad-fetch.json  artifact -> sha256 of what was unpacked there
+    to/downloads/<file>[.part]  downloads (archives are kept: they are what the lock vouches for)
+    to/<dataset>/               the extracted archives and plain files, side by side
+    to/.clad-fetch/             the tool's own: the dataset's writer lock, what each artifact
+                                was unpacked from and placed (``pipeline.fetch.place``), staging
 
-Per artifact, in order: (1) if ``.clad-fetch.json`` says this artifact was unpacked from the
-bytes the lock (or registry) records, it is done, without touching the network; (2) a file of
-that name in a ``--from`` path is used where it lies, else it is downloaded from each
-``--mirror`` (``<mirror>/<file>``) and then each registry URL; (3) its size and sha256 are
-checked against the registry's, else the lock's, else recorded in the lock as the reference
-for later; (4) archives are extracted safely, plain files copied.
+A fetch holds the dataset's writer lock (another fetch or ``prepare`` of it waits ``wait``
+seconds, then refuses naming the holder). Per artifact, in order: (1) if the tool's record says
+it was unpacked from the bytes the lock (or registry) records and its files are there, it is
+done, without touching the network; (2) a file of that name in a ``--from`` path is used where
+it lies, else it is downloaded from each ``--mirror`` (``<mirror>/<file>``) and then each
+registry URL, capped at the size the registry or lock records (``pipeline.fetch.download``);
+(3) its first bytes must be the artifact's format (``pipeline.fetch.content``), its size and
+sha256 the registry's, else the lock's, else they are recorded in the lock as the reference for
+later; (4) it is unpacked into its own staging folder and moved into place only whole, never
+over another artifact's files.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pipeline.fetch.content import HEAD, Expected, head_problem
 from pipeline.fetch.download import DownloadOptions, download
 from pipeline.fetch.extract import Limits, extract
 from pipeline.fetch.lockfile import LOCK_NAME, LockEntry, LockFile, check_digest
+from pipeline.fetch.place import Done, FetchState, is_done, place
 from pipeline.fetch.registry import Artifact, DatasetSources, load_registry
 from schemas import InputError
 
-MARKER = ".clad-fetch.json"
 DOWNLOADS = "downloads"
-_ARCHIVE_MAGIC = {"zip": (b"PK\x03\x04", b"PK\x05\x06")}
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,7 @@ class FetchConfig:
     registry: Path | None = None  # None: the packaged registry
     download: DownloadOptions = field(default_factory=DownloadOptions)
     limits: Limits = field(default_factory=Limits)
+    wait: float = 0.0  # seconds to wait for another fetch of this dataset, then refuse
 
     @property
     def lock_path(self) -> Path:
@@ -83,52 +87,75 @@ class FetchResult:
 
 
 def fetch_dataset(config: FetchConfig, say: Callable[[str], None] = print) -> FetchResult:
-    """Make ``to/<dataset>`` hold every artifact of the dataset, verified."""
+    """Make ``to/<dataset>`` hold every artifact of the dataset, verified, under its lock."""
     sources = load_registry(config.registry).get(config.dataset)
-    lock = LockFile(config.lock_path)
-    results = [_fetch_one(a, config, lock, say) for a in sources.artifacts]
+    state = FetchState(Path(config.to), config.dataset)
+    with state.writing(config.dataset_dir, config.wait):
+        lock = LockFile(config.lock_path)  # read under the lock: a waiter sees what was recorded
+        results = [_fetch_one(a, config, lock, state, say) for a in sources.artifacts]
     return FetchResult(config.dataset, config.dataset_dir, tuple(results), lock.path)
 
 
-def _fetch_one(artifact: Artifact, config: FetchConfig, lock: LockFile, say) -> ArtifactResult:
+def _fetch_one(
+    artifact: Artifact, config: FetchConfig, lock: LockFile, state: FetchState, say
+) -> ArtifactResult:
     entry = lock.get(artifact.key)
     expected = artifact.sha256 or (entry.sha256 if entry else None)
-    done = _read_marker(config.dataset_dir).get(artifact.name)
-    if done is not None and (expected is None or done == expected):
-        return ArtifactResult(artifact.key, "up to date", "", done, False)
-    path, origin, state = _obtain(artifact, config, say)
-    downloaded = state == "downloaded"
-    sha256, first = _verify(artifact, path, origin, lock, downloaded)
+    records = state.records()
+    done = records.get(artifact.name)
+    if done is not None and is_done(done, expected, config.dataset_dir):
+        return ArtifactResult(artifact.key, "up to date", "", done.sha256, False)
+    path, origin, how = _obtain(artifact, config, _expected(artifact, entry, config), say)
+    downloaded = how == "downloaded"
     try:
-        _unpack(artifact, path, config, say)
+        _check_content(artifact, path, downloaded)
+        sha256, first = _verify(artifact, path, origin, lock, downloaded)
+        others = {f"{artifact.dataset}/{n}": d for n, d in records.items() if n != artifact.name}
+        files = _unpack(artifact, path, config, state.staging(artifact.name), others, say)
     except Exception:
         if downloaded:  # refused bytes must not be reused by a re-run
             path.unlink(missing_ok=True)
         raise
     if first is not None:  # recorded only once the artifact was verified and unpacked
         lock.record(artifact.key, first)
-    _write_marker(config.dataset_dir, artifact.name, sha256)
-    return ArtifactResult(artifact.key, state, origin, sha256, first is not None)
+    state.record(artifact.name, Done(sha256, files))
+    return ArtifactResult(artifact.key, how, origin, sha256, first is not None)
 
 
-def _unpack(artifact: Artifact, path: Path, config: FetchConfig, say) -> None:
-    if artifact.kind == "file":
-        _place_file(path, config.dataset_dir / artifact.file)
-        return
-    _check_magic(artifact, path)
-    say(f"{artifact.key}: extracting {path.name} into {config.dataset_dir}")
-    extract(path, artifact.kind, config.dataset_dir, artifact.key, config.limits)
+def _expected(artifact: Artifact, entry: LockEntry | None, config: FetchConfig) -> Expected:
+    """What a download must be: the artifact's kind, capped at the smallest size recorded."""
+    known = [(artifact.size, "the registry records"), (entry and entry.size, "the lock records")]
+    sizes = [(size, where) for size, where in known if isinstance(size, int)]
+    cap, where = min(sizes) if sizes else (config.download.max_bytes, "--max-download-gb allows")
+    return Expected(artifact.kind, artifact.file, cap, where)
 
 
-def _obtain(artifact: Artifact, config: FetchConfig, say) -> tuple[Path, str, str]:
+def _unpack(
+    artifact: Artifact, path: Path, config: FetchConfig, staging: Path, others, say
+) -> tuple[str, ...]:
+    """Unpack (or copy) into ``staging``, then move into the dataset folder whole; its files."""
+    try:
+        if artifact.kind == "file":
+            shutil.rmtree(staging, ignore_errors=True)
+            staging.mkdir(parents=True)
+            ours = path.parent == Path(config.to) / DOWNLOADS  # our own download: move it
+            (shutil.move if ours else shutil.copyfile)(path, staging / artifact.file)
+        else:
+            say(f"{artifact.key}: extracting {path.name} into {config.dataset_dir}")
+            extract(path, artifact.kind, staging, artifact.key, config.limits)
+        return place(staging, config.dataset_dir, artifact.key, others)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _obtain(
+    artifact: Artifact, config: FetchConfig, expected: Expected, say
+) -> tuple[Path, str, str]:
     """(path, origin, state): a --from file where it lies, else a download."""
     local = find_local(artifact.file, config.sources)
     if local is not None:
         return local, str(local), "from disk"
-    if artifact.kind == "file":
-        dest = config.dataset_dir / DOWNLOADS / artifact.file
-    else:
-        dest = Path(config.to) / DOWNLOADS / artifact.file
+    dest = Path(config.to) / DOWNLOADS / artifact.file
     urls = [f"{m.rstrip('/')}/{artifact.file}" for m in config.mirrors] + list(artifact.urls)
     if not urls:
         manual = f" Known copies: {'; '.join(artifact.manual)}." if artifact.manual else ""
@@ -139,7 +166,7 @@ def _obtain(artifact: Artifact, config: FetchConfig, say) -> tuple[Path, str, st
             "--from",
         )
     say(f"{artifact.key}: downloading {artifact.file}")
-    url = download(artifact.key, urls, dest, config.download)
+    url = download(artifact.key, urls, dest, expected, config.download)
     return dest, url, "downloaded"
 
 
@@ -166,60 +193,22 @@ def _verify(
         expected, where = (entry.size, entry.sha256), str(lock.path)
     else:
         expected, where = None, ""
-    try:
-        actual = pooch.file_hash(str(path), alg="sha256")
-        check_digest(artifact.key, path, expected, actual, where)
-    except Exception:
-        if downloaded:  # untrusted bytes: do not keep them where a re-run would reuse them
-            path.unlink(missing_ok=True)
-        raise
+    actual = pooch.file_hash(str(path), alg="sha256")
+    check_digest(artifact.key, path, expected, actual, where)
     if entry is not None:
         return actual, None
     url = origin if downloaded else f"file:{path.name}"
     return actual, LockEntry(artifact.file, path.stat().st_size, actual, url)
 
 
-def _check_magic(artifact: Artifact, path: Path) -> None:
-    """A web page saved in place of an archive (a moved URL) gets a clear message."""
-    magic = _ARCHIVE_MAGIC.get(artifact.kind)
+def _check_content(artifact: Artifact, path: Path, downloaded: bool) -> None:
+    """A web page (or another format) saved in place of the artifact gets a clear message."""
     with open(path, "rb") as f:
-        head = f.read(512)
-    if magic and not head.startswith(magic):
-        looks = "an HTML page" if b"<html" in head.lower() else "not a zip archive"
-        raise InputError(
-            artifact.key,
-            f"{path.name} is {looks}: the URL may have moved; try --mirror URL or --from FILE",
-        )
-
-
-def _place_file(src: Path, dest: Path) -> None:
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    if src.resolve() == dest.resolve():
-        return
-    if src.parent.name == DOWNLOADS and src.parent.parent == dest.parent:
-        src.replace(dest)  # our own download: move, do not copy
-        return
-    staged = dest.with_name(dest.name + ".tmp")
-    shutil.copyfile(src, staged)
-    os.replace(staged, dest)
-
-
-def _read_marker(root: Path) -> dict[str, str]:
-    path = root / MARKER
-    if not path.is_file():
-        return {}
-    try:
-        return dict(json.loads(path.read_text()))
-    except ValueError:
-        return {}  # a damaged marker only costs a re-verification
-
-
-def _write_marker(root: Path, name: str, sha256: str) -> None:
-    marker = {**_read_marker(root), name: sha256}
-    root.mkdir(parents=True, exist_ok=True)
-    staged = root / (MARKER + ".tmp")
-    staged.write_text(json.dumps(marker, indent=2, sort_keys=True) + "\n")
-    os.replace(staged, root / MARKER)
+        head = f.read(HEAD)
+    problem = head_problem(Expected(artifact.kind, artifact.file, 0, ""), head)
+    if problem is not None:
+        hint = ": the URL may have moved; try --mirror URL or --from FILE" if downloaded else ""
+        raise InputError(artifact.key, f"{path.name} is {problem}{hint}")
 
 
 def locate(sources: DatasetSources, root: Path) -> tuple[Path, Path | None]:
