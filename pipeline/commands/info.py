@@ -104,30 +104,34 @@ def _arrays(
     store: StoreReader, dataset: str, manifest: Mapping[str, Any]
 ) -> tuple[ArraySummary, ...]:
     """The feature, text and window arrays of the dataset's Zarr group (none before import)."""
+    import zarr
+
     from schemas import CladDataError, layout, stages
 
     try:
         group = store.read_group(dataset)
     except CladDataError:
         return ()
-    found = []
-    if layout.FEATURES in group:
+    found: list[tuple[str, zarr.Array, str]] = []
+    features = group.get(layout.FEATURES)
+    if isinstance(features, zarr.Array):
         report = manifest.get(stages.FEATURES, {}).get("report", {})
         about = f"{report.get('with_features', '?')}/{report.get('n_videos', '?')} videos"
-        found.append((layout.FEATURES, group[layout.FEATURES], about + " with features"))
-    if layout.TEXT_GROUP in group:
-        for name in sorted(group[layout.TEXT_GROUP].array_keys()):
-            array = group[layout.TEXT_GROUP][name]
+        found.append((layout.FEATURES, features, about + " with features"))
+    text_group = group.get(layout.TEXT_GROUP)
+    if isinstance(text_group, zarr.Group):
+        for name, array in sorted(text_group.arrays(), key=lambda member: member[0]):
             source = array.attrs.get("source")
             about = f"encoder {array.attrs.get('encoder', '?')}" + (f", {source}" if source else "")
             found.append((layout.text_array(name), array, about))
-    if layout.WINDOWS_GROUP in group:
-        for name in sorted(group[layout.WINDOWS_GROUP].group_keys()):
-            windows = group[layout.WINDOWS_GROUP][name]
-            if "obs" in windows:
+    windows_group = group.get(layout.WINDOWS_GROUP)
+    if isinstance(windows_group, zarr.Group):
+        for name, windows in sorted(windows_group.groups(), key=lambda member: member[0]):
+            obs = windows.get("obs")
+            if isinstance(obs, zarr.Array):
                 text = windows.attrs.get("text_encoder")
                 about = f"obs [W, 2, M*D]; text {text}" if text else "obs [W, 2, M*D]; no text"
-                found.append((f"{layout.WINDOWS_GROUP}/{name}/obs", windows["obs"], about))
+                found.append((f"{layout.WINDOWS_GROUP}/{name}/obs", obs, about))
     return tuple(ArraySummary(n, tuple(a.shape), str(a.dtype), about) for n, a, about in found)
 
 
