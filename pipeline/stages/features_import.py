@@ -31,9 +31,10 @@ The whole run holds the dataset's writer lock (``Store.writing``).
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, NotRequired, TypedDict, cast
 
 import numpy as np
 import pyarrow as pa
@@ -41,11 +42,14 @@ from tqdm import tqdm
 
 from pipeline.distributed import Runner, SchedulerConfig, runner
 from pipeline.files.feature_steps import StepsReport, merge_file_steps
-from pipeline.files.safe_load import load_feature_file
+from pipeline.files.safe_load import FileSteps, load_feature_file
 from pipeline.stages import feature_shards
 from pipeline.stages.feature_shards import ShardFormat
 from pipeline.store import StageRecord, Store, digest_of
 from schemas import InputError, StoreError, layout, stages
+
+if TYPE_CHECKING:
+    import zarr
 
 STAGE = stages.FEATURES
 PROGRESS_ATTR = "clad.import"
@@ -133,7 +137,7 @@ def import_features(store: Store, config: ImportConfig) -> ImportResult:
             scans = _run_scan(run, files, config, hash_files=True, parse=both)
             record = StageRecord(
                 STAGE,
-                inputs={Path(p).name: s.sha256 for p, s in zip(files, scans, strict=True) if p},
+                inputs=_input_digests(files, scans),
                 params=config.params(),
                 upstream=_upstream(store, config.dataset),
                 outputs=(layout.FEATURES, layout.OFFSETS, "videos", "steps"),
@@ -184,6 +188,16 @@ def _match_files(source: Path, stems: list[str], allow_missing: bool) -> list[st
     return matched
 
 
+def _input_digests(files: list[str | None], scans: list[FileScan | None]) -> dict[str, str]:
+    """``{file name: sha256}`` of the matched files (scanned with ``hash_files``)."""
+    digests = {}
+    for path, scan in zip(files, scans, strict=True):
+        if path:
+            assert scan is not None and scan.sha256 is not None  # _run_scan(hash_files=True)
+            digests[Path(path).name] = scan.sha256
+    return digests
+
+
 def _upstream(store: Store, dataset: str) -> dict[str, str]:
     digest = store.stage_digest(dataset, stages.INGEST)
     return {stages.INGEST: digest} if digest else {}
@@ -197,7 +211,7 @@ class FileScan:
     sha256: str | None = None  # when hashed
     n_frames: int = 0  # the rest when parsed
     dim: int = 0
-    steps: Any = None  # safe_load.FileSteps or None
+    steps: FileSteps | None = None
 
 
 def _scan_batch(paths: list[str], hash_files: bool, parse: bool) -> list[FileScan]:
@@ -244,11 +258,13 @@ def _check_lengths(
     files: list[str | None], scans: list[FileScan | None], config: ImportConfig
 ) -> tuple[np.ndarray, int]:
     """Per-row frame counts (0: no file) and the feature dim all files must share."""
-    first = next(i for i, s in enumerate(scans) if s is not None)
-    dim = config.dim or scans[first].dim
+    first_path, first_scan = next(
+        (p, s) for p, s in zip(files, scans, strict=True) if p is not None and s is not None
+    )
+    dim = config.dim or first_scan.dim
     for path, scan in zip(files, scans, strict=True):
         if scan is not None and scan.dim != dim:
-            origin = "--dim" if config.dim else f"the first file {Path(files[first]).name}"
+            origin = "--dim" if config.dim else f"the first file {Path(first_path).name}"
             raise InputError(
                 path, f"feature dim {scan.dim}, expected {dim} ({origin})", "frames_features"
             )
@@ -268,9 +284,11 @@ def plan_units(files: list[str | None], offsets: np.ndarray, shard_frames: int) 
         for row in range(first, last):
             lo, hi = max(int(offsets[row]), start), min(int(offsets[row + 1]), stop)
             if hi > lo:
+                path = files[row]
+                assert path is not None  # a row with frames has a file (no file: 0 frames)
                 n = int(offsets[row + 1] - offsets[row])
                 base = int(offsets[row])
-                segments.append(Segment(files[row], lo - base, hi - base, lo - start, n))
+                segments.append(Segment(path, lo - base, hi - base, lo - start, n))
         units.append(Unit(index, start, stop, tuple(segments)))
     return units
 
@@ -297,6 +315,15 @@ def write_unit(
     return unit.index, path, None if shard is None else feature_shards.checksum(shard)
 
 
+class Progress(TypedDict):
+    """The ``clad.import`` attribute of ``features`` (the progress marker): the plan digest it
+    belongs to, the units written and ``{unit: [its shard's path, checksum]}``."""
+
+    plan: str
+    done: list[int]
+    checksums: NotRequired[dict[str, list[str | None]]]
+
+
 @dataclass(frozen=True)
 class Written:
     """What ``_write_features`` did: units found done, units written, every shard's checksum."""
@@ -320,7 +347,8 @@ def _write_features(
     plan = digest_of({"record": record.digest, "offsets": offsets.tolist(), "dim": dim})
     array = _open_or_create(store, config, (int(offsets[-1]), dim), plan)
     fmt = ShardFormat.of(array)
-    marker = array.attrs[PROGRESS_ATTR]
+    # written by _open_or_create and below; Zarr types attributes as any JSON
+    marker = cast(Progress, array.attrs[PROGRESS_ATTR])
     done, checksums = set(marker["done"]), dict(marker.get("checksums", {}))
     todo = [u for u in units if u.index not in done or str(u.index) not in checksums]
     url = store.root if store.local else store.url
@@ -328,20 +356,28 @@ def _write_features(
         for index, shard, checksum in run.map_unordered(write_unit, todo, url, config.dataset, fmt):
             done.add(index)
             checksums[str(index)] = [shard, checksum]
-            progress = {"plan": plan, "done": sorted(done), "checksums": checksums}
-            array.update_attributes({PROGRESS_ATTR: progress})
+            array.update_attributes(
+                {PROGRESS_ATTR: {"plan": plan, "done": sorted(done), "checksums": checksums}}
+            )
             bar.update(1)
-    by_shard = dict(sorted(tuple(v) for v in checksums.values()))
+    by_shard: dict[str, str | None] = {}
+    for shard, checksum in sorted(checksums.values()):  # [shard path, checksum]
+        assert shard is not None  # write_unit's path (only the checksum may be None)
+        by_shard[shard] = checksum
     return Written(len(units) - len(todo), len(todo), by_shard)
 
 
-def _open_or_create(store: Store, config: ImportConfig, shape: tuple[int, int], plan: str):
+def _open_or_create(
+    store: Store, config: ImportConfig, shape: tuple[int, int], plan: str
+) -> zarr.Array:
     """The ``features`` array: the existing one when its progress marker is for this plan."""
+    import zarr
+
     group = store.group(config.dataset)
-    if layout.FEATURES in group and not config.force:
-        existing = group[layout.FEATURES]
-        marker = existing.attrs.get(PROGRESS_ATTR) or {}
-        if marker.get("plan") == plan and existing.shape == shape:
+    existing = None if config.force else group.get(layout.FEATURES)
+    if isinstance(existing, zarr.Array):
+        marker = existing.attrs.get(PROGRESS_ATTR)
+        if isinstance(marker, Mapping) and marker.get("plan") == plan and existing.shape == shape:
             return existing
     array = group.create_array(
         layout.FEATURES,
