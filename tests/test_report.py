@@ -1,4 +1,5 @@
-"""The report: summaries from real plans, the Markdown/JSON pair, the plots, atomic writes."""
+"""The report: summaries from real plans, the Markdown/JSON pair, the plots, atomic writes; the
+one renderer that clad-eval's report and clad-exp's tables share."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
+from clad.evaluation.intervals import Interval
+from clad.evaluation.render import format_interval, plot_sr_per_horizon, table_lines
 from clad.evaluation.report import EvalReport, render_markdown, summarize_plans, write_report
 from clad.evaluation.untrained import random_plans, with_gt_ends
 
@@ -99,3 +102,17 @@ def test_failed_write_leaves_the_previous_report(tmp_path):
         write_report(replace(good, results=(broken,), dataset="other"), out)
     assert (out / "report.md").read_text() == before
     assert not list(out.glob(".staging-*"))
+
+
+def test_the_renderer_formats_intervals_and_tables_for_both_reports(tmp_path):
+    assert (
+        format_interval(12.345, 0.5, 2) == "12.35 ± 0.50" == Interval(12.345, 0.5, 3, 1.0).format()
+    )
+    assert format_interval(12.345, None, 1) == "12.3" == format_interval(12.345, float("nan"), 1)
+    lines = table_lines(["method", "SR"], [["CLAD", "1.0"]], [False, True])
+    assert lines == ["| method | SR |", "|---|---:|", "| CLAD | 1.0 |"]
+    with pytest.raises(ValueError, match="2 columns"):
+        table_lines(["method", "SR"], [["CLAD"]], [False, True])
+    path = tmp_path / "sr.png"
+    plot_sr_per_horizon({"CLAD": [(3, 40.0, 2.0), (4, 30.0, None)]}, [3, 4], "sim", path)
+    assert imread(path).shape[0] > 100

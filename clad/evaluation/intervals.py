@@ -11,6 +11,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from clad.evaluation.render import format_interval
+
 # two-sided 95 % critical values t_{0.975, df} for df = 1..30
 _T975 = (
     12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281,
@@ -49,9 +51,7 @@ class Interval:
 
     def format(self, digits: int = 2) -> str:
         """``"12.34 ± 0.56"``, or just the mean when there is one seed."""
-        if math.isnan(self.half_width):
-            return f"{self.mean:.{digits}f}"
-        return f"{self.mean:.{digits}f} ± {self.half_width:.{digits}f}"
+        return format_interval(self.mean, self.half_width, digits)
 
     def to_json(self) -> dict[str, float | int | None]:
         def clean(x: float) -> float | None:

@@ -22,6 +22,7 @@ import numpy as np
 
 from clad.evaluation.intervals import Interval, mean_interval
 from clad.evaluation.metrics import METRIC_NAMES, confusion, per_task_success_rate, plan_metrics
+from clad.evaluation.render import method_label, plot_sr_per_horizon, pyplot, table_lines
 
 
 @dataclass(frozen=True, eq=False)
@@ -154,19 +155,20 @@ def _table(report: EvalReport, horizon: int) -> list[str]:
     headers = [METRIC_NAMES[m] for m in METRIC_NAMES]
     headers[list(METRIC_NAMES).index("miou_batch")] = f"mIoU (batch {report.miou_batch_size})"
     digest = report.store_digests.get(horizon)
-    lines = [
+    rows = [
+        [r.method, "yes" if r.gt_ends else "no", r.sampler,
+         *(r.metrics[m].format(2) for m in METRIC_NAMES), str(r.n_windows), str(len(r.seeds))]
+        for r in report.at(horizon)
+    ]  # fmt: skip
+    head = ["method", "GT a1/aT", "sampler", *headers, "windows", "seeds"]
+    right = [False] * 3 + [True] * (len(headers) + 2)
+    return [
         f"## T = {horizon}",
         "",
         *([f"Windows digest `{digest[:12]}`.", ""] if digest else []),
-        "| method | GT a1/aT | sampler | " + " | ".join(headers) + " | windows | seeds |",
-        "|---|---|---|" + "---:|" * len(headers) + "---:|---:|",
+        *table_lines(head, rows, right),
+        "",
     ]
-    for r in report.at(horizon):
-        cells = [r.metrics[m].format(2) for m in METRIC_NAMES]
-        ends = "yes" if r.gt_ends else "no"
-        row = [r.method, ends, r.sampler, *cells, str(r.n_windows), str(len(r.seeds))]
-        lines.append("| " + " | ".join(row) + " |")
-    return [*lines, ""]
 
 
 def render_markdown(report: EvalReport) -> str:
@@ -191,42 +193,23 @@ def render_markdown(report: EvalReport) -> str:
     return "\n".join(lines)
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")  # files only, never a window
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _label(r: MethodResult) -> str:
-    return r.method + (" (GT ends)" if r.gt_ends else "")
+    return method_label(r.method, r.gt_ends)
 
 
-def plot_sr_per_horizon(report: EvalReport, path: Path) -> None:
+def _plot_sr_per_horizon(report: EvalReport, path: Path) -> None:
     """SR against T, one line per method, error bars = the 95 % interval."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 4))
-    labels = sorted({_label(r) for r in report.results})
-    for label in labels:
+    lines = {}
+    for label in sorted({_label(r) for r in report.results}):
         rs = sorted((r for r in report.results if _label(r) == label), key=lambda r: r.horizon)
-        err = [np.nan_to_num(r.metrics["sr"].half_width) for r in rs]  # one seed: no bar
-        means = [r.metrics["sr"].mean for r in rs]
-        ax.errorbar([r.horizon for r in rs], means, yerr=err, marker="o", capsize=4, label=label)
-    ax.set_xticks(report.horizons)
-    ax.set_xlabel("horizon T")
-    ax.set_ylabel("SR (%)")
-    ax.set_title(f"{report.dataset}: success rate per horizon")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+        lines[label] = [(r.horizon, r.metrics["sr"].mean, r.metrics["sr"].half_width) for r in rs]
+    title = f"{report.dataset}: success rate per horizon"
+    plot_sr_per_horizon(lines, report.horizons, title, path)
 
 
 def plot_sr_per_task(report: EvalReport, horizon: int, path: Path) -> None:
     """Grouped bars: SR of each task, one bar per method."""
-    plt = _pyplot()
+    plt = pyplot()
     results = report.at(horizon)
     n_tasks = len(report.task_names)
     fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * n_tasks * max(1, len(results)) / 2), 4.5))
@@ -247,7 +230,7 @@ def plot_sr_per_task(report: EvalReport, horizon: int, path: Path) -> None:
 
 def plot_confusion(result: MethodResult, path: Path) -> None:
     """Row-normalised confusion matrices of the first and last steps, side by side."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.8))
     for ax, matrix, step in zip(
         axes, (result.confusion_first, result.confusion_last), ("first", "last"), strict=True
@@ -268,7 +251,7 @@ def _write_all(report: EvalReport, staging: Path) -> list[Path]:
     (staging / "report.md").write_text(render_markdown(report))
     (staging / "report.json").write_text(json.dumps(report.to_json(), indent=2) + "\n")
     plots = [Path("plots/sr_per_horizon.png")]
-    plot_sr_per_horizon(report, staging / plots[0])
+    _plot_sr_per_horizon(report, staging / plots[0])
     for horizon in report.horizons:
         plots.append(Path(f"plots/sr_per_task_T{horizon}.png"))
         plot_sr_per_task(report, horizon, staging / plots[-1])

@@ -18,6 +18,7 @@ from typing import Any
 
 from clad.evaluation.intervals import mean_interval
 from clad.evaluation.metrics import METRIC_NAMES
+from clad.evaluation.render import format_interval, method_label, plot_sr_per_horizon, table_lines
 from clad.experiments.published import LAYOUT, TITLES, published
 
 METRICS = ("sr", "macc", "msiou")
@@ -107,9 +108,7 @@ def spec_digest(cells: list[Any]) -> str:
 
 
 def _fmt(v: dict[str, Any] | None) -> str:
-    if v is None:
-        return "-"
-    return f"{v['mean']:.1f}" + ("" if v["half_width"] is None else f" ± {v['half_width']:.1f}")
+    return "-" if v is None else format_interval(v["mean"], v["half_width"], 1)
 
 
 def render_tables(tables: dict[str, Any], heading: str = "##") -> str:
@@ -120,17 +119,15 @@ def render_tables(tables: dict[str, Any], heading: str = "##") -> str:
         paper = any(row["paper"] for row in table["rows"])
         head = [f"{METRIC_NAMES[m]} T={t}" for t, m in cols]
         head += [f"paper: {METRIC_NAMES[m]} T={t}" for t, m in cols] if paper else []
-        lines += [f"{heading} {table['title']}", "",
-                  "| method | GT a1/aT | selection | " + " | ".join(head) + " | interval over |",
-                  "|---|---|---|" + "---:|" * len(head) + "---|"]  # fmt: skip
+        rows = []
         for row in table["rows"]:
             ours = [_fmt(row["values"].get(str(t), {}).get(m)) for t, m in cols]
             theirs = [str(row["paper"].get(str(t), {}).get(m, "-")) for t, m in cols]
             cells = [row["method"], "yes" if row["gt_ends"] else "no", row["select"], *ours]
-            lines.append(
-                "| " + " | ".join(cells + (theirs if paper else []) + [row["interval_over"]]) + " |"
-            )
-        lines.append("")
+            rows.append(cells + (theirs if paper else []) + [row["interval_over"]])
+        head = ["method", "GT a1/aT", "selection", *head, "interval over"]
+        right = [False] * 3 + [True] * (len(head) - 4) + [False]
+        lines += [f"{heading} {table['title']}", "", *table_lines(head, rows, right), ""]
     lines += [*tables["notes"], ""] if tables["notes"] else []
     return "\n".join(lines)
 
@@ -153,22 +150,12 @@ def write_report(tables: dict[str, Any], out: Path) -> list[Path]:
 
 
 def _plot(table: dict[str, Any], path: Path) -> None:
-    """SR against T, one line per method, error bars = the row's 95 % interval."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+    """SR against T, one line per row, error bars = the row's 95 % interval."""
+    lines = {}
     for row in table["rows"]:
         ts = [t for t in table["horizons"] if str(t) in row["values"]]
         srs = [row["values"][str(t)]["sr"] for t in ts]
-        err = [v["half_width"] or 0.0 for v in srs]
-        label = row["method"] + (" (GT ends)" if row["gt_ends"] else "")
-        ax.errorbar(ts, [v["mean"] for v in srs], yerr=err, marker="o", capsize=4, label=label)
-    ax.set_xticks(table["horizons"])
-    ax.set(xlabel="horizon T", ylabel="SR (%)", title=table["title"])
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+        points = [(t, v["mean"], v["half_width"]) for t, v in zip(ts, srs, strict=True)]
+        label = method_label(row["method"], row["gt_ends"])
+        lines[f"{label} [{row['name']}]" if label in lines else label] = points
+    plot_sr_per_horizon(lines, table["horizons"], table["title"], path)
