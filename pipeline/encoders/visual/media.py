@@ -13,10 +13,14 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from schemas import InputError
+
+if TYPE_CHECKING:
+    import av
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".webm", ".mkv", ".avi", ".mov", ".m4v")
@@ -38,7 +42,7 @@ def image_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def _open(path: Path):
+def _open(path: Path) -> av.container.InputContainer:
     import av
 
     try:
@@ -47,7 +51,7 @@ def _open(path: Path):
         raise InputError(path, f"not a readable video ({exc})") from exc
 
 
-def _square(frame, size: int) -> np.ndarray:
+def _square(frame: av.VideoFrame, size: int) -> np.ndarray:
     """A decoded frame -> uint8 [size, size, 3]: short side scaled to size, centre crop."""
     scale = size / min(frame.width, frame.height)
     width = max(size, round(frame.width * scale))
@@ -102,6 +106,8 @@ def write_video(path: Path, frames: np.ndarray, fps: int, codec: str = "mpeg4") 
 
     with av.open(str(path), "w") as container:
         stream = container.add_stream(codec, rate=fps)
+        if not isinstance(stream, av.VideoStream):
+            raise ValueError(f"{codec!r} is not a video codec")
         stream.height, stream.width = frames.shape[1:3]
         stream.pix_fmt = "yuv420p"
         for rgb in frames:
