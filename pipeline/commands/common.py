@@ -1,14 +1,9 @@
-"""Options and error handling shared by the ``clad-data`` commands."""
+"""Options shared by the ``clad-data`` commands (errors become one line in ``schemas.cli``)."""
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Callable
-from typing import Any
-
 import click
 
-from schemas import CladDataError
 from schemas.layout import DEFAULT_STORE
 
 IN_PROCESS = ("memory://",)  # fsspec stores that live and die with one process
@@ -42,16 +37,3 @@ wait_option = click.option(
     metavar="SECONDS",
     help="Wait up to SECONDS for another writer of this dataset, then refuse.",
 )
-
-
-def user_errors(func: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn data errors into one-line ``ClickException``s (non-zero exit, no traceback)."""
-
-    @functools.wraps(func)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return func(*args, **kwargs)
-        except CladDataError as exc:
-            raise click.ClickException(str(exc)) from exc
-
-    return wrapper

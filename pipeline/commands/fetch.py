@@ -8,7 +8,7 @@ from typing import Any
 
 import click
 
-from pipeline.commands.common import user_errors, wait_option
+from pipeline.commands.common import wait_option
 
 DEFAULT_RAW = Path("clad-raw")
 
@@ -119,7 +119,6 @@ def fetch_settings(kw: dict[str, Any]) -> dict[str, Any]:
 )
 @wait_option
 @source_options
-@user_errors
 def fetch(dataset: str, to: Path, wait: float, **kw: Any) -> None:
     """Download DATASET's archives (crosstask, coin, niv, or s3d for the S3D weights).
 

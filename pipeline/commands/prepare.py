@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from pipeline.commands.common import store_option, user_errors, wait_option
+from pipeline.commands.common import store_option, wait_option
 from pipeline.commands.fetch import DEFAULT_RAW, fetch_settings, source_options
 from schemas.cli import HorizonType, horizons_of
 
@@ -85,7 +85,6 @@ def states_options(func):
 @states_options
 @click.option("--workers", type=int, default=None, help="features import threads (default: cores).")
 @source_options
-@user_errors
 def prepare(
     dataset: str,
     raw_dir: Path,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.commands.common import store_option, user_errors, wait_option
+from pipeline.commands.common import store_option, wait_option
 from schemas.cli import HorizonType, horizons_of
 from schemas.layout import HORIZONS, SETTINGS
 
@@ -37,7 +37,6 @@ from schemas.layout import HORIZONS, SETTINGS
 @click.option("--force", is_flag=True, help="Rebuild even when the stage is up to date.")
 @store_option
 @wait_option
-@user_errors
 def windows(
     dataset: str,
     setting: str,
