@@ -101,7 +101,7 @@ class Runner:
     def _map_pool(self, fn: Callable[..., Any], items: Sequence[Any], args: tuple) -> Iterator:
         pending = dict(enumerate(items))
         for attempt in range(MAX_RETRIES + 1):
-            futures = {self._executor.submit(fn, item, *args): i for i, item in pending.items()}
+            futures = {self._pool().submit(fn, item, *args): i for i, item in pending.items()}
             try:
                 for future in as_completed(futures):
                     result = future.result()
@@ -116,14 +116,18 @@ class Runner:
                         f"a worker process died {attempt + 1} times (killed, or out of "
                         f"memory); {len(pending)} tasks not done; {RESUMES}",
                     ) from None
-                self._restart_pool()
+                self._restart_pool(self._make_executor)
             finally:
                 for future in futures:
                     future.cancel()
 
-    def _restart_pool(self) -> None:
-        self._executor.shutdown(wait=False, cancel_futures=True)
-        self._executor = self._make_executor()
+    def _pool(self) -> Executor:
+        assert self._executor is not None  # no client: built with an executor or make_executor
+        return self._executor
+
+    def _restart_pool(self, make_executor: Callable[[], Executor]) -> None:
+        self._pool().shutdown(wait=False, cancel_futures=True)
+        self._executor = make_executor()
         self.restarts += 1
 
     def _map_client(self, fn: Callable[..., Any], items: Sequence[Any], args: tuple) -> Iterator:
@@ -170,13 +174,13 @@ def runner(config: SchedulerConfig) -> Iterator[Runner]:
     elif config.kind == "processes":
         # spawn, not fork: the parent holds zarr's event-loop thread, which fork would copy
         context = multiprocessing.get_context("spawn")
-        pool = Runner(
+        processes = Runner(
             make_executor=lambda: ProcessPoolExecutor(config.n_workers, mp_context=context)
         )
         try:
-            yield pool
+            yield processes
         finally:
-            pool.close()
+            processes.close()
     else:
         with _client(config) as client:
             yield Runner(client=client, address=config.address or "local dask cluster")
