@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from clad.config import SamplerSpec
-from clad.evaluation.evaluate import EvalConfig, EvalWindows, load_runs, model_plans
+from clad.evaluation.evaluate import EvalConfig, EvalWindows, labelled_plans, load_runs
 from clad.evaluation.metrics import mean_accuracy, success_rate
 from clad.training.checkpoint import resolve_device
 
@@ -37,13 +37,13 @@ def _subset(windows: EvalWindows, n: int) -> EvalWindows:
 
 def _timed(run, windows: EvalWindows, config: EvalConfig, device: str, repeat: int):
     """(median seconds of one pass, the plans of seed 0)."""
-    model_plans(run, _subset(windows, config.batch_size), config, device)  # warm-up
+    labelled_plans(run, _subset(windows, config.batch_size), config, device)  # warm-up
     times, plans = [], None
     for _ in range(repeat):
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         start = time.perf_counter()
-        plans = model_plans(run, windows, config, device)[0]
+        plans = labelled_plans(run, windows, config, device)[""][0]
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         times.append(time.perf_counter() - start)

@@ -14,15 +14,14 @@ from materialise_helpers import DATASET
 from run_helpers import build_store
 
 import clad.training.loop
-from clad import planners
-from clad.config import ActionDiffusionConfig, ConfigError, DataDims, SamplerSpec, build_config
+from clad.config import ConfigError, DataDims, SamplerSpec, build_config, resolve
 from clad.data.windows import WindowStore
 from clad.evaluation.evaluate import EvalConfig, evaluate
 from clad.inference import TrainedPlanner as PlanRunner
 from clad.planners.actiondiffusion.noise import scale_embeddings
+from clad.planners.actiondiffusion.options import ActionDiffusionConfig
 from clad.planners.actiondiffusion.planner import ActionDiffusionPlanner
 from clad.planners.base import PlanInputs
-from clad.resolve import resolve
 from clad.training.checkpoint import RunMeta, build_planner, load_checkpoint
 from clad.training.loop import train
 
@@ -40,12 +39,12 @@ def _planner(dims: DataDims, *overrides: str) -> ActionDiffusionPlanner:
 
 def _meta(table: torch.Tensor, horizon: int = 3) -> RunMeta:
     return RunMeta("toy", "kepp", horizon, "1.0", "d1g357", "import", tuple("abcdefg"),
-                   ("x", "y", "z"), {}, action_text=table)  # fmt: skip
+                   ("x", "y", "z"), {}, m_frames=3, action_text=table)  # fmt: skip
 
 
 def test_the_unet_has_its_270_6_m_parameters_at_crosstask_sizes():
-    config = planners.run_config("actiondiffusion", None)
-    assert config.preset == "actiondiffusion" and config.model.attention_unet.dim == 512
+    config = build_config(None, method="actiondiffusion")
+    assert config.preset == "paper" and config.model.attention_unet.dim == 512
     with torch.device("meta"):  # 270 M parameters, no memory
         planner = build_planner(config, CROSSTASK)
     count = sum(p.numel() for p in planner.model.unet.parameters())
@@ -54,8 +53,8 @@ def test_the_unet_has_its_270_6_m_parameters_at_crosstask_sizes():
 
 
 def test_method_and_preset_imply_each_other():
-    config = planners.run_config("actiondiffusion", None)
-    assert planners.run_config(None, "actiondiffusion") == config
+    config = build_config(None, method="actiondiffusion")
+    assert build_config("actiondiffusion", method=None) == config
     assert config.model.diffusion.ddim_spacing == "uniform" and config.train.grad_clip == 0
     assert config.train.diffusion.warmup_start == 0 and config.model.diffusion.sampler == "ddpm"
 
@@ -148,7 +147,7 @@ def test_it_refuses_windows_without_text_and_a_slice_that_does_not_fit():
 def _config(store: Path, out: Path, *overrides: str):
     base = {"data": {"store": str(store), "dataset": DATASET, "horizon": 3},
             "out_dir": str(out), "train": {"device": "cpu"}}  # fmt: skip
-    return planners.run_config("actiondiffusion", "tiny", overrides=overrides, base=base)
+    return build_config("tiny", method="actiondiffusion", overrides=overrides, base=base)
 
 
 @pytest.fixture(scope="module")

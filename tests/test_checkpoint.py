@@ -24,7 +24,7 @@ def _meta() -> RunMeta:
     norm = {"obs_min": [-1.0] * 12, "obs_max": [1.0] * 12, "text_min": [0.0] * 6,
             "text_max": [2.0] * 6}  # fmt: skip
     return RunMeta("toy", "kepp", 4, "1.0", "d1g357", "import", tuple("abcdefg"),
-                   ("x", "y", "z"), norm)  # fmt: skip
+                   ("x", "y", "z"), norm, m_frames=3, action_text=None)  # fmt: skip
 
 
 def _batch():
@@ -120,9 +120,9 @@ def _reshape_tensor(payload):
             r"edited.pt \[config.method\]: method: unknown 'nope' \(one of clad, pdpp",
         ),
         (
-            lambda p: p.update(format_version=1),
-            r"edited.pt \[format_version\]: format version 1, from before the planner "
-            r"interface \(this clad reads 2\): train the run again",
+            lambda p: p.update(format_version=2),
+            r"edited.pt \[format_version\]: format version 2; this clad reads 3: train the run "
+            r"again",
         ),
         (lambda p: p["dims"].pop("n_tasks"), r"edited.pt \[dims\]: fields do not match"),
         (lambda p: p["dims"].update(n_tasks="3"), r"edited.pt \[dims.n_tasks\]: expected a size"),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clad.config import ClassifierConfig, preset
+from clad.config import ClassifierConfig, build_config
 from clad.diffusion.classifier import TaskClassifier
 
 
@@ -39,5 +39,5 @@ def test_learns_a_separable_task():
 
 def test_paper_size():
     with torch.device("meta"):
-        clf = TaskClassifier(preset("paper").model.classifier, obs_dim=1536, n_tasks=18)
+        clf = TaskClassifier(build_config("paper").model.classifier, obs_dim=1536, n_tasks=18)
     assert sum(p.numel() for p in clf.parameters()) / 1e6 == pytest.approx(7.09, abs=0.01)

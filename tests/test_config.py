@@ -6,35 +6,53 @@ import json
 
 import pytest
 
-from clad.config import PRESETS, ConfigError, RunConfig, build_config, from_dict, to_dict
+from clad.config import PRESETS, ConfigError, build_config, config_from_dict, to_dict
 
 
+METHODS = ("clad", "pdpp", "actiondiffusion", "kepp", "schema")
+
+
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("name", sorted(PRESETS))
-def test_presets_round_trip_through_json(name):
-    config = build_config(name)
-    assert config.preset == name
-    again = from_dict(RunConfig, json.loads(json.dumps(to_dict(config))))
+def test_presets_round_trip_through_json(name, method):
+    config = build_config(name, method=method)
+    assert (config.preset, config.method) == (name, method)
+    again = config_from_dict(json.loads(json.dumps(to_dict(config))))
     assert again == config
 
 
-def test_pdpp_preset_is_the_baseline():
-    config = build_config("pdpp")
-    assert config.method == "pdpp"
-    assert (config.model.unet.dim, config.model.unet.updown_kernel) == (256, 2)
-
-
-def test_a_method_changes_only_the_method_of_a_preset():
-    from dataclasses import replace
-
+def test_presets_are_sizes_only():
+    assert set(PRESETS) == {"tiny", "small", "paper"}
     assert build_config("tiny").method == "clad"
-    pdpp = build_config("tiny", method="pdpp")
-    assert pdpp == replace(build_config("tiny"), method="pdpp")
-    assert build_config("pdpp", method="clad").model == build_config("pdpp").model
+    tiny_pdpp = build_config("tiny", method="pdpp")
+    assert tiny_pdpp.model.unet == build_config("tiny").model.unet  # the same sizes
 
 
-def test_the_constraint_switch_is_now_the_method():
-    with pytest.raises(ConfigError, match=r"model.constraint: no longer a field .*--method pdpp"):
-        build_config("tiny", overrides=["model.constraint=false"])
+def test_a_method_named_preset_is_that_method_at_the_paper_sizes():
+    config = build_config("pdpp")  # pdpp-default: PDPP's CrossTask recipe, its U-Net
+    assert (config.method, config.preset, config.recipe) == ("pdpp", "paper", "pdpp-default")
+    assert (config.model.unet.dim, config.model.unet.updown_kernel) == (256, 2)
+    assert config == build_config(None, method="pdpp")
+    with pytest.raises(ConfigError, match=r"preset: 'pdpp' is a method \(--method pdpp\)"):
+        build_config("pdpp", method="clad")
+
+
+def test_a_planner_config_carries_only_its_own_sections():
+    clad, schema = to_dict(build_config("tiny")), to_dict(build_config("tiny", method="schema"))
+    assert set(clad["model"]) == {"constraint_hidden", "unet", "vae", "classifier", "diffusion"}
+    assert {"vae", "classifier", "diffusion"} <= set(clad["train"]) and "schema" not in clad["train"]
+    assert set(schema["model"]) == {"schema"} and "diffusion" not in schema["train"]
+    with pytest.raises(ConfigError, match=r"model.schema: unknown field \(one of constraint_hidden"):
+        build_config("tiny", overrides=["model.schema.d_model=8"])
+    with pytest.raises(ConfigError, match=r"train.vae: unknown field"):
+        build_config("tiny", method="pdpp", overrides=["train.vae.steps=3"])
+
+
+def test_a_saved_config_json_is_a_config_file(tmp_path):
+    saved = build_config("tiny", method="kepp", overrides=["train.step.steps=7"])
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(to_dict(saved)))
+    assert build_config("tiny", path) == saved  # its method comes from the file
 
 
 def test_overrides_are_typed():
@@ -103,12 +121,12 @@ def test_a_range_error_in_a_file_names_the_file_and_field(tmp_path):
 
 def test_toml_file_then_overrides(tmp_path):
     path = tmp_path / "run.toml"
-    path.write_text('method = "pdpp"\n[train]\nbatch_size = 32\n[train.vae]\nsteps = 7\n')
+    path.write_text('method = "pdpp"\n[train]\nbatch_size = 32\n[train.classifier]\nsteps = 7\n')
     config = build_config("small", path, ["train.batch_size=16"])
     assert config.train.batch_size == 16  # --set comes last
-    assert config.train.vae.steps == 7
-    assert config.train.vae.lr == build_config("small").train.vae.lr  # untouched
-    assert config.method == "pdpp"
+    assert config.train.classifier.steps == 7
+    assert config.train.classifier.lr == build_config("small").train.classifier.lr  # untouched
+    assert config.method == "pdpp"  # the file's method types the config
     path.write_text("[train]\nbatchsize = 32\n")
     with pytest.raises(ConfigError, match="run.toml: train.batchsize: unknown field"):
         build_config("small", path)

@@ -24,7 +24,14 @@ pytestmark = pytest.mark.slow  # torchrun starts 3 processes per run: ~10 s each
 def _torchrun(
     store: str, out: Path, script: list[str], kill_after: str = ""
 ) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "CLAD_KILL_AFTER": kill_after}
+    # the repository first: a script's own folder (tests/) holds tests/clad, which must not stand
+    # in for the package
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "CLAD_KILL_AFTER": kill_after,
+        "PYTHONPATH": str(ROOT),
+    }
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
                "--standalone", *script, "--store", store, "--dataset", DATASET,
                "--preset", "tiny", "--out", str(out), "--device", "cpu"]  # fmt: skip

@@ -17,7 +17,6 @@ import torch
 from click.testing import CliRunner
 from run_helpers import build_store
 
-from clad import planners
 from clad.commands.train import train as train_command
 from clad.config import DataDims, SamplerSpec, UNetConfig, build_config
 from clad.data.windows import WindowStore
@@ -69,7 +68,7 @@ def base(store: Path, out: Path) -> dict[str, Any]:
 def kepp(tmp_path_factory) -> tuple[Path, Path]:
     tmp = tmp_path_factory.mktemp("kepp")
     store = sim_store(tmp)
-    train(planners.run_config("kepp", "tiny", base=base(store, tmp / "run")), report=print)
+    train(build_config("tiny", method="kepp", base=base(store, tmp / "run")), report=print)
     return store, tmp / "run"
 
 
@@ -206,11 +205,11 @@ def test_clad_plan_plans_with_it(kepp):
 
 def test_resumed_in_the_plan_stage_it_ends_where_an_unbroken_run_does(kepp, tmp_path):
     store, run = kepp
-    cut = planners.run_config(
-        "kepp", "tiny", overrides=["train.diffusion.steps=3"], base=base(store, tmp_path)
+    cut = build_config(
+        "tiny", method="kepp", overrides=["train.diffusion.steps=3"], base=base(store, tmp_path)
     )
     train(cut, report=lambda _: None)
-    resumed = train(planners.run_config("kepp", "tiny", base=base(store, tmp_path)), report=print)
+    resumed = train(build_config("tiny", method="kepp", base=base(store, tmp_path)), report=print)
     assert resumed.progress == {"step": 4, "plan": 6}
     ours = load_checkpoint(tmp_path / "checkpoints" / "last.pt", weights="raw")
     theirs = load_checkpoint(run / "checkpoints" / "last.pt", weights="raw")
@@ -234,8 +233,8 @@ def test_the_cli_trains_it_and_a_store_without_transitions_is_one_line(kepp, tmp
 
 
 def test_the_kepp_preset_is_its_crosstask_recipe_for_both_models():
-    config = planners.run_config("kepp", None)
-    assert config.method == "kepp" and planners.run_config(None, "kepp") == config
+    config = build_config(None, method="kepp")
+    assert config.method == "kepp" and build_config("kepp", method=None) == config
     for stage in (config.train.step, config.train.diffusion):
         assert (stage.steps, stage.lr, stage.warmup_steps, stage.decay_every) == (
             24000, 5e-4, 4000, 6000)  # fmt: skip

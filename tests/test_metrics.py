@@ -52,11 +52,6 @@ def test_batch_miou_depends_on_batch_size():
     assert metrics.batch_miou(pred, gt, 2) == pytest.approx(100 * (0.5 * 2 + 1.0) / 3)
 
 
-def test_argmax_ties_go_to_lowest_index():
-    scores = np.array([[[0.2, 0.5, 0.5], [1.0, 1.0, 0.0]], [[0.0, 0.0, 0.0], [0.1, 0.3, 0.2]]])
-    np.testing.assert_array_equal(metrics.argmax_actions(scores), [[1, 0], [0, 1]])
-
-
 def test_confusion_and_per_task_sr():
     matrix = metrics.confusion(np.array([0, 1, 1]), np.array([0, 0, 2]), n_actions=3)
     np.testing.assert_array_equal(matrix, [[1, 1, 0], [0, 0, 0], [0, 1, 0]])

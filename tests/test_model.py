@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clad.config import DataDims, preset
+from clad.config import DataDims, build_config
 from clad.diffusion.layout import PlanLayout
 from clad.planners.base import parameter_count
 from clad.planners.clad.model import CLAD
@@ -25,7 +25,7 @@ def _batch(horizon: int, b: int = 5, seed: int = 0):
 
 def _model(horizon: int, name: str = "tiny") -> CLAD:
     torch.manual_seed(0)
-    return CLAD(preset(name).model, DataDims(C, A, OBS, DT, horizon))
+    return CLAD(build_config(name).model, DataDims(C, A, OBS, DT, horizon))
 
 
 def test_pack_puts_each_block_in_its_place():
@@ -76,10 +76,10 @@ def test_loss_of_a_zero_network_is_the_weighted_one_hot_mass(horizon):
 @pytest.mark.parametrize("horizon", [3, 4, 5, 6])
 @pytest.mark.parametrize("name", ["tiny", "pdpp"])
 def test_shapes_for_every_horizon(horizon, name):
-    cfg = preset(name).model
+    cfg = build_config(name).model
     if name == "pdpp":  # PDPP's architecture at a test size
         cfg = type(cfg)(unet=type(cfg.unet)(dim=16, n_groups=8, updown_kernel=2),
-                        diffusion=preset("tiny").model.diffusion)  # fmt: skip
+                        diffusion=build_config("tiny").model.diffusion)  # fmt: skip
     model = CLAD(cfg, DataDims(C, A, OBS, DT, horizon), constraint=name != "pdpp")
     assert (model.vae is None) == (name == "pdpp")
     obs, text, task, actions = _batch(horizon)
@@ -110,7 +110,7 @@ def test_sampling_is_seeded_and_frozen_vae_gets_no_gradient():
 
 def test_paper_preset_sizes_on_crosstask():
     with torch.device("meta"):
-        model = CLAD(preset("paper").model, DataDims(18, 105, 1536, 512, 3))
+        model = CLAD(build_config("paper").model, DataDims(18, 105, 1536, 512, 3))
     diffusion = parameter_count(model.unet) + parameter_count(model.constraint)
     assert parameter_count(model.constraint) / 1e6 == pytest.approx(4.7, abs=0.05)
     assert parameter_count(model.vae) / 1e6 == pytest.approx(2.30, abs=0.01)
@@ -126,7 +126,7 @@ def test_ablations_read_only_their_inputs(inputs, label):
 
     from clad.planners.clad.planner import CladPlanner
 
-    config = preset("tiny")
+    config = build_config("tiny")
     cfg = replace(config.model, vae=replace(config.model.vae, inputs=inputs))
     torch.manual_seed(0)
     model = CLAD(cfg, DataDims(C, A, OBS, DT, 3)).eval()

@@ -15,9 +15,8 @@ import pytest
 from click.testing import CliRunner
 
 from clad.commands.train import train as train_command
-from clad.config import ConfigError, StageConfig
-from clad.recipes import load_recipe, parse_recipe, recipe_names
-from clad.resolve import resolve
+from clad.config import ConfigError, StageConfig, resolve, to_dict
+from clad.recipes import load_recipe, parse_recipe
 from clad.training.parts import lr_factor
 from pipeline.stages.materialise import materialise_windows
 
@@ -79,7 +78,7 @@ def test_dry_run_shows_the_peers_recipe_per_dataset(tmp_path, monkeypatch, datas
             assert (config["model"]["unet"]["dim"], config["model"]["unet"]["dim_mults"]) == widths
             assert sources["train.diffusion.lr"] == f"recipe {method}-{dataset}"
             assert sources["data.dataset"] == "option"
-            assert sources["model.vae.hidden"] == f"preset {config['preset']}"
+            assert sources["model.classifier.hidden"] == f"preset {config['preset']}"
             assert info["parameters"][""] > 0 and info["built_on"] == "meta"
 
 
@@ -133,15 +132,18 @@ def test_sources_follow_the_layers(tmp_path, monkeypatch):
 def test_a_named_recipe_implies_its_method_and_refuses_another():
     base = {"data": {"dataset": "coin", "horizon": 3}}
     assert resolve(None, None, "pdpp-coin", base=base).config.method == "pdpp"
-    assert resolve(None, None, "pdpp-coin", base=base).config.preset == "pdpp"
+    assert resolve(None, None, "pdpp-coin", base=base).config.preset == "paper"
     with pytest.raises(ConfigError, match="pdpp-coin: is pdpp's, not --method clad's"):
         resolve("clad", None, "pdpp-coin", base=base)
     with pytest.raises(ConfigError, match="unknown 'pdpp-mars'"):
         resolve(None, None, "pdpp-mars", base=base)
 
 
+SHIPPED = sorted(p.stem for p in (Path(__file__).parents[1] / "clad/recipes").glob("*.toml"))
+
+
 def test_every_shipped_recipe_resolves_and_says_where_its_values_come_from():
-    for name in recipe_names():
+    for name in SHIPPED:
         recipe = load_recipe(name)
         assert name == f"{recipe.method}-{recipe.dataset}" and recipe.sources
         for horizon in (3, 4):
@@ -216,3 +218,14 @@ def test_the_other_planners_recipes_are_the_peers(method, dataset, horizon, expe
         assert stage.warmup_start == 0.0
     assert (unet.dim, unet.dim_mults) == (dim, mults)
     assert (config.train.grad_clip, config.train.amp) == (0.0, False)
+
+
+@pytest.mark.parametrize("method", ["pdpp", "actiondiffusion", "kepp", "schema"])
+def test_a_dataset_without_a_recipe_takes_the_methods_crosstask_recipe(method):
+    """METHOD-default extends METHOD-crosstask: the method's own engine on any dataset (a
+    method's schedule lives in its recipes only, not in a preset that disagreed with them)."""
+    base = {"data": {"dataset": "fmb", "horizon": 3}}
+    config = to_dict(resolve(method, None, base=base).config)
+    crosstask = to_dict(resolve(method, None, base={"data": {"dataset": "crosstask"}}).config)
+    assert config["recipe"] == f"{method}-default"
+    assert {**config, "data": {}, "recipe": ""} == {**crosstask, "data": {}, "recipe": ""}

@@ -19,14 +19,14 @@ from click.testing import CliRunner
 from materialise_helpers import DATASET, N_ACTIONS
 from run_helpers import build_store
 
-from clad import planners
 from clad.commands.train import train as train_command
-from clad.config import DataDims, SamplerSpec, SchemaConfig
+from clad.config import DataDims, SamplerSpec, build_config
 from clad.data.windows import WindowStore
 from clad.evaluation.evaluate import EvalConfig, evaluate
 from clad.inference import TrainedPlanner as PlanRunner
 from clad.planners.schema.loss import schema_losses, state_targets
 from clad.planners.schema.net import Attention, SchemaNet, SchemaOutputs
+from clad.planners.schema.options import SchemaConfig
 from clad.planners.schema.planner import SchemaPlanner
 from clad.planners.schema.viterbi import row_normalise
 from clad.training.checkpoint import load_checkpoint
@@ -67,7 +67,7 @@ def run_config(store: Path, out: Path, *overrides: str):
     base = {"data": {"store": str(store), "dataset": DATASET, "horizon": 3},
             "out_dir": str(out), "train": {"device": "cpu"},
             "model": {"schema": {"states": "toy"}}}  # fmt: skip
-    return planners.run_config("schema", "tiny", overrides=overrides, base=base)
+    return build_config("tiny", method="schema", overrides=overrides, base=base)
 
 
 @pytest.fixture(scope="module")

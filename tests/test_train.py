@@ -151,8 +151,8 @@ def test_resume_refuses_other_training_fields_unless_forced(store, tmp_path):
     result = CliRunner().invoke(train_command, [*args, "--seed", "2", "--set", "train.vae.lr=0.01"])
     assert result.exit_code == 1
     assert result.output == (
-        f"Error: {out}/config.json: differs from the requested run in train.vae.lr (0.001 → "
-        "0.01), train.seed (1 → 2); use --force-resume or another --out\n"
+        f"Error: {out}/config.json: differs from the requested run in train.seed (1 → 2), "
+        "train.vae.lr (0.001 → 0.01); use --force-resume or another --out\n"
     )
     assert (out / "config.json").read_text() == saved  # nothing rewritten
     extended = CliRunner().invoke(train_command, [*args[:-2], "--seed", "1"])  # more steps: ok

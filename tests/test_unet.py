@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clad.config import UNetConfig, preset
+from clad.config import UNetConfig, build_config
 from clad.diffusion.unet import TemporalUNet
 
 SMALL = UNetConfig(dim=16, dim_mults=(1, 2, 4), n_groups=8)
@@ -51,8 +51,8 @@ def test_constraint_changes_the_output_and_time_matters():
 def test_paper_and_pdpp_parameter_counts():
     width = 18 + 105 + 1536  # CrossTask: C + A + O
     with torch.device("meta"):
-        paper = TemporalUNet(width, preset("paper").model.unet)
-        pdpp = TemporalUNet(width, preset("pdpp").model.unet)
+        paper = TemporalUNet(width, build_config("paper").model.unet)
+        pdpp = TemporalUNet(width, build_config("pdpp").model.unet)
     # DESIGN: 160.4 M including ActionDiffusion's unused 105 x 512 label embedding (not built)
     assert (_count(paper) + 105 * 512) / 1e6 == pytest.approx(160.4, abs=0.05)
     assert _count(pdpp) / 1e6 == pytest.approx(41.8, abs=0.05)

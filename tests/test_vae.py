@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clad.config import VAEConfig, preset
+from clad.config import build_config
+from clad.planners.clad.options import VAEConfig
 from clad.planners.clad.vae import VAE, Normalization, vae_input_dim
 
 OBS, DT = 12, 6
@@ -80,7 +81,7 @@ def test_a_few_steps_lower_the_loss():
 
 def test_paper_size_at_input_2048():
     with torch.device("meta"):
-        vae = VAE(preset("paper").model.vae, 1536, 512)
+        vae = VAE(build_config("paper").model.vae, 1536, 512)
     assert sum(p.numel() for p in vae.parameters()) / 1e6 == pytest.approx(2.30, abs=0.01)
 
 
@@ -100,7 +101,7 @@ def test_small_preset_draws_name_the_state_after_a_short_stage():
     state = torch.randint(0, n_states, (n, 2), generator=g)
     text = (look + 0.6 * unit(n_states, text_dim))[state]
     obs = look[state].repeat(1, 1, obs_dim // text_dim) + 6 * unit(n, 2, obs_dim)
-    small = preset("small")
+    small = build_config("small")
     vae = VAE(small.model.vae, obs_dim, text_dim)
     vae.set_normalization(
         Normalization(obs.amin((0, 1)), obs.amax((0, 1)), text.amin((0, 1)), text.amax((0, 1)))

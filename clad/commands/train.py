@@ -6,13 +6,13 @@ from typing import TYPE_CHECKING
 
 import click
 
-from clad.config import DEVICES, PRESET_NAMES, PRESETS, SELECTS
+from clad.config import DEVICES, PRESET_NAMES, SELECTS
 from clad.planners import PLANNERS
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType
 from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
 
 if TYPE_CHECKING:
-    from clad.resolve import Resolved
+    from clad.config import Resolved
 
 
 @click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
@@ -37,16 +37,16 @@ if TYPE_CHECKING:
     "--method",
     type=click.Choice(tuple(PLANNERS)),
     default=None,
-    help="The planner [default: the preset's: the method a method-named preset (pdpp, kepp, "
-    "actiondiffusion, ...) is for, else clad].",
+    help="The planner [default: clad; the method of --recipe NAME or of a --preset that names "
+    "a method].",
 )
 @click.option(
     "--preset",
-    type=click.Choice(PRESET_NAMES),
+    type=click.Choice((*PRESET_NAMES, *PLANNERS)),
     default=None,
-    help="Sizes. paper: the paper's; small: minutes on a CPU; tiny: tests; a method's name "
-    "(pdpp, kepp, actiondiffusion, ...): its paper sizes [default: the method's own: pdpp for "
-    "--method pdpp, ..., paper for clad].",
+    help="Sizes: paper (the paper's; the method's recipe for the dataset gives its own), small "
+    "(minutes on a CPU), tiny (tests). A method's name (pdpp, kepp, ...) is --method NAME at the "
+    "paper sizes [default: paper].",
 )
 @click.option(
     "--recipe",
@@ -54,13 +54,13 @@ if TYPE_CHECKING:
     metavar="NAME|FILE|none",
     help="The method's training recipe for a dataset (clad/recipes: pdpp-coin, clad-niv, ...) "
     "or a recipe file; none: the preset alone [default: METHOD-DATASET for the full-size "
-    "presets when it exists, none for tiny and small].",
+    "presets when it exists, else METHOD-default; none for tiny and small].",
 )
 @click.option(
     "--config",
     "config_file",
     type=click.Path(exists=True, dir_okay=False),
-    help="TOML file overriding the preset (tables as in config.json).",
+    help="TOML file of config tables over the preset and recipe, or a run's saved config.json.",
 )
 @click.option(
     "--set",
@@ -74,7 +74,7 @@ if TYPE_CHECKING:
     "out_dir",
     default=None,
     help="Run directory [default: runs/<dataset>_<setting>_T<T>_<preset>, "
-    "_<preset>-<method> for a method other than the preset's].",
+    "_<preset>-<method> for a method other than clad].",
 )
 @click.option(
     "--device",
@@ -171,8 +171,7 @@ def train(
     """
     from dataclasses import replace
 
-    from clad.config import ConfigError
-    from clad.resolve import resolve
+    from clad.config import ConfigError, resolve
     from schemas import CladDataError
 
     base: dict = {
@@ -205,17 +204,16 @@ def train(
 def _print_dry_run(resolved: Resolved, as_json: bool) -> None:
     import json
 
-    from clad.resolve import dry_run, render_dry_run
+    from clad.config.dry_run import dry_run, render_dry_run
 
     info = dry_run(resolved)
     click.echo(json.dumps(info, indent=2) if as_json else render_dry_run(info))
 
 
 def run_name(method: str, preset: str) -> str:
-    """The default run directory's last part: the preset, and the method when it is not the
-    preset's own (``tiny-pdpp``), so the runs of two methods do not share a directory."""
-    own = PRESETS[preset]().method if preset in PRESETS else None
-    return preset if method == own else f"{preset}-{method}"
+    """The default run directory's last part: the preset, and the method when it is not CLAD
+    (``tiny-pdpp``), so the runs of two methods do not share a directory."""
+    return preset if method == "clad" else f"{preset}-{method}"
 
 
 if __name__ == "__main__":

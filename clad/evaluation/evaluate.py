@@ -153,14 +153,6 @@ class EvalWindows:
         return len(self.actions)
 
 
-@torch.no_grad()
-def model_plans(
-    run: ModelRun, windows: EvalWindows, config: EvalConfig, device: str
-) -> dict[int, np.ndarray]:
-    """Plans int64 [N, T] per seed: one sampling pass of the planner per seed."""
-    return labelled_plans(run, windows, config, device)[""]
-
-
 def labelled_plans(
     run: ModelRun, windows: EvalWindows, config: EvalConfig, device: str
 ) -> dict[str, dict[int, np.ndarray]]:

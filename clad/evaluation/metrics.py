@@ -34,11 +34,6 @@ def _check(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return pred, gt
 
 
-def argmax_actions(scores: np.ndarray) -> np.ndarray:
-    """Action scores ``[..., A]`` -> action indices ``[...]``; ties go to the lowest index."""
-    return np.argmax(np.asarray(scores), axis=-1).astype(np.int64)  # argmax returns the first max
-
-
 def window_success(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """bool ``[N]``: the whole plan equals the ground truth, in order."""
     pred, gt = _check(pred, gt)

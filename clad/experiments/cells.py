@@ -51,7 +51,7 @@ def expand(
 ) -> list[Cell]:
     """The spec's cells, in the order of the tables (dataset, horizon, method, seed);
     ``windows_of(store, dataset, setting, T)`` gives the windows' digest (default: the store's)."""
-    from clad.resolve import resolve
+    from clad.config import resolve
 
     cells = []
     for dataset in spec.datasets:
@@ -154,9 +154,9 @@ def run_cell(cell: Cell, out: str, threads: int) -> dict[str, Any]:
 
 
 def _train_and_evaluate(cell: Cell, path: Path) -> dict[str, Any]:
-    from clad.config import RunConfig, SamplerSpec, from_dict
+    from clad.config import SamplerSpec, config_from_dict
+    from clad.config.dry_run import engine_lines
     from clad.evaluation.evaluate import EvalConfig, evaluate
-    from clad.resolve import engine_lines
     from clad.training.loop import train
 
     log = open(path / "log.txt", "a")  # noqa: SIM115 - closed below, written by two calls
@@ -174,7 +174,7 @@ def _train_and_evaluate(cell: Cell, path: Path) -> dict[str, Any]:
             config = EvalConfig(store=cell.store, dataset=cell.dataset, setting=cell.setting,
                                 horizons=(cell.horizon,), baselines=(m.method,), **common)  # fmt: skip
         else:
-            run = replace(from_dict(RunConfig, cell.config), out_dir=str(path / "run"))
+            run = replace(config_from_dict(cell.config), out_dir=str(path / "run"))
             train(run, report=say)
             engine = engine_lines(run)
             config = EvalConfig(runs=(run.out_dir,), store=cell.store, baselines=(), **common)

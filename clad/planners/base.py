@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 import torch
 from torch import nn
 
-from clad.config import DataDims, RunConfig, SamplerSpec, StageConfig, TrainConfig
+from clad.config import DataDims, RunConfig, SamplerSpec, StageConfig
 
 if TYPE_CHECKING:
     from clad.data.splits import TrainSplits
@@ -95,7 +95,6 @@ class Planner(nn.Module, ABC):
     """The interface of a planner; subclasses are registered in ``clad.planners.PLANNERS``."""
 
     gt_ends: ClassVar[bool] = False  # the paper's protocol gives it the GT first and last actions
-    default_preset: ClassVar[str] = "paper"  # the sizes of ``clad-train --method NAME`` alone
 
     def __init__(self, config: RunConfig, dims: DataDims):
         super().__init__()
@@ -107,9 +106,9 @@ class Planner(nn.Module, ABC):
         """The method's name in tables (``CLAD``, ``PDPP``, an ablation's name)."""
 
     @abstractmethod
-    def stages(self, train: TrainConfig) -> list[Stage]:
-        """The stages to train, in order, with the run's optimisation settings (a resumed run's
-        own, which may extend the steps of the planner's checkpointed config)."""
+    def stages(self, train: Any) -> list[Stage]:
+        """The stages to train, in order, with the run's optimisation settings (its ``Train``
+        options: a resumed run's own, which may extend the steps of the checkpointed config)."""
 
     @abstractmethod
     def sample(

@@ -7,7 +7,10 @@ of ``config.json`` it sets over the method's preset, and optional ``[horizons.T]
 override ``[config]`` at one horizon (ActionDiffusion's NIV learning rate differs at T = 3 and 4).
 
 ``clad-train`` applies ``METHOD-DATASET`` by itself for the full-size presets (the recipes are the
-peers' GPU runs); the CPU presets (``tiny``, ``small``) take one only when ``--recipe`` names it.
+peers' GPU runs), or ``METHOD-default`` for a dataset without one; the CPU presets (``tiny``,
+``small``) take one only when ``--recipe`` names it. A recipe may ``extends = "NAME"`` another:
+its tables go over that one's (``kepp-default`` is ``kepp-crosstask``), so a schedule is written
+once.
 """
 
 from __future__ import annotations
@@ -19,9 +22,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from clad.config import ConfigError
+from clad.config.fields import ConfigError
+from clad.config.presets import CPU_PRESETS
 
-CPU_PRESETS = ("tiny", "small")  # no recipe unless one is named: they are sized for a CPU
 NONE = "none"  # --recipe none: the preset alone, whatever the preset
 
 
@@ -36,6 +39,7 @@ class Recipe:
     notes: tuple[str, ...]  # what it chooses where the sources say nothing, and why
     config: Mapping[str, Any]  # tables as in config.json
     horizons: Mapping[int, Mapping[str, Any]] = field(default_factory=dict)
+    extends: str = ""  # the recipe its tables go over ("" once resolved by load_recipe)
 
     def for_horizon(self, horizon: int) -> dict[str, Any]:
         """The config tables at ``horizon``: ``[config]`` with ``[horizons.T]`` over it."""
@@ -72,20 +76,15 @@ def _shipped() -> dict[str, Any]:
     }
 
 
-def recipe_names() -> list[str]:
-    """The shipped recipes' names, sorted (``clad-crosstask``, ``pdpp-coin``, ...)."""
-    return sorted(_shipped())
-
-
 def load_recipe(name_or_file: str) -> Recipe:
     """A shipped recipe by name, or a recipe file by path; unknown names list the known."""
     shipped = _shipped()
     if name_or_file in shipped:
-        return parse_recipe(shipped[name_or_file].read_text(), name_or_file)
+        return _extended(parse_recipe(shipped[name_or_file].read_text(), name_or_file))
     path = Path(name_or_file)
     if path.suffix == ".toml" or path.is_file():
         try:
-            return parse_recipe(path.read_text(), str(path))
+            return _extended(parse_recipe(path.read_text(), str(path)))
         except OSError as exc:
             raise ConfigError(f"recipe {path}: {exc.strerror or exc}") from exc
     raise ConfigError(
@@ -100,6 +99,9 @@ def parse_recipe(text: str, name: str) -> Recipe:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"recipe {name}: {exc}") from exc
     unknown = set(data) - {"recipe", "config", "horizons"}
+    extends = data.get("recipe", {}).get("extends", "")
+    if not isinstance(extends, str):
+        raise ConfigError(f"recipe {name}: recipe.extends must be a recipe's name")
     if unknown:
         raise ConfigError(f"recipe {name}: unknown table {sorted(unknown)[0]!r}")
     head = data.get("recipe", {})
@@ -119,17 +121,45 @@ def parse_recipe(text: str, name: str) -> Recipe:
         notes=tuple(head.get("notes", ())),
         config=data.get("config", {}),
         horizons=horizons,
+        extends=extends,
+    )
+
+
+def _extended(recipe: Recipe, seen: tuple[str, ...] = ()) -> Recipe:
+    """``recipe`` over the recipe it extends (and so on), as one recipe under its own name."""
+    if not recipe.extends:
+        return recipe
+    if recipe.extends in (*seen, recipe.name):
+        raise ConfigError(f"recipe {recipe.name}: extends itself through {recipe.extends!r}")
+    shipped = _shipped()
+    if recipe.extends not in shipped:
+        raise ConfigError(f"recipe {recipe.name}: extends unknown {recipe.extends!r}")
+    text = shipped[recipe.extends].read_text()
+    base = _extended(parse_recipe(text, recipe.extends), (*seen, recipe.name))
+    horizons = {t: deep_merge(base.horizons.get(t, {}), recipe.horizons.get(t, {}))
+                for t in {*base.horizons, *recipe.horizons}}  # fmt: skip
+    return Recipe(
+        name=recipe.name,
+        method=recipe.method,
+        dataset=recipe.dataset,
+        sources=(*base.sources, *recipe.sources),
+        notes=(*recipe.notes, *base.notes),
+        config=deep_merge(base.config, recipe.config),
+        horizons=horizons,
     )
 
 
 def pick_recipe(asked: str | None, method: str, preset: str, dataset: str) -> Recipe | None:
     """The recipe a run takes: the one ``asked`` for (a name or a file; ``none``: no recipe),
-    else ``METHOD-DATASET`` for a full-size preset when it is shipped, else none."""
+    else, for a full-size preset, ``METHOD-DATASET`` or ``METHOD-default`` when shipped."""
     if asked == NONE:
         return None
     if asked is not None:
         return load_recipe(asked)
-    name = f"{method}-{dataset}"
-    if preset in CPU_PRESETS or name not in _shipped():
+    if preset in CPU_PRESETS:
         return None
-    return load_recipe(name)
+    shipped = _shipped()
+    for name in (f"{method}-{dataset}", f"{method}-default"):
+        if name in shipped:
+            return load_recipe(name)
+    return None

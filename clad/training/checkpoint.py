@@ -23,17 +23,17 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import torch
 
 from clad import __version__
-from clad.config import ConfigError, DataDims, RunConfig, from_dict, to_dict
+from clad.config import ConfigError, DataDims, RunConfig, config_from_dict, to_dict
 from clad.planners import planner_class
 from clad.planners.clad.vae import Normalization
-from schemas import StoreError, layout
+from schemas import StoreError
 
 if TYPE_CHECKING:
     from clad.data.windows import WindowStore
     from clad.planners.base import Planner
 
 FORMAT = "clad-checkpoint"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3  # 3: the config holds only the planner's own options
 LAST, BEST = "last.pt", "best.pt"
 
 
@@ -96,11 +96,10 @@ class RunMeta:
     action_descriptions: tuple[str, ...]
     task_names: tuple[str, ...]
     norm: dict[str, list[float]] = field(repr=False)  # obs_min, obs_max, text_min, text_max
-    # M frames per observation (O = M * D); checkpoints older than this field had layout's M
-    m_frames: int = layout.M_FRAMES
+    m_frames: int  # M frames per observation (O = M * D)
     # float32 [A, Dt]: the actions' text embeddings (WindowStore.action_text), for planners that
-    # read them (ActionDiffusion's training noise); None without text and in older checkpoints
-    action_text: torch.Tensor | None = field(default=None, repr=False, compare=False)
+    # read them (ActionDiffusion's training noise); None for windows without text
+    action_text: torch.Tensor | None = field(repr=False, compare=False)
 
     @classmethod
     def from_store(cls, ws: WindowStore) -> RunMeta:
@@ -239,18 +238,14 @@ def _read_payload(path: Path, map_location: str | torch.device) -> dict[str, Any
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise StoreError(path, "not a clad checkpoint", field="format")
     version = payload.get("format_version")
-    if version == 1:
-        raise StoreError(
-            path,
-            f"format version 1, from before the planner interface (this clad reads "
-            f"{FORMAT_VERSION}): train the run again",
-            "format_version",
-        )
     for key in _KEYS:
         if key not in payload:
             raise StoreError(path, "missing from the checkpoint", key)
     if version != FORMAT_VERSION:
-        raise StoreError(path, f"format version {version}", "format_version")
+        raise StoreError(
+            path, f"format version {version}; this clad reads {FORMAT_VERSION}: train the run "
+            "again", "format_version",
+        )  # fmt: skip
     progress = payload["progress"]
     if not isinstance(progress, dict) or not all(isinstance(v, int) for v in progress.values()):
         raise StoreError(path, f"expected steps per stage, got {progress!r}", "progress")
@@ -261,9 +256,10 @@ def _read_payload(path: Path, map_location: str | torch.device) -> dict[str, Any
 def _run_facts(path: Path, payload: dict[str, Any]) -> tuple[RunConfig, DataDims, RunMeta]:
     """The config, data sizes and store facts of a checkpoint, each checked."""
     try:
-        config = from_dict(RunConfig, _table(path, payload, "config"))
-    except ConfigError as exc:
-        raise StoreError(path, str(exc), "config") from exc
+        config = config_from_dict(_table(path, payload, "config"))
+    except ConfigError as exc:  # name the field when it is the method (the planner to build)
+        field = "config.method" if str(exc).startswith("method:") else "config"
+        raise StoreError(path, str(exc), field) from exc
     raw_dims, raw_meta = _table(path, payload, "dims"), _table(path, payload, "meta")
     dims = _build(path, "dims", DataDims, raw_dims)
     for name in ("action_descriptions", "task_names"):

@@ -27,12 +27,12 @@ from torch import nn
 from tqdm import tqdm
 
 from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, to_dict
+from clad.config.dry_run import text_warnings
 from clad.data.batches import StepBatches
 from clad.data.splits import TrainSplits, data_dims, open_windows, select_splits
 from clad.evaluation.metrics import mean_accuracy, success_rate
 from clad.planners import planner_class
 from clad.planners.base import Planner, Stage, TrainWindows
-from clad.resolve import text_warnings
 from clad.training import ddp
 from clad.training.checkpoint import (
     BEST,
@@ -303,8 +303,8 @@ def _better(values: dict[str, float], best: dict[str, float], select: str) -> bo
 def validate(planner: Planner, run: Run) -> dict[str, float]:
     """SR / mAcc (and the task accuracy of ĉ) of ``planner`` on the validation subset."""
     planner.eval()
-    diffusion = run.config.model.diffusion
-    sampler = SamplerSpec(diffusion.sampler, diffusion.sample_steps)
+    diffusion = getattr(run.config.model, "diffusion", None)  # SCHEMA samples nothing
+    sampler = SamplerSpec(diffusion.sampler, diffusion.sample_steps) if diffusion else SamplerSpec()
     preds, gts, task_hits = [], [], []
     generator = torch.Generator(run.ctx.device).manual_seed(run.config.train.seed)
     for batch in run.batches.in_order(run.splits.val_subset):
@@ -374,9 +374,6 @@ def _initial_state(
 
 def _restore_rng(training: dict[str, Any], ctx: ddp.DistContext) -> bool:
     """Every rank takes back its RNG state from the checkpoint; False when it has none."""
-    if "rng_cpu" in training and not ctx.distributed:  # single-process, before per-rank states
-        torch.set_rng_state(training["rng_cpu"].cpu())
-        return True
     return ddp.restore_rng_state(training.get("rng"), ctx)
 
 

@@ -2,8 +2,8 @@
 
 A run directory holds one run. Started again, it resumes from ``checkpoints/last.pt`` only when
 the requested config equals the saved one field by field, apart from the fields that do not change
-what was computed up to the checkpoint (``RESUMABLE``: more steps extend a run; the device, the
-store's location). Model and data fields never differ (the weights and the splits follow them);
+what was computed up to the checkpoint (``RESUMABLE``: the device, the store's location; and more
+steps of the stages the planner's ``Train`` options call ``extendable``). Model and data fields never differ (the weights and the splits follow them);
 any other training field (seed, lr, batch size, ...) differs only with ``force``, and the
 differences are then recorded in the checkpoints and ``run.json``.
 """
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from clad.config import ConfigError, RunConfig, from_dict, to_dict
+from clad.config import ConfigError, RunConfig, config_from_dict, to_dict
 from schemas import StoreError
 
 RESUMABLE = frozenset(
@@ -25,10 +25,6 @@ RESUMABLE = frozenset(
         "out_dir",
         "train.device",
         "train.compile",
-        "train.vae.steps",
-        "train.classifier.steps",
-        "train.diffusion.steps",
-        "train.schema.epochs",  # SCHEMA: more epochs, the same StepLR
         "data.store",
         "data.memory_limit_bytes",
         "data.allow_stale",  # the store's staleness is checked again on every start
@@ -49,13 +45,22 @@ class Difference:
 
 
 def differences(saved: RunConfig, requested: RunConfig) -> list[Difference]:
-    """The fields (outside ``RESUMABLE``) whose values differ, in config order."""
+    """The fields (outside ``RESUMABLE`` and the extendable stages' lengths) whose values
+    differ, in config order."""
     old, new = _flat(to_dict(saved)), _flat(to_dict(requested))
+    resumable = RESUMABLE | _extendable(requested)
     return [
         Difference(key, old.get(key), new.get(key))
         for key in dict.fromkeys([*old, *new])
-        if key not in RESUMABLE and old.get(key) != new.get(key)
+        if key not in resumable and old.get(key) != new.get(key)
     ]
+
+
+def _extendable(config: RunConfig) -> set[str]:
+    """``train.STAGE.steps`` (``.epochs`` for a stage in epochs: SCHEMA's, the same StepLR) of
+    every stage more steps may extend."""
+    stages = getattr(type(config.train), "extendable", ())
+    return {f"train.{s}.{n}" for s in stages for n in ("steps", "epochs")}
 
 
 def _flat(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -99,7 +104,7 @@ def check_resume(
 def _saved_config(path: Path, last: Path, trained: RunConfig) -> tuple[Path, RunConfig]:
     """``config.json`` when it reads as a config, else the checkpoint's own."""
     try:
-        return path, from_dict(RunConfig, json.loads(path.read_text()))
+        return path, config_from_dict(json.loads(path.read_text()))
     except (OSError, ValueError, ConfigError, AttributeError):
         return last, trained
 

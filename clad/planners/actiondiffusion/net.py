@@ -21,8 +21,8 @@ from typing import Literal
 import torch
 from torch import nn
 
-from clad.config import AttentionUNetConfig
 from clad.diffusion.unet import SinusoidalEmbedding
+from clad.planners.actiondiffusion.options import AttentionUNetConfig
 
 ZeroInit = Literal["none", "conv", "all"]
 

@@ -25,9 +25,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from clad.config import NoiseMode
-from clad.config import NoisePlacement as Placement
 from clad.diffusion.layout import PlanLayout
+from clad.planners.actiondiffusion.options import NoiseMode
+from clad.planners.actiondiffusion.options import NoisePlacement as Placement
 
 
 def scale_embeddings(embeddings: torch.Tensor) -> torch.Tensor:

@@ -1,21 +1,11 @@
-"""ActionDiffusion (Shi, Bürkner, Bulling) as its code has it (PEERS.md section 3), a baseline.
+"""ActionDiffusion (Shi, Bürkner, Bulling) as its code has it, a baseline.
 
-PDPP's engine (``clad.diffusion.schedule``, ``clad.diffusion.layout``: x0 prediction; the task and observation
-blocks projected onto the condition before and after every network call; the end rows' actions
-weighted ``diffusion.end_action_weight`` = 10 in a summed squared error) with its two changes:
-
-- the denoiser is the attention U-Net (``clad.planners.actiondiffusion.net``, sized by ``model.attention_unet``);
-- training diffuses x0 with the action-embedding noise (``clad.planners.actiondiffusion.noise``, set by
-  ``model.actiondiffusion``): where the Gaussian noise of the action block was, the running sum
-  of the ground-truth actions' text embeddings (the store's ``text/<encoder>`` table, scaled to
-  [-1, 1] over the table), so the noise itself says which actions the plan holds.
-
-Sampling starts from pure Gaussian noise, as its code's does (the mask its inference builds from
-the ground truth is never used); its DDIM visits the uniform timesteps 180, 160, ..., 0
-(``diffusion.ddim_spacing = "uniform"``). The task block holds the ground-truth task in training
-and the task classifier's ĉ (PDPP's MLP, whose predictions its test files carry) when planning.
-Its stages are that classifier, then the diffusion model with an EMA and validation. The paper
-gives it, as every baseline, the ground-truth first and last actions at test time.
+PDPP's engine (``clad.diffusion``: x0 prediction, the condition projected before and after every
+network call, the end rows' actions weighted) with its two changes: the attention U-Net
+(``.net``, sized by ``model.attention_unet``) and the action-embedding training noise
+(``.noise``, set by ``model.actiondiffusion``). Its stages are the task classifier, then the
+diffusion model with an EMA and validation; sampling starts from pure Gaussian noise and its DDIM
+visits the uniform timesteps. The details and their sources: docs/planners/actiondiffusion.md.
 """
 
 from __future__ import annotations
@@ -28,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from clad.config import ConfigError, DataDims, ModelConfig, RunConfig, SamplerSpec, TrainConfig
+from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec
 from clad.data.windows import Batch
 from clad.diffusion.classifier import TaskClassifier
 from clad.diffusion.engine import LossOutput, denoise, weighted_loss
@@ -36,6 +26,8 @@ from clad.diffusion.layout import PlanLayout
 from clad.diffusion.schedule import NoiseSchedule
 from clad.planners.actiondiffusion.net import AttentionUNet
 from clad.planners.actiondiffusion.noise import ActionNoise
+from clad.planners.actiondiffusion.options import Model as ModelConfig
+from clad.planners.actiondiffusion.options import Train as TrainConfig
 from clad.planners.base import (
     Conditions,
     Planner,
@@ -112,7 +104,6 @@ class ActionDiffusionPlanner(Planner):
     """The task classifier, then the diffusion model (``--method actiondiffusion``)."""
 
     gt_ends = True
-    default_preset = "actiondiffusion"  # its CrossTask recipe at its sizes
 
     def __init__(self, config: RunConfig, dims: DataDims):
         super().__init__(config, dims)

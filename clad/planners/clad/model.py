@@ -13,12 +13,13 @@ from functools import partial
 import torch
 from torch import nn
 
-from clad.config import DataDims, ModelConfig, Sampler
+from clad.config import DataDims, Sampler
 from clad.diffusion.engine import LossOutput, denoise, weighted_loss
 from clad.diffusion.layout import PlanLayout
 from clad.diffusion.schedule import NoiseSchedule
 from clad.diffusion.unet import TemporalUNet
 from clad.planners.base import PlanSample
+from clad.planners.clad.options import Model as ModelConfig
 from clad.planners.clad.vae import VAE
 
 
@@ -120,7 +121,8 @@ class CLAD(nn.Module):
         """
         horizon = horizon or self.dims.horizon
         condition = self.layout.condition(obs, task_index, horizon)
-        draw = self.cfg.vae.test_latent == "sample"  # the paper's Eq. 6; default: the mean
+        # the paper's Eq. 6 draws z_s, z_g; the default takes the posterior mean
+        draw = self.vae is not None and self.cfg.vae.test_latent == "sample"
         z_c = self.constraint_code(obs, text, sample=draw, generator=generator)
         shape = (obs.shape[0], horizon, self.layout.width)
         x = torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 import torch.nn.functional as F
 
-from clad.config import DataDims, RunConfig, SamplerSpec, TrainConfig
+from clad.config import DataDims, RunConfig, SamplerSpec
 from clad.data.windows import Batch
 from clad.diffusion.classifier import TaskClassifier
 from clad.planners.base import (
@@ -27,6 +27,7 @@ from clad.planners.base import (
     parameter_count,
 )
 from clad.planners.clad.model import CLAD
+from clad.planners.clad.options import Train as TrainConfig
 
 if TYPE_CHECKING:
     from clad.training.checkpoint import RunMeta

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clad.config import VAEConfig
+from clad.planners.clad.options import VAEConfig
 
 
 @dataclass

@@ -1,27 +1,12 @@
 """KEPP (Nagasinghe et al., 2024) as its code has it: a step model, a knowledge graph, a plan model.
 
-1. **Step model** (their ``step/``): PDPP's engine without the task block, x = [A | O]. The
-   projection zeroes all of rows 1..T-2, actions included, and so is the ground truth's middle;
-   the loss keeps the first and last rows' action entries only (× ``diffusion.end_action_weight``,
-   10). The argmax of those two rows is the predicted (a_1, a_T).
-2. **Procedure knowledge graph** (``PKG/``): the store's ``transitions`` table (train videos),
-   out-edges normalised per node (``clad.planners.kepp.graph``), kept as a buffer so a checkpoint
-   alone rebuilds the planner.
-3. **Retrieval**: the two most probable walks of exactly T actions from â_1 to â_T, with KEPP's
-   fallbacks, for any T (their code: T = 4 only).
-4. **Plan model** (``plan/``): PDPP's engine with the task block replaced by [PKG | LLM], each A
-   wide: row t holds 2/3 at path 1's action and 1/3 at path 2's, as assignments (equal actions
-   give 1/3). No LLM output was released; the LLM block holds the same PKG paths, as their released
-   data does. Projected like the task block; first and last actions × ``kepp.plan_end_weight`` (5).
-
-Training is two stages of one run: ``step``, then ``plan``. The plan model trains on the paths
-retrieved from the step model's (EMA) predictions on the train windows, drawn once before its
-first step: KEPP's ``step/inference.py`` writes ``pred_list`` for the train and the test lists and
-the plan model's train json holds the paths retrieved from them (94 % of its train windows have
-both ends right, not 100 %). At test time the step model predicts the ends, the graph gives the
-paths, the plan model plans. Under the paper's GT-ends protocol (``gt_ends``) the ground-truth
-first and last actions replace the plan's ends after prediction and never reach the retrieval,
-as for every baseline (DESIGN.md section 5; the paper trained the peers with their own code).
+Two stages of one run: ``step`` (PDPP's engine without the task block, predicting a_1 and a_T),
+then ``plan`` (PDPP's engine with the task block replaced by the [PKG | LLM] blocks of the two
+most probable graph walks from the predicted ends), trained on the paths retrieved from the step
+model's EMA predictions on the train windows. The graph is the store's ``transitions`` table,
+kept as a buffer. Under the GT-ends protocol the ground-truth ends replace the plan's ends after
+prediction and never reach the retrieval. How each part follows KEPP's ``step/``, ``PKG/`` and
+``plan/``: docs/planners/kepp.md.
 """
 
 from __future__ import annotations
@@ -33,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from clad.config import DataDims, ModelConfig, RunConfig, SamplerSpec, TrainConfig
+from clad.config import DataDims, RunConfig, SamplerSpec
 from clad.diffusion.engine import LossOutput, denoise, weighted_loss
 from clad.diffusion.layout import PlanLayout
 from clad.diffusion.schedule import NoiseSchedule
@@ -49,6 +34,8 @@ from clad.planners.base import (
     parameter_count,
 )
 from clad.planners.kepp.graph import KnowledgeGraph, Walk, kepp_paths
+from clad.planners.kepp.options import Model as ModelConfig
+from clad.planners.kepp.options import Train as TrainConfig
 
 if TYPE_CHECKING:
     from clad.data.splits import TrainSplits
@@ -182,7 +169,6 @@ class KeppPlanner(Planner):
     """The step model, the knowledge graph (a buffer) and the plan model."""
 
     gt_ends = True  # a baseline: the paper gives it the GT first and last actions
-    default_preset = "kepp"  # KEPP's CrossTask recipe (clad.config)
     graph_weights: torch.Tensor  # float64 [A, A], row-normalised out-edges
 
     def __init__(self, config: RunConfig, dims: DataDims):

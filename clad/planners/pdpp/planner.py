@@ -12,7 +12,6 @@ from clad.planners.clad.planner import CladPlanner
 class PdppPlanner(CladPlanner):
     constraint = False
     gt_ends = True
-    default_preset = "pdpp"  # PDPP's U-Net: width 256, kernel-2 down/up-sampling
 
     @property
     def label(self) -> str:

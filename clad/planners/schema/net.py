@@ -33,7 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clad.config import DataDims, SchemaConfig
+from clad.config import DataDims
+from clad.planners.schema.options import SchemaConfig
 
 HALF = 3  # rows of a description entry per side: 0-2 "before", 3-5 "after" (schemas.layout)
 LOGIT_SCALE = 1 / 0.07  # CLIP's initial temperature, SCHEMA's too

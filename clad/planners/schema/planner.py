@@ -1,31 +1,12 @@
 """SCHEMA: state changes matter (Niu et al., ICLR 2024), the one non-diffusion baseline.
 
-The networks are ``clad.planners.schema.net``, the losses ``clad.planners.schema.loss``; this module composes them
-with what SCHEMA reads besides the windows, and decodes.
-
-**Observations.** Its code's start and end features are the means of the 512-d frames
-[t-1, t+2) around the first action's start second and the last action's end second (M = 2 in
-its loader). The store's windows hold o_s and o_g as M = 3 consecutive frames concatenated,
-[2, 3·D]; the start state is the mean of o_s's 3 frames and the end state the mean of o_g's.
-In the ``kepp`` setting these are exactly its frames (KEPP's windows are [s-1, s+2) and
-[e-1, e+2)); in the ``pdpp`` setting ([s, s+3) and [e-2, e+1)) they are one second later at
-the start and one earlier at the end.
-
-**From the store** (``read_store``, into buffers, so a checkpoint alone rebuilds the planner):
-the description features ``states/<model.schema.states>`` [A, 6, Dd] (``clad-data states``;
-their Dd is ``dims.states_dim``), the train videos' transition counts (the ``transitions``
-table), row-normalised, and how many windows train (its epochs: ceil(windows / batch) steps).
-
-**Training.** One stage, ``schema``: the four losses, AdamW (weight decay 0.01) with its StepLR
-(×0.65 every 40 epochs), no warm-up, no EMA; the ``schema`` preset turns gradient clipping
-and bf16 off as its code has neither. The action decoder is given the ground-truth task.
-
-**Planning.** The task head's ĉ replaces the task; the action logits' softmax is decoded by
-``clad.planners.schema.viterbi`` with the transitions and a uniform prior (the README's numbers of its
-repository are these). The argmax of the softmax is returned beside it as the variant
-``argmax`` (a row of its own in ``clad-eval``). At evaluation it is a baseline: the paper's
-protocol gives it the ground-truth first and last actions (``gt_ends``). FMB has no state
-descriptions, and the paper leaves SCHEMA out of it: refused.
+The networks are ``clad.planners.schema.net``, the losses ``clad.planners.schema.loss``; this
+module composes them with what SCHEMA reads besides the windows (``read_store``: the description
+features ``states/<model.schema.states>``, the row-normalised train transitions, the number of
+train windows, all into buffers) and decodes: Viterbi over the transitions with a uniform prior,
+the argmax beside it as the ``argmax`` variant. One stage, ``schema``, counted in epochs. FMB has
+no state descriptions: refused. Observations, training and planning as its code has them:
+docs/planners/schema.md.
 """
 
 from __future__ import annotations
@@ -38,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, TrainConfig
+from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec
 from clad.data.windows import Batch
 from clad.planners.base import (
     Conditions,
@@ -51,6 +32,7 @@ from clad.planners.base import (
 )
 from clad.planners.schema.loss import schema_losses
 from clad.planners.schema.net import SchemaNet
+from clad.planners.schema.options import Train as TrainConfig
 from clad.planners.schema.viterbi import row_normalise, viterbi
 
 if TYPE_CHECKING:
@@ -69,7 +51,6 @@ def schema_loss(net: Any, batch: Batch, decode_weight: float) -> StageLoss:
 
 class SchemaPlanner(Planner):
     gt_ends = True
-    default_preset = "schema"
     transitions: torch.Tensor  # float64 [A, A], row-normalised train transitions
     train_windows: torch.Tensor  # int64 [], how many windows train (the epoch's length)
 
