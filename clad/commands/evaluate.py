@@ -5,11 +5,16 @@ from __future__ import annotations
 import click
 
 from clad.config import DEVICES
-from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType, horizons_of
+from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType, horizons_of, settings
 from schemas.layout import SETTINGS
 
 
-@click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
+@click.command(
+    cls=GuardedCommand,
+    context_settings=CONTEXT_SETTINGS,
+    short_help="Test-split metrics of trained runs beside the baselines.",
+)
+@click.version_option(package_name="clad")
 @click.option(
     "--run",
     "runs",
@@ -79,34 +84,28 @@ def evaluate(
       clad-eval --run runs/crosstask_T3 --sampler ddpm --out eval/ddpm
       clad-eval --store features.zarr --dataset sim --setting kepp --T 3-4   # baselines only
     """
-    from clad.config import ConfigError, SamplerSpec
+    from clad.config import SamplerSpec
     from clad.evaluation.evaluate import EvalConfig
     from clad.evaluation.evaluate import evaluate as run_evaluation
     from clad.evaluation.report import render_markdown
-    from schemas import CladDataError
 
-    try:  # settings first: a bad option is a one-line error before anything loads
-        config = EvalConfig(
-            runs=runs,
-            store=store_url,
-            dataset=dataset,
-            setting=setting,
-            horizons=horizons_of(horizons),
-            seeds=seeds,
-            sampler=SamplerSpec.parse(sampler),
-            checkpoint=checkpoint,  # type: ignore[arg-type]
-            gt_ends=gt_ends,
-            batch_size=batch_size,
-            miou_batch_size=miou_batch_size,
-            device=device,
-            out_dir=out_dir,
-        )
-    except ValueError as exc:
-        raise click.UsageError(str(exc)) from exc
-    try:
-        report = run_evaluation(config, report=lambda line: click.echo(line, err=True))
-    except (ConfigError, CladDataError) as exc:
-        raise click.ClickException(str(exc)) from exc
+    config = settings(  # settings first: a bad option is a usage error before anything loads
+        EvalConfig,
+        runs=runs,
+        store=store_url,
+        dataset=dataset,
+        setting=setting,
+        horizons=horizons_of(horizons),
+        seeds=seeds,
+        sampler=settings(SamplerSpec.parse, sampler),
+        checkpoint=checkpoint,  # type: ignore[arg-type]
+        gt_ends=gt_ends,
+        batch_size=batch_size,
+        miou_batch_size=miou_batch_size,
+        device=device,
+        out_dir=out_dir,
+    )
+    report = run_evaluation(config, report=lambda line: click.echo(line, err=True))
     click.echo(render_markdown(report))
     click.echo(f"report: {out_dir}/report.md, {out_dir}/report.json, {out_dir}/plots/")
 

@@ -12,7 +12,12 @@ from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, GuardedGroup
 OUT_HELP = "Experiment directory [default: experiments/<spec name>]."
 
 
-@click.group(cls=GuardedGroup, context_settings=CONTEXT_SETTINGS)
+@click.group(
+    cls=GuardedGroup,
+    context_settings=CONTEXT_SETTINGS,
+    short_help="Run an experiment spec's cells, list their states, render tables.",
+)
+@click.version_option(package_name="clad")
 def exp() -> None:
     """Experiments from a spec: clad-exp run SPEC, clad-exp status, clad-exp report.
 

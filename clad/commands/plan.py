@@ -7,10 +7,15 @@ import json
 import click
 
 from clad.config import DEVICES
-from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
+from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, settings
 
 
-@click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
+@click.command(
+    cls=GuardedCommand,
+    context_settings=CONTEXT_SETTINGS,
+    short_help="Plan the actions from a start to a goal observation.",
+)
+@click.version_option(package_name="clad")
 @click.option(
     "--run",
     "run_path",
@@ -81,27 +86,20 @@ def plan(
       clad-plan --run runs/fmb_fmb_T3_small --start first.png --goal last.png \\
         --start-text "grasp the round peg" --goal-text "insert the round peg"
     """
-    from clad.config import ConfigError, SamplerSpec
+    from clad.config import SamplerSpec
     from clad.inference import TrainedPlanner
-    from schemas import CladDataError
 
-    try:
-        SamplerSpec.parse(sampler)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--sampler") from exc
-    try:
-        planner = TrainedPlanner.from_checkpoint(
-            run_path,
-            device=device,
-            store=store_url,
-            visual_encoder=encoder,
-            encoder_weights=encoder_weights,
-        )
-        start_obs = start[0] if len(start) == 1 else list(start)
-        goal_obs = goal[0] if len(goal) == 1 else list(goal)
-        result = planner.plan(start_obs, goal_obs, start_text, goal_text, sampler, seed)
-    except (ConfigError, CladDataError) as exc:
-        raise click.ClickException(str(exc)) from exc
+    settings(SamplerSpec.parse, sampler)  # a bad --sampler is refused before anything loads
+    planner = TrainedPlanner.from_checkpoint(
+        run_path,
+        device=device,
+        store=store_url,
+        visual_encoder=encoder,
+        encoder_weights=encoder_weights,
+    )
+    start_obs = start[0] if len(start) == 1 else list(start)
+    goal_obs = goal[0] if len(goal) == 1 else list(goal)
+    result = planner.plan(start_obs, goal_obs, start_text, goal_text, sampler, seed)
     if as_json:
         click.echo(json.dumps(result.to_json()))
         return
