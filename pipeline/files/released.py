@@ -23,7 +23,7 @@ from __future__ import annotations
 import io
 import os
 import pickle
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -44,10 +44,14 @@ class _Numpy1Pickler(pickle._Pickler):
     either way.
     """
 
+    # the pure-Python pickler's internals (typeshed leaves them out)
+    write: Callable[[bytes], object]
+    memoize: Callable[[Any], None]
+
     def save_global(self, obj: Any, name: str | None = None) -> None:
         module = getattr(obj, "__module__", None) or ""
         if not module.startswith(_NUMPY2_CORE):
-            super().save_global(obj, name)
+            super().save_global(obj, name)  # type: ignore[misc]  # not in typeshed's _Pickler
             return
         spelled = _NUMPY1_CORE + module.removeprefix(_NUMPY2_CORE)
         qualname = name or obj.__qualname__

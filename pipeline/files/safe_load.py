@@ -28,7 +28,7 @@ import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
 
@@ -104,7 +104,7 @@ class _FileWindow:
     file's bytes in memory would not: a length a pickle or header declares cannot make the read
     allocate beyond what the file holds (``BufferedReader.read(n)`` allocates ``n`` first)."""
 
-    def __init__(self, f: BinaryIO, size: int):
+    def __init__(self, f: io.BufferedReader, size: int):
         self._f, self._left = f, size
 
     def read(self, n: int | None = -1) -> bytes:

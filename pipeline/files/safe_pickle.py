@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import collections
 import importlib
-import io
 import math
 import pickle
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -52,6 +52,14 @@ class _NdarrayClass:
 
 class Refused(TypeError):
     """A call or state that no array file needs (raised inside the unpickler)."""
+
+
+class Readable(Protocol):
+    """What the unpickler reads a pickle from (a file, ``BytesIO``, ``safe_load``'s window)."""
+
+    def read(self, n: int, /) -> bytes: ...
+
+    def readline(self) -> bytes: ...
 
 
 NDARRAY = _NdarrayClass()
@@ -141,12 +149,18 @@ def _check_array_state(state: Any) -> None:
         raise Refused(f"array state data does not hold shape {shape} of {dtype}")
 
 
+def _refusing(opcode: str) -> Callable[[Any], None]:
+    """The dispatch entry of a refused opcode (called with the unpickler)."""
+    return lambda unpickler: unpickler._refuse_opcode(opcode)
+
+
 class RestrictedUnpickler(pickle._Unpickler):
     """Unpickle ``file`` (read from ``path``) admitting only ``ALLOWED`` (module docstring)."""
 
     dispatch = dict(pickle._Unpickler.dispatch)
+    stack: list[Any]  # the pure-Python unpickler's value stack (typeshed leaves it out)
 
-    def __init__(self, file: io.BufferedIOBase, path: str):
+    def __init__(self, file: Readable, path: str):
         super().__init__(file, encoding="latin1")  # latin1: py2-era numpy pickles
         self._path = path
 
@@ -171,12 +185,13 @@ class RestrictedUnpickler(pickle._Unpickler):
             _check_array_state(state)
         elif not isinstance(inst, (np.dtype, np.generic)):
             raise self._refuse(f"refused BUILD (setting state) on a {type(inst).__name__}")
-        super().load_build()
+        super().load_build()  # type: ignore[misc]  # typeshed omits _Unpickler's load_* opcodes
 
-    dispatch[pickle.BUILD[0]] = load_build
+    # typeshed types the dispatch table's functions as taking the C Unpickler
+    dispatch[pickle.BUILD[0]] = load_build  # type: ignore[assignment]
 
     for _name, _code in _REFUSED_OPCODES.items():
-        dispatch[_code[0]] = lambda self, _name=_name: self._refuse_opcode(_name)
+        dispatch[_code[0]] = _refusing(_name)
     del _name, _code
 
     def _refuse_opcode(self, name: str) -> None:
@@ -205,7 +220,7 @@ def check_plain(path: str, obj: Any, budget: int) -> None:
             raise InputError(path, f"refused {what} as a value", FIELD)
 
 
-def unpickle(path: str, file: io.BufferedIOBase, size: int) -> Any:
+def unpickle(path: str, file: Readable, size: int) -> Any:
     """The checked content of the pickle in ``file`` (``size`` bytes); one ``InputError`` for
     anything refused, truncated or malformed."""
     try:
