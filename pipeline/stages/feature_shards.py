@@ -100,7 +100,7 @@ class ShardFormat:
             return None
         size = np.uint64(chunks.shape[1] * 4)
         index = np.full((self.shard_rows // self.chunk_rows, 2), NO_CHUNK, np.uint64)
-        stored = index[: len(present)]  # the chunks past the array's end stay absent
+        stored = index[: len(chunks)]  # the chunks past the array's end stay absent
         stored[present, 0] = np.arange(int(present.sum()), dtype=np.uint64) * size
         stored[present, 1] = size
         tail = index.astype("<u8").tobytes()
@@ -130,4 +130,5 @@ def write(zarr_store, key: str, shard: bytes | np.ndarray | None) -> None:
 
 def checksum(shard: bytes | np.ndarray) -> str:
     """``Store.checksum`` of a one-object path holding ``shard``: the sha256 of its bytes."""
-    return hashlib.sha256(shard).hexdigest()
+    # numpy's stubs declare ndarray's buffer protocol (__buffer__) for Python 3.12+ only
+    return hashlib.sha256(shard).hexdigest()  # type: ignore[arg-type]
