@@ -17,6 +17,15 @@ The rules, in the order they apply:
 4. ``window_steps``: left-pad a list shorter than ``T`` by repeating its first step, then every
    ``L[i:i+T]`` with stride 1: ``max(k - T + 1, 1)`` windows per video.
 5. ``start_frames`` / ``goal_frames``: the ``M`` frames of ``o_s`` and ``o_g`` for a setting.
+
+The ``schema`` setting follows SCHEMA's loaders instead (``dataset/crosstask_dataloader.py``,
+``coin_dataloader.py``, ``niv_dataloader.py``; ``make_schema_windows``): times become frames by
+numpy's round half to even (CrossTask, ``utils.parse_annotation``) or by truncation (its COIN and
+NIV loaders), both ends alike, with no clamp; a video without features, or with fewer than T
+steps, gives no windows (no padding); a single window is dropped when one of its steps ends at
+or past the last frame, not the whole video; o_s and o_g are the frames ``t-1 .. t+1`` around
+the first step's start and the last step's end, cut to the video (two frames at an edge), which
+the window arrays average (``schemas.layout.AVERAGED_SETTINGS``). No dataset drop rule applies.
 """
 
 from __future__ import annotations
@@ -25,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.layout import M_FRAMES, SETTINGS
+from schemas.layout import M_FRAMES, SCHEMA, SETTINGS
 from schemas.tables import DROP_RULES
 
 # Bump when any rule below changes what a windows table holds (recorded in its metadata).
@@ -35,7 +44,13 @@ RULES_VERSION = "1"
 MISSING_FEATURES = "missing_features"
 NO_STEPS = "no_steps"
 TOO_FEW_FRAMES = "too_few_frames"
+TOO_FEW_STEPS = "too_few_steps"  # schema: fewer than T steps
+STEPS_BEYOND_FEATURES = "steps_beyond_features"  # schema: every window has a step past the end
 KEPT = ""
+
+# How the schema setting turns step times into frames (videos metadata ``schema_rounding``)
+ROUNDINGS = ("half_even", "truncate")
+NO_FRAME = -1  # schema: an observation slot cut off by the video's edge
 
 
 @dataclass(frozen=True)
@@ -77,6 +92,7 @@ class Windows:
     obs_goal: np.ndarray  # int32 [W, M]  frames of o_g
     drop_reason: np.ndarray  # str [V]  KEPT ("") for a video that gives windows
     end_clamped: np.ndarray  # bool [S]  ends moved by the clamp, kept videos only
+    dropped_windows: int = 0  # single windows dropped (schema: a step past the features)
 
 
 def step_video(offsets: np.ndarray) -> np.ndarray:
@@ -189,6 +205,8 @@ def goal_frames(e: np.ndarray, n: np.ndarray, setting: str) -> np.ndarray:
 def _check_setting(setting: str) -> None:
     if setting not in SETTINGS:
         raise ValueError(f"unknown setting {setting!r}; known: {', '.join(SETTINGS)}")
+    if setting == SCHEMA:
+        raise ValueError("the schema setting has its own rules: make_schema_windows")
 
 
 def make_windows(
@@ -226,4 +244,67 @@ def make_windows(
         obs_goal=goal_frames(clamped.end[chosen.steps[:, -1]], n, setting).astype(np.int32),
         drop_reason=reasons,
         end_clamped=clamped.end_clamped & keep[video_of_step],
+    )
+
+
+def schema_step_frames(start_s: np.ndarray, end_s: np.ndarray, rounding: str) -> StepFrames:
+    """Seconds to frames as SCHEMA's loaders do: ``half_even`` is ``np.round`` (CrossTask),
+    ``truncate`` is ``int()`` (COIN, NIV); the start and the end alike."""
+    if rounding not in ROUNDINGS:
+        raise ValueError(f"unknown rounding {rounding!r}; known: {', '.join(ROUNDINGS)}")
+    to_frame = np.round if rounding == "half_even" else np.trunc
+    return StepFrames(to_frame(start_s).astype(np.int64), to_frame(end_s).astype(np.int64))
+
+
+def around(t: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """int64 [W, 3]: frames ``t-1, t, t+1`` (SCHEMA's M = 2 neighbourhood), ``NO_FRAME`` where
+    one falls outside ``[0, n)``."""
+    frames = t[:, None] + np.arange(-1, 2)[None, :]
+    return np.where((frames >= 0) & (frames < n[:, None]), frames, NO_FRAME)
+
+
+def make_schema_windows(
+    offsets: np.ndarray,
+    start_s: np.ndarray,
+    end_s: np.ndarray,
+    action: np.ndarray,
+    n_frames: np.ndarray,
+    rounding: str,
+    horizon: int,
+) -> Windows:
+    """Every window of SCHEMA's curation (module docstring), in video order then window order.
+
+    Arguments as ``make_windows``; ``obs_start`` / ``obs_goal`` hold ``NO_FRAME`` in the slots
+    the video's edge cuts off, and ``pad`` and ``end_clamped`` are all zero.
+    """
+    offsets = np.asarray(offsets, dtype=np.int64)
+    n_frames = np.asarray(n_frames, dtype=np.int64)
+    frames = schema_step_frames(np.asarray(start_s), np.asarray(end_s), rounding)
+    k, n_videos = np.diff(offsets), len(offsets) - 1
+    n_step = n_frames[step_video(offsets)]
+    past_end = (frames.end >= n_step) | (frames.start >= n_step)  # times are >= 0
+    per_video = np.where(n_frames > 0, np.maximum(k - horizon + 1, 0), 0)
+    video = np.repeat(np.arange(n_videos), per_video)
+    first_window = np.cumsum(per_video) - per_video
+    i = np.arange(len(video)) - np.repeat(first_window, per_video)
+    steps = offsets[video][:, None] + i[:, None] + np.arange(horizon)[None, :]
+    keep = ~past_end[steps].any(axis=1)
+    video, steps = video[keep], steps[keep]
+    reasons = np.full(n_videos, KEPT, dtype=object)
+    reasons[np.bincount(video, minlength=n_videos) == 0] = STEPS_BEYOND_FEATURES
+    reasons[k < horizon] = TOO_FEW_STEPS
+    reasons[k == 0] = NO_STEPS
+    reasons[n_frames <= 0] = MISSING_FEATURES
+    n = n_frames[video]
+    return Windows(
+        video=video,
+        actions=np.asarray(action, dtype=np.int32)[steps],
+        step_start=frames.start[steps].astype(np.int32),
+        step_end=frames.end[steps].astype(np.int32),
+        pad=np.zeros(len(video), np.int8),
+        obs_start=around(frames.start[steps[:, 0]], n).astype(np.int32),
+        obs_goal=around(frames.end[steps[:, -1]], n).astype(np.int32),
+        drop_reason=reasons,
+        end_clamped=np.zeros(len(frames.end), bool),
+        dropped_windows=int((~keep).sum()),
     )

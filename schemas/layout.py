@@ -12,7 +12,8 @@ under ``<store>/<dataset>/tables/`` and whose arrays are:
 ``states/<name>``       float32 [A, 6, Dd]          per action, 3 "before" then 3 "after" state
                         descriptions embedded (SCHEMA); their texts are the table
                         ``state_descriptions_<name>``
-``windows/<name>/obs``      float32 [W, 2, M*D]     o_s and o_g, M frames concatenated
+``windows/<name>/obs``      float32 [W, 2, M*D]     o_s and o_g, M frames concatenated (the
+                        ``schema`` setting: the mean of the listed frames, [W, 2, D])
 ``windows/<name>/text``     float32 [W, 2, Dt]      N_s and N_g (first / last action texts)
 ``windows/<name>/actions``  int32   [W, T]
 ``windows/<name>/task``     int32   [W]
@@ -43,10 +44,21 @@ WINDOW_ARRAYS = ("obs", "text", "actions", "task", "split")
 NORM_ARRAYS = ("obs_min", "obs_max", "text_min", "text_max")
 
 # "fmb" (paper section IV-A): o_s is the first frame of the first action, o_g the last frame of
-# the last action, each repeated M times so every setting has the same observation layout
-SETTINGS = ("pdpp", "kepp", "fmb")
-M_FRAMES = 3  # consecutive feature frames per observation
+# the last action, each repeated M times so every setting has the same observation layout.
+# "schema": SCHEMA's curation (pipeline.curation): o_s and o_g are the up to 3 frames around the
+# first step's start and the last step's end, cut to the video, and their window arrays hold
+# the frames' mean (M = 1 in the arrays: obs [W, 2, D]).
+SCHEMA = "schema"
+SETTINGS = ("pdpp", "kepp", "fmb", SCHEMA)
+AVERAGED_SETTINGS = (SCHEMA,)  # settings whose obs arrays hold the mean of the listed frames
+M_FRAMES = 3  # consecutive feature frames per observation (at most, for an averaged setting)
 HORIZONS = range(3, 7)  # plan lengths T the model supports (DESIGN.md section 1: 3..6)
+
+
+def obs_frames(setting: str) -> int:
+    """M of a setting's window arrays: the frames concatenated in each observation (1 where
+    the arrays hold the mean of the listed frames)."""
+    return 1 if setting in AVERAGED_SETTINGS else M_FRAMES
 
 
 def horizon_message(horizon: int) -> str:

@@ -133,6 +133,10 @@ STATE_DESCRIPTIONS = pa.schema(
 # "last_end_beyond" (COIN: ceil(last end) > n_frames), "none" (only missing features drop).
 DROP_RULE_KEY = "drop_rule"
 DROP_RULES = ("any_start_beyond", "last_end_beyond", "none")
+# Metadata key of the videos table naming how the ``schema`` windows setting turns step times
+# into frames, as SCHEMA's loader for the dataset does: "half_even" (numpy's round: CrossTask),
+# "truncate" (int(): COIN, NIV, and any other dataset). Written by ingest (tables version 3).
+SCHEMA_ROUNDING_KEY = "schema_rounding"
 
 BASE_TABLES: dict[str, pa.Schema] = {
     "tasks": TASKS,

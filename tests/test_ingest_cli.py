@@ -49,7 +49,7 @@ def test_ingest_writes_tables_manifest_and_drop_rule(raw, tmp_path):
         "dataset": "crosstask",
         "split": "official",
         "options": {},
-        "tables_version": 2,
+        "tables_version": 3,
     }
     assert set(record["inputs"]) == {
         "tasks_primary.txt",

@@ -222,7 +222,7 @@ def test_missing_files_and_empty_directory(tiny):
         ("random:1.5", "strictly between 0 and 1"),
         ("random:x", "FRAC must be a number"),
         ("random:0.5:1:2", "expected random"),
-        ("nonsense", "unknown split 'nonsense'; expected pdpp, official, random"),
+        ("nonsense", "unknown split 'nonsense'; expected pdpp, plate, official, random"),
     ],
 )
 def test_bad_split_specs(tiny, split, pattern):

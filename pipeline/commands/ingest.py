@@ -23,13 +23,15 @@ from pipeline.commands.common import store_option, wait_option
     "--split",
     default="pdpp",
     show_default=True,
-    help="pdpp, official, random[:FRAC[:SEED]], or a file of 'VIDEO_ID[,SPLIT]' lines.",
+    help="pdpp, plate (CrossTask), schema (COIN, NIV), official, random[:FRAC[:SEED]], or a "
+    "file of 'VIDEO_ID[,SPLIT]' lines.",
 )
 @click.option(
     "--vocabulary",
-    type=click.Choice(["merged", "per-task"]),
+    type=click.Choice(["merged", "per-task", "schema"]),
     default=None,
-    help="CrossTask only: merge steps by name (105 actions, the default) or keep 133.",
+    help="CrossTask only: merge steps by name (105 actions, the default), keep the 133 "
+    "task-steps, or keep them in SCHEMA's order (schema).",
 )
 def ingest(
     dataset: str, raw: Path, store_url: str, wait: float, split: str, vocabulary: str | None
@@ -37,15 +39,19 @@ def ingest(
     """Parse DATASET's raw annotations (crosstask, coin, niv, fmb) into the store's tables.
 
     Writes tasks, actions, videos and steps atomically; re-running with unchanged inputs only
-    says the store is up to date. Splits: pdpp (PDPP's published 70/30 lists), official
+    says the store is up to date. Splits: pdpp (PDPP's published 70/30 lists), plate
+    (CrossTask: PlaTe's lists, which SCHEMA uses), schema (COIN, NIV: SCHEMA's lists), official
     (CrossTask videos_val.csv as test, COIN's subset), random[:FRAC[:SEED]] (per task, FRAC to
     train; default 0.7:0), or a file with one VIDEO_ID (test) or VIDEO_ID,SPLIT per line,
-    unlisted videos train.
+    unlisted videos train. The peers' lists are read from --raw or its parent, where
+    `clad-data fetch` puts them.
 
     \b
-    Example:
+    Examples:
       clad-data ingest crosstask --raw crosstask_release --store features.zarr
       clad-data ingest coin --raw coin --split official
+      clad-data ingest crosstask --raw clad-raw/crosstask/crosstask_release \\
+          --split plate --vocabulary schema             # SCHEMA's curation
     """
     from pipeline.sources.base import IngestConfig
     from pipeline.stages.ingest import run_ingest

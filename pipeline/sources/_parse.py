@@ -288,7 +288,11 @@ class Parsed:
 
 
 def assemble(
-    parsed: Parsed, assignment: SplitAssignment, drop_rule: str, fps: float = FPS
+    parsed: Parsed,
+    assignment: SplitAssignment,
+    drop_rule: str,
+    fps: float = FPS,
+    schema_rounding: str = "truncate",
 ) -> Ingested:
     """The four base tables; videos sorted by (task, id), steps in file order per video.
 
@@ -321,6 +325,7 @@ def assemble(
         input_files=tuple(dict.fromkeys([*parsed.input_files, *assignment.files])),
         notes=(*parsed.notes, *assignment.notes),
         drop_rule=drop_rule,
+        schema_rounding=schema_rounding,
     )
 
 

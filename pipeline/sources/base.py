@@ -39,6 +39,7 @@ class Ingested:
     input_files: tuple[Path, ...]  # every file read (hashed into the manifest)
     notes: tuple[str, ...] = ()  # things a user should know (e.g. videos in no split)
     drop_rule: str = "none"  # windows drop rule, one of schemas.tables.DROP_RULES
+    schema_rounding: str = "truncate"  # the schema setting's times -> frames (SCHEMA's loader)
 
     def tables(self) -> dict[str, pa.Table]:
         return {

@@ -8,9 +8,10 @@ two files may also sit directly in ``--raw``), or one such json file. A record h
 ``int(id) - 1``, description = ``label``.
 
 Splits: ``pdpp`` reads the videos from the two PDPP files (they are then the raw input and
-``COIN.json`` is not read); ``official`` (alias ``subset``) uses each record's ``subset``
+``COIN.json`` is not read); ``schema`` likewise from SCHEMA's ``coin_{train,valid}.json`` (the
+same record lists; found in ``--raw`` or its parent, ``peer_lists``); ``official`` (alias ``subset``) uses each record's ``subset``
 (``training`` / ``testing``); ``random[:FRAC[:SEED]]`` and split files as for every reader.
-Splits other than ``pdpp`` read ``COIN.json`` when present, else the PDPP files.
+Splits other than ``pdpp`` and ``schema`` read ``COIN.json`` when present, else the PDPP files.
 
 Task and action indices stay COIN's own (0..C-1 and 0..A-1 with C, A one past the largest
 index seen). Indices no video uses (the PDPP files lack tasks 46 and 77 and their ten steps)
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.sources import _parse
+from pipeline.sources import _parse, peer_lists
 from pipeline.sources._parse import Action, Parsed, SplitAssignment, Step, Task, Video
 from pipeline.sources.base import IngestConfig, Ingested, register
 from schemas import InputError
@@ -165,15 +166,21 @@ class CoinSource:
         _parse.check_options("coin", config.options)
         raw = Path(config.raw)
         root = raw if raw.is_dir() else raw.parent
-        pdpp = config.split == "pdpp"
-        files = self._pdpp_files(raw) if pdpp else self._database_files(raw)
+        if config.split == "pdpp":
+            files = self._pdpp_files(raw)
+        elif config.split == "schema":
+            names = peer_lists.SCHEMA_COIN_LISTS.values()
+            files = [peer_lists.beside(raw, name, "--split schema") for name in names]
+        else:
+            files = self._database_files(raw)
         records = [record for path in files for record in read_database(path, root)]
         if not records:
             raise InputError(files[0] if len(files) == 1 else root, "no video records")
         tasks, actions, notes = build_catalog(records)
         subsets = {r.video.video_id: r for r in records}
         named = {
-            "pdpp": lambda videos: self._pdpp_split(records),
+            "pdpp": lambda videos: self._listed_split(records, PDPP_FILES),
+            "schema": lambda videos: self._listed_split(records, peer_lists.SCHEMA_COIN_LISTS),
             "official": lambda videos: self._official(videos, subsets),
             "subset": lambda videos: self._official(videos, subsets),
         }
@@ -206,12 +213,13 @@ class CoinSource:
             raise InputError(raw, "no COIN.json and no PDPP split files here") from None
 
     @staticmethod
-    def _pdpp_split(records: Sequence[Record]) -> SplitAssignment:
-        """Each video's split is the PDPP file it came from; its position, its place there."""
-        split_of = {name: split for split, name in PDPP_FILES.items()}
+    def _listed_split(records: Sequence[Record], files: dict[str, str]) -> SplitAssignment:
+        """Each video's split is the list file (split -> name) it came from; its position,
+        its place there."""
+        split_of = {name: split for split, name in files.items()}
         splits = {r.video.video_id: split_of[r.path.name] for r in records}
         positions: dict[str, int] = {}
-        for name in PDPP_FILES.values():
+        for name in files.values():
             listed = [r.video.video_id for r in records if r.path.name == name]
             positions.update({vid: i for i, vid in enumerate(listed)})
         return SplitAssignment(splits, positions=positions)

@@ -10,10 +10,14 @@
 
 Vocabulary (option ``vocabulary``): ``merged`` (default) merges the 133 (task, step) pairs by
 step name in order of first appearance, giving the 105 actions PDPP/ActionDiffusion/KEPP use
-(equal to PDPP's ``actions_one_hot.json``); ``per-task`` keeps one action per (task, step).
+(equal to PDPP's ``actions_one_hot.json``); ``per-task`` keeps one action per (task, step);
+``schema`` is ``per-task`` numbered in SCHEMA's order (its ``crosstask_idices.json``, beside
+``--raw``: ``peer_lists``), so ids match its labels, transition matrix and descriptions.
 
 Splits: ``pdpp`` (PDPP's 70/30 lists, shipped in ``data/crosstask_pdpp_*_list.json``; every
-listed video must be annotated with exactly the listed number of rows), ``official``,
+listed video must be annotated with exactly the listed number of rows), ``plate`` (PlaTe's
+lists, which SCHEMA uses: ``cross_task_data_{False,True}.json`` beside ``--raw``; 2,200 train,
+340 test, and the 210 annotated videos in neither kept as ``val``), ``official``,
 ``random[:FRAC[:SEED]]`` or a split file (see ``_parse.split_file``).
 
 **Our decision** on the annotated videos in neither PDPP list (the release has two,
@@ -30,12 +34,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from pipeline.sources import _parse
+from pipeline.sources import _parse, peer_lists
 from pipeline.sources._parse import Action, Parsed, SplitAssignment, Step, Task, Video
 from pipeline.sources.base import IngestConfig, Ingested, register
 from schemas import InputError
 
-VOCABULARIES = ("merged", "per-task")
+VOCABULARIES = ("merged", "per-task", "schema")
 PDPP_LISTS = {"train": "crosstask_pdpp_train_list.json", "test": "crosstask_pdpp_test_list.json"}
 _ANNOTATION_NAME = re.compile(r"^(\d+)_(.+)\.csv$")
 
@@ -90,6 +94,21 @@ def build_vocabulary(
     return actions, step_map
 
 
+def schema_order(
+    raw: Path,
+    tasks: Sequence[tuple[Task, list[str]]],
+    actions: list[Action],
+    step_map: dict[str, int],
+) -> tuple[list[Action], dict[str, int], Path]:
+    """The per-task vocabulary renumbered in SCHEMA's order; also the index file read."""
+    names = [f"{tasks[a.task_index[0]][0].name}_{a.description}" for a in actions]
+    order, path = peer_lists.schema_action_order(raw, names)
+    renumbered = [actions[0]] * len(actions)
+    for old, new in enumerate(order):
+        renumbered[new] = actions[old]
+    return renumbered, {key: order[i] for key, i in step_map.items()}, path
+
+
 def read_annotation(
     path: Path, raw: Path, task_index: int, task_key: str, vid: str, step_map: dict[str, int]
 ) -> Video:
@@ -113,6 +132,7 @@ class CrossTaskSource:
 
     name = "crosstask"
     drop_rule = "any_start_beyond"
+    schema_rounding = "half_even"  # SCHEMA's utils.parse_annotation: int(np.round(t))
 
     def read(self, config: IngestConfig) -> Ingested:
         raw = Path(config.raw)
@@ -120,6 +140,10 @@ class CrossTaskSource:
         tasks_file = raw / "tasks_primary.txt"
         tasks = read_tasks(tasks_file)
         actions, step_map = build_vocabulary(tasks, vocabulary)
+        extra_files = []
+        if vocabulary == "schema":
+            actions, step_map, indices = schema_order(raw, tasks, actions, step_map)
+            extra_files.append(indices)
         annotations = self._annotation_files(raw)
         task_index = {task.key: i for i, (task, _) in enumerate(tasks)}
         videos = []
@@ -128,16 +152,22 @@ class CrossTaskSource:
             if task_key not in task_index:
                 raise InputError(path, f"task {task_key} is not in {tasks_file.name}", "file name")
             videos.append(read_annotation(path, raw, task_index[task_key], task_key, vid, step_map))
-        named = {"pdpp": self._pdpp, "official": lambda v: self._official(raw, v)}
+        named = {
+            "pdpp": self._pdpp,
+            "plate": lambda v: self._plate(raw, v),
+            "official": lambda v: self._official(raw, v),
+        }
         assignment = _parse.resolve_split(config.split, videos, named)
         parsed = Parsed(
             tasks=[task for task, _ in tasks],
             actions=actions,
             videos=videos,
-            input_files=[tasks_file, *annotations],
+            input_files=[tasks_file, *extra_files, *annotations],
             notes=[f"vocabulary {vocabulary}: {len(actions)} actions"],
         )
-        return _parse.assemble(parsed, assignment, self.drop_rule)
+        return _parse.assemble(
+            parsed, assignment, self.drop_rule, schema_rounding=self.schema_rounding
+        )
 
     @staticmethod
     def _vocabulary(config: IngestConfig) -> str:
@@ -178,6 +208,13 @@ class CrossTaskSource:
             lists[split] = stems
             files.append(path)
         listed = _parse.listed_split(lists, videos, "PDPP split lists (package data)")
+        return replace(listed, files=tuple(files))
+
+    @staticmethod
+    def _plate(raw: Path, videos: Sequence[Video]) -> SplitAssignment:
+        """PlaTe's lists (SCHEMA's ``dataset/crosstask``), by ``<task>_<vid>``."""
+        lists, files = peer_lists.plate_lists(raw)
+        listed = _parse.listed_split(lists, videos, files[0])
         return replace(listed, files=tuple(files))
 
     @staticmethod

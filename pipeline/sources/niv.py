@@ -11,7 +11,10 @@ with the keys of ``niv_task.json``. Action index = position in the concatenated 
 Split ``pdpp``: PDPP's ``pdpp_split/{train70,test30}.json`` (video names inside the feature
 paths) from ``--raw`` when present, else the copy shipped in ``data/niv_pdpp_*.json`` (the same
 lists with the feature paths cut to ``processed_data/<name>.npy``). Annotated videos in neither
-list (the release has six) are kept with split ``val``, and a note lists them.
+list (the release has six) are kept with split ``val``, and a note lists them. Split
+``schema``: SCHEMA's ``niv_{train,valid}.json`` (train / test, by video name; 103 / 45), read
+from ``--raw`` or its parent (``peer_lists``); the annotations are the same csvs (SCHEMA's
+repository holds them: ``dataset/niv/``).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from pipeline.sources import _parse
+from pipeline.sources import _parse, peer_lists
 from pipeline.sources._parse import Action, Parsed, SplitAssignment, Step, Task, Video
 from pipeline.sources.base import IngestConfig, Ingested, register
 from schemas import InputError
@@ -87,7 +90,7 @@ class NivSource:
         for path in csvs:
             task_index = TASK_PREFIXES.index(_CSV_NAME.match(path.name).group(1))
             videos.append(read_csv(path, raw, task_index, step_maps[task_index]))
-        named = {"pdpp": lambda v: self._pdpp(raw, v)}
+        named = {"pdpp": lambda v: self._pdpp(raw, v), "schema": lambda v: self._schema(raw, v)}
         assignment = _parse.resolve_split(config.split, videos, named)
         parsed = Parsed([task for task, _ in tasks], actions, videos, [task_file, *csvs])
         return _parse.assemble(parsed, assignment, self.drop_rule)
@@ -102,6 +105,13 @@ class NivSource:
                     path, f"name is not <task>_<NNNN>.csv with task in {TASK_PREFIXES}", "file name"
                 )
         return files
+
+    @staticmethod
+    def _schema(raw: Path, videos: Sequence[Video]) -> SplitAssignment:
+        """SCHEMA's ``niv_{train,valid}.json`` (train / test), by video name."""
+        lists, files = peer_lists.schema_niv_lists(raw)
+        listed = _parse.listed_split(lists, videos, files[0])
+        return replace(listed, files=tuple(files))
 
     @staticmethod
     def _pdpp(raw: Path, videos: Sequence[Video]) -> SplitAssignment:

@@ -26,13 +26,13 @@ from pipeline.sources._parse import DATA_DIR
 from pipeline.sources.base import IngestConfig, Ingested, get_source, known_sources
 from pipeline.store import StageRecord, Store, hash_files
 from schemas import InputError, SchemaError, stages
-from schemas.tables import DROP_RULE_KEY, DROP_RULES, with_metadata
+from schemas.tables import DROP_RULE_KEY, DROP_RULES, SCHEMA_ROUNDING_KEY, with_metadata
 from schemas.validate import check_dense_index, check_references, validate_table
 
 STAGE = stages.INGEST
 # Bump when what the readers write changes for the same inputs (recorded in the params, so an
-# older store's ingest is out of date). 2: videos.list_position.
-TABLES_VERSION = 2
+# older store's ingest is out of date). 2: videos.list_position; 3: the schema_rounding metadata.
+TABLES_VERSION = 3
 NOTES_KEY = "ingest_notes"  # videos-table metadata: the reader's notes, as a JSON list
 
 
@@ -79,7 +79,11 @@ def run_ingest(store: Store, config: IngestConfig) -> IngestResult:
         written = all(store.has_table(config.dataset, name) for name in tables)
         if written and store.is_current(config.dataset, record):
             return replace(result, up_to_date=True)
-        metadata = {DROP_RULE_KEY: ingested.drop_rule, NOTES_KEY: json.dumps(list(ingested.notes))}
+        metadata = {
+            DROP_RULE_KEY: ingested.drop_rule,
+            SCHEMA_ROUNDING_KEY: ingested.schema_rounding,
+            NOTES_KEY: json.dumps(list(ingested.notes)),
+        }
         store.uncommit(config.dataset, STAGE)
         store.write_tables(config.dataset, tables, extra_metadata={"videos": metadata})
         store.commit(config.dataset, record)

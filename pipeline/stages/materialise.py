@@ -1,7 +1,9 @@
 """The ``materialise:<setting>_T<N>`` stage: the window tensors training reads.
 
 For a windows table it writes, under ``windows/<setting>_T<N>/`` (``schemas.layout``):
-``obs`` [W, 2, M*D] (o_s, o_g: M feature frames concatenated), ``text`` [W, 2, Dt] (N_s, N_g:
+``obs`` [W, 2, M*D] (o_s, o_g: M feature frames concatenated; for an averaged setting, schema,
+the float32 mean of each observation's listed frames, as ``np.mean`` gives it, and M = 1),
+``text`` [W, 2, Dt] (N_s, N_g:
 the embeddings of the first and last actions), ``actions`` [W, T], ``task`` [W], ``split`` [W],
 and the per-dimension min / max of obs and text over the train split (the VAE's [0, 1]
 scaling, DESIGN section 4). Row w of each array is row w of the windows table.
@@ -21,6 +23,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from tqdm import tqdm
 
+from pipeline.curation import NO_FRAME
 from pipeline.store import StageRecord, Store
 from schemas import SCHEMA_VERSION, SPLITS, StoreError, layout, stages
 from schemas.groups import WindowsAttrs
@@ -74,7 +77,8 @@ def materialise_windows(
         out = store.group(dataset).require_group(where)
         obs_dim, text_dim = _write_arrays(out, store.read_group(dataset), checked, windows, encoder)
         attrs = WindowsAttrs(
-            dataset, setting, horizon, layout.M_FRAMES, len(checked.rows), obs_dim, encoder,
+            dataset, setting, horizon, layout.obs_frames(setting), len(checked.rows), obs_dim,
+            encoder,
             text_dim, SCHEMA_VERSION, record.digest,
         )  # fmt: skip
         out.attrs.update(attrs.to_attrs())
@@ -90,9 +94,10 @@ def materialise_windows(
 class Checked:
     """What ``check_materialisable`` computed on the way (so it is not computed twice)."""
 
-    rows: np.ndarray  # int64 [W, 2, M] rows of ``features``
+    rows: np.ndarray  # int64 [W, 2, M] rows of ``features`` (-1: none, an averaged setting)
     split: np.ndarray  # int8 [W] index into SPLITS
     actions: np.ndarray  # int32 [W, T]
+    setting: str
 
 
 def check_materialisable(
@@ -110,7 +115,7 @@ def check_materialisable(
     store.require_fresh(dataset, stages.FEATURES, "clad-data features import")
     if encoder:
         store.require_fresh(dataset, stages.text_stage(encoder), "clad-data text")
-    rows = frame_rows(store, dataset, windows, path)
+    rows = frame_rows(store, dataset, windows, path, averaged=layout.obs_frames(setting) == 1)
     split = _split_codes(windows)
     if not (split == SPLITS.index("train")).any():
         raise StoreError(path, "no train windows to fit the min-max scaling on", "split")
@@ -120,14 +125,15 @@ def check_materialisable(
         if actions.size and actions.max() >= n_emb:
             where = store.path(dataset, layout.text_array(encoder))
             raise StoreError(where, f"action {actions.max()} has no embedding (A={n_emb})", "text")
-    return Checked(rows, split, actions)
+    return Checked(rows, split, actions, setting)
 
 
 def _write_arrays(
     out: zarr.Group, group: zarr.Group, checked: Checked, windows: pa.Table, encoder: str | None
 ) -> tuple[int, int | None]:
     """Write every window array of ``out``; returns obs_dim and text_dim (None without text)."""
-    obs_dim = _write_obs(out, group[layout.FEATURES], checked.rows, checked.split)
+    averaged = layout.obs_frames(checked.setting) == 1
+    obs_dim = _write_obs(out, group[layout.FEATURES], checked.rows, checked.split, averaged)
     for name, values in (
         ("actions", checked.actions),
         ("task", windows.column("task_index").to_numpy().astype(np.int32)),
@@ -191,7 +197,7 @@ def _stage_record(
         params={
             "setting": setting,
             "T": horizon,
-            "M": layout.M_FRAMES,
+            "M": layout.obs_frames(setting),
             "text": encoder,
             "chunk_windows": CHUNK_WINDOWS,
         },
@@ -200,10 +206,13 @@ def _stage_record(
     )
 
 
-def frame_rows(store: Store, dataset: str, windows: pa.Table, path: str) -> np.ndarray:
+def frame_rows(
+    store: Store, dataset: str, windows: pa.Table, path: str, averaged: bool = False
+) -> np.ndarray:
     """int64 [W, 2, M]: rows of ``features`` holding each window's o_s and o_g frames.
 
-    ``path`` names the windows table in errors.
+    ``path`` names the windows table in errors. An averaged setting's observation lists 1 to M
+    frames (``NO_FRAME`` fills the rest); any other lists exactly M.
     """
     group = store.group(dataset, mode="r")
     if layout.OFFSETS not in group or layout.FEATURES not in group:
@@ -219,11 +228,26 @@ def frame_rows(store: Store, dataset: str, windows: pa.Table, path: str) -> np.n
     n_frames = (offsets[1:] - offsets[:-1])[video]
     rows = []
     for column in ("obs_start_frames", "obs_goal_frames"):
-        frames = _fixed_lists(windows, column, layout.M_FRAMES, path)
-        if ((frames < 0) | (frames >= n_frames[:, None])).any():
+        frames = _frame_lists(windows, column, path, 1 if averaged else layout.M_FRAMES)
+        listed = frames != NO_FRAME
+        if ((listed & (frames < 0)) | (frames >= n_frames[:, None])).any():
             raise StoreError(path, "frame index outside its video's features", column)
-        rows.append(frames + offsets[video][:, None])
+        rows.append(np.where(listed, frames + offsets[video][:, None], NO_FRAME))
     return np.stack(rows, axis=1)
+
+
+def _frame_lists(table: pa.Table, column: str, path: str, fewest: int) -> np.ndarray:
+    """int64 [W, M] of an observation's frames, lists of ``fewest`` to M frames padded with
+    ``NO_FRAME`` (an averaged setting's observation cut by the video's edge)."""
+    values = table.column(column).combine_chunks()
+    lengths = pc.list_value_length(values).to_numpy(zero_copy_only=False)
+    if ((lengths < fewest) | (lengths > layout.M_FRAMES)).any():
+        span = layout.M_FRAMES if fewest == layout.M_FRAMES else f"{fewest} to {layout.M_FRAMES}"
+        raise StoreError(path, f"lists must have {span} values", column)
+    flat = pc.list_flatten(values).to_numpy(zero_copy_only=False).astype(np.int64)
+    out = np.full((table.num_rows, layout.M_FRAMES), NO_FRAME, np.int64)
+    out[np.arange(layout.M_FRAMES)[None, :] < lengths[:, None]] = flat
+    return out
 
 
 def _fixed_lists(table: pa.Table, column: str, width: int, path: str) -> np.ndarray:
@@ -247,18 +271,21 @@ def _create(group, name: str, shape: tuple[int, ...], dtype: str):
     )
 
 
-def _write_obs(out, features, rows: np.ndarray, split: np.ndarray) -> int:
-    """Gather features block by block (one read each) into ``obs``; write its train min-max."""
+def _write_obs(out, features, rows: np.ndarray, split: np.ndarray, averaged: bool) -> int:
+    """Gather features block by block (one read each) into ``obs`` (``averaged``: each
+    observation's frame mean); write its train min-max."""
     n, dim = len(rows), int(features.shape[1])
-    obs_dim = layout.M_FRAMES * dim
+    obs_dim = dim if averaged else layout.M_FRAMES * dim
     obs = _create(out, "obs", (n, 2, obs_dim), "float32")
     lo = np.full(obs_dim, np.inf, np.float32)
     hi = np.full(obs_dim, -np.inf, np.float32)
     block = CHUNK_WINDOWS * BLOCK_CHUNKS
     for start in tqdm(range(0, n, block), desc="obs", unit="block", leave=False):
         wanted = rows[start : start + block]
-        unique, inverse = np.unique(wanted, return_inverse=True)
-        values = features.oindex[unique, :][inverse.reshape(-1)]
+        unique, inverse = np.unique(np.maximum(wanted, 0), return_inverse=True)
+        values = features.oindex[unique, :][inverse.reshape(-1)].reshape(*wanted.shape, dim)
+        if averaged:
+            values = mean_frames(values, wanted != NO_FRAME)
         values = values.reshape(len(wanted), 2, obs_dim)
         obs[start : start + len(wanted)] = values
         train = values[split[start : start + block] == SPLITS.index("train")]
@@ -267,6 +294,15 @@ def _write_obs(out, features, rows: np.ndarray, split: np.ndarray) -> int:
             hi = np.maximum(hi, train.max(axis=(0, 1)))
     _write_norm(out, "obs", lo, hi)
     return obs_dim
+
+
+def mean_frames(values: np.ndarray, listed: np.ndarray) -> np.ndarray:
+    """float32 [B, 2, D]: the mean of each observation's listed frames (``values`` [B, 2, M, D],
+    ``listed`` bool [B, 2, M]), summed in frame order in float32 as ``np.mean`` does it."""
+    total = np.zeros((*values.shape[:2], values.shape[3]), np.float32)
+    for m in range(values.shape[2]):
+        total += np.where(listed[:, :, m, None], values[:, :, m], np.float32(0))
+    return total / listed.sum(axis=2)[..., None].astype(np.float32)
 
 
 def _write_norm(out, prefix: str, lo: np.ndarray, hi: np.ndarray) -> None:

@@ -2,7 +2,9 @@
 
 It writes ``windows_<setting>_T<N>`` (one row per window, ``schemas.tables.WINDOWS``) and the
 sidecar ``windows_<setting>_T<N>_drops`` (every video that gave no windows, with its reason), then
-commits the manifest stage ``windows:<setting>_T<N>``. Feature lengths come from the videos
+commits the manifest stage ``windows:<setting>_T<N>``. The ``schema`` setting applies SCHEMA's
+rules (``curation.make_schema_windows``) with the rounding the videos table's metadata names
+(``schema_rounding``), in place of the dataset's drop rule. Feature lengths come from the videos
 table's ``n_frames`` (filled by the features stage) or, for a dry run, from a JSON file mapping
 video id to n_frames, where a video absent from the mapping has no features. Without
 ``--frames`` the features stage must be committed and of the current ingest (else the lengths
@@ -20,19 +22,28 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from pipeline.curation import KEPT, RULES_VERSION, Windows, make_windows
+from pipeline.curation import (
+    KEPT,
+    NO_FRAME,
+    ROUNDINGS,
+    RULES_VERSION,
+    Windows,
+    make_schema_windows,
+    make_windows,
+)
 from pipeline.store import StageRecord, Store, hash_files
 from schemas import SPLITS, InputError, SchemaError, StoreError, stages
 from schemas.layout import (
     HORIZONS,
     M_FRAMES,
+    SCHEMA,
     SETTINGS,
     drops_table,
     horizon_message,
     windows_name,
     windows_table,
 )
-from schemas.tables import DROP_RULE_KEY, DROP_RULES, WINDOW_DROPS, WINDOWS
+from schemas.tables import DROP_RULE_KEY, DROP_RULES, SCHEMA_ROUNDING_KEY, WINDOW_DROPS, WINDOWS
 
 
 @dataclass(frozen=True)
@@ -40,7 +51,7 @@ class WindowsConfig:
     """Settings of one windows run (saved in the manifest)."""
 
     dataset: str  # dataset name in the store
-    setting: str  # "pdpp" or "kepp": how o_s and o_g are picked (DESIGN.md section 3)
+    setting: str  # pdpp, kepp, fmb (DESIGN.md section 3) or schema (SCHEMA's curation)
     horizon: int  # T, the plan length; one of schemas.layout.HORIZONS
     frames: Path | None = None  # JSON {video_id: n_frames} instead of imported features
     force: bool = False  # rebuild even when the stage is up to date
@@ -94,6 +105,7 @@ class WindowsResult:
     n_clamped_ends: int  # step ends the clamp moved, kept videos only
     splits: dict[str, SplitSummary]
     up_to_date: bool  # nothing was rewritten
+    n_dropped_windows: int = 0  # single windows dropped (schema: a step past the features)
 
 
 @dataclass(frozen=True)
@@ -166,18 +178,21 @@ def plan_windows(store: Store, config: WindowsConfig) -> PlannedWindows:
     ):
         meta = store.table_metadata(ds, names[0])
         tables = [store.read_table(ds, t) for t in ("videos", *names)]
-        result = _result(*tables, names, int(meta["n_clamped_ends"]), up_to_date=True)
+        counts = int(meta["n_clamped_ends"]), int(meta.get("n_dropped_windows", 0))
+        result = _result(*tables, names, *counts, up_to_date=True)
         return PlannedWindows(config, record, result, {}, {})
     videos = store.read_table(ds, "videos")
     steps = store.read_table(ds, "steps")
     n_frames = _n_frames(config, videos)
-    rule = drop_rule(store, ds)
+    rule = schema_rounding(store, ds) if config.setting == SCHEMA else drop_rule(store, ds)
     windows = _apply_rules(store, ds, videos, steps, n_frames, rule, config)
-    n_clamped = int(windows.end_clamped.sum())
-    meta = {**config.to_json(), "drop_rule": rule, "n_clamped_ends": n_clamped}
+    counts = int(windows.end_clamped.sum()), windows.dropped_windows
+    key = "rounding" if config.setting == SCHEMA else "drop_rule"
+    meta = {**config.to_json(), key: rule, "n_clamped_ends": counts[0]}
+    meta |= {"n_dropped_windows": counts[1]} if config.setting == SCHEMA else {}
     meta = {k: str(v) for k, v in meta.items() if k != "frames"}
     table, drops = _windows_table(videos, windows), _drops_table(videos, windows)
-    result = _result(videos, table, drops, names, n_clamped, up_to_date=False)
+    result = _result(videos, table, drops, names, *counts, up_to_date=False)
     return PlannedWindows(config, record, result, {names[0]: table, names[1]: drops}, meta)
 
 
@@ -232,6 +247,19 @@ def drop_rule(store: Store, dataset: str) -> str:
     if rule not in DROP_RULES:
         raise SchemaError(path, f"unknown drop rule {rule!r}", f"clad.{DROP_RULE_KEY}")
     return rule
+
+
+def schema_rounding(store: Store, dataset: str) -> str:
+    """How the schema setting rounds this dataset's times, from the videos table's metadata."""
+    rounding = store.table_metadata(dataset, "videos").get(SCHEMA_ROUNDING_KEY)
+    path, field = store.table_path(dataset, "videos"), f"clad.{SCHEMA_ROUNDING_KEY}"
+    if rounding is None:
+        raise SchemaError(
+            path, "no schema rounding in the metadata: re-run clad-data ingest", field
+        )
+    if rounding not in ROUNDINGS:
+        raise SchemaError(path, f"unknown schema rounding {rounding!r}", field)
+    return rounding
 
 
 def _n_frames(config: WindowsConfig, videos: pa.Table) -> np.ndarray:
@@ -296,8 +324,13 @@ def _apply_rules(
     rule: str,
     config: WindowsConfig,
 ) -> Windows:
-    """Group the steps by video in file order (CSR) and run the pure rules."""
+    """Group the steps by video in file order (CSR) and run the pure rules (``rule``: the drop
+    rule, or for the schema setting its rounding)."""
     lists = step_lists(store, dataset, videos, steps)
+    if config.setting == SCHEMA:
+        return make_schema_windows(
+            lists.offsets, lists.start, lists.end, lists.action, n_frames, rule, config.horizon
+        )
     return make_windows(
         lists.offsets,
         lists.start,
@@ -321,10 +354,11 @@ def seconds_to_frames(seconds: np.ndarray, fps: np.ndarray) -> np.ndarray:
 
 
 def _lists(values: np.ndarray) -> pa.ListArray:
-    """int32 [W, K] -> list<int32> column of W rows of length K."""
-    rows, width = values.shape
-    offsets = pa.array(np.arange(rows + 1, dtype=np.int32) * width)
-    return pa.ListArray.from_arrays(offsets, pa.array(values.reshape(-1), pa.int32()))
+    """int32 [W, K] -> list<int32> column of W rows, without the ``NO_FRAME`` slots (the
+    schema setting's observations cut by the video's edge)."""
+    present = values != NO_FRAME
+    offsets = np.concatenate([[0], np.cumsum(present.sum(axis=1))]).astype(np.int32)
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values[present], pa.int32()))
 
 
 def _windows_table(videos: pa.Table, windows: Windows) -> pa.Table:
@@ -360,6 +394,7 @@ def _result(
     drops: pa.Table,
     names: tuple[str, str],
     n_clamped: int,
+    n_dropped: int,
     up_to_date: bool,
 ) -> WindowsResult:
     """Summarise per split from the tables: a skipped run reads them, so it reports the same."""
@@ -371,7 +406,9 @@ def _result(
         dropped = _counts(mine)
         kept = per_video[split] - sum(dropped.values())
         splits[split] = SplitSummary(per_video[split], kept, per_window.get(split, 0), dropped)
-    return WindowsResult(names[0], names[1], windows.num_rows, n_clamped, splits, up_to_date)
+    return WindowsResult(
+        names[0], names[1], windows.num_rows, n_clamped, splits, up_to_date, n_dropped
+    )
 
 
 def _report(result: WindowsResult) -> dict[str, Any]:
@@ -379,6 +416,7 @@ def _report(result: WindowsResult) -> dict[str, Any]:
     return {
         "n_windows": result.n_windows,
         "n_clamped_ends": result.n_clamped_ends,
+        "n_dropped_windows": result.n_dropped_windows,
         "splits": {split: asdict(summary) for split, summary in result.splits.items()},
     }
 
