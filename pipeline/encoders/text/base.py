@@ -160,7 +160,9 @@ class MiniLMEncoder:
         )
         # renamed get_embedding_dimension in sentence-transformers 6; the old name still works
         dimension = getattr(self.model, "get_embedding_dimension", None)
-        self.dim = int((dimension or self.model.get_sentence_embedding_dimension)())
+        size = (dimension or self.model.get_sentence_embedding_dimension)()
+        assert size is not None  # None: no module reports a dimension; MiniLM's pooling does
+        self.dim = int(size)
         self.batch_size = config.batch_size
 
     def inputs(self) -> dict[str, str]:
