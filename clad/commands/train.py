@@ -15,7 +15,12 @@ if TYPE_CHECKING:
     from clad.config import Resolved
 
 
-@click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
+@click.command(
+    cls=GuardedCommand,
+    context_settings=CONTEXT_SETTINGS,
+    short_help="Train a planner (CLAD, PDPP, ...: --method) on a store's windows.",
+)
+@click.version_option(package_name="clad")
 @click.option(
     "--store",
     "store_url",
@@ -171,8 +176,7 @@ def train(
     """
     from dataclasses import replace
 
-    from clad.config import ConfigError, resolve
-    from schemas import CladDataError
+    from clad.config import resolve
 
     base: dict = {
         "data": {"store": store_url, "dataset": dataset, "setting": setting, "horizon": horizon}
@@ -183,20 +187,17 @@ def train(
         base["out_dir"] = out_dir
     train_options = {"device": device, "compile": compile_, "seed": seed, "select": select}
     base["train"] = {k: v for k, v in train_options.items() if v is not None}
-    try:
-        resolved = resolve(method, preset, recipe, config_file, overrides, base)
-        config = resolved.config
-        if dry_run:
-            _print_dry_run(resolved, as_json)
-            return
-        if not config.out_dir:
-            name = f"runs/{dataset}_{setting}_T{horizon}_{run_name(config.method, config.preset)}"
-            config = replace(config, out_dir=name)
-        from clad.training.loop import train as run_training
+    resolved = resolve(method, preset, recipe, config_file, overrides, base)
+    config = resolved.config
+    if dry_run:
+        _print_dry_run(resolved, as_json)
+        return
+    if not config.out_dir:
+        name = f"runs/{dataset}_{setting}_T{horizon}_{run_name(config.method, config.preset)}"
+        config = replace(config, out_dir=name)
+    from clad.training.loop import train as run_training
 
-        result = run_training(config, resume=resume, force_resume=force_resume, report=click.echo)
-    except (ConfigError, CladDataError) as exc:
-        raise click.ClickException(str(exc)) from exc
+    result = run_training(config, resume=resume, force_resume=force_resume, report=click.echo)
     if result.is_main:  # under torchrun only rank 0 reports
         click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")
 
