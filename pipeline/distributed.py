@@ -34,7 +34,8 @@ from typing import Any, Literal
 
 from schemas import CladDataError
 
-SCHEDULERS = ("threads", "processes", "distributed")
+Scheduler = Literal["threads", "processes", "distributed"]
+SCHEDULERS: tuple[Scheduler, ...] = ("threads", "processes", "distributed")
 MAX_RETRIES = 3  # times a lost task is resubmitted (distributed's allowed-failures default)
 RESUMES = "re-run the command: it resumes from the last recorded item"
 
@@ -47,7 +48,7 @@ class SchedulerError(CladDataError):
 class SchedulerConfig:
     """How to run a stage's tasks (not part of any stage digest: results do not depend on it)."""
 
-    kind: Literal["threads", "processes", "distributed"] = "threads"
+    kind: Scheduler = "threads"
     address: str | None = None  # tcp://host:port of a running dask scheduler (distributed only)
     workers: int | None = None  # local workers; None: one per CPU core
 

@@ -8,7 +8,7 @@ import click
 
 from pipeline.commands.common import store_option, wait_option
 from pipeline.commands.features_encode import encode
-from pipeline.distributed import SCHEDULERS
+from pipeline.distributed import SCHEDULERS, Scheduler
 from schemas.cli import settings
 
 SHOW_MISSING = 10  # missing videos named on the terminal; the manifest lists them all
@@ -61,7 +61,7 @@ def import_(
     dim: int | None,
     chunk_frames: int,
     shard_frames: int,
-    scheduler: str,
+    scheduler: Scheduler,  # one of SCHEDULERS (click.Choice)
     address: str | None,
     workers: int | None,
     allow_missing: bool,

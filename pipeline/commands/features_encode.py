@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from pipeline.commands.common import store_option, wait_option
-from pipeline.distributed import SCHEDULERS
+from pipeline.distributed import SCHEDULERS, Scheduler
 from schemas.cli import settings
 
 ENCODER_NAMES = ("efficientnet-lite0", "s3d")  # pipeline.encoders.visual.base.ENCODERS (lazy here)
@@ -72,7 +72,7 @@ def encode(
     batch_size: int,
     videos_per_task: int,
     work_dir: Path | None,
-    scheduler: str,
+    scheduler: Scheduler,  # one of SCHEDULERS (click.Choice)
     address: str | None,
     workers: int | None,
     allow_missing: bool,

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -12,10 +13,13 @@ from pipeline.simulate.crosstask import SimulateConfig
 from pipeline.simulate.crosstask import simulate as run_simulate
 from schemas.cli import settings
 
+if TYPE_CHECKING:
+    from click.decorators import FC
+
 _DEFAULTS = {f.name: f.default for f in fields(SimulateConfig) if f.name != "out"}
 
 
-def _option(name: str, help_text: str, **kwargs: object):
+def _option(name: str, help_text: str, **kwargs: Any) -> Callable[[FC], FC]:
     """An option named after a ``SimulateConfig`` field, defaulting to that field's default."""
     default = _DEFAULTS[name]
     if isinstance(default, tuple):
