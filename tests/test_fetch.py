@@ -231,7 +231,7 @@ def test_unknown_dataset_lists_the_known_ones(tmp_path):
     result = _cli("fmb", "--to", str(tmp_path))
     assert result.exit_code == 1
     assert result.output.strip().splitlines()[-1] == (
-        "Error: fmb [DATASET]: not in the source registry (known: coin, crosstask, niv, s3d)"
+        "Error: fmb [DATASET]: not in the source registry (known: coin, crosstask, niv, s3d, schema)"
     )
 
 
@@ -239,7 +239,7 @@ def test_packaged_registry_has_every_dataset_with_verified_urls():
     from pipeline.fetch.registry import load_registry
 
     registry = load_registry()
-    assert sorted(registry.datasets) == ["coin", "crosstask", "niv", "s3d"]
+    assert sorted(registry.datasets) == ["coin", "crosstask", "niv", "s3d", "schema"]
     for sources in registry.datasets.values():
         for artifact in sources.artifacts:
             assert artifact.verified, artifact.key
@@ -247,4 +247,4 @@ def test_packaged_registry_has_every_dataset_with_verified_urls():
     assert registry.get("crosstask").horizons == (3, 4, 5, 6)
     assert registry.get("coin").horizons == registry.get("niv").horizons == (3, 4)
     niv = {a.name: a for a in registry.get("niv").artifacts}
-    assert niv["annotations"].urls == () and niv["annotations"].manual
+    assert niv["annotations.niv_task.json"].sha256  # SCHEMA's copy, pinned (test_peer_sources)

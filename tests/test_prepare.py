@@ -4,7 +4,8 @@ CrossTask: the official release (../shared/fixtures) zipped as ``crosstask_relea
 simulated S3D-format features for its 2750 videos zipped as ``CrossTask_s3d.zip``
 (``processed_data/<task>_<vid>.npy``; some videos without a file, some too short, so the
 windows' drop rules are exercised), served on loopback through ``--mirror`` with the packaged
-registry. NIV: the fixture csvs zipped and its features, both given with ``--from`` (no network).
+registry. NIV: the fixture csvs and niv_task.json (the registry's pinned files of SCHEMA's
+repository, byte-identical) and its features zipped, all given with ``--from`` (no network).
 """
 
 from __future__ import annotations
@@ -216,13 +217,11 @@ def test_prepare_waits_for_another_writer_only_with_wait(prepared, crosstask):
 
 
 def niv_offline(tmp_path: Path) -> PrepareConfig:
-    """The NIV fixture csvs and simulated features as archives on disk (``--from``)."""
+    """The NIV fixture files and simulated features archived, on disk (``--from``)."""
     offline = tmp_path / "offline"
     offline.mkdir()
-    with zipfile.ZipFile(offline / "niv_annotations.zip", "w") as zf:
-        zf.write(NIV / "niv_task.json", "niv/niv_task.json")
-        for csv in sorted((NIV / "csvs").glob("*.csv")):
-            zf.write(csv, f"niv/csvs/{csv.name}")
+    for path in (NIV / "niv_task.json", *sorted((NIV / "csvs").glob("*.csv"))):
+        (offline / path.name).write_bytes(path.read_bytes())
     features = simulated_features(tmp_path / "processed_data", list((NIV / "csvs").glob("*.csv")))
     zip_dir(offline / "NIV_s3d.zip", features, "processed_data", zipfile.ZIP_STORED)
     emb = tmp_path / "emb.npz"

@@ -6,6 +6,12 @@ the artifacts (each with its URLs in the order tried, known copies that need a p
 each URL was verified, and its size and sha256 once known) and how to find the two inputs of
 the pipeline in the extracted tree: ``raw_marker`` (a file whose directory is the ingest
 ``--raw``) and ``features_dir`` (the folder of per-video feature files).
+
+An entry may also stand for a group of plain files that share a ``base_url`` (the files of a
+peer's repository at a pinned commit): ``"files": {path: [size, sha256]}`` instead of ``file``
+and ``urls``. It becomes one ``file`` artifact per path, named ``<name>.<file name>``, fetched
+from ``base_url + path`` and placed under its file name (folders in the path are the remote
+layout, not a local one).
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ import json
 import re
 from dataclasses import dataclass
 from importlib import resources
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from schemas import InputError
@@ -105,7 +111,7 @@ def _dataset(name: str, entry: Any, where: str) -> DatasetSources:
     _check_name(name, where, key)
     entry = _expect(entry, dict, where, key)
     items = _expect(entry.get("artifacts"), list, where, f"{key}.artifacts")
-    artifacts = tuple(_artifact(name, i, item, where) for i, item in enumerate(items))
+    artifacts = tuple(a for i, item in enumerate(items) for a in _artifacts(name, i, item, where))
     for what in ("file", "name"):
         values = [getattr(a, what) for a in artifacts]
         if len(set(values)) != len(values):
@@ -118,6 +124,26 @@ def _dataset(name: str, entry: Any, where: str) -> DatasetSources:
         features_dir=entry.get("features_dir"),
         horizons=tuple(int(h) for h in horizons),
     )
+
+
+def _artifacts(dataset: str, index: int, item: Any, where: str) -> list[Artifact]:
+    """One artifact, or one per file of a ``files`` group (module docstring)."""
+    if not isinstance(item, dict) or "files" not in item:
+        return [_artifact(dataset, index, item, where)]
+    key = f"datasets.{dataset}.artifacts[{index}]"
+    files = _expect(item["files"], dict, where, f"{key}.files")
+    _expect(item.get("name"), str, where, f"{key}.name")
+    base = _expect(item.get("base_url"), str, where, f"{key}.base_url")
+    shared = {k: v for k, v in item.items() if k not in ("files", "base_url")}
+    out = []
+    for path, pinned in files.items():
+        if not isinstance(pinned, list) or len(pinned) != 2:
+            raise InputError(where, "expected [size, sha256]", f"{key}.files.{path}")
+        file = PurePosixPath(path).name
+        single = {**shared, "name": f"{item.get('name')}.{file}", "file": file}
+        single |= {"urls": [base + path], "size": pinned[0], "sha256": pinned[1]}
+        out.append(_artifact(dataset, index, single, where))
+    return out
 
 
 def _artifact(dataset: str, index: int, item: Any, where: str) -> Artifact:

@@ -1,7 +1,8 @@
 """NIV reader: one csv per video plus the task step list.
 
 ``--raw`` holds ``niv_task.json`` (task name -> ordered step names, 48 in all; upstream
-spellings such as "grind coffe" are kept) and ``csvs/<task>_<NNNN>.csv`` with rows
+spellings such as "grind coffe" are kept) and ``csvs/<task>_<NNNN>.csv`` (or the same csvs
+directly beside ``niv_task.json``, where ``clad-data fetch niv`` puts them) with rows
 ``STEP NAME,start,end``. The rows are *not* time-sorted; they are kept in file order. Step
 names match the task's list case-insensitively.
 
@@ -97,7 +98,9 @@ class NivSource:
 
     @staticmethod
     def _csv_files(raw: Path) -> list[Path]:
-        files = _parse.csv_files(raw / "csvs", "NIV's csvs/")
+        """``csvs/*.csv``, or the csvs beside ``niv_task.json`` (as ``fetch niv`` places them)."""
+        folder = raw / "csvs" if (raw / "csvs").is_dir() else raw
+        files = _parse.csv_files(folder, "NIV's csvs/")
         for path in files:
             match = _CSV_NAME.match(path.name)
             if not match or match.group(1) not in TASK_PREFIXES:

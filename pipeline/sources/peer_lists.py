@@ -5,9 +5,10 @@ PlaTe's ``dataset/crosstask/cross_task_data_{False,True}.json`` (train / test; 2
 videos), for COIN ``dataset/coin/coin_{train,valid}.json``, for NIV
 ``dataset/niv/niv_{train,valid}.json``; and it numbers CrossTask's 133 task-steps in the order of
 ``data/crosstask_idices.json`` (``action_idx``: "<task name>_<step name>" -> 1-based id). The
-source registry fetches these files at a pinned commit into the dataset's download folder, the
-parent of the annotations' folder, so a reader looks for each in ``--raw`` and then in its
-parent (``beside``).
+source registry's ``schema`` entry holds them at a pinned commit: ``clad-data fetch schema
+--to DIR`` puts them in ``DIR/schema/``, beside the datasets' folders. A reader looks for each
+in ``--raw``, its parent, and the ``schema`` folder beside either (``beside``), so the usual
+layout needs no option and a hand-made one can keep the files next to the annotations.
 """
 
 from __future__ import annotations
@@ -22,18 +23,20 @@ PLATE_LISTS = {"train": "cross_task_data_False.json", "test": "cross_task_data_T
 SCHEMA_INDICES = "crosstask_idices.json"  # SCHEMA's spelling
 SCHEMA_NIV_LISTS = {"train": "niv_train.json", "test": "niv_valid.json"}
 SCHEMA_COIN_LISTS = {"train": "coin_train.json", "test": "coin_valid.json"}
+FETCHED = "schema"  # the registry entry, and the folder ``clad-data fetch schema`` fills
 
 
 def beside(raw: Path, name: str, needed_by: str) -> Path:
-    """``raw/name`` or, failing that, ``name`` in ``raw``'s parent (where fetch puts it)."""
+    """``name`` in ``raw``, its parent, or the ``schema`` folder beside either, first found."""
     folder = raw if raw.is_dir() else raw.parent
-    for candidate in (folder / name, folder.parent / name):
-        if candidate.is_file():
-            return candidate
+    places = (folder, folder.parent, folder.parent / FETCHED, folder.parent.parent / FETCHED)
+    for place in places:
+        if (place / name).is_file():
+            return place / name
     raise InputError(
         folder,
-        f"{needed_by} needs {name} here or in the parent folder "
-        "(clad-data fetch downloads it there)",
+        f"{needed_by} needs {name} here, in the parent folder or in a {FETCHED}/ folder "
+        f"beside them (clad-data fetch {FETCHED} --to DIR puts it in DIR/{FETCHED}/)",
         name,
     )
 

@@ -59,7 +59,10 @@ def test_niv_split_schema_without_the_lists_names_the_file(tmp_path):
     args = ["ingest", "niv", "--raw", str(FIXTURES / "niv"), "--store", str(store)]
     result = CliRunner().invoke(main, [*args, "--split", "schema"])
     assert result.exit_code != 0 and result.output.count("\n") == 1
-    assert "--split schema needs niv_train.json here or in the parent folder" in result.output
+    assert (
+        "--split schema needs niv_train.json here, in the parent folder or in a schema/ folder"
+        in result.output
+    )
     assert not store.exists()
 
 
