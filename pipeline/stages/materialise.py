@@ -121,7 +121,7 @@ def check_materialisable(
         raise StoreError(path, "no train windows to fit the min-max scaling on", "split")
     actions = _fixed_lists(windows, "actions", horizon, path).astype(np.int32)
     if encoder:
-        n_emb = store.group(dataset, mode="r")[layout.text_array(encoder)].shape[0]
+        n_emb = _array(store.group(dataset, mode="r"), layout.text_array(encoder)).shape[0]
         if actions.size and actions.max() >= n_emb:
             where = store.path(dataset, layout.text_array(encoder))
             raise StoreError(where, f"action {actions.max()} has no embedding (A={n_emb})", "text")
@@ -133,7 +133,7 @@ def _write_arrays(
 ) -> tuple[int, int | None]:
     """Write every window array of ``out``; returns obs_dim and text_dim (None without text)."""
     averaged = layout.obs_frames(checked.setting) == 1
-    obs_dim = _write_obs(out, group[layout.FEATURES], checked.rows, checked.split, averaged)
+    obs_dim = _write_obs(out, _array(group, layout.FEATURES), checked.rows, checked.split, averaged)
     for name, values in (
         ("actions", checked.actions),
         ("task", windows.column("task_index").to_numpy().astype(np.int32)),
@@ -142,13 +142,23 @@ def _write_arrays(
         _create(out, name, values.shape, str(values.dtype))[:] = values
     text_dim = None
     if encoder:
-        emb = group[layout.text_array(encoder)][:]
+        emb = np.asarray(_array(group, layout.text_array(encoder))[:])
         text_dim = _write_text(out, emb, checked.actions, checked.split)
     else:  # an earlier run's text would not match these windows
         for stale in ("text", "text_min", "text_max"):
             if stale in out:
                 del out[stale]
     return obs_dim, text_dim
+
+
+def _array(group: zarr.Group, path: str) -> zarr.Array:
+    """The array ``path`` of ``group`` (where the callers found or checked a stage's array)."""
+    import zarr
+
+    node = group[path]
+    if not isinstance(node, zarr.Array):
+        raise StoreError(f"{group.store_path}/{path}", "a group where an array belongs")
+    return node
 
 
 def _result(attrs: WindowsAttrs, notes: tuple[str, ...], skipped: bool) -> MaterialiseResult:
@@ -219,7 +229,7 @@ def frame_rows(
         raise StoreError(
             store.path(dataset), "no features: run clad-data features import", "features"
         )
-    offsets = group[layout.OFFSETS][:].astype(np.int64)
+    offsets = np.asarray(_array(group, layout.OFFSETS)[:]).astype(np.int64)
     video_ids = store.read_table(dataset, "videos").column("video_id")
     video = pc.index_in(windows.column("video_id"), value_set=video_ids)
     if video.null_count:
@@ -264,14 +274,16 @@ def _split_codes(windows: pa.Table) -> np.ndarray:
     return codes.to_numpy(zero_copy_only=False).astype(np.int8)
 
 
-def _create(group, name: str, shape: tuple[int, ...], dtype: str):
+def _create(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: str) -> zarr.Array:
     chunks = (CHUNK_WINDOWS, *shape[1:])
     return group.create_array(
         name, shape=shape, chunks=chunks, dtype=dtype, compressors=None, overwrite=True
     )
 
 
-def _write_obs(out, features, rows: np.ndarray, split: np.ndarray, averaged: bool) -> int:
+def _write_obs(
+    out: zarr.Group, features: zarr.Array, rows: np.ndarray, split: np.ndarray, averaged: bool
+) -> int:
     """Gather features block by block (one read each) into ``obs`` (``averaged``: each
     observation's frame mean); write its train min-max."""
     n, dim = len(rows), int(features.shape[1])
@@ -283,7 +295,8 @@ def _write_obs(out, features, rows: np.ndarray, split: np.ndarray, averaged: boo
     for start in tqdm(range(0, n, block), desc="obs", unit="block", leave=False):
         wanted = rows[start : start + block]
         unique, inverse = np.unique(np.maximum(wanted, 0), return_inverse=True)
-        values = features.oindex[unique, :][inverse.reshape(-1)].reshape(*wanted.shape, dim)
+        gathered = np.asarray(features.oindex[unique, :])  # one read of the block's rows
+        values = gathered[inverse.reshape(-1)].reshape(*wanted.shape, dim)
         if averaged:
             values = mean_frames(values, wanted != NO_FRAME)
         values = values.reshape(len(wanted), 2, obs_dim)
@@ -305,7 +318,7 @@ def mean_frames(values: np.ndarray, listed: np.ndarray) -> np.ndarray:
     return total / listed.sum(axis=2)[..., None].astype(np.float32)
 
 
-def _write_norm(out, prefix: str, lo: np.ndarray, hi: np.ndarray) -> None:
+def _write_norm(out: zarr.Group, prefix: str, lo: np.ndarray, hi: np.ndarray) -> None:
     if not np.isfinite(lo).all():
         raise StoreError(out.path, "no train windows to fit the min-max scaling", "split")
     for suffix, values in (("min", lo), ("max", hi)):
@@ -319,7 +332,7 @@ def _write_norm(out, prefix: str, lo: np.ndarray, hi: np.ndarray) -> None:
         array[:] = values
 
 
-def _write_text(out, emb: np.ndarray, actions: np.ndarray, split: np.ndarray) -> int:
+def _write_text(out: zarr.Group, emb: np.ndarray, actions: np.ndarray, split: np.ndarray) -> int:
     """N_s, N_g = embeddings of each window's first and last action -> ``text`` [W, 2, Dt]."""
     text = emb[actions[:, [0, -1]]].astype(np.float32)
     _create(out, "text", text.shape, "float32")[:] = text
