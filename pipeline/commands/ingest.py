@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from pipeline.commands.common import store_option, wait_option
+from schemas.cli import settings
 
 
 @click.command()
@@ -33,8 +34,21 @@ from pipeline.commands.common import store_option, wait_option
     help="CrossTask only: merge steps by name (105 actions, the default), keep the 133 "
     "task-steps, or keep them in SCHEMA's order (schema).",
 )
+@click.option(
+    "--name",
+    default=None,
+    help="The dataset's name in the store (default: DATASET): several curations of one "
+    "dataset side by side, e.g. crosstask-schema beside crosstask. Later stages take it as "
+    "--dataset.",
+)
 def ingest(
-    dataset: str, raw: Path, store_url: str, wait: float, split: str, vocabulary: str | None
+    dataset: str,
+    raw: Path,
+    store_url: str,
+    wait: float,
+    split: str,
+    vocabulary: str | None,
+    name: str | None,
 ) -> None:
     """Parse DATASET's raw annotations (crosstask, coin, niv, fmb) into the store's tables.
 
@@ -51,20 +65,22 @@ def ingest(
       clad-data ingest crosstask --raw crosstask_release --store features.zarr
       clad-data ingest coin --raw coin --split official
       clad-data ingest crosstask --raw clad-raw/crosstask/crosstask_release \\
-          --split plate --vocabulary schema             # SCHEMA's curation
+          --split plate --vocabulary schema --name crosstask-schema   # SCHEMA's curation
     """
     from pipeline.sources.base import IngestConfig
     from pipeline.stages.ingest import run_ingest
     from pipeline.store import Store
 
     options = {"vocabulary": vocabulary} if vocabulary else {}
-    config = IngestConfig(dataset=dataset, raw=raw, split=split, options=options)
+    config = settings(
+        IngestConfig, dataset=dataset, raw=raw, split=split, options=options, name=name
+    )
     result = run_ingest(Store(store_url, wait=wait), config)
-    counts = ", ".join(f"{n} {name}" for name, n in result.counts.items())
-    splits = ", ".join(f"{name} {n}" for name, n in result.splits.items())
+    counts = ", ".join(f"{n} {table}" for table, n in result.counts.items())
+    splits = ", ".join(f"{part} {n}" for part, n in result.splits.items())
     if result.up_to_date:
-        click.echo(f"{dataset}: up to date in {store_url} ({counts}; splits: {splits})")
+        click.echo(f"{result.dataset}: up to date in {store_url} ({counts}; splits: {splits})")
         return
-    click.echo(f"{dataset}: ingested {counts} into {store_url} (splits: {splits})")
+    click.echo(f"{result.dataset}: ingested {counts} into {store_url} (splits: {splits})")
     for note in result.notes:
         click.echo(f"  note: {note}")

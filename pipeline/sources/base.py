@@ -7,12 +7,15 @@ input; nothing is written until every file has parsed. ``pipeline.stages.ingest`
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import pyarrow as pa
+
+STORE_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_-]*")  # a store dataset name: one path component
 
 
 @dataclass(frozen=True)
@@ -23,9 +26,24 @@ class IngestConfig:
     raw: Path  # the downloaded release
     split: str = "pdpp"  # reader-specific: pdpp, official, random[:FRAC[:SEED]], a file, ...
     options: Mapping[str, Any] = field(default_factory=dict)  # reader-specific extras
+    # the dataset's name in the store (default: ``dataset``), so that several curations of one
+    # dataset sit side by side in one store: crosstask (PDPP's) beside crosstask-schema, ...
+    name: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.name is not None and not STORE_NAME.fullmatch(self.name):
+            raise ValueError(
+                f"name {self.name!r}: letters, digits, '_' and '-', starting with a letter"
+            )
+
+    @property
+    def store_name(self) -> str:
+        """Where the tables go: ``<store>/<store_name>/``."""
+        return self.name or self.dataset
 
     def to_json(self) -> dict[str, Any]:
-        return {"dataset": self.dataset, "split": self.split, "options": dict(self.options)}
+        named = {"name": self.name} if self.name else {}  # unnamed: the digest of before
+        return {"dataset": self.dataset, "split": self.split, "options": dict(self.options)} | named
 
 
 @dataclass(frozen=True)

@@ -58,7 +58,8 @@ def run_ingest(store: Store, config: IngestConfig) -> IngestResult:
     if not Path(config.raw).exists():
         raise InputError(config.raw, "raw data not found", "--raw")
     ingested = source.read(config)
-    check_ingested(ingested, config.dataset)
+    name = config.store_name
+    check_ingested(ingested, name)
     tables = ingested.tables()
     record = StageRecord(
         STAGE,
@@ -68,25 +69,25 @@ def run_ingest(store: Store, config: IngestConfig) -> IngestResult:
         report={"raw": str(Path(config.raw).resolve())},  # where from; not in the digest
     )
     result = IngestResult(
-        dataset=config.dataset,
+        dataset=name,
         up_to_date=False,
-        counts={name: table.num_rows for name, table in tables.items()},
+        counts={table: rows.num_rows for table, rows in tables.items()},
         splits=dict(sorted(Counter(ingested.videos.column("split").to_pylist()).items())),
         notes=ingested.notes,
         digest=record.digest,
     )
-    with store.writing(config.dataset, STAGE):
-        written = all(store.has_table(config.dataset, name) for name in tables)
-        if written and store.is_current(config.dataset, record):
+    with store.writing(name, STAGE):
+        written = all(store.has_table(name, table) for table in tables)
+        if written and store.is_current(name, record):
             return replace(result, up_to_date=True)
         metadata = {
             DROP_RULE_KEY: ingested.drop_rule,
             SCHEMA_ROUNDING_KEY: ingested.schema_rounding,
             NOTES_KEY: json.dumps(list(ingested.notes)),
         }
-        store.uncommit(config.dataset, STAGE)
-        store.write_tables(config.dataset, tables, extra_metadata={"videos": metadata})
-        store.commit(config.dataset, record)
+        store.uncommit(name, STAGE)
+        store.write_tables(name, tables, extra_metadata={"videos": metadata})
+        store.commit(name, record)
     return result
 
 
