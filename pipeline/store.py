@@ -90,7 +90,8 @@ class StageRecord:
     stage: str  # e.g. "ingest", "features", "text:minilm", "windows:kepp_T3"
     inputs: Mapping[str, str]  # input file -> content hash
     params: Mapping[str, Any]  # the stage's config, as JSON
-    upstream: Mapping[str, str] = field(default_factory=dict)  # stage -> digest it read
+    # stage -> digest it read (None: not committed then, e.g. features for windows --frames)
+    upstream: Mapping[str, str | None] = field(default_factory=dict)
     outputs: tuple[str, ...] = ()  # tables and arrays written
     # what the run found (counts, skipped items); recorded, but not part of the digest
     report: Mapping[str, Any] = field(default_factory=dict)

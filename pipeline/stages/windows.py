@@ -176,10 +176,10 @@ def plan_windows(store: Store, config: WindowsConfig) -> PlannedWindows:
         and store.is_current(ds, record)
         and all(store.has_table(ds, n) for n in names)
     ):
-        meta = store.table_metadata(ds, names[0])
-        tables = [store.read_table(ds, t) for t in ("videos", *names)]
-        counts = int(meta["n_clamped_ends"]), int(meta.get("n_dropped_windows", 0))
-        result = _result(*tables, names, *counts, up_to_date=True)
+        stored = store.table_metadata(ds, names[0])
+        videos, table, drops = (store.read_table(ds, t) for t in ("videos", *names))
+        counts = int(stored["n_clamped_ends"]), int(stored.get("n_dropped_windows", 0))
+        result = _result(videos, table, drops, names, *counts, up_to_date=True)
         return PlannedWindows(config, record, result, {}, {})
     videos = store.read_table(ds, "videos")
     steps = store.read_table(ds, "steps")
@@ -188,7 +188,7 @@ def plan_windows(store: Store, config: WindowsConfig) -> PlannedWindows:
     windows = _apply_rules(store, ds, videos, steps, n_frames, rule, config)
     counts = int(windows.end_clamped.sum()), windows.dropped_windows
     key = "rounding" if config.setting == SCHEMA else "drop_rule"
-    meta = {**config.to_json(), key: rule, "n_clamped_ends": counts[0]}
+    meta: dict[str, Any] = {**config.to_json(), key: rule, "n_clamped_ends": counts[0]}
     meta |= {"n_dropped_windows": counts[1]} if config.setting == SCHEMA else {}
     meta = {k: str(v) for k, v in meta.items() if k != "frames"}
     table, drops = _windows_table(videos, windows), _drops_table(videos, windows)
