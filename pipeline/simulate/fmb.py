@@ -192,7 +192,7 @@ def _draw(look: Look, traj: Trajectory, t: int, camera: str, size: int):
     shade = 1.0 + 0.12 * np.sin(fx * x + fy * y + phase)
     rgb = look.table[None, None, :] * shade[..., None]
     depth = np.full((size, size), 1000.0)
-    layers = [
+    layers: list[tuple[np.ndarray, tuple[int, int, int] | np.ndarray, float]] = [  # mask, RGB, mm
         (np.maximum(np.abs(x - FIXTURE[0]), np.abs(y - FIXTURE[1])) < 0.08, (150, 150, 150), 980),
         (np.maximum(np.abs(x - BOARD[0]), np.abs(y - BOARD[1])) < 0.12, (40, 40, 40), 990),
     ]

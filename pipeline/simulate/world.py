@@ -290,7 +290,8 @@ def state_descriptions(
     order, steps in grammar order (CrossTask's 133-row layout).
     """
     descriptors: dict[str, dict[str, dict[str, Any]]] = {}
-    vectors, rows = [], {}
+    vectors: list[list[np.ndarray]] = []
+    rows: dict[str, int] = {}
     for t, task in enumerate(world.tasks):
         descriptors[task.name] = {}
         scale = config.state_weight / np.sqrt(len(task.steps))
