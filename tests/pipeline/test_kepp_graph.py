@@ -7,11 +7,20 @@ tree from that file with KEPP's loop, and agree with its released pickled graphs
 (``PKG/graphs/CrossTaskHow/{weighted_graph,out_edge_N_graph}/trained_graph.pkl``: the same 755
 edges, the same counts, and every action's successors in the same order). The feature lengths
 are not in the fixtures, so the test gives the 22 videos none and every other one enough.
+
+``kepp_crosstask_t4_paths.json`` (tests/data/peers) holds, for each of the 758 distinct
+(start, end) queries of KEPP's released T = 4 plan lists (``PKG/data/outputs/CrossTaskHow/T4/
+{train,test}_list.json``: ``pred_list`` ends, ``graph_action_path``), the two paths its code
+returned. ``kepp_top2`` below is that search as its ``find_top_n_paths`` /
+``validate_graph_final`` describe it, written here over the stored table: a depth-first
+enumeration of the 4-action walks, each action's successors in the order their edges were
+first seen, a stable sort by the product of out-normalised weights.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from pathlib import Path
 
@@ -26,6 +35,7 @@ from schemas import StoreError
 from schemas.tables import DROP_RULE_KEY
 
 FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "crosstask"
+KEPP_PATHS = Path(__file__).resolve().parents[1] / "data" / "peers" / "kepp_crosstask_t4_paths.json"
 pytestmark = pytest.mark.skipif(not FIXTURES.is_dir(), reason="needs ../shared/fixtures")
 
 # PDPP train videos missing from KEPP's training_action_list.txt (no features, or dropped)
@@ -155,3 +165,39 @@ def test_cli_counts_the_kept_videos(store):
     assert result.exit_code == 0, result.output
     assert "755 pairs (89 self-loops) over 105 actions from 1921 train videos" in result.output
     assert "(videos: kept; " in result.output
+
+
+def kepp_top2(edges: dict[tuple[int, int], tuple[int, int]], start: int, end: int, by: str):
+    """KEPP's two paths from ``start`` to ``end`` (module docstring); ``by`` orders each
+    action's successors: ``first_seen`` (KEPP's graph) or ``id``."""
+    totals: dict[int, int] = {}
+    for (a, _), (count, _) in edges.items():
+        totals[a] = totals.get(a, 0) + count
+    key = (lambda e: edges[e][1]) if by == "first_seen" else (lambda e: e[1])
+    successors: dict[int, list[int]] = {}
+    for a, b in sorted(edges, key=key):
+        successors.setdefault(a, []).append(b)
+    walks = []
+    for b in successors.get(start, []):
+        for c in successors.get(b, []):
+            if end in successors.get(c, []):
+                path = [start, b, c, end]
+                weight = 1.0
+                for a, z in zip(path, path[1:], strict=False):
+                    weight *= edges[(a, z)][0] / totals[a]
+                walks.append((path, weight))
+    best = [path for path, _ in sorted(walks, key=lambda w: w[1], reverse=True)[:2]]
+    if not best:
+        return [[start, start, end, end]] * 2
+    return best if len(best) == 2 else best * 2
+
+
+def test_kepps_search_on_the_table_returns_its_released_paths_ties_included(store):
+    build_transitions(store, "crosstask", videos="kept")
+    edges = _edges(store)
+    queries = json.loads(KEPP_PATHS.read_text())
+    assert len(queries) == 758
+    for start, end, *paths in queries:
+        assert kepp_top2(edges, start, end, "first_seen") == paths, (start, end)
+    by_id = sum(kepp_top2(edges, s, e, "id") != paths for s, e, *paths in queries)
+    assert by_id == 10  # ties broken by action id instead: these queries differ
