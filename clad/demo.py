@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from pipeline.build import BuildConfig, build
 from pipeline.simulate.crosstask import SimulateConfig, SimulateResult, simulate
@@ -68,14 +68,14 @@ def banner(stage: int, total: int, title: str, say: Callable[[str], None]) -> No
     say(f"\n== [{stage}/{total}] {title} " + "=" * max(3, 60 - len(title)))
 
 
-def simulate_config(out: Path, world: Mapping[str, int]) -> SimulateConfig:
+def simulate_config(out: Path, world: Mapping[str, Any]) -> SimulateConfig:
     """The simulation settings of a spec's world (``tasks``, ``videos_per_task``, ``dim``; the
     rest the simulator's defaults), writing into ``out`` (replaced on every run)."""
     return SimulateConfig(out=out, overwrite=True, **world)
 
 
 def build_store(
-    out: Path, world: Mapping[str, int], say: Callable[[str], None] = print, total: int = 2
+    out: Path, world: Mapping[str, Any], say: Callable[[str], None] = print, total: int = 2
 ) -> tuple[Path, str, dict[int, int]]:
     """The simulated release ``<out>/sim``, then its store ``<out>/features.zarr`` through
     ``pipeline.build``; (release, store URL, T -> windows)."""

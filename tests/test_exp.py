@@ -1,10 +1,11 @@
 """clad-exp on a tiny grid of the toy store: cells, skipping, a changed recipe or store, a dask
 cluster of two workers equal to the sequential run, status with failed cells, the report's
-intervals over training seeds and the selection of every row."""
+intervals over training seeds and the selection of every row, a simulated world's size."""
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -13,9 +14,10 @@ from materialise_helpers import DATASET
 from run_helpers import build_store
 
 from clad.commands.exp import exp
+from clad.config import ConfigError
 from clad.experiments.cells import expand
 from clad.experiments.report import run_experiment
-from clad.experiments.spec import load_spec, parse_spec
+from clad.experiments.spec import WorldSpec, load_spec, parse_spec
 from clad.experiments.tables import README_BEGIN, README_END, render_readme, spec_digest
 
 GRID = f"""
@@ -138,3 +140,40 @@ def test_a_planners_variants_are_rows_of_their_own():
     assert [r["method"] for r in rows] == ["SCHEMA", "SCHEMA (argmax)"]
     assert rows[0]["values"]["3"]["sr"]["mean"] == 30.5
     assert rows[1]["values"]["3"]["sr"]["mean"] == 10.5
+
+
+SIMULATED = """
+store = "simulate"
+datasets = ["crosstask"]
+horizons = [3]
+[methods.random]
+"""
+
+
+@pytest.mark.parametrize(
+    ("table", "error"),
+    [
+        ("[simulate]\ntasks = 2\nvideos = 8", "simulate: unknown key 'videos'"),
+        ("[simulate]\ntasks = 2.5", "simulate.tasks: an integer, got 2.5"),
+        ("[simulate]\nvideos_per_task = true", "simulate.videos_per_task: an integer"),
+        ("[simulate]\ntasks = 999", "simulate.tasks: must be 1.."),
+        ("simulate = 3", "simulate: a table, only with store = 'simulate'"),
+    ],
+)
+def test_a_simulated_worlds_size_is_checked(table, error):
+    with pytest.raises(ConfigError, match=re.escape(f"spec w: {error}")):
+        parse_spec(SIMULATED.replace("[methods.random]", f"{table}\n[methods.random]"), "w")
+    with pytest.raises(ConfigError, match="only with store = 'simulate'"):
+        parse_spec(GRID + "[simulate]\ntasks = 2\n", "g")  # a spec on --store has no world
+
+
+def test_a_simulated_worlds_size_is_in_the_spec_digest():
+    spec = parse_spec(
+        SIMULATED.replace("[methods", "[simulate]\ntasks = 2\ndim = 32\n[methods"), "w"
+    )
+    assert spec.world == WorldSpec(tasks=2, dim=32) and spec.world.settings() == {
+        "tasks": 2,
+        "dim": 32,
+    }
+    cells = expand(spec, "-", windows_of=lambda *_: "")
+    assert spec_digest(cells) != spec_digest(cells, spec.world.settings())

@@ -22,14 +22,14 @@ EXPERIMENT = "experiment.json"
 
 
 def prepare_store(spec: ExperimentSpec, store: str | None, out: Path, say: Callable) -> str:
-    """The spec's store: the simulated default built under ``OUT/store`` (as ``clad-demo``
-    builds it: every stage a no-op when done), or ``--store``."""
+    """The spec's store: the simulated world of its ``[simulate]`` table built under
+    ``OUT/store`` (every stage a no-op when done), or ``--store``."""
     if spec.simulated:
         if store:
             raise ConfigError(f"spec {spec.name}: builds its own store (store = 'simulate')")
-        from clad.demo import DemoConfig, build_store
+        from clad.demo import build_store
 
-        _, url, _ = build_store(DemoConfig(out=out / "store"), say)
+        _, url, _ = build_store(out / "store", spec.world.settings(), say)
         return url
     if not store:
         raise ConfigError(f"spec {spec.name}: needs --store")
@@ -37,7 +37,7 @@ def prepare_store(spec: ExperimentSpec, store: str | None, out: Path, say: Calla
 
 
 def run_experiment(
-    spec_name: str,
+    spec: str | ExperimentSpec,
     store: str | None,
     out_dir: str | None,
     jobs: int = 1,
@@ -46,8 +46,9 @@ def run_experiment(
     say: Callable[[str], None] = print,
     threads: int | None = None,
 ) -> Path:
-    """Run every cell of the spec that has no result, then write the report; the directory."""
-    spec = load_spec(spec_name)
+    """Run every cell of the spec (a name, a file or a parsed spec) that has no result, then
+    write the report; the directory."""
+    spec = spec if isinstance(spec, ExperimentSpec) else load_spec(spec)
     out = Path(out_dir or f"experiments/{spec.name}")
     out.mkdir(parents=True, exist_ok=True)
     url = prepare_store(spec, store, out, say)
@@ -56,7 +57,7 @@ def run_experiment(
         "spec": spec.name,
         "simulated": spec.simulated,
         "store": url,
-        "spec_digest": spec_digest(cells),
+        "spec_digest": spec_digest(cells, spec.world.settings()),
         "cells": [{"key": c.key, "dir": str(c.path(out).relative_to(out))} for c in cells],
     }
     (out / EXPERIMENT).write_text(json.dumps(experiment, indent=2) + "\n")

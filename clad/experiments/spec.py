@@ -4,14 +4,15 @@ A spec names ``datasets``, a ``setting``, ``horizons``, ``training_seeds``, the 
 protocol (``sampling_seeds``, ``sampler``, ``checkpoint``) and ``[methods.NAME]`` tables: a
 planner (``method``, default NAME) with an optional ``recipe``, ``preset`` and ``set`` overrides,
 ``select`` and ``gt_ends``; or a baseline (``random``, ``nearest-neighbour``), trained by nobody.
-``store = "simulate"`` builds the simulated default (what ``demo`` does); any other spec takes
+``store = "simulate"`` builds the simulated default (what ``demo`` does), its size set by an
+optional ``[simulate]`` table (``tasks``, ``videos_per_task``, ``dim``); any other spec takes
 ``--store``. Shipped specs live in ``specs/`` (``clad-exp run demo``).
 """
 
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,20 @@ class MethodSpec:
 
 
 @dataclass(frozen=True)
+class WorldSpec:
+    """The simulated world of a ``store = "simulate"`` spec (its ``[simulate]`` table); a field
+    left None is the simulator's default (``pipeline.simulate.SimulateConfig``)."""
+
+    tasks: int | None = None  # tasks C
+    videos_per_task: int | None = None
+    dim: int | None = None  # feature and text dimension
+
+    def settings(self) -> dict[str, int]:
+        """The fields the spec sets, as ``SimulateConfig`` keywords."""
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
+@dataclass(frozen=True)
 class ExperimentSpec:
     name: str
     datasets: tuple[str, ...]
@@ -46,6 +61,7 @@ class ExperimentSpec:
     methods: tuple[MethodSpec, ...]
     setting: str = "kepp"
     store: str | None = None  # "simulate": build the simulated default; None: --store
+    world: WorldSpec = field(default_factory=WorldSpec)  # its size, for store = "simulate"
     training_seeds: tuple[int, ...] = (0,)
     sampling_seeds: int = 5
     sampler: str = "ddim:10"
@@ -60,7 +76,7 @@ class ExperimentSpec:
 
 SPEC_KEYS = {
     "name", "about", "datasets", "horizons", "methods", "setting", "store", "training_seeds",
-    "sampling_seeds", "sampler", "checkpoint", "device",
+    "sampling_seeds", "sampler", "checkpoint", "device", "simulate",
 }  # fmt: skip
 METHOD_KEYS = {"method", "recipe", "preset", "set", "select", "gt_ends", "datasets"}
 
@@ -99,8 +115,37 @@ def parse_spec(text: str, where: str) -> ExperimentSpec:
         raise ConfigError(f"spec {where}: {exc}") from exc
     keys = ("datasets", "horizons", "training_seeds")
     lists = {k: tuple(data[k]) for k in keys if k in data}
-    scalars = {k: data[k] for k in SPEC_KEYS - set(keys) - {"methods"} if k in data}
-    return ExperimentSpec(**{"name": Path(where).stem, **scalars, **lists, "methods": methods})
+    scalars = {k: data[k] for k in SPEC_KEYS - set(keys) - {"methods", "simulate"} if k in data}
+    world = _world(data, where)
+    return ExperimentSpec(
+        **{"name": Path(where).stem, **scalars, **lists, "methods": methods, "world": world}
+    )
+
+
+def _world(data: dict[str, Any], where: str) -> WorldSpec:
+    """The ``[simulate]`` table: only on a simulate spec, only WorldSpec's keys, integers the
+    simulator accepts."""
+    table = data.get("simulate", {})
+    if not table:
+        return WorldSpec()
+    if data.get("store") != "simulate" or not isinstance(table, dict):
+        raise ConfigError(f"spec {where}: simulate: a table, only with store = 'simulate'")
+    known = WorldSpec.__dataclass_fields__
+    for key, value in table.items():
+        if key not in known:
+            raise ConfigError(
+                f"spec {where}: simulate: unknown key {key!r} (known: {', '.join(known)})"
+            )
+        if type(value) is not int:
+            raise ConfigError(f"spec {where}: simulate.{key}: an integer, got {value!r}")
+    world = WorldSpec(**table)
+    from clad.demo import simulate_config
+
+    try:
+        simulate_config(Path("-"), world.settings())
+    except ValueError as exc:
+        raise ConfigError(f"spec {where}: simulate.{exc}") from exc
+    return world
 
 
 def _method(name: str, table: dict[str, Any], where: str) -> MethodSpec:

@@ -100,10 +100,12 @@ def _interval(records: list[dict[str, Any]], metric: str) -> dict[str, Any]:
     return {"mean": interval.mean, "half_width": half, "n": interval.n}
 
 
-def spec_digest(cells: list[Any]) -> str:
-    """One digest of every cell's config digest (the store left out): it changes with any
-    setting the spec or the code decides, so a stale README table fails its test."""
+def spec_digest(cells: list[Any], world: dict[str, int] | None = None) -> str:
+    """One digest of every cell's config digest (the store left out) and the simulated world's
+    size where the spec sets it: it changes with any setting the spec or the code decides, so a
+    stale README table fails its test."""
     keys = sorted(f"{c.key}:{c.config_digest}" for c in cells)
+    keys += [f"world:{json.dumps(world, sort_keys=True)}"] if world else []
     return hashlib.sha256("\n".join(keys).encode()).hexdigest()
 
 
