@@ -265,7 +265,7 @@ def listed_split(
         for i, name in enumerate(names):
             positions.setdefault(lookup[name], i)  # a list naming a video twice: its first
     unlisted = sorted(v.video_id for v in videos if v.video_id not in splits)
-    notes = ()
+    notes: tuple[str, ...] = ()
     if unlisted:
         splits.update({vid: "val" for vid in unlisted})
         notes = (

@@ -101,7 +101,7 @@ def _parse_segment(segment: Any, path: Path, key: str) -> tuple[int, str, float,
             path, f"{len(times)} values, expected [start, end]", f"key '{key}.segment'"
         )
     label = _parse.expect(segment["label"], str, path, f"{key}.label")
-    start, end = _parse.parse_segment(*times, path, f"key '{key}.segment'")
+    start, end = _parse.parse_segment(times[0], times[1], path, f"key '{key}.segment'")
     return int(text) - 1, label, start, end
 
 

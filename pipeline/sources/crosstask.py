@@ -148,7 +148,9 @@ class CrossTaskSource:
         task_index = {task.key: i for i, (task, _) in enumerate(tasks)}
         videos = []
         for path in tqdm(annotations, desc="crosstask annotations", unit="file", disable=None):
-            task_key, vid = _ANNOTATION_NAME.match(path.name).groups()
+            match = _ANNOTATION_NAME.match(path.name)
+            assert match is not None  # _annotation_files checked every name
+            task_key, vid = match.groups()
             if task_key not in task_index:
                 raise InputError(path, f"task {task_key} is not in {tasks_file.name}", "file name")
             videos.append(read_annotation(path, raw, task_index[task_key], task_key, vid, step_map))

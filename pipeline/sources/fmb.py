@@ -27,7 +27,7 @@ is also the ``feature_stem`` (features are computed by ``features encode``, neve
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -173,6 +173,7 @@ def build_actions(
             key = action_key(run.primitive, ep.obj, vocabulary, with_object)
             users.setdefault(key, set()).add(tasks[ep.kind])
             objects[run.primitive].add(ep.obj)
+    keys: list[ActionKey]
     if vocabulary == "primitive":
         keys = [(p, None) for p in order]  # all 7, seen or not: the paper's vocabulary
     else:
@@ -239,7 +240,7 @@ class FmbSource:
         return _parse.assemble(parsed, assignment, self.drop_rule, fps=HZ)
 
 
-def _vocabulary(options: dict[str, Any]) -> str:
+def _vocabulary(options: Mapping[str, Any]) -> str:
     unknown = sorted(set(options) - {"actions"})
     if unknown:
         raise InputError("--option", f"fmb has no option {unknown[0]!r}")

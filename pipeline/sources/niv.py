@@ -80,7 +80,8 @@ class NivSource:
         raw = Path(config.raw)
         task_file = raw / "niv_task.json"
         tasks = read_task_steps(task_file)
-        actions, step_maps = [], []
+        actions: list[Action] = []
+        step_maps: list[dict[str, int]] = []  # per task: step name, lower case -> action
         for task_index, (task, steps) in enumerate(tasks):
             step_maps.append({})
             for number, step in enumerate(steps, start=1):
@@ -89,7 +90,9 @@ class NivSource:
         csvs = self._csv_files(raw)
         videos = []
         for path in csvs:
-            task_index = TASK_PREFIXES.index(_CSV_NAME.match(path.name).group(1))
+            match = _CSV_NAME.match(path.name)
+            assert match is not None  # _csv_files checked every name
+            task_index = TASK_PREFIXES.index(match.group(1))
             videos.append(read_csv(path, raw, task_index, step_maps[task_index]))
         named = {"pdpp": lambda v: self._pdpp(raw, v), "schema": lambda v: self._schema(raw, v)}
         assignment = _parse.resolve_split(config.split, videos, named)
