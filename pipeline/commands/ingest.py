@@ -61,7 +61,7 @@ def ingest(
     `clad-data fetch` puts them.
 
     \b
-    Examples:
+    Example:
       clad-data ingest crosstask --raw crosstask_release --store features.zarr
       clad-data ingest coin --raw coin --split official
       clad-data ingest crosstask --raw clad-raw/crosstask/crosstask_release \\

@@ -29,7 +29,7 @@ def transitions(dataset: str, videos: str, store_url: str, wait: float) -> None:
     the table too.
 
     \b
-    Examples:
+    Example:
       clad-data transitions --dataset crosstask
       clad-data transitions --dataset crosstask --videos kept   # KEPP's 1,921 train videos
     """
