@@ -1,4 +1,4 @@
-"""The window rules of DESIGN.md section 3, pure and vectorised: numpy arrays in, named arrays out.
+"""The window rules of docs/design.md §3, pure and vectorised: numpy arrays in, named arrays out.
 
 Every function works on all steps (or all windows) of all videos at once; no store, no loops over
 videos. Steps arrive in file order grouped by video, as a CSR layout: video ``v`` owns step rows

@@ -52,7 +52,7 @@ SCHEMA = "schema"
 SETTINGS = ("pdpp", "kepp", "fmb", SCHEMA)
 AVERAGED_SETTINGS = (SCHEMA,)  # settings whose obs arrays hold the mean of the listed frames
 M_FRAMES = 3  # consecutive feature frames per observation (at most, for an averaged setting)
-HORIZONS = range(3, 7)  # plan lengths T the model supports (DESIGN.md section 1: 3..6)
+HORIZONS = range(3, 7)  # plan lengths T the model supports (docs/design.md §1: 3..6)
 
 
 def obs_frames(setting: str) -> int:

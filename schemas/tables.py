@@ -93,7 +93,7 @@ TRANSITIONS = pa.schema(
 # Which train videos a transitions table counts (its metadata key ``clad.videos``): "train" all
 # of them; "features" those with features (SCHEMA's matrix: its loader skips a video whose
 # feature file is missing); "kept" those with features that the dataset's drop rule keeps, i.e.
-# the videos that have windows under DESIGN.md section 3 (KEPP's graph: 1,921 of CrossTask's
+# the videos that have windows under docs/design.md §3 (KEPP's graph: 1,921 of CrossTask's
 # 1,943 PDPP train videos). A table without the key counted "train".
 TRANSITION_VIDEOS_KEY = "videos"
 TRANSITION_VIDEOS = ("train", "features", "kept")
@@ -129,7 +129,7 @@ STATE_DESCRIPTIONS = pa.schema(
 )
 
 # Metadata key of the videos table naming the dataset's video drop rule for windows
-# (DESIGN.md section 3): "any_start_beyond" (CrossTask: a step starts at or after n_frames),
+# (docs/design.md §3): "any_start_beyond" (CrossTask: a step starts at or after n_frames),
 # "last_end_beyond" (COIN: ceil(last end) > n_frames), "none" (only missing features drop).
 DROP_RULE_KEY = "drop_rule"
 DROP_RULES = ("any_start_beyond", "last_end_beyond", "none")

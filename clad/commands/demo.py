@@ -1,4 +1,4 @@
-"""``clad-demo``: the whole job on the simulated default dataset (what ``./dev.sh demo`` runs)."""
+"""``clad-demo``: the whole job on the simulated default dataset, the demo specs of ``clad-exp``."""
 
 from __future__ import annotations
 
@@ -6,10 +6,15 @@ from pathlib import Path
 
 import click
 
-from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
+from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, settings
 
 
-@click.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
+@click.command(
+    cls=GuardedCommand,
+    context_settings=CONTEXT_SETTINGS,
+    short_help="The whole job on a simulated dataset: store, training, results.",
+)
+@click.version_option(package_name="clad")
 @click.option(
     "--out",
     type=click.Path(file_okay=False, path_type=Path),
@@ -22,13 +27,19 @@ from schemas.cli import CONTEXT_SETTINGS, GuardedCommand
     is_flag=True,
     help="A small world and a short training: a smoke run in about a minute.",
 )
-@click.option("--seeds", default=3, show_default=True, help="Evaluation seeds.")
-def demo(out: Path, quick: bool, seeds: int) -> None:
-    """Simulate a dataset, build its store, train CLAD and PDPP, evaluate against baselines.
+@click.option(
+    "--seeds",
+    type=click.IntRange(1),
+    default=None,
+    help="Sampling seeds of the evaluation [default: the spec's, 3].",
+)
+def demo(out: Path, quick: bool, seeds: int | None) -> None:
+    """Simulate a dataset, build its store, train CLAD and PDPP, evaluate against baselines:
+    clad-exp run demo-quick (--quick) or clad-exp run demo, into OUT.
 
-    Writes OUT/sim (the simulated release), OUT/features.zarr (the store), OUT/runs (CLAD and
-    PDPP for T = 3 and 4) and OUT/eval (the results table and plots). A re-run resumes. Numbers on
-    the simulated data are not comparable with the paper's.
+    Writes OUT/store (the simulated release and its store), OUT/cells (each method's run and
+    evaluation) and OUT/tables.md, tables.json and plots/. A re-run resumes. Numbers on the
+    simulated data are not comparable with the paper's.
 
     \b
     Example:
@@ -37,9 +48,7 @@ def demo(out: Path, quick: bool, seeds: int) -> None:
     """
     from clad.demo import DemoConfig, run_demo
 
-    try:
-        config = DemoConfig(out=out, quick=quick, seeds=seeds)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc)) from exc
-    result = run_demo(config, say=click.echo)
-    click.echo(f"\ndemo done: store {result.store}; results in {result.report}")
+    config = settings(DemoConfig, out=out, quick=quick, seeds=seeds)
+    out = run_demo(config, say=click.echo)
+    click.echo((out / "tables.md").read_text())
+    click.echo(f"demo done: {out}/tables.md, {out}/tables.json, {out}/plots/")

@@ -3,7 +3,7 @@
 ``WindowStore.open`` reads ``<store>/<dataset>/windows/<setting>_T<N>/`` (``schemas.layout``),
 written by ``clad-data windows`` after the features import, through ``schemas.reader`` (``clad``
 never opens a store any other way). The window tensors are loaded into memory when they fit
-under a limit (a CrossTask tensor is ~135 MB, DESIGN section 8), and read from Zarr otherwise.
+under a limit (a CrossTask tensor is ~135 MB, docs/design.md §8), and read from Zarr otherwise.
 
 Which windows make a batch is ``clad.data.batches``'s plan; this module reads them: ``get`` any rows in
 one vectorised read, ``read`` a sequence of batches (a streamed store reads each chunk whole, so

@@ -2,7 +2,7 @@
 
 A plan is a tensor ``[B, T, W]``: one row per plan step, channels
 ``[task one-hot C | action one-hot A | obs O]`` (``W = C + A + O``). The obs block holds ``o_s``
-in row 0 and ``o_g`` in row T-1 and zeros in between (DESIGN.md section 5). Every other module
+in row 0 and ``o_g`` in row T-1 and zeros in between (docs/design.md §5). Every other module
 reads and writes plans through :class:`PlanLayout`, never by slice arithmetic of its own.
 """
 

@@ -1,4 +1,4 @@
-"""Procedure-planning metrics (DESIGN.md section 6): pure functions on integer plans.
+"""Procedure-planning metrics (docs/design.md §6): pure functions on integer plans.
 
 Every metric takes ``pred`` and ``gt`` as integer arrays ``[N, T]`` (N windows, horizon T) and
 returns a percentage in [0, 100]. Metrics are computed per window and then averaged over

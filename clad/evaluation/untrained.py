@@ -1,4 +1,4 @@
-"""Baseline planners evaluated on the same store and windows as CLAD (DESIGN.md section 5).
+"""Baseline planners evaluated on the same store and windows as CLAD (docs/design.md §5).
 
 - ``random_plans``: every action uniform over the vocabulary, from one seeded generator.
 - ``NearestNeighbourPlanner``: the plan of the training window whose ``[o_s, o_g]`` is nearest

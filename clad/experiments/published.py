@@ -1,4 +1,4 @@
-"""The paper's published numbers (``clad-paper.tex``, Tables I-VI), facts to print beside ours.
+"""The paper's published numbers (``the CLAD paper``, Tables I-VI), facts to print beside ours.
 
 Keyed by (dataset, method label as the paper prints it) -> {T: {metric: value}}; a metric the
 paper leaves out (SCHEMA's mSIoU, SR-only columns at T = 5, 6 of Table I) is absent. They are

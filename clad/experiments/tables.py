@@ -26,7 +26,9 @@ SIMULATED = (
     "These numbers are on simulated data: no published CrossTask, COIN, NIV or FMB number "
     "(the paper's included) is comparable with them."
 )
-README_BEGIN = "<!-- clad-exp report --readme: begin (tests/test_exp.py keeps it in agreement) -->"
+README_BEGIN = (
+    "<!-- clad-exp report --readme: begin (tests/clad/test_exp.py keeps it in agreement) -->"
+)
 README_END = "<!-- clad-exp report --readme: end -->"
 
 

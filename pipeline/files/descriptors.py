@@ -1,6 +1,6 @@
 """SCHEMA's released state-description files, read and checked (nothing in them runs).
 
-Three files, in the layouts of SCHEMA's ``data/`` folder (``../shared/docs/PEERS.md`` section 3):
+Three files, in the layouts of SCHEMA's ``data/`` folder (``docs/planners/schema.md``):
 
 - the descriptors JSON (``descriptors_coin.json``, ...): task name -> step name ->
   ``{"description": str, "before": [3 str], "after": [3 str]}``, written by a language model;

@@ -1,6 +1,6 @@
 """Steps carried by feature files (NIV) replace the csv steps; disagreements are reported.
 
-DESIGN.md §2: the released NIV feature files carry ``steps_ids``, ``steps_starts`` and
+docs/design.md §2: the released NIV feature files carry ``steps_ids``, ``steps_starts`` and
 ``steps_ends``, and the reference curation uses those. Their times are seconds, like the csvs
 (six ``repot`` videos are the csv times x 25/30); ``steps_ids`` are used as 0-based action
 indices, as PDPP's NIV loader uses them (``int(steps_ids[i])`` as the class index). Every video

@@ -8,7 +8,7 @@ uncompressed shard is its rows' own bytes followed by an index, so the import fi
 per shard, hashes it in memory (the shard checksum ``validate`` verifies) and writes it whole.
 
 The format is the zarr v3 sharding codec with zarr-python's defaults, and the bytes are exactly
-what zarr-python writes for the same rows (tests/test_import_speed_equivalence.py compares them):
+what zarr-python writes for the same rows (tests/pipeline/test_features_import_speed.py compares them):
 the inner chunks' little-endian bytes in zarr-python's Morton order (row order for this
 ``(n, 1)`` chunk grid), a chunk whose bits are all zero (the fill value 0.0; -0.0 is not) left
 out, then the index, ``uint64 [n_chunks, 1, 2]`` (offset, length; 2**64-1 for no chunk), and its

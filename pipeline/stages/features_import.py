@@ -385,7 +385,7 @@ def _open_or_create(
         chunks=(config.chunk_frames, shape[1]),
         shards=(config.shard_frames, shape[1]),
         dtype="float32",
-        compressors=None,  # DESIGN §8: compression saves 6-8 % and slows random reads ~25 %
+        compressors=None,  # docs/design.md §8: compression saves 6-8 % and slows random reads ~25 %
         fill_value=0.0,
         overwrite=True,
     )

@@ -6,9 +6,9 @@ the float32 mean of each observation's listed frames, as ``np.mean`` gives it, a
 ``text`` [W, 2, Dt] (N_s, N_g:
 the embeddings of the first and last actions), ``actions`` [W, T], ``task`` [W], ``split`` [W],
 and the per-dimension min / max of obs and text over the train split (the VAE's [0, 1]
-scaling, DESIGN section 4). Row w of each array is row w of the windows table.
+scaling, docs/design.md §4). Row w of each array is row w of the windows table.
 
-Arrays are uncompressed (DESIGN section 8: compression saved little and slowed random reads)
+Arrays are uncompressed (docs/design.md §8: compression saved little and slowed random reads)
 and chunked by ``CHUNK_WINDOWS`` windows, which serves whole-chunk sequential epochs and
 random batches alike. Features are gathered in blocks of whole chunks, one read per block.
 """

@@ -8,7 +8,7 @@ Viterbi matrix). Pairs that never occur have no row; rows are sorted by (from, t
 
 Which train videos count (``videos``, ``schemas.tables.TRANSITION_VIDEOS``): ``train`` all of
 them; ``features`` those with features (SCHEMA's loaders skip a video without a feature file);
-``kept`` those the windows rules keep (features, and the dataset's drop rule: DESIGN.md section
+``kept`` those the windows rules keep (features, and the dataset's drop rule: docs/design.md section
 3), the videos that have windows, as KEPP's ``PKG/graph_creation.py`` builds its CrossTask graph
 from the 1,921 train videos of PDPP's curation, not all 1,943. ``features`` and ``kept`` read
 the feature lengths, so they need a current features stage.

@@ -51,7 +51,7 @@ class WindowsConfig:
     """Settings of one windows run (saved in the manifest)."""
 
     dataset: str  # dataset name in the store
-    setting: str  # pdpp, kepp, fmb (DESIGN.md section 3) or schema (SCHEMA's curation)
+    setting: str  # pdpp, kepp, fmb (docs/design.md §3) or schema (SCHEMA's curation)
     horizon: int  # T, the plan length; one of schemas.layout.HORIZONS
     frames: Path | None = None  # JSON {video_id: n_frames} instead of imported features
     force: bool = False  # rebuild even when the stage is up to date

@@ -2,7 +2,7 @@
 
 The simulated world (``pipeline.simulate``) goes through ``build`` as the demo takes it; the
 real CrossTask annotations (``../shared/fixtures``) with simulated features go through
-``clad-data prepare`` on a loopback server, as ``tests/test_prepare.py`` serves them, and every
+``clad-data prepare`` on a loopback server, as ``tests/pipeline/test_prepare.py`` serves them, and every
 planner trains on what it prepared (the acceptance of issue 19).
 """
 

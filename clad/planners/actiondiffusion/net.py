@@ -1,6 +1,6 @@
 """ActionDiffusion's denoiser: the temporal U-Net with self-attention over the horizon.
 
-Read from the ActionDiffusion code (PEERS.md §3): each level is residual block → attention →
+Read from the ActionDiffusion code (docs/planners/actiondiffusion.md): each level is residual block → attention →
 residual block → 1×1 resampling (the length T never changes), the mid block is residual →
 attention (16 heads) → residual, and the residual blocks apply Dropout(0.5) to their skip
 input. An attention block is GroupNorm → QKV from a kernel-2 conv block → softmax over the

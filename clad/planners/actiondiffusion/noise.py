@@ -1,6 +1,6 @@
 """ActionDiffusion's action-embedding noise: the forward-diffusion noise of its training.
 
-ActionDiffusion (PEERS.md §3) diffuses a plan with Gaussian noise everywhere except in places
+ActionDiffusion (docs/planners/actiondiffusion.md) diffuses a plan with Gaussian noise everywhere except in places
 filled from the text embeddings of the ground-truth actions, so the noise itself says which
 actions the plan holds:
 

@@ -3,7 +3,7 @@
 The constraint branch (``constraint=True``) is the frozen VAE plus ``f``: the latents of
 (o_s ⊕ N_s, o_g ⊕ N_g) go through ``f`` to ``z_c``, which the U-Net adds at its mid block. Without
 it the model is PDPP's (``clad.planners.pdpp.planner``). The network predicts x0; the task and obs blocks are projected onto the
-condition before the network, after it, and after every sampling step (DESIGN.md section 5).
+condition before the network, after it, and after every sampling step (docs/design.md §5).
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from pipeline.stages.text import embed_actions
 from pipeline.store import Store
 from schemas import InputError, layout
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures"
 ACT_LANG_EMB = FIXTURES / "crosstask" / "act_lang_emb.npz"
 
 

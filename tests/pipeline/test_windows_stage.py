@@ -1,7 +1,7 @@
 """The windows stage and ``clad-data windows``: real CrossTask, COIN and NIV annotations.
 
 The steps and videos tables are built here straight from the fixture files (file order kept, as
-DESIGN.md section 2 says), and feature lengths come from ``--frames`` mappings: lengths long
+docs/design.md §2 says), and feature lengths come from ``--frames`` mappings: lengths long
 enough that nothing drops, and lengths chosen to trigger every drop rule and the end clamp.
 """
 
@@ -24,7 +24,7 @@ from pipeline.store import StageRecord, Store
 from schemas import InputError, SchemaError, StoreError
 from schemas.tables import ACTIONS, DROP_RULE_KEY, STEPS, TASKS, VIDEOS
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures"
 needs_fixtures = pytest.mark.skipif(not FIXTURES.is_dir(), reason="no shared fixtures")
 RULES = {"crosstask": "any_start_beyond", "coin": "last_end_beyond", "niv": "none"}
 

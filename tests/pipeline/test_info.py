@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 from pipeline.cli import main
 
-TINY = Path(__file__).parent / "data" / "ingest"
+TINY = Path(__file__).parents[1] / "data" / "ingest"
 
 
 def run(*args: str):

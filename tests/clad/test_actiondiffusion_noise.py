@@ -33,7 +33,7 @@ def test_multi_add_subsample_is_the_cumulative_sum_by_hand():
 
 
 def _reference(layout, actions, gaussian, mode, placement, seed):
-    """The noise read loop by loop from the description (PEERS.md §3), one element at a time."""
+    """The noise read loop by loop from the description (docs/planners/actiondiffusion.md), one element at a time."""
     rng = np.random.RandomState(seed)
     out = gaussian.clone()
     c, a = layout.n_tasks, layout.n_actions

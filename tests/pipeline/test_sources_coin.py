@@ -12,8 +12,8 @@ import pytest
 from pipeline.sources.base import IngestConfig, get_source
 from schemas import InputError
 
-TINY = Path(__file__).parent / "data" / "ingest" / "coin"
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "coin"
+TINY = Path(__file__).parents[1] / "data" / "ingest" / "coin"
+FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "coin"
 
 
 def read(raw: Path, split: str = "pdpp"):

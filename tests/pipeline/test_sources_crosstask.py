@@ -12,8 +12,8 @@ import pytest
 from pipeline.sources.base import IngestConfig, get_source
 from schemas import InputError
 
-TINY = Path(__file__).parent / "data" / "ingest"
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "crosstask"
+TINY = Path(__file__).parents[1] / "data" / "ingest"
+FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "crosstask"
 RELEASE = FIXTURES / "crosstask_release"
 needs_fixtures = pytest.mark.skipif(not RELEASE.is_dir(), reason="no shared CrossTask fixtures")
 

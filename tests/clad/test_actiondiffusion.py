@@ -59,7 +59,7 @@ def test_method_and_preset_imply_each_other():
     assert config.train.diffusion.warmup_start == 0 and config.model.diffusion.sampler == "ddpm"
 
 
-# its code per dataset (train.sh, model/helpers.py, main_distributed_act.py; PEERS.md section 2):
+# its code per dataset (train.sh, model/helpers.py, main_distributed_act.py; docs/recipes.md §2):
 # N, lr, warm-up, halving period, steps, U-Net widths, the noise's placement, validation period
 ITS_CODE = {
     ("crosstask", 3): (200, 5e-4, 4000, 6000, 24000, (512, (1, 2, 4)), "subsample", 1000),

@@ -1,5 +1,5 @@
 """Recipes: ``clad-train --dry-run --json`` on a CrossTask / COIN / NIV store shows each method's
-recipe values equal to ``../shared/docs/PEERS.md`` section 2, with the source of every value.
+recipe values equal to ``docs/recipes.md §2``with the source of every value.
 
 The stores are the toy store of the other tests written under the dataset's name (the recipe is
 picked by the store's dataset); only the names matter here, not the sizes.
@@ -20,7 +20,7 @@ from clad.recipes import load_recipe, parse_recipe
 from clad.training.parts import lr_factor
 from pipeline.stages.materialise import materialise_windows
 
-# PEERS.md section 2, as (N, lr, warm-up, halving period, total steps) per (method, dataset, T)
+# docs/recipes.md §2as (N, lr, warm-up, halving period, total steps) per (method, dataset, T)
 PEERS = {
     ("pdpp", "crosstask", 3): (200, 5e-4, 4000, 6000, 24000),
     ("pdpp", "coin", 3): (200, 1e-5, 26667, 40000, 160000),
@@ -139,7 +139,7 @@ def test_a_named_recipe_implies_its_method_and_refuses_another():
         resolve(None, None, "pdpp-mars", base=base)
 
 
-SHIPPED = sorted(p.stem for p in (Path(__file__).parents[1] / "clad/recipes").glob("*.toml"))
+SHIPPED = sorted(p.stem for p in (Path(__file__).parents[2] / "clad/recipes").glob("*.toml"))
 
 
 def test_every_shipped_recipe_resolves_and_says_where_its_values_come_from():
@@ -193,7 +193,7 @@ def test_select_is_recorded_and_reads_the_test_split_only_under_test_peer(
 
 @pytest.mark.parametrize(
     ("method", "dataset", "horizon", "expected"),
-    [  # PEERS.md section 2: (N, lr, warm-up, halving period, steps, U-Net width and levels)
+    [  # docs/recipes.md §2: (N, lr, warm-up, halving period, steps, U-Net width and levels)
         ("actiondiffusion", "crosstask", 3, (200, 5e-4, 4000, 6000, 24000, 512, (1, 2, 4))),
         ("actiondiffusion", "coin", 3, (200, 1e-5, 4000, 10000, 160000, 512, (1, 2, 4))),
         ("actiondiffusion", "niv", 3, (50, 1e-4, 4500, 6000, 6500, 256, (1, 2, 4, 8))),

@@ -1,6 +1,6 @@
 """The states stage: SCHEMA's descriptor files (built here in its released layout) into the store.
 
-The hand-made files follow ``../shared/docs/PEERS.md`` section 3: a descriptors JSON (task ->
+The hand-made files follow ``docs/planners/schema.md``: a descriptors JSON (task ->
 step -> description, 3 "before", 3 "after"), a float16 features ``.npy`` [R, 6, D] and, for
 CrossTask, an index ``{"action_idx": {"<Task name>_<step name>": 1-based row}}``.
 """
@@ -24,8 +24,8 @@ from pipeline.store import Store
 from schemas import layout
 from schemas.staleness import stale_links
 
-DATA = Path(__file__).parent / "data" / "ingest"
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "crosstask"
+DATA = Path(__file__).parents[1] / "data" / "ingest"
+FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "crosstask"
 # the small COIN store: tasks MakeTea (boil water, pour water), FixBike (remove wheel, patch
 # tube); action 2 is annotated in no video (no name, no task)
 COIN_STEPS = {"Make Tea": ["boil water", "pour water"], "Fix Bike": ["remove wheel", "patch tube"]}

@@ -147,7 +147,7 @@ def test_a_remote_store_locks_a_local_file_keyed_by_its_url(tmp_path):
 @pytest.mark.slow
 def test_concurrent_windows_writers_each_succeed_or_refuse_in_one_line(tmp_path):
     """Four trials of benchmarks/concurrent_writers.py (the done-when check runs 20)."""
-    script = Path(__file__).parents[1] / "benchmarks" / "concurrent_writers.py"
+    script = Path(__file__).parents[2] / "benchmarks" / "concurrent_writers.py"
     proc = subprocess.run(
         [sys.executable, str(script), "--trials", "4", "--out", str(tmp_path)],
         capture_output=True,

@@ -19,7 +19,7 @@ from pipeline.stages.ingest import run_ingest
 from pipeline.store import Store
 from schemas import InputError
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "fmb" / "fmb_metadata.json"
+FIXTURE = Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "fmb" / "fmb_metadata.json"
 
 
 @pytest.fixture(scope="module")

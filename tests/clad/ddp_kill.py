@@ -2,7 +2,7 @@
 
 ``CLAD_KILL_AFTER=diffusion:5`` kills rank 0 once step 5 of the diffusion stage is done, after
 that step's logging and before any later checkpoint; torchrun then stops the other rank. Used by
-``test_ddp_resume.py`` (a script, not a test: torchrun runs it as ``tests/ddp_kill.py ARGS``).
+``test_ddp_resume.py`` (a script, not a test: torchrun runs it as ``tests/clad/ddp_kill.py ARGS``).
 """
 
 from __future__ import annotations

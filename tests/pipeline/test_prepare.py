@@ -28,7 +28,7 @@ from pipeline.fetch.prepare import PrepareConfig, prepare_dataset
 from pipeline.store import Store
 from schemas import InputError
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures"
 RELEASE = FIXTURES / "crosstask" / "crosstask_release"
 EMB = FIXTURES / "crosstask" / "act_lang_emb.npz"
 NIV = FIXTURES / "niv"

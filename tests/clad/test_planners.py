@@ -1,5 +1,5 @@
 """The planner interface: a sixth planner in a folder of its own outside ``clad/``
-(``tests/toy_planner/``: its planner and its options), added by one registry line, trains with
+(``tests/clad/toy_planner/``: its planner and its options), added by one registry line, trains with
 clad-train's library function, is evaluated by clad-eval's and plans with clad-plan's, none of
 them edited."""
 

@@ -12,9 +12,9 @@ from pipeline.cli import main
 from pipeline.stages.transitions import build_transitions, count_pairs
 from pipeline.store import Store
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures"
 CROSSTASK = FIXTURES / "crosstask" / "crosstask_release"
-SMALL = Path(__file__).parent / "data" / "ingest" / "crosstask"
+SMALL = Path(__file__).parents[1] / "data" / "ingest" / "crosstask"
 
 
 def _ingest(raw: Path, store: Path, *extra: str) -> None:

@@ -14,8 +14,8 @@ from pipeline.cli import main
 from pipeline.store import Store
 from schemas.tables import DROP_RULE_KEY
 
-TINY = Path(__file__).parent / "data" / "ingest"
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+TINY = Path(__file__).parents[1] / "data" / "ingest"
+FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures"
 
 
 def ingest(*args: str):

@@ -26,7 +26,7 @@ from clad.training.checkpoint import load_checkpoint
 from clad.training.loop import train
 from schemas import StoreError
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ import torch
 from materialise_helpers import DATASET
 from train_helpers import windows_store
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow  # torchrun starts 3 processes per run: ~10 s each idle
 
 
@@ -61,7 +61,7 @@ def test_killed_ddp_run_resumes_to_the_uninterrupted_run_bitwise(tmp_path):
     whole = _torchrun(store, tmp_path / "whole", module)
     assert whole.returncode == 0, whole.stderr[-2000:]
     cut = tmp_path / "cut"
-    killed = _torchrun(store, cut, ["tests/ddp_kill.py"], kill_after="diffusion:5")
+    killed = _torchrun(store, cut, ["tests/clad/ddp_kill.py"], kill_after="diffusion:5")
     assert killed.returncode != 0 and not (cut / "run.json").exists()
     last = torch.load(cut / "checkpoints" / "last.pt", weights_only=True)
     assert last["progress"] == {"vae": 4, "classifier": 4, "diffusion": 3}  # steps 4, 5 are lost

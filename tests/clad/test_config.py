@@ -8,7 +8,6 @@ import pytest
 
 from clad.config import PRESETS, ConfigError, build_config, config_from_dict, to_dict
 
-
 METHODS = ("clad", "pdpp", "actiondiffusion", "kepp", "schema")
 
 
@@ -40,9 +39,13 @@ def test_a_method_named_preset_is_that_method_at_the_paper_sizes():
 def test_a_planner_config_carries_only_its_own_sections():
     clad, schema = to_dict(build_config("tiny")), to_dict(build_config("tiny", method="schema"))
     assert set(clad["model"]) == {"constraint_hidden", "unet", "vae", "classifier", "diffusion"}
-    assert {"vae", "classifier", "diffusion"} <= set(clad["train"]) and "schema" not in clad["train"]
+    assert {"vae", "classifier", "diffusion"} <= set(clad["train"]) and "schema" not in clad[
+        "train"
+    ]
     assert set(schema["model"]) == {"schema"} and "diffusion" not in schema["train"]
-    with pytest.raises(ConfigError, match=r"model.schema: unknown field \(one of constraint_hidden"):
+    with pytest.raises(
+        ConfigError, match=r"model.schema: unknown field \(one of constraint_hidden"
+    ):
         build_config("tiny", overrides=["model.schema.d_model=8"])
     with pytest.raises(ConfigError, match=r"train.vae: unknown field"):
         build_config("tiny", method="pdpp", overrides=["train.vae.steps=3"])

@@ -12,8 +12,8 @@ import pytest
 from pipeline.sources.base import IngestConfig, get_source
 from schemas import InputError
 
-TINY = Path(__file__).parent / "data" / "ingest" / "niv"
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "niv"
+TINY = Path(__file__).parents[1] / "data" / "ingest" / "niv"
+FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "niv"
 needs_fixtures = pytest.mark.skipif(not FIXTURES.is_dir(), reason="no shared NIV fixtures")
 
 

@@ -1,4 +1,4 @@
-"""The pure window rules (DESIGN.md section 3): hand-checked windows and hypothesis invariants."""
+"""The pure window rules (docs/design.md §3): hand-checked windows and hypothesis invariants."""
 
 from __future__ import annotations
 
@@ -135,7 +135,7 @@ def test_unknown_rule_and_setting_are_refused():
         goal_frames(np.array([1]), np.array([9]), "p3iv")
 
 
-# -- an independent per-video transcription of DESIGN.md section 3, and properties ---------------
+# -- an independent per-video transcription of docs/design.md §3, and properties ---------------
 
 
 def _reference(spans, n, rule, setting, horizon):

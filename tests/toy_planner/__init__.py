@@ -1,2 +1,0 @@
-"""A sixth planner in its own folder, outside ``clad/``: added by one registry line alone
-(``clad.planners.register("toy", "toy_planner.planner:ToyPlanner")``; tests/test_planners.py)."""
