@@ -117,10 +117,10 @@ def flatten(data: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, An
 
 def _preset_method(preset_name: str | None, method: str | None) -> tuple[str, str | None]:
     """The sizes and the method asked for; a method's name as the preset asks for that method."""
-    from clad.planners import PLANNERS, _target
+    from clad.planners import PLANNERS, check_method
 
     if method is not None:
-        _target(method)  # an unknown --method lists the known
+        check_method(method)  # an unknown --method lists the known
     if preset_name is None or preset_name in PRESETS:
         return preset_name or "paper", method
     if preset_name in PLANNERS:
@@ -165,7 +165,7 @@ def read_config_file(path: Path) -> dict[str, Any]:
 def _named_method(layers: list[Layer]) -> str | None:
     named = [layer["method"] for _, layer in layers if isinstance(layer.get("method"), str)]
     if named:
-        from clad.planners import _target
+        from clad.planners import check_method
 
-        _target(named[-1])
+        check_method(named[-1])
     return named[-1] if named else None

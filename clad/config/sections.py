@@ -117,3 +117,14 @@ class EpochStageConfig:
             decay_every=self.decay_epochs * steps_per_epoch,
             decay_gamma=self.decay_gamma,
         )
+
+
+def classifier_stage() -> StageConfig:
+    """The task classifier's stage at the paper's defaults (CLAD, PDPP, ActionDiffusion)."""
+    return StageConfig(steps=3000, lr=1e-4)
+
+
+def diffusion_stage() -> StageConfig:
+    """A diffusion model's stage at the paper's defaults (CLAD, PDPP, ActionDiffusion, both of
+    KEPP's models)."""
+    return StageConfig(steps=24000, warmup_steps=2000, decay_every=8000)

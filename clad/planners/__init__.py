@@ -39,6 +39,11 @@ def _target(method: str) -> tuple[str, str]:
     return module, name
 
 
+def check_method(method: str) -> None:
+    """An unknown name is a ``ConfigError`` listing the known; imports nothing."""
+    _target(method)
+
+
 def planner_class(method: str) -> type[Planner]:
     """The planner class of ``method``; an unknown name is a ``ConfigError`` listing the known."""
     module, name = _target(method)

@@ -8,7 +8,13 @@ from typing import ClassVar, Literal
 
 from clad.config.fields import at_least, require
 from clad.config.run import TrainConfig
-from clad.config.sections import ClassifierConfig, DiffusionConfig, StageConfig
+from clad.config.sections import (
+    ClassifierConfig,
+    DiffusionConfig,
+    StageConfig,
+    classifier_stage,
+    diffusion_stage,
+)
 
 NoiseMode = Literal["multi_add", "single_add"]  # clad.planners.actiondiffusion.noise
 NoisePlacement = Literal["subsample", "slice"]
@@ -63,7 +69,5 @@ class Model:
 @dataclass(frozen=True)
 class Train(TrainConfig):
     extendable: ClassVar[tuple[str, ...]] = ("classifier", "diffusion")  # more steps resume a run
-    classifier: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, lr=1e-4))
-    diffusion: StageConfig = field(
-        default_factory=lambda: StageConfig(steps=24000, warmup_steps=2000, decay_every=8000)
-    )
+    classifier: StageConfig = field(default_factory=classifier_stage)
+    diffusion: StageConfig = field(default_factory=diffusion_stage)

@@ -8,7 +8,14 @@ from typing import ClassVar, Literal
 
 from clad.config.fields import at_least
 from clad.config.run import TrainConfig
-from clad.config.sections import ClassifierConfig, DiffusionConfig, StageConfig, UNetConfig
+from clad.config.sections import (
+    ClassifierConfig,
+    DiffusionConfig,
+    StageConfig,
+    UNetConfig,
+    classifier_stage,
+    diffusion_stage,
+)
 
 VAEInputs = Literal["both", "visual", "language"]
 
@@ -47,7 +54,5 @@ class Train(TrainConfig):
         "diffusion",
     )  # more steps resume a run
     vae: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, lr=1e-3))
-    classifier: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, lr=1e-4))
-    diffusion: StageConfig = field(
-        default_factory=lambda: StageConfig(steps=24000, warmup_steps=2000, decay_every=8000)
-    )
+    classifier: StageConfig = field(default_factory=classifier_stage)
+    diffusion: StageConfig = field(default_factory=diffusion_stage)

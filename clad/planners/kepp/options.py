@@ -8,7 +8,7 @@ from typing import ClassVar
 
 from clad.config.fields import at_least
 from clad.config.run import TrainConfig
-from clad.config.sections import DiffusionConfig, StageConfig, UNetConfig
+from clad.config.sections import DiffusionConfig, StageConfig, UNetConfig, diffusion_stage
 
 
 @dataclass(frozen=True)
@@ -31,12 +31,7 @@ class Model:
 
 @dataclass(frozen=True)
 class Train(TrainConfig):
-    extendable: ClassVar[tuple[str, ...]] = (
-        "diffusion",
-    )  # the plan model; the step model's ends feed its training paths  # more steps resume a run
-    step: StageConfig = field(  # the step model; the plan model trains in ``diffusion``
-        default_factory=lambda: StageConfig(steps=24000, warmup_steps=2000, decay_every=8000)
-    )
-    diffusion: StageConfig = field(
-        default_factory=lambda: StageConfig(steps=24000, warmup_steps=2000, decay_every=8000)
-    )
+    # more steps resume a run: the plan model's (the step model's ends feed its training paths)
+    extendable: ClassVar[tuple[str, ...]] = ("diffusion",)
+    step: StageConfig = field(default_factory=diffusion_stage)  # the step model
+    diffusion: StageConfig = field(default_factory=diffusion_stage)  # the plan model

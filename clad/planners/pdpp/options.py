@@ -7,7 +7,14 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 from clad.config.run import TrainConfig
-from clad.config.sections import ClassifierConfig, DiffusionConfig, StageConfig, UNetConfig
+from clad.config.sections import (
+    ClassifierConfig,
+    DiffusionConfig,
+    StageConfig,
+    UNetConfig,
+    classifier_stage,
+    diffusion_stage,
+)
 
 
 @dataclass(frozen=True)
@@ -20,7 +27,5 @@ class Model:
 @dataclass(frozen=True)
 class Train(TrainConfig):
     extendable: ClassVar[tuple[str, ...]] = ("classifier", "diffusion")  # more steps resume a run
-    classifier: StageConfig = field(default_factory=lambda: StageConfig(steps=3000, lr=1e-4))
-    diffusion: StageConfig = field(
-        default_factory=lambda: StageConfig(steps=24000, warmup_steps=2000, decay_every=8000)
-    )
+    classifier: StageConfig = field(default_factory=classifier_stage)
+    diffusion: StageConfig = field(default_factory=diffusion_stage)
