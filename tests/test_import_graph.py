@@ -1,9 +1,10 @@
 """The import graph of ``schemas``, ``pipeline`` and ``clad``, read with ``ast`` (nothing imported).
 
 What counts:
-- Cycles: module-level imports only. An import inside ``if TYPE_CHECKING:`` never runs, and one
-  inside a function runs at call time, when every module is loaded, so neither can make an
-  import-time cycle (they are still checked by the layering rules below). Importing ``a.b.c``
+- Cycles: module-level imports, those under ``if TYPE_CHECKING:`` included (they never run, but a
+  type checker follows them, and a cycle there is one a refactor turns into a real one). An
+  import inside a function runs at call time, when every module is loaded, so it makes no cycle
+  (it is still checked by the layering rules below). Importing ``a.b.c``
   runs ``a/__init__`` and ``a/b/__init__`` too; those implicit parent imports are not edges
   (every package ``__init__`` that imports its own submodules would otherwise be a cycle).
 - Layering: every import, wherever it is (module level, in a function, under TYPE_CHECKING).
@@ -37,7 +38,7 @@ class Import:
     """One imported name, resolved to the module it loads; ``where`` is for the messages."""
 
     target: str
-    module_level: bool  # False: inside a function or under ``if TYPE_CHECKING:``
+    module_level: bool  # False: inside a function (runs at call time)
     where: str  # "clad/inference.py:113"
 
 
@@ -84,21 +85,10 @@ def _import_nodes(tree: ast.Module) -> Iterator[tuple[ast.Import | ast.ImportFro
                 yield child, module_level
             elif isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda):
                 yield from walk(child, False)
-            elif isinstance(child, ast.If) and _is_type_checking(child.test):
-                for stmt in child.body:
-                    yield from walk(ast.Module(body=[stmt], type_ignores=[]), False)
-                for stmt in child.orelse:
-                    yield from walk(ast.Module(body=[stmt], type_ignores=[]), module_level)
             else:
                 yield from walk(child, module_level)
 
     return walk(tree, True)
-
-
-def _is_type_checking(test: ast.expr) -> bool:
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
-    )
 
 
 def graph(root: Path, packages: tuple[str, ...] = PACKAGES) -> dict[str, list[Import]]:
@@ -109,7 +99,7 @@ def graph(root: Path, packages: tuple[str, ...] = PACKAGES) -> dict[str, list[Im
 
 
 def find_cycle(edges: dict[str, list[Import]]) -> list[str]:
-    """One cycle of module-level imports among the project's modules ([] when there is none)."""
+    """One cycle of module-level (or type-time) imports among the project's modules ([] if none)."""
     state: dict[str, str] = {}  # "open" while on the DFS path, "done" after
     path: list[str] = []
 
@@ -188,17 +178,28 @@ def test_a_module_level_cycle_is_found_even_through_a_relative_import(tmp_path):
     assert find_cycle(edges) == ["pkg.a", "pkg.b", "pkg.sub.c", "pkg.a"]
 
 
-def test_function_local_and_type_checking_imports_make_no_cycle(tmp_path):
+def test_function_local_imports_make_no_cycle(tmp_path):
     edges = _package(
         tmp_path,
         {
             "pkg/__init__.py": "from pkg import a\n",  # a package importing its own module
-            "pkg/a.py": "from typing import TYPE_CHECKING\nimport pkg.b\n",
-            "pkg/b.py": "def f():\n    import pkg.a\nif TYPE_CHECKING:\n    from pkg import a\n",
+            "pkg/a.py": "import pkg.b\n",
+            "pkg/b.py": "def f():\n    import pkg.a\n",
         },
     )
     assert find_cycle(edges) == []
-    assert [imp.module_level for imp in edges["pkg.b"]] == [False, False]
+
+
+def test_a_type_time_cycle_is_a_cycle(tmp_path):
+    edges = _package(
+        tmp_path,
+        {
+            "pkg/__init__.py": "",
+            "pkg/a.py": "import pkg.b\n",
+            "pkg/b.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pkg import a\n",
+        },
+    )
+    assert find_cycle(edges) == ["pkg.a", "pkg.b", "pkg.a"]
 
 
 def test_the_layering_rules_catch_each_kind_of_import(tmp_path):

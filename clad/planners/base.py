@@ -18,9 +18,9 @@ from torch import nn
 from clad.config import DataDims, RunConfig, SamplerSpec, StageConfig
 
 if TYPE_CHECKING:
+    from clad.data.meta import RunMeta
     from clad.data.splits import TrainSplits
     from clad.data.windows import Batch, WindowStore
-    from clad.training.checkpoint import RunMeta
 
 
 class Conditions(Protocol):

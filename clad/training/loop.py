@@ -29,6 +29,7 @@ from tqdm import tqdm
 from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec, to_dict
 from clad.config.dry_run import text_warnings
 from clad.data.batches import StepBatches
+from clad.data.meta import RunMeta
 from clad.data.splits import TrainSplits, data_dims, open_windows, select_splits
 from clad.evaluation.metrics import mean_accuracy, success_rate
 from clad.planners import planner_class
@@ -38,7 +39,6 @@ from clad.training.checkpoint import (
     BEST,
     LAST,
     RunDir,
-    RunMeta,
     build_planner,
     load_checkpoint,
     save_checkpoint,

@@ -15,6 +15,7 @@ from run_helpers import build_store
 
 import clad.training.loop
 from clad.config import ConfigError, DataDims, SamplerSpec, build_config, resolve
+from clad.data.meta import RunMeta
 from clad.data.windows import WindowStore
 from clad.evaluation.evaluate import EvalConfig, evaluate
 from clad.inference import TrainedPlanner as PlanRunner
@@ -22,7 +23,7 @@ from clad.planners.actiondiffusion.noise import scale_embeddings
 from clad.planners.actiondiffusion.options import ActionDiffusionConfig
 from clad.planners.actiondiffusion.planner import ActionDiffusionPlanner
 from clad.planners.base import PlanInputs
-from clad.training.checkpoint import RunMeta, build_planner, load_checkpoint
+from clad.training.checkpoint import build_planner, load_checkpoint
 from clad.training.loop import train
 
 CROSSTASK = DataDims(n_tasks=18, n_actions=105, obs_dim=1536, text_dim=512, horizon=3)

@@ -6,14 +6,9 @@ import pytest
 import torch
 
 from clad.config import DataDims, SamplerSpec, build_config
+from clad.data.meta import RunMeta
 from clad.planners.base import PlanInputs
-from clad.training.checkpoint import (
-    RunDir,
-    RunMeta,
-    build_planner,
-    load_checkpoint,
-    save_checkpoint,
-)
+from clad.training.checkpoint import RunDir, build_planner, load_checkpoint, save_checkpoint
 from clad.training.parts import EMA
 from schemas import StoreError
 

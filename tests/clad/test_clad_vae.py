@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from clad.config import build_config
+from clad.data.meta import Normalization
 from clad.planners.clad.options import VAEConfig
-from clad.planners.clad.vae import VAE, Normalization, vae_input_dim
+from clad.planners.clad.vae import VAE, vae_input_dim
 
 OBS, DT = 12, 6
 

@@ -40,7 +40,7 @@ from clad.planners.base import (
 from clad.planners.clad.planner import classifier_loss
 
 if TYPE_CHECKING:
-    from clad.training.checkpoint import RunMeta
+    from clad.data.meta import RunMeta
 
 NO_TEXT = (
     "method actiondiffusion: its training noise is made of the actions' text embeddings, and "

@@ -30,7 +30,7 @@ from clad.planners.clad.model import CLAD
 from clad.planners.clad.options import Train as TrainConfig
 
 if TYPE_CHECKING:
-    from clad.training.checkpoint import RunMeta
+    from clad.data.meta import RunMeta
 
 ABLATIONS = {
     "both": "CLAD",

@@ -13,17 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from clad.data.meta import Normalization
 from clad.planners.clad.options import VAEConfig
-
-
-@dataclass
-class Normalization:
-    """Per-dimension train-split min / max of the raw features (float32 tensors)."""
-
-    obs_min: torch.Tensor  # [O]
-    obs_max: torch.Tensor
-    text_min: torch.Tensor  # [Dt]
-    text_max: torch.Tensor
 
 
 @dataclass
