@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("efficientnet_lite_pytorch")
 
 from pipeline.encoders.visual import EncoderOptions, get_encoder, known_encoders  # noqa: E402
-from pipeline.encoders.visual.media import read_image, video_seconds, write_video  # noqa: E402
+from pipeline.encoders.visual.media import read_image, video_seconds  # noqa: E402
 from pipeline.encoders.visual.s3d import S3DVideo  # noqa: E402
 from schemas import InputError  # noqa: E402
 
@@ -112,7 +112,7 @@ def test_s3d_refuses_missing_or_mismatched_weights(tmp_path):
         get_encoder("s3d", EncoderOptions(weights=tmp_path / "partial.pth", device="cpu"))
 
 
-def test_video_is_sampled_on_a_fixed_clock(tmp_path):
+def test_video_is_sampled_on_a_fixed_clock(tmp_path, write_video):
     # 2.5 s at 20 fps; each frame's brightness is its index, so samples reveal their frame
     frames = np.repeat(np.arange(50, dtype=np.uint8)[:, None, None, None] * 5, 3, axis=3)
     write_video(tmp_path / "v.mp4", np.broadcast_to(frames, (50, 32, 48, 3)), fps=20)

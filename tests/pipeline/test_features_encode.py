@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,6 @@ from features_helpers import write_tables  # noqa: E402
 
 from pipeline.cli import main  # noqa: E402
 from pipeline.encoders.visual.base import EncoderOptions  # noqa: E402
-from pipeline.encoders.visual.media import write_video  # noqa: E402
 from pipeline.encoders.visual.s3d import S3DVideo  # noqa: E402
 from pipeline.simulate.fmb import FmbGenerateConfig, generate_fmb  # noqa: E402
 from pipeline.sources.base import IngestConfig  # noqa: E402
@@ -103,7 +103,9 @@ def test_fmb_errors_are_one_line_naming_the_field(tmp_path, raw):
     assert "features" not in store.manifest("fmb")
 
 
-def _video_dataset(tmp_path: Path, seconds: list[float]) -> tuple[Store, Path]:
+def _video_dataset(
+    tmp_path: Path, seconds: list[float], write_video: Callable[..., None]
+) -> tuple[Store, Path]:
     """Videos of 1 feature per second (the table's fps 1), brightness rising with time."""
     store = Store(tmp_path / "v.zarr")
     write_tables(store, "toy", [int(s) + 1 for s in seconds])
@@ -117,8 +119,8 @@ def _video_dataset(tmp_path: Path, seconds: list[float]) -> tuple[Store, Path]:
     return store, media
 
 
-def test_s3d_gives_one_512_feature_per_second_of_video(tmp_path):
-    store, media = _video_dataset(tmp_path, [2.5, 1.25])
+def test_s3d_gives_one_512_feature_per_second_of_video(tmp_path, write_video):
+    store, media = _video_dataset(tmp_path, [2.5, 1.25], write_video)
     weights = tmp_path / "s3d.pth"
     torch.save(S3DVideo().state_dict(), weights)
     options = EncoderOptions(weights=weights, device="cpu", image_size=32)
@@ -128,10 +130,10 @@ def test_s3d_gives_one_512_feature_per_second_of_video(tmp_path):
     assert store.manifest("toy")["features"]["params"]["encoder"]["clip_len"] == 16
 
 
-def test_image_encoder_on_video_and_on_image_folders(tmp_path):
+def test_image_encoder_on_video_and_on_image_folders(tmp_path, write_video):
     from PIL import Image
 
-    store, media = _video_dataset(tmp_path, [2.5, 1.25])
+    store, media = _video_dataset(tmp_path, [2.5, 1.25], write_video)
     (media / "t0_v001.mp4").unlink()
     (media / "t0_v001").mkdir()  # video 1 as a folder of four images
     for i in range(4):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import pickle
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -179,7 +180,7 @@ def test_fmb_windows_take_the_first_and_last_frame(tmp_path, raw):
 
 
 @pytest.mark.slow
-def test_generated_fmb_goes_through_ingest_encode_windows_train_eval(tmp_path):
+def test_generated_fmb_goes_through_ingest_encode_windows_train_eval(tmp_path, write_video):
     pytest.importorskip("efficientnet_lite_pytorch")
     pytest.importorskip("sentence_transformers")
     from clad.commands.evaluate import evaluate
@@ -215,10 +216,10 @@ def test_generated_fmb_goes_through_ingest_encode_windows_train_eval(tmp_path):
     assert result.exit_code == 0, result.output
     report = json.loads((tmp_path / "eval" / "report.json").read_text())
     assert "fmb" in json.dumps(report)
-    _plan_from_images(Store(store), tmp_path)
+    _plan_from_images(Store(store), tmp_path, write_video)
 
 
-def _plan_from_images(store: Store, tmp_path: Path) -> None:
+def _plan_from_images(store: Store, tmp_path: Path, write_video: Callable[..., None]) -> None:
     """clad-plan on PNG frames encodes them as the store's features stage did (size 32)."""
     from matplotlib.image import imsave
 
@@ -235,8 +236,6 @@ def _plan_from_images(store: Store, tmp_path: Path) -> None:
     stored = store.group("fmb", mode="r")["features"][0]  # frame 0 of video 0
     obs = planner.observation(tmp_path / "first.png")  # one image held for M = 3 frames
     np.testing.assert_allclose(obs, np.tile(stored, 3), rtol=1e-4, atol=1e-4)
-    from pipeline.encoders.visual.media import write_video
-
     write_video(tmp_path / "clip.mp4", np.concatenate([frames["obs/side_1"]] * 2), fps=10)
     held = planner.observation(tmp_path / "clip.mp4", "goal").reshape(3, -1)
     assert (held == held[0]).all()  # the fmb setting: the clip's last second held M times

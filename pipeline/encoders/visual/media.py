@@ -98,19 +98,3 @@ def video_seconds(path: Path, per_second: int, size: int) -> Iterator[np.ndarray
         if len(pending) == per_second:
             yield np.stack(pending)
             pending = []
-
-
-def write_video(path: Path, frames: np.ndarray, fps: int, codec: str = "mpeg4") -> None:
-    """Write uint8 [N, H, W, 3] frames (H, W even) as a video (demos and tests)."""
-    import av
-
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream(codec, rate=fps)
-        if not isinstance(stream, av.VideoStream):
-            raise ValueError(f"{codec!r} is not a video codec")
-        stream.height, stream.width = frames.shape[1:3]
-        stream.pix_fmt = "yuv420p"
-        for rgb in frames:
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
-            container.mux(stream.encode(frame))
-        container.mux(stream.encode())
