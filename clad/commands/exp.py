@@ -24,6 +24,7 @@ def exp() -> None:
     \b
     Example:
       clad-exp run demo                # the simulated default, CPU: CLAD, PDPP, baselines
+      clad-exp run demo-quick          # its one-minute smoke run (what clad-demo --quick runs)
       clad-exp run paper-crosstask --store features.zarr --jobs 4
       clad-exp status --out experiments/demo
       clad-exp report --out experiments/demo --readme
