@@ -10,6 +10,7 @@ import click
 from pipeline.commands.common import store_option, wait_option
 from pipeline.commands.fetch import DEFAULT_RAW, fetch_settings, source_options
 from schemas.cli import HorizonType, horizons_of
+from schemas.curations import CURATIONS
 
 existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 
@@ -76,6 +77,15 @@ def states_options(func):
     help="Window setting(s), repeatable (default: both).",
 )
 @click.option(
+    "--curation",
+    "curations",
+    type=click.Choice(list(CURATIONS)),
+    multiple=True,
+    help="Curation(s) side by side, repeatable: pdpp (the default: PDPP's split, 105 "
+    "CrossTask actions, the pdpp and kepp windows) and schema (DATASET-schema: SCHEMA's lists, "
+    "133 task-steps, its window rules). docs/data.md#curations",
+)
+@click.option(
     "--T",
     "horizons",
     type=HorizonType(),
@@ -93,6 +103,7 @@ def prepare(
     text_encoder: str,
     text_embeddings: Path | None,
     settings: tuple[str, ...],
+    curations: tuple[str, ...],
     horizons: tuple[tuple[int, ...], ...],
     states_from: Path | None,
     states_features: Path | None,
@@ -106,7 +117,8 @@ def prepare(
     Runs fetch -> ingest (PDPP split) -> features import -> text -> windows and their arrays
     for both settings (pdpp, kepp) and the paper's horizons (CrossTask T = 3..6, COIN and NIV
     T = 3..4) -> transitions (KEPP's graph, SCHEMA's matrix) and, with --states-from, SCHEMA's
-    state descriptions; then prints the clad-train command. Every stage is a no-op when up to
+    state descriptions; with --curation schema also SCHEMA's curation as DATASET-schema; then
+    prints the clad-train command. Every stage is a no-op when up to
     date, so a re-run only says so. Only one writer per dataset at a time: --wait SECONDS waits
     for another.
 
@@ -114,6 +126,7 @@ def prepare(
     Examples:
       clad-data prepare crosstask --store features.zarr
       clad-data prepare niv --from ~/Downloads --text-encoder s3d
+      clad-data prepare crosstask --curation pdpp --curation schema   # every protocol's store
       clad-data prepare crosstask --states-from SCHEMA/data/crosstask_cot_description.json \\
           --states-features SCHEMA/data/state_description_features/crosstask_state_prompt_features.npy \\
           --states-indices SCHEMA/data/crosstask_idices.json --states-name clip
@@ -139,6 +152,7 @@ def prepare(
         text_encoder=text_encoder,
         text_embeddings=text_embeddings,
         settings=settings or SETTINGS,
+        curations=curations or ("pdpp",),
         horizons=horizons_of(horizons) if horizons else None,
         states=states,
         workers=workers,

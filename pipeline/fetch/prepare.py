@@ -11,16 +11,17 @@ for another writer), so a re-run redoes only what changed and, when nothing did,
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pipeline.build import IMPORT_SETTINGS, BuildConfig, StageRun, build, run_stage
+from pipeline.build import IMPORT_SETTINGS, BuildConfig, StageRun, build, curated, run_stage
 from pipeline.fetch.download import DownloadOptions
 from pipeline.fetch.extract import Limits
 from pipeline.fetch.fetcher import FetchConfig, fetch_dataset, locate
 from pipeline.fetch.registry import load_registry
 from schemas import InputError
+from schemas.curations import CURATIONS, curation
 from schemas.layout import DEFAULT_STORE
 
 if TYPE_CHECKING:
@@ -30,6 +31,7 @@ if TYPE_CHECKING:
 SETTINGS = IMPORT_SETTINGS
 TEXT_ENCODERS = ("minilm", "s3d", "import")
 S3D = "s3d"  # the registry entry holding the S3D weights and word dictionary
+PEER_LISTS = "schema"  # the registry entry of SCHEMA's split lists and CrossTask index
 
 
 @dataclass(frozen=True)
@@ -41,8 +43,9 @@ class PrepareConfig:
     store: str = DEFAULT_STORE
     text_encoder: str = "minilm"  # one of TEXT_ENCODERS; minilm works offline
     text_embeddings: Path | None = None  # import: .npz with ids + emb
-    settings: tuple[str, ...] = SETTINGS
+    settings: tuple[str, ...] = SETTINGS  # of the pdpp curation
     horizons: tuple[int, ...] | None = None  # None: the registry's (the paper's) horizons
+    curations: tuple[str, ...] = ("pdpp",)  # schemas.curations: each side by side in the store
     states: StatesConfig | None = None  # SCHEMA's descriptions (--states-from); None: none
     workers: int | None = None  # features import threads; None: one per core
     wait: float = 0.0  # seconds a stage waits for another writer's lock, then refuses
@@ -58,6 +61,9 @@ class PrepareConfig:
             raise InputError(self.text_encoder, f"expected one of {TEXT_ENCODERS}", "encoder")
         if self.text_encoder == "import" and self.text_embeddings is None:
             raise InputError("import", "needs --text-embeddings FILE (.npz or .npy)", "encoder")
+        for name in self.curations:
+            if name not in CURATIONS:
+                raise InputError(name, f"expected one of {', '.join(CURATIONS)}", "curation")
 
     def fetch_config(self, dataset: str) -> FetchConfig:
         return FetchConfig(
@@ -73,7 +79,7 @@ class PrepareResult:
     dataset: str
     store: str
     stages: tuple[StageRun, ...]  # fetch, then the build's
-    windows: dict[str, int]  # windows_<setting>_T<N> -> windows
+    windows: dict[str, int]  # windows_<setting>_T<N> (another curation's: NAME/...) -> windows
     next_command: str
 
     @property
@@ -98,16 +104,28 @@ def prepare_dataset(config: PrepareConfig, say: Callable[[str], None] = print) -
         )
     if config.text_encoder == S3D:
         run_stage("fetch s3d", lambda: _fetch(config, S3D, roots, say), say, fetched)
-    build_config = BuildConfig(
+    if "schema" in config.curations:  # its split lists and task-step index (registry "schema")
+        run_stage("fetch schema", lambda: _fetch(config, PEER_LISTS, roots, say), say, fetched)
+    base = BuildConfig(
         config.dataset, raw, features, _text_config(config, roots.get(S3D)),
-        horizons=config.horizons or sources.horizons, settings=config.settings,
-        states=config.states, workers=config.workers,
+        horizons=config.horizons or sources.horizons, states=config.states,
+        workers=config.workers,
         allow_missing=True,  # the releases lack a few videos' files: windows drops them
     )  # fmt: skip
-    built = build(Store(config.store, wait=config.wait), build_config, say)
+    stages, windows = list(fetched), dict[str, int]()
+    for name in config.curations:
+        build_config = curated(base, curation(name))
+        if name == "pdpp":
+            build_config = replace(build_config, settings=config.settings)
+        if len(config.curations) > 1:
+            say(f"== curation {name}: {build_config.store_name}")
+        built = build(Store(config.store, wait=config.wait), build_config, say)
+        stages += built.stages
+        prefix = "" if built.dataset == config.dataset else f"{built.dataset}/"
+        windows |= {f"{prefix}{table}": n for table, n in built.windows.items()}
     result = PrepareResult(
-        config.dataset, config.store, (*fetched, *built.stages), built.windows,
-        _next_command(config, build_config.horizons),
+        config.dataset, config.store, tuple(stages), windows,
+        _next_command(config, base.horizons),
     )  # fmt: skip
     if result.up_to_date:
         say(f"{config.dataset}: nothing to do, every stage is up to date in {config.store}")

@@ -30,6 +30,7 @@ import uuid
 import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -56,6 +57,8 @@ SPLIT_FILE = "split.txt"
 DESCRIPTORS_FILE = "descriptors_sim.json"
 STATE_FEATURES_FILE = "state_prompt_features_sim.npy"
 STATE_INDICES_FILE = "state_indices_sim.json"
+PEERS_DIR = "schema"  # SCHEMA's split lists and task-step index, as `clad-data fetch schema`
+PLATE_LEFT_OUT, PLATE_TEST = 0.08, 0.13  # PlaTe's CrossTask lists: 210 of 2,750 out, 340 test
 ID_ALPHABET = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789"
 
 
@@ -88,6 +91,7 @@ def simulate(config: SimulateConfig) -> SimulateResult:
     root = np.random.SeedSequence(config.seed)
     world_seq, text_seq, ids_seq, val_seq, split_seq, videos_seq = root.spawn(6)
     (states_seq,) = root.spawn(1)  # after the six: the files above keep their draws
+    (peers_seq,) = root.spawn(1)  # after the states: every file above keeps its draws
     world = build_world(config, np.random.default_rng(world_seq))
     ids = _video_ids(config, np.random.default_rng(ids_seq))
     stage = out.parent / f".{out.name}.{uuid.uuid4().hex[:8]}.tmp"
@@ -101,6 +105,9 @@ def simulate(config: SimulateConfig) -> SimulateResult:
         _write_npz(stage / TEXT_FILE, ids=np.arange(1, len(emb) + 1, dtype=np.int64), emb=emb)
         states = state_descriptions(config, world, np.random.default_rng(states_seq))
         _write_states(stage, states)
+        _write_peer_lists(
+            config, world, videos, stage / PEERS_DIR, np.random.default_rng(peers_seq)
+        )
         result = _result(config, world, videos, val)
         _write_record(stage / RECORD_FILE, config, world, result)
         if out.exists():
@@ -204,6 +211,36 @@ def _write_states(stage: Path, states: StateDescriptions) -> None:
     index = {"action_idx": states.rows, "task_idx": task_idx}
     (stage / STATE_INDICES_FILE).write_text(json.dumps(index, indent=4) + "\n")
     np.save(stage / STATE_FEATURES_FILE, states.features, allow_pickle=False)
+
+
+def _write_peer_lists(
+    config: SimulateConfig,
+    world: World,
+    videos: list[Video],
+    folder: Path,
+    rng: np.random.Generator,
+) -> None:
+    """SCHEMA's CrossTask files in its repository's formats, where ``ingest --split plate
+    --vocabulary schema`` looks for them (``folder`` = ``schema/``, as ``clad-data fetch schema``
+    places them): PlaTe's train and test lists (``cross_task_data_{False,True}.json``; like the
+    real ones they leave some videos out: about 8 % of each task's, 13 % test) and the task-step
+    index (``crosstask_idices.json``, the same rows as ``state_indices_sim.json``)."""
+    folder.mkdir()
+    k = config.videos_per_task
+    n_out, n_test = round(PLATE_LEFT_OUT * k), max(1, round(PLATE_TEST * k))
+    lists: dict[str, list[dict[str, Any]]] = {"train": [], "test": []}
+    for t in range(config.tasks):
+        order = rng.permutation(k).tolist()
+        for rank, v in enumerate(order[n_out:]):
+            video = videos[t * k + v]
+            entry = {"id": {"task": world.tasks[t].key, "vid": video.video_id}}
+            lists["test" if rank < n_test else "train"].append(entry)
+    for split, name in (
+        ("train", "cross_task_data_False.json"),
+        ("test", "cross_task_data_True.json"),
+    ):
+        (folder / name).write_text(json.dumps(lists[split], indent=1) + "\n")
+    shutil.copyfile(folder.parent / STATE_INDICES_FILE, folder / "crosstask_idices.json")
 
 
 def _write_npz(path: Path, **arrays: np.ndarray) -> None:

@@ -19,13 +19,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from pipeline.build import BuildConfig, build
+from pipeline.build import BuildConfig, build, curated
 from pipeline.cli import main
 from pipeline.encoders.text import TextConfig
 from pipeline.simulate.crosstask import SimulateConfig, SimulateResult, simulate
 from pipeline.stages.states import StatesConfig
 from pipeline.store import Store
-from schemas import InputError
+from schemas import InputError, stages
+from schemas.curations import CURATIONS
 
 DATASET = "crosstask"  # the simulated release is in CrossTask's layout
 FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "crosstask"
@@ -141,6 +142,24 @@ def test_a_second_build_is_up_to_date_and_writes_nothing(built, world):
     assert snapshot(root) == before
 
 
+def test_two_curations_side_by_side_from_one_release(world, tmp_path):
+    store = Store(tmp_path / "s.zarr")
+    for name in ("pdpp", "schema"):
+        build(store, curated(sim_config(world), CURATIONS[name]), say=lambda _: None)
+    assert store.datasets() == ["crosstask", "crosstask-schema"]
+    pdpp, schema = store.manifest("crosstask"), store.manifest("crosstask-schema")
+    stage = stages.windows_stage
+    assert {stage("kepp", 3), stage("pdpp", 4), stages.text_stage("sim")} <= set(pdpp)
+    assert {stage("schema", 3), stage("schema", 4)} <= set(schema)
+    assert not [name for name in schema if name.startswith("text")]
+    assert pdpp["transitions"]["params"]["videos"] == "kept"
+    assert schema["transitions"]["params"]["videos"] == "features"
+    assert schema["ingest"]["params"]["split"] == "plate"  # the simulated release's PlaTe lists
+    n_actions = [len(store.read_table(d, "actions")) for d in ("crosstask", "crosstask-schema")]
+    assert n_actions == [world.n_actions, world.n_task_steps]  # merged; SCHEMA's task-steps
+    assert store.group("crosstask-schema", mode="r")["states/sim"].shape[0] == world.n_task_steps
+
+
 def test_without_descriptions_there_is_no_states_stage(world, tmp_path):
     result = build(Store(tmp_path / "s.zarr"), sim_config(world, states=False), say=lambda _: None)
     assert result.stages[-1].name == "transitions"
@@ -252,7 +271,10 @@ def prepared(loopback):
 @pytest.mark.slow
 def test_prepare_gives_kepps_graph_and_adds_states_when_given(prepared):
     store, first, described = prepared
-    assert "[transitions] transitions: 755 pairs, 89 self-loops (written, " in first
+    # KEPP's graph counts the train videos that have windows (on the real release its 755 pairs,
+    # tests/pipeline/test_kepp_graph.py); the loopback's features have simulated lengths
+    assert "[transitions] transitions: 751 pairs, 88 self-loops (written, " in first
+    assert Store(store).manifest(DATASET)["transitions"]["params"]["videos"] == "kept"
     assert "[states" not in first
     staged = [line for line in described.splitlines() if line.startswith("[")]
     assert [line.split("] ")[0] for line in staged if "(written, " in line] == ["[states clip"]

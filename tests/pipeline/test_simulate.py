@@ -79,10 +79,25 @@ def test_same_seed_gives_byte_identical_files(tmp_path: Path) -> None:
     simulate(SimulateConfig(out=tmp_path / "b", seed=3, **TINY))
     simulate(SimulateConfig(out=tmp_path / "c", seed=4, **TINY))
     a, b, c = (_files(tmp_path / name) for name in "abc")
-    assert len(a) == 2 * 3 * 2 + 6 + 3 and a == b  # + SCHEMA's three descriptor files
+    # + SCHEMA's three descriptor files and its three CrossTask lists (schema/)
+    assert len(a) == 2 * 3 * 2 + 6 + 3 + 3 and a == b
     assert {"descriptors_sim.json", "state_prompt_features_sim.npy"} < set(a)
     assert a != c
     assert first.n_videos == 6 and sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "c"]
+
+
+def test_schemas_lists_leave_some_videos_out_as_plates_do(release: Path) -> None:
+    from pipeline.sources.peer_lists import plate_lists, schema_action_order
+
+    lists, _ = plate_lists(release / "crosstask_release")
+    videos = release.joinpath("crosstask_release", "videos.csv").read_text().splitlines()
+    stems = {f"{line.split(',')[0]}_{line.split(',')[1]}" for line in videos}
+    train, test = set(lists["train"]), set(lists["test"])
+    assert not train & test and train | test < stems  # 72 videos: 6 left out, 12 test
+    assert (len(stems - train - test), len(test)) == (6, 12)
+    index = json.loads(release.joinpath("state_indices_sim.json").read_text())["action_idx"]
+    order, _ = schema_action_order(release / "crosstask_release", list(index))
+    assert order == [i - 1 for i in index.values()]
 
 
 def test_layout_matches_the_crosstask_release(release: Path) -> None:
