@@ -1,31 +1,10 @@
 """The window rules of docs/design.md §3, pure and vectorised: numpy arrays in, named arrays out.
 
-Every function works on all steps (or all windows) of all videos at once; no store, no loops over
-videos. Steps arrive in file order grouped by video, as a CSR layout: video ``v`` owns step rows
-``offsets[v]:offsets[v+1]``. Step times arrive in feature frames: seconds for the released
-one-per-second features (the windows stage multiplies by each video's fps, 10 for FMB).
-
-The rules, in the order they apply:
-
-1. ``step_frames``: ``s = floor(start)``, ``e = ceil(end)``.
-2. ``drop_reasons``: a video gives no windows when it has no features, no steps, fewer than
-   ``M`` frames (**our decision**: an observation needs ``M`` distinct frames, so such a video is
-   dropped as ``too_few_frames``), or when it breaks its dataset's drop rule (``DROP_RULES``).
-3. ``clamp_steps``: ``e = min(e, n - 1)``; ``s`` is clamped the same way so every frame index
-   lies in ``[0, n)`` (this never changes an observation: ``s >= n - 1`` already takes the last
-   ``M`` frames).
-4. ``window_steps``: left-pad a list shorter than ``T`` by repeating its first step, then every
-   ``L[i:i+T]`` with stride 1: ``max(k - T + 1, 1)`` windows per video.
-5. ``start_frames`` / ``goal_frames``: the ``M`` frames of ``o_s`` and ``o_g`` for a setting.
-
-The ``schema`` setting follows SCHEMA's loaders instead (``dataset/crosstask_dataloader.py``,
-``coin_dataloader.py``, ``niv_dataloader.py``; ``make_schema_windows``): times become frames by
-numpy's round half to even (CrossTask, ``utils.parse_annotation``) or by truncation (its COIN and
-NIV loaders), both ends alike, with no clamp; a video without features, or with fewer than T
-steps, gives no windows (no padding); a single window is dropped when one of its steps ends at
-or past the last frame, not the whole video; o_s and o_g are the frames ``t-1 .. t+1`` around
-the first step's start and the last step's end, cut to the video (two frames at an edge), which
-the window arrays average (``schemas.layout.AVERAGED_SETTINGS``). No dataset drop rule applies.
+Every function works on all steps (or windows) of all videos at once. Steps arrive in file order
+grouped by video, as a CSR layout: video ``v`` owns step rows ``offsets[v]:offsets[v+1]``, with
+times in feature frames. ``make_schema_windows`` is SCHEMA's own curation, the ``schema``
+setting. Details: docs/data.md#windows-the-pdpp-and-kepp-settings,
+docs/planners/schema.md#its-curation.
 """
 
 from __future__ import annotations

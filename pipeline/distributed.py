@@ -1,17 +1,10 @@
 """Where pipeline tasks run: local threads, local processes, or a dask.distributed cluster.
 
-A stage hands ``Runner.map_unordered`` a module-level function and a list of small, picklable
-work items; results come back as each finishes, so the caller can record progress after every
-item (that is what makes ``kill -9`` resumable). Local threads and processes use
-``concurrent.futures`` (what dask's own local schedulers use underneath); ``distributed`` uses a
-``dask.distributed.Client``, on the cluster at ``address`` or on a ``LocalCluster`` it starts.
-Every work item must own whole output regions: the runner never splits or merges items.
-
-Faults: a task whose worker dies is retried, ``MAX_RETRIES`` times (dask.distributed does this
-itself, ``distributed.scheduler.allowed-failures``; for ``processes``, a killed pool child
-breaks the whole pool, so the runner starts a new pool and resubmits the tasks not yet done).
-Beyond that, or when the dask scheduler is lost, ``SchedulerError`` says in one line what
-failed and that a re-run resumes (stages record progress after every item).
+A stage hands ``Runner.map_unordered`` a module-level function and small, picklable work items,
+each owning whole output regions; results come back as each finishes, so the caller records
+progress after every item (what makes ``kill -9`` resumable). A task whose worker dies is retried
+``MAX_RETRIES`` times; beyond that ``SchedulerError`` is one line. Details:
+docs/reliability.md#resume, docs/data.md#features.
 """
 
 from __future__ import annotations

@@ -1,37 +1,10 @@
 """The writable store: atomic writes, manifest commits and the writer lock.
 
-``Store`` is a ``schemas.reader.StoreReader`` (paths, manifest, tables and arrays, read-only)
-that also writes; it is the only module in ``pipeline`` that knows paths.
-
-A stage commits in two steps: it writes its outputs (tables renamed into place from a staging
-name, arrays filled in regions), then records itself in the dataset's ``manifest.json``. The
-manifest entry is written last, so an interrupted stage leaves no entry and is simply redone.
-
-Each manifest entry carries a ``digest``: a hash of the stage's input file contents, its
-parameters, the code and schema versions, and the digests of the stages it reads. A stage whose
-recomputed digest equals the recorded one is up to date; when an upstream stage changes, its
-digest changes, and every stage below it is out of date without any bookkeeping.
-
-Writers take the dataset's writer lock (``Store.writing``): an OS-level ``filelock`` lock that
-dies with its process, held around a stage's checks, writes and manifest update, so two writers
-never interleave and a manifest read-modify-write never loses another's entry. Readers never
-take it: they trust only what the manifest commits, and the manifest is replaced whole. A
-second writer waits up to ``Store.wait`` seconds, then refuses with ``StoreLocked`` naming the
-holder (pid, host, stage, since when: a small JSON file beside the lock). What is guaranteed
-where:
-
-- a local directory: the lock file is ``<dataset>/.writer.lock``; it excludes writers of every
-  process on this machine and, on a network filesystem whose ``flock`` is honoured (NFSv4,
-  Lustre), of other machines too;
-- an fsspec remote (``s3://``, ``gs://``, ...): object stores have no lock, so the lock file is
-  local (a temp-dir file keyed by the URL and dataset). It guards writers **on one machine
-  only**; two machines writing one remote dataset at once are not excluded (their stage
-  outputs are still each whole, but one manifest entry can be lost): run writers of one
-  remote dataset from one machine. Reads are always safe;
-- ``memory://``: one process; the lock excludes its threads. The CLI refuses it.
-
-When the lock is first taken, temporaries a killed writer left (zarr's ``*.partial`` files,
-``tables/.staging-*``, ``manifest.json.tmp-*``) are removed: no other writer can own them.
+``Store`` is a ``schemas.reader.StoreReader`` that also writes; it is the only module in
+``pipeline`` that knows paths. A stage writes its outputs, then its manifest entry last (with a
+``digest`` of its inputs and of the stages it reads), under the dataset's writer lock
+(``Store.writing``). Details: docs/data.md#the-store,
+docs/reliability.md#one-writer-per-dataset-the-lock.
 """
 
 from __future__ import annotations

@@ -1,15 +1,8 @@
 """``validate_store``: check a whole store against ``schemas`` and report every problem found.
 
-Checks, per dataset: each table against its Arrow contract; dense task and action indices;
-references between tables in range (videos -> tasks, steps -> videos and actions, windows ->
-videos, tasks and actions); ``offsets`` monotone, aligned with the videos table and ending at
-``features``' length; ``videos.n_frames`` equal to the offset differences; every window array's
-rows equal to its table's; text embeddings one per action; arrays present but not committed in
-the manifest; tables, text and window arrays whose stage is not committed (an interrupted run),
-window arrays whose digest is not their committed stage's; window frame indices outside their
-video's ``n_frames``; manifest stages whose upstream digest is no longer the current one; and
-(unless ``quick``) every stored object whose checksum the manifest records (each feature shard,
-each materialised window array): a truncated or altered one is reported.
+Tables against their contracts and each other, arrays against their tables, the manifest's
+commits and upstream digests, and (unless ``quick``) every checksum the manifest records.
+Details: docs/data.md#validate-and-info.
 """
 
 from __future__ import annotations

@@ -1,16 +1,8 @@
 """What the bytes of an artifact must look like, judged before they are kept, placed or locked.
 
-A URL that moved often answers ``200`` with a web page (a login wall, a Google Drive
-interstitial, a "file not found" page), and a misconfigured server may compress on the fly or
-name the wrong type. Three checks run on every artifact, downloaded or ``--from``:
-
-- the reply's ``Content-Type`` may be generic (``application/octet-stream``, none at all), or
-  the artifact's own kind; HTML, or a type naming another format, is refused;
-- the ``Content-Encoding`` must be ``identity`` (which the request asks for), except ``gzip``
-  on a file that is itself gzip (Apache's ``AddEncoding`` on ``.tar.gz``): those bytes are
-  kept undecoded, since they are the file;
-- the first bytes must be the format's magic (zip, gzip/bz2/xz/tar, ``.npy``, JSON, a torch
-  checkpoint) and never an HTML page, whatever the headers said.
+Three checks on every artifact, downloaded or ``--from``: its ``Content-Type``, its
+``Content-Encoding`` and its first bytes (the format's magic, never an HTML page).
+Details: docs/reliability.md#fetching.
 """
 
 from __future__ import annotations

@@ -1,26 +1,9 @@
 """Resumable HTTP downloads into ``<file>.part``: retried, capped, paced, and checked as they come.
 
-Written by hand on ``requests`` because pooch (which the rest of ``pipeline.fetch`` uses for
-hashing) downloads a file whole: its ``HTTPDownloader`` opens the output with ``"w+b"`` and
-never sends a ``Range`` header, so a 10 GB archive cut off at 90 % starts again from zero.
-
-Here a download appends to ``<file>.part``: when one exists, the request asks for
-``Range: bytes=<size>-``. A ``206`` reply is written at the offset its ``Content-Range`` names
-(a server may legally start earlier than asked; appending blindly would duplicate bytes); a
-``200`` reply (the server ignores ranges) starts the file again; ``416`` with the same total
-means the part is already complete. The part becomes ``<file>`` only when its length equals the
-announced total. Transient failures (timeouts, dropped connections, 5xx, a try slower than the
-minimum rate) are retried with exponential backoff; 4xx answers and content that is not the
-artifact move on to the next URL at once. When every URL fails the error is one line listing
-each URL and why.
-
-The server is not trusted to behave. The request asks for ``Accept-Encoding: identity`` and the
-body is read as sent, never decoded (so a gzip bomb stays 100 KB); the headers and the first
-bytes are judged by ``pipeline.fetch.content`` before anything is written; no file grows past
-``Expected.max_bytes`` (the size the lock or the registry records, else ``max_bytes``); and the
-whole download has a deadline and each try a minimum rate, next to the per-read timeout (reads
-return as bytes arrive, so a 1 byte/s drip is measured, not waited on). A deadline or a slow try
-keeps the ``.part`` for a resume; refused content deletes it.
+Written on ``requests`` because pooch's ``HTTPDownloader`` downloads a file whole (no ``Range``
+header). The server is not trusted: the body is never decoded, no file grows past
+``Expected.max_bytes``, and a download has a deadline and each try a minimum rate.
+Details: docs/reliability.md#fetching.
 """
 
 from __future__ import annotations

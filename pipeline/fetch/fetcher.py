@@ -1,23 +1,9 @@
 """``clad-data fetch``: a dataset's artifacts, downloaded or taken from disk, verified, unpacked.
 
-Layout under the download directory ``to`` (``--to``, or ``prepare --raw-dir``)::
-
-    to/clad-sources.lock        size + sha256 of every artifact seen (unless --lock elsewhere)
-    to/downloads/<file>[.part]  downloads (archives are kept: they are what the lock vouches for)
-    to/<dataset>/               the extracted archives and plain files, side by side
-    to/.clad-fetch/             the tool's own: the dataset's writer lock, what each artifact
-                                was unpacked from and placed (``pipeline.fetch.place``), staging
-
-A fetch holds the dataset's writer lock (another fetch or ``prepare`` of it waits ``wait``
-seconds, then refuses naming the holder). Per artifact, in order: (1) if the tool's record says
-it was unpacked from the bytes the lock (or registry) records and its files are there, it is
-done, without touching the network; (2) a file of that name in a ``--from`` path is used where
-it lies, else it is downloaded from each ``--mirror`` (``<mirror>/<file>``) and then each
-registry URL, capped at the size the registry or lock records (``pipeline.fetch.download``);
-(3) its first bytes must be the artifact's format (``pipeline.fetch.content``), its size and
-sha256 the registry's, else the lock's, else they are recorded in the lock as the reference for
-later; (4) it is unpacked into its own staging folder and moved into place only whole, never
-over another artifact's files.
+Under ``to``: ``clad-sources.lock``, ``downloads/``, ``<dataset>/`` and the tool's own
+``.clad-fetch/``. A fetch holds the dataset's writer lock. Per artifact: done already, else taken
+from ``--from``, a mirror or a registry URL; checked against the registry or the lock; unpacked
+into staging and moved into place whole. Details: docs/data.md#real-datasets-fetch-and-prepare.
 """
 
 from __future__ import annotations

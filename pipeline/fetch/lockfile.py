@@ -1,15 +1,8 @@
 """``clad-sources.lock``: the size and sha256 of every artifact, like a package lock.
 
-The registry cannot ship checksums nobody has measured, so the first successful download (or
-``--from`` file) of an artifact writes its size and sha256 here, and every later download, on
-this machine or any other that uses the same lock, must match them. The lock lives next to the
-download directory by default (``<to>/clad-sources.lock``); ``--lock PATH`` points at another
-one, e.g. a copy committed beside an experiment so collaborators verify the same bytes.
-
-The format is JSON with sorted keys and no timestamps, so a committed lock only changes when an
-artifact is seen for the first time. Fetches of different datasets may share one lock: a
-record re-reads it under a short ``filelock`` (``.<name>.flock`` beside it) and adds its entry
-to what is there, so two first sightings at once both stay.
+The first successful download (or ``--from`` file) of an artifact records it; every later one, on
+any machine that uses the same lock, must match. Sorted JSON without timestamps; a record re-reads
+the lock under a short ``filelock``. Details: docs/data.md#real-datasets-fetch-and-prepare.
 """
 
 from __future__ import annotations

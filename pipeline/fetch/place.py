@@ -1,19 +1,9 @@
 """The fetcher's own files for one dataset, and moving an unpacked artifact into place.
 
-Everything the tool keeps about a dataset lives in ``<to>/.clad-fetch/``, beside the dataset's
-folder and never inside it, so nothing an archive holds can write there::
-
-    <to>/.clad-fetch/<dataset>.lock       the dataset's writer lock (pipeline.lock.WriterLock)
-    <to>/.clad-fetch/<dataset>.lock.json  who holds it
-    <to>/.clad-fetch/<dataset>.json       per artifact: the sha256 it was unpacked from, its files
-    <to>/.clad-fetch/staging/<dataset>/<artifact>/  one artifact being unpacked
-
-An artifact is done when its record names the sha256 the lock (or registry) vouches for and
-every file it recorded is still there. It is unpacked into its own staging folder, then
-``place`` checks the whole staged tree against the dataset folder before moving anything: no
-file may land on another artifact's file or folder, or on a folder, a link or a file in the
-way; only then do the staged entries move in (a whole folder in one rename where the dataset
-has none of that name yet).
+They live in ``<to>/.clad-fetch/``, beside the dataset's folder and never inside it, so nothing
+an archive holds can write there. ``place`` checks the whole staged tree before moving anything:
+no file lands on another artifact's files or on anything in the way. Details:
+docs/data.md#real-datasets-fetch-and-prepare, docs/reliability.md#fetching.
 """
 
 from __future__ import annotations

@@ -1,17 +1,9 @@
 """The source registry: where each dataset's archives live, and what they hold.
 
-The registry ships as package data (``data/remote_sources.json``); ``--registry FILE`` reads
-one of the same format instead (an institution's mirror, a test server). Per dataset it gives
-the artifacts (each with its URLs in the order tried, known copies that need a person, where
-each URL was verified, and its size and sha256 once known) and how to find the two inputs of
-the pipeline in the extracted tree: ``raw_marker`` (a file whose directory is the ingest
-``--raw``) and ``features_dir`` (the folder of per-video feature files).
-
-An entry may also stand for a group of plain files that share a ``base_url`` (the files of a
-peer's repository at a pinned commit): ``"files": {path: [size, sha256]}`` instead of ``file``
-and ``urls``. It becomes one ``file`` artifact per path, named ``<name>.<file name>``, fetched
-from ``base_url + path`` and placed under its file name (folders in the path are the remote
-layout, not a local one).
+It ships as ``data/remote_sources.json`` (``--registry FILE`` reads another of that format): per
+dataset its artifacts (URLs, manual copies, provenance, size and sha256 once known) and where
+ingest's ``--raw`` and the feature files lie in the unpacked tree.
+Details: docs/data.md#real-datasets-fetch-and-prepare.
 """
 
 from __future__ import annotations

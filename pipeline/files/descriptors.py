@@ -1,20 +1,9 @@
 """SCHEMA's released state-description files, read and checked (nothing in them runs).
 
-Three files, in the layouts of SCHEMA's ``data/`` folder (``docs/planners/schema.md``):
-
-- the descriptors JSON (``descriptors_coin.json``, ...): task name -> step name ->
-  ``{"description": str, "before": [3 str], "after": [3 str]}``, written by a language model;
-- the embedded descriptions (``state_description_features/<ds>_state_prompt_features.npy``):
-  float ``[R, 6, D]``, rows 0-2 the 3 "before" descriptions and rows 3-5 the 3 "after" (each
-  prefixed "before " / "after " when embedded), read as a plain array: pickles are refused;
-- a row index (CrossTask's ``crosstask_idices.json``): ``{"action_idx": {"<Task name>_<step
-  name>": 1-based row}}``, needed where the rows follow another vocabulary than the store's
-  (CrossTask's 133 task-steps against the merged 105 actions).
-
-Task and step names are compared through ``match_key`` (lower case, letters and digits only):
-COIN's JSON spells the class ``AssembleDesktopPC`` as "Assemble Desktop P C". Task names
-contain no "_", so an index key splits at its first one. Every failure is one ``InputError``
-naming the file and the key.
+The descriptors JSON, the embedded descriptions (a plain float array [R, 6, D]; pickles are
+refused) and a row index such as CrossTask's ``crosstask_idices.json``. Names are compared
+through ``match_key``; every failure is one ``InputError`` naming the file and the key. Details:
+docs/planners/schema.md#what-it-reads, docs/data.md#state-descriptions-for-schema.
 """
 
 from __future__ import annotations

@@ -1,21 +1,9 @@
 """Write per-video feature files in the byte format of the released S3D archives.
 
-The peers read a feature file with ``np.load(path, allow_pickle=True)["frames_features"]``
-(PDPP ``dataloader/data_load.py``, SCHEMA ``dataset/crosstask_dataloader.py``, KEPP, P3IV). That
-indexing works on what ``np.load`` returns for a raw pickle of a dict (no ``.npy`` header: numpy
-hands the file to ``pickle.load``), not on a ``.npy`` holding a 0-d object array, which is what
-``np.save(path, dict)`` writes. So a released file is a plain pickle of
-``{"frames_features": float32 [n_seconds, D], ...}`` under a ``.npy`` name, and that is what this
-module writes:
-
-- pickle protocol 3 (Python 3's default before 3.8, readable by every Python 3), so the array
-  data is one ``BINBYTES`` run and equal inputs give equal bytes;
-- numpy's array reconstructor spelled ``numpy.core.multiarray._reconstruct``, as numpy 1 (the
-  peers' environments) pickles it. numpy 2 would write ``numpy._core``, which numpy 1 cannot
-  import; numpy 2 still resolves the ``numpy.core`` spelling.
-
-``features import`` reads these files (and the object ``.npy`` of older simulations) through
-``pipeline.files.safe_load``, never by unpickling freely.
+A released file is a plain pickle of ``{"frames_features": float32 [n_seconds, D], ...}`` under a
+``.npy`` name, which the peers' ``np.load(path, allow_pickle=True)["frames_features"]`` reads;
+written at protocol 3 with numpy 1's ``numpy.core`` spelling, so equal inputs give equal bytes.
+Details: docs/data.md#the-simulated-default-dataset.
 """
 
 from __future__ import annotations

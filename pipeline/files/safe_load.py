@@ -1,22 +1,9 @@
 """Load the array files a user hands us without running code from them.
 
-Released S3D features (PDPP, P3IV, ActionDiffusion), FMB episodes and the S3D word dictionary
-are pickles saved under a ``.npy`` name: ``np.load(path, allow_pickle=True)`` would execute
-whatever the pickle asks for. Here a pickle is read by ``safe_pickle.RestrictedUnpickler`` (an
-exact allow-list of numpy's array reconstruction, dtypes, scalars and plain containers); any
-other global is refused with an ``InputError`` naming the file and the global. Plain arrays are
-read by this module, which checks each ``.npy`` header's shape x itemsize against the bytes the
-file holds before allocating. Three formats are accepted:
-
-- a pickle (raw, or an object ``.npy``, whose 0-d array is unwrapped), for feature files a dict
-  with ``frames_features`` [n, D] and, for NIV, ``num_steps``, ``steps_ids``, ``steps_starts``,
-  ``steps_ends``;
-- a plain ``.npy`` array (read without pickle), for feature files float [n, D];
-- an ``.npz`` of plain arrays (an object array inside one is refused), for feature files with
-  ``frames_features`` (or a single array) plus the optional step arrays.
-
-Every failure (truncated, absurd header, garbage, refused content) is one ``InputError`` naming
-the file and the field or ``.npz`` member.
+A pickle (raw, or an object ``.npy``) is read by ``safe_pickle.RestrictedUnpickler``; plain
+``.npy`` arrays and ``.npz`` archives of plain arrays are read here, each ``.npy`` header checked
+against the bytes the file holds before allocating. Every failure is one ``InputError`` naming
+the file and the field. Details: docs/reliability.md#hostile-files.
 """
 
 from __future__ import annotations

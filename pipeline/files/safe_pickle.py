@@ -1,20 +1,9 @@
 """A pickle reader that builds numpy arrays and plain containers, and nothing else.
 
-A pickle is a program: its ``GLOBAL``/``STACK_GLOBAL`` opcodes name any importable object and
-``REDUCE`` calls it. ``RestrictedUnpickler`` resolves a global only from ``ALLOWED``, an exact
-table of ``(module, name)`` pairs: what ``np.save(..., allow_pickle=True)`` of a dict of arrays
-really references (numpy's array reconstruction, dtypes and scalars, under numpy 1's
-``numpy.core`` and numpy 2's ``numpy._core`` spellings) and the containers pickle spells as
-calls (``set``, ``frozenset``, ``bytearray``, ``complex``, ``OrderedDict``; ``_codecs.encode``
-for protocol-2 bytes). No module is imported and no attribute path is followed: a dotted name
-such as ``core.multiarray.__builtins__.eval`` is refused, as is any other pair.
-
-It is the pure-Python unpickler with the opcodes that build other objects removed (``INST``,
-``OBJ``, ``NEWOBJ``, ``NEWOBJ_EX``, persistent ids, the extension registry) and ``BUILD``
-allowed on numpy arrays, dtypes and scalars only, after checking that an array's state holds
-exactly the data its shape claims (no allocation from a shape header). The loaded object is
-then walked: every node must be one of the plain types, and the walk is bounded by the
-pickle's size, so shared-reference bombs are refused too.
+``RestrictedUnpickler`` resolves a global only from ``ALLOWED``, an exact table of
+``(module, name)`` pairs, imports nothing and lacks the opcodes that build other objects; the
+loaded object is then walked, bounded by the pickle's size. Details:
+docs/reliability.md#hostile-files.
 """
 
 from __future__ import annotations

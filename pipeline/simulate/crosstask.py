@@ -1,24 +1,9 @@
 """A simulated CrossTask-like release: the default dataset of the demo and of tests.
 
-How the world is made (grammars, vocabulary, features, texts) is ``pipeline.simulate.world``;
-this module holds the settings, seeds the world and writes the files.
-
-Everything comes from one ``numpy`` ``SeedSequence``: the world from its first child, each video
-from its own child, and files are written in sorted order without timestamps, so the same seed
-gives byte-identical files.
-
-Files under ``out``, in the layouts of the real downloads: ``crosstask_release/`` (
-``tasks_primary.txt``, ``videos.csv``, ``videos_val.csv``, ``annotations/<task>_<vid>.csv``),
-``processed_data/<task>_<vid>.npy`` (a pickled ``{"frames_features": float32 [n_seconds, D]}``
-in the byte format of the released archives, ``pipeline.files.released``, so the peers' own
-loaders read it), ``act_lang_emb.npz`` (``ids`` = action index + 1, ``emb`` float32
-[A, D]), ``split.txt`` (a stratified train/test split for ``ingest --split FILE``),
-``simulation.json`` (the config, the version, the grammars and statistics), and SCHEMA's state
-descriptions in its released layouts for ``clad-data states``: ``descriptors_sim.json`` (task ->
-step -> description, 3 "before", 3 "after"), ``state_prompt_features_sim.npy`` (float16 [S, 6, D],
-one row per task-step) and ``state_indices_sim.json`` (``action_idx``: "<Task>_<step>" -> 1-based
-row, as ``crosstask_idices.json``). They come from a seventh child of the ``SeedSequence``, so
-the other files are those a release without them had.
+This module holds the settings, seeds the world (``pipeline.simulate.world``) and writes its
+files in the layouts of the real downloads. One ``numpy`` ``SeedSequence`` drives everything and
+files are written in sorted order without timestamps, so the same seed gives byte-identical
+files. Details: docs/data.md#the-simulated-default-dataset.
 """
 
 from __future__ import annotations

@@ -1,21 +1,8 @@
-"""FMB-format episodes for tests and the demo (the real Functional Manipulation Benchmark cannot
-be downloaded here).
+"""FMB-format episodes for tests and the demo (the real benchmark cannot be downloaded here).
 
-Each episode is one ``.npy`` file holding a pickled dict with the keys of the raw release
-(``fixtures/fmb/fmb_metadata.json``): ``obs/<camera>`` uint8 [T, H, W, 3] for the cameras
-asked for, ``obs/<camera>_depth`` uint16 [T, H, W] (millimetres), the proprioception
-``obs/q``, ``obs/dq`` [T, 7], ``obs/tcp_pose`` [T, 7], ``obs/tcp_vel`` [T, 6],
-``obs/tcp_force``, ``obs/tcp_torque`` [T, 3], ``obs/gripper_pose`` [T, 1], ``actions`` [T, 7],
-``primitive`` str [T] (10 Hz) and ``object_info`` ``{shape, color, length, size}`` (ids as in
-the release's tables). Files go to ``<out>/<episode type>/<episode id>.npy``; the episode type
-is the task the reader assigns.
-
-Frames are small (``image_size``, 64 by default; the release's are 256) and drawn, not
-photographed: a table whose colour and texture are fixed per episode, a fixture, a board, the
-object (shape and colour from ``object_info``) and the gripper, all moved by the primitive in
-progress. So frames of one episode look alike, the state changes visibly with each primitive,
-and the side and wrist cameras see the same scene from different places. Everything comes from
-one ``numpy`` seed: the same seed gives byte-identical files.
+One pickled dict per episode with the raw release's keys, in
+``<out>/<episode type>/<episode id>.npy``; frames are small and drawn, not photographed. The same
+seed gives byte-identical files. Details: docs/data.md#fmb-robot-episodes.
 """
 
 from __future__ import annotations

@@ -1,24 +1,8 @@
 """The simulated world: task grammars, the merged action vocabulary, features and texts.
 
-The world has structure, so that planning is learnable and language helps:
-
-- each task has an ordered *grammar* of steps; some steps are optional (left out of a video with
-  ``p_skip``), adjacent steps sometimes trade places (``p_swap``) and a step is sometimes done
-  again right after itself (``p_repeat``). A few step names are shared by two tasks, so the merged
-  action vocabulary is smaller than the number of (task, step) pairs, as in CrossTask;
-- steps take time (a typical duration per task-step, varied per video) with pauses between them;
-- the feature of second ``i`` (centre ``i + 0.5``) mixes the *appearance* of the step in
-  progress, the cumulative *state* of the distinct actions completed so far, the task's *scene*,
-  a *video* nuisance, and per-second noise (every vector has norm about 1 before its weight);
-- the action text embeddings are the step appearances plus noise: video and text share one space,
-  as S3D's joint video-text space does;
-- SCHEMA's state descriptions ("before"/"after" texts of each task-step, and their embeddings)
-  say and embed the cumulative state before and after the step in grammar order, with noise.
-
-The action order is CrossTask's merged-vocabulary rule (that of ``actions_one_hot.json``): step
-names in order of first appearance, tasks in ``tasks_primary.txt`` order, steps in list order.
-Every function draws from the generator it is given; ``pipeline.simulate.crosstask`` seeds them and writes
-the files.
+The world has structure, so that planning is learnable and language helps. Every function draws
+from the generator it is given; ``pipeline.simulate.crosstask`` seeds them and writes the files.
+Details: docs/data.md#the-simulated-default-dataset.
 """
 
 from __future__ import annotations

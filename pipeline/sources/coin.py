@@ -1,23 +1,8 @@
 """COIN reader: the official ``COIN.json`` or PDPP's list-of-records split files.
 
-``--raw`` is a directory holding ``COIN.json`` (``{"database": {vid: record}}``) and/or
-``pdpp_split/coin_{train_70,test_30}.json`` (lists of one-key objects ``{vid: record}``; the
-two files may also sit directly in ``--raw``), or one such json file. A record has
-``recipe_type`` (task index), ``class`` (task name), ``duration`` and ``subset``, and
-``annotation: [{id, segment: [start, end], label}]`` kept in file order; action index =
-``int(id) - 1``, description = ``label``.
-
-Splits: ``pdpp`` reads the videos from the two PDPP files (they are then the raw input and
-``COIN.json`` is not read); ``schema`` likewise from SCHEMA's ``coin_{train,valid}.json`` (the
-same record lists; found in ``--raw`` or its parent, ``peer_lists``); ``official`` (alias ``subset``) uses each record's ``subset``
-(``training`` / ``testing``); ``random[:FRAC[:SEED]]`` and split files as for every reader.
-Splits other than ``pdpp`` and ``schema`` read ``COIN.json`` when present, else the PDPP files.
-
-Task and action indices stay COIN's own (0..C-1 and 0..A-1 with C, A one past the largest
-index seen). Indices no video uses (the PDPP files lack tasks 46 and 77 and their ten steps)
-get a row with an empty name/description, and a note lists them, so one-hot sizes match peers.
-An index outside COIN's taxonomy (``recipe_type`` beyond 0..179, a step ``id`` beyond 1..778)
-is an error naming the file, the video and the key: one stray id must not make 99,999 actions.
+Splits ``pdpp`` and ``schema`` read their own lists; the others read ``COIN.json`` when present.
+Task and action indices stay COIN's own: an unused one keeps a row with an empty name, and one
+outside COIN's taxonomy is an error. Details: docs/data.md#what-each-reader-takes.
 """
 
 from __future__ import annotations

@@ -1,28 +1,8 @@
 """CrossTask reader: the official ``crosstask_release`` layout.
 
-``--raw`` is the release directory:
-
-- ``tasks_primary.txt``: per task, separated by blank lines: id, name, URL, number of steps,
-  comma-separated step names. Task index = order in this file.
-- ``annotations/<task>_<vid>.csv``: rows ``step,start,end`` (1-based step number into the task's
-  list, seconds). Rows are kept exactly in file order (they may overlap and repeat).
-- ``videos_val.csv`` (``task,vid,url``): the test videos of ``--split official``.
-
-Vocabulary (option ``vocabulary``): ``merged`` (default) merges the 133 (task, step) pairs by
-step name in order of first appearance, giving the 105 actions PDPP/ActionDiffusion/KEPP use
-(equal to PDPP's ``actions_one_hot.json``); ``per-task`` keeps one action per (task, step);
-``schema`` is ``per-task`` numbered in SCHEMA's order (its ``crosstask_idices.json``, beside
-``--raw``: ``peer_lists``), so ids match its labels, transition matrix and descriptions.
-
-Splits: ``pdpp`` (PDPP's 70/30 lists, shipped in ``data/crosstask_pdpp_*_list.json``; every
-listed video must be annotated with exactly the listed number of rows), ``plate`` (PlaTe's
-lists, which SCHEMA uses: ``cross_task_data_{False,True}.json`` beside ``--raw``; 2,200 train,
-340 test, and the 210 annotated videos in neither kept as ``val``), ``official``,
-``random[:FRAC[:SEED]]`` or a split file (see ``_parse.split_file``).
-
-**Our decision** on the annotated videos in neither PDPP list (the release has two,
-``105222_rzxVluau83Q`` and ``91515_BanqwWgLqt8``): they are kept, with split ``val``, and a note
-says so. Train and test stay exactly PDPP's 1943 / 805, and no annotated video is lost.
+Vocabularies ``merged`` (the PDPP family's 105 actions, the default), ``per-task`` (133) and
+``schema``; splits ``pdpp``, ``plate``, ``official``, ``random`` or a file. Rows are kept in file
+order. Details: docs/data.md#what-each-reader-takes, docs/design.md §2.
 """
 
 from __future__ import annotations

@@ -1,27 +1,8 @@
 """FMB reader: raw Functional Manipulation Benchmark episodes, one ``.npy`` dict per episode.
 
-``--raw`` is a directory of episodes, found recursively; each is a pickled dict (read with the
-restricted unpickler of ``features.safe_load``: arrays, strings and dicts only) whose keys are
-those of ``data/fmb_metadata.json`` (a copy of ``fixtures/fmb/fmb_metadata.json``): camera
-streams ``obs/<camera>`` [T, H, W, 3], proprioception, ``primitive`` (one string per timestep,
-10 Hz) and ``object_info``.
-
-- **task** = the episode type: the episode's folder relative to ``--raw``
-  (``single_object_manipulation/insert_only``, ``multi_object_manipulation/board_1``, ...; the
-  name of ``--raw`` itself for episodes at its top level).
-- **steps** = the run-length encoding of ``primitive``: a run covering timesteps ``a..b`` is one
-  step with ``start_s = a / 10`` and ``end_s = b / 10``, so the windows stage (seconds x fps,
-  fps 10) finds its first frame ``a`` and last frame ``b``.
-- **actions**, option ``actions``: ``primitive`` (default; the 7 primitives, the paper's
-  vocabulary, in the order of ``all_primitive_strings_seen_by_builder``) or ``primitive_object``
-  (one action per primitive and object). A description is the primitive's language template with
-  the object filled in where it is known: always for ``primitive_object``; for ``primitive`` when
-  every episode using that primitive handles the same object, else "the object".
-- **split** ``pdpp`` (the default; for FMB the paper's protocol) = ``random:0.7:0``: 70/30 per
-  episode type, seeded; any ``random[:FRAC[:SEED]]`` or split file works too.
-
-``video_id`` = the episode path relative to ``--raw`` without ``.npy``, ``/`` spelled ``__``; it
-is also the ``feature_stem`` (features are computed by ``features encode``, never released).
+The task is the episode's folder, the steps the run-length encoding of its ``primitive`` stream
+(10 Hz), the actions its primitives (or primitive and object).
+Details: docs/data.md#fmb-robot-episodes.
 """
 
 from __future__ import annotations

@@ -1,21 +1,8 @@
-"""NIV reader: one csv per video plus the task step list.
+"""NIV reader: one csv per video plus the task step list (``niv_task.json``).
 
-``--raw`` holds ``niv_task.json`` (task name -> ordered step names, 48 in all; upstream
-spellings such as "grind coffe" are kept) and ``csvs/<task>_<NNNN>.csv`` (or the same csvs
-directly beside ``niv_task.json``, where ``clad-data fetch niv`` puts them) with rows
-``STEP NAME,start,end``. The rows are *not* time-sorted; they are kept in file order. Step
-names match the task's list case-insensitively.
-
-Tasks are the file prefixes ``TASK_PREFIXES`` in that order (task index 0..4), paired in order
-with the keys of ``niv_task.json``. Action index = position in the concatenated step lists.
-
-Split ``pdpp``: PDPP's ``pdpp_split/{train70,test30}.json`` (video names inside the feature
-paths) from ``--raw`` when present, else the copy shipped in ``data/niv_pdpp_*.json`` (the same
-lists with the feature paths cut to ``processed_data/<name>.npy``). Annotated videos in neither
-list (the release has six) are kept with split ``val``, and a note lists them. Split
-``schema``: SCHEMA's ``niv_{train,valid}.json`` (train / test, by video name; 103 / 45), read
-from ``--raw`` or its parent (``peer_lists``); the annotations are the same csvs (SCHEMA's
-repository holds them: ``dataset/niv/``).
+The csv rows are not time-sorted and are kept in file order; step names match the task's list
+case-insensitively. Splits ``pdpp`` and ``schema`` read the peers' lists.
+Details: docs/data.md#what-each-reader-takes, docs/design.md §2.
 """
 
 from __future__ import annotations

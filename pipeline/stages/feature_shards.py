@@ -1,18 +1,9 @@
 """One shard of the ``features`` array, encoded here: the bytes zarr-python writes, faster.
 
-Why not ``array[start:stop] = rows``: zarr-python 3.1 encodes a shard of uncompressed chunks by
-copying each inner chunk into a fresh fill-valued buffer, comparing it with the fill value and
-concatenating the chunks; on the 1.7 GB CrossTask-size corpus that took 2 CPU-s plus 2-4 s of
-kernel time (fresh pages), more than half of ``features import`` (benchmarks/store_read.py). An
-uncompressed shard is its rows' own bytes followed by an index, so the import fills one buffer
-per shard, hashes it in memory (the shard checksum ``validate`` verifies) and writes it whole.
-
-The format is the zarr v3 sharding codec with zarr-python's defaults, and the bytes are exactly
-what zarr-python writes for the same rows (tests/pipeline/test_features_import_speed.py compares them):
-the inner chunks' little-endian bytes in zarr-python's Morton order (row order for this
-``(n, 1)`` chunk grid), a chunk whose bits are all zero (the fill value 0.0; -0.0 is not) left
-out, then the index, ``uint64 [n_chunks, 1, 2]`` (offset, length; 2**64-1 for no chunk), and its
-crc32c. ``ShardFormat.of`` refuses an array whose metadata says anything else.
+An uncompressed shard is its rows' bytes followed by an index, so the import fills one buffer per
+shard, hashes it in memory and writes it whole, without zarr-python's per-chunk copies.
+``ShardFormat.of`` refuses an array whose metadata says anything else.
+Details: docs/data.md#features, docs/benchmarks.md#import-speed.
 """
 
 from __future__ import annotations

@@ -1,20 +1,8 @@
 """``features encode``: compute per-video features from pixels, then store them as an import.
 
-Media are matched to the videos table, per row, in this order:
-
-1. ``<from>/<feature_stem>.<ext>`` a video file (mp4, webm, mkv, ...): one feature per second,
-   from a 16-frame clip (video encoders: ``s3d``) or the frame mid-second (image encoders);
-2. ``<from>/<feature_stem>/`` a folder of images: one feature per image, in name order;
-3. ``<from>/<feature_stem>.npy`` or ``<from>/<source>`` an FMB episode dict: one feature per
-   timestep of ``obs/<camera>``.
-
-The run: hash every matched file (the stage's inputs); if the manifest's ``features`` entry
-has this digest, stop. Else encode each video, batched, on the scheduler (one encoder per
-worker process; threads share one), into ``<work dir>/<feature_stem>.npy``, written
-atomically, so an interrupted run re-encodes only what is missing. Then ``import_features``
-writes those files exactly as released features are written (sharded array, offsets,
-``videos.n_frames``, resumable), and the ``features`` entry is recommitted with what made the
-features: the encoder, its weights' hash, the media hashes. The work dir is removed last.
+The media of a video: a video file, a folder of images or an FMB episode. Each video is encoded
+into ``<work dir>/<feature_stem>.npy`` (an interrupted run encodes only what is missing), then
+``import_features`` writes them as it writes released features. Details: docs/data.md#features.
 """
 
 from __future__ import annotations

@@ -1,31 +1,9 @@
 """``features import``: released per-video feature files -> one concatenated Zarr array.
 
-Layout (``schemas.layout``): ``features`` float32 [total_frames, D] holds every video's frames in
-the order of the videos table and ``offsets`` int64 [V + 1] says where each video's rows are
-(an empty range: no file). ``features`` is sharded: ``shard_frames`` rows per shard object,
-``chunk_frames`` rows per inner chunk, so a window read touches a few small byte ranges.
-
-The run, in order:
-
-0. match: every video needs a file ``<stem>.npy`` or ``.npz`` (a missing one is an error unless
-   ``allow_missing``; the missing are listed and counted in the report).
-1. scan: hash every matched file (sha256 of the whole file; ~1.3 s per 1.7 GB per core); if the
-   manifest's ``features`` entry has the same digest, stop (a no-op re-run). Else load every
-   file once to check shape, dtype, dim and finiteness and to learn its length; nothing is
-   written before every file has passed. With no entry to compare with (a first import) or
-   ``force``, one pass does both, reading each file once more instead of twice.
-2. plan: offsets from the lengths; one work unit per shard, listing the file slices that land
-   in it. A unit is written by exactly one task, so no two writers ever share a shard.
-3. write: units run on the scheduler, each filling its shard's bytes in one buffer and writing
-   them whole (``feature_shards``: zarr-python's bytes, without its per-chunk copies); after
-   each, the driver records it in the ``features`` array's ``clad.import`` attribute (the
-   progress marker), with the sha256 of the shard it wrote. A re-run after ``kill -9`` finds
-   the marker with the same plan digest and writes only the missing units.
-4. commit: ``offsets``, then the videos table (``n_frames``) and, for files that carry steps
-   (NIV), the steps table; the manifest entry last, with every shard's checksum (``validate``
-   verifies them). Readers trust only committed stages.
-
-The whole run holds the dataset's writer lock (``Store.writing``).
+The run: match, scan (hash, and check every file before anything is written), plan (one unit per
+shard, so no two writers share one), write (each unit recorded in the array's ``clad.import``
+attribute, so a re-run after ``kill -9`` writes only what is missing), commit (the manifest entry
+last), all under the dataset's writer lock. Details: docs/data.md#features.
 """
 
 from __future__ import annotations

@@ -1,15 +1,8 @@
 """Ingest: parse a dataset's raw annotations with its reader and commit the four base tables.
 
-Order of work, so that bad input leaves the store untouched and a crash never leaves a store
-that claims a mix of old and new: (1) the reader parses everything in memory (any
-``InputError`` stops here, before the store is opened for writing); (2) the tables are checked
-against the contract and each other; (3) if the manifest already holds an ``ingest`` entry with
-the same digest (content hash of every input file, the config, code and schema versions), stop:
-up to date; (4) otherwise the ``ingest`` entry is removed, the tables are written (staged, then
-renamed into place) and the entry is committed last. A run interrupted in (4) leaves no entry,
-so the next run redoes it, and every later stage reads as out of date. Steps (3) and (4) hold
-the dataset's writer lock (``Store.writing``), which also refuses a store that is a file or
-read-only before anything is written.
+Everything is parsed and checked in memory before the store is opened for writing; then, unless
+up to date, the old ``ingest`` entry is removed, the tables are staged and renamed into place,
+and the entry is committed last. Details: docs/reliability.md#atomic-stages.
 """
 
 from __future__ import annotations

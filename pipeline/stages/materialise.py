@@ -1,16 +1,9 @@
 """The ``materialise:<setting>_T<N>`` stage: the window tensors training reads.
 
-For a windows table it writes, under ``windows/<setting>_T<N>/`` (``schemas.layout``):
-``obs`` [W, 2, M*D] (o_s, o_g: M feature frames concatenated; for an averaged setting, schema,
-the float32 mean of each observation's listed frames, as ``np.mean`` gives it, and M = 1),
-``text`` [W, 2, Dt] (N_s, N_g:
-the embeddings of the first and last actions), ``actions`` [W, T], ``task`` [W], ``split`` [W],
-and the per-dimension min / max of obs and text over the train split (the VAE's [0, 1]
-scaling, docs/design.md §4). Row w of each array is row w of the windows table.
-
-Arrays are uncompressed (docs/design.md §8: compression saved little and slowed random reads)
-and chunked by ``CHUNK_WINDOWS`` windows, which serves whole-chunk sequential epochs and
-random batches alike. Features are gathered in blocks of whole chunks, one read per block.
+Under ``windows/<setting>_T<N>/`` (``schemas.layout``): ``obs``, ``text``, ``actions``, ``task``,
+``split`` and the train split's min / max (docs/design.md §4), row w of each being the table's
+row w; uncompressed (docs/design.md §8), ``CHUNK_WINDOWS`` windows a chunk.
+Details: docs/data.md#the-store.
 """
 
 from __future__ import annotations

@@ -1,28 +1,9 @@
 """The ``states:<name>`` stage: SCHEMA's state descriptions, embedded, as ``states/<name>``.
 
-SCHEMA plans with 3 "before" and 3 "after" descriptions of every action, written by a language
-model and embedded by a text encoder (``pipeline.files.descriptors`` reads its files,
-``pipeline.encoders.text.states`` embeds them). This stage puts them in the store's vocabulary:
-
-- ``states/<name>``: float32 [A, 6, Dd], row a = action index a of the ``actions`` table; rows
-  0-2 of an entry embed its "before" descriptions, rows 3-5 its "after";
-- the table ``state_descriptions_<name>``: the texts, one row per (action, task-step, kind,
-  position), kinds "description" (position 0), "before" and "after" (0..2).
-
-The store's actions are matched to the file's "<Task name>_<step name>" entries through the
-``tasks`` table's ``name`` and the ``actions`` table's ``description``: an action is the
-task-steps (one per task in its ``task_index``) that share its description. Where several
-task-steps merged into one action (CrossTask's 133 into 105), its entry is the mean of theirs
-and the table keeps each one's texts (``--vocabulary merged``); ``per-task`` asserts that every
-action is one task-step, so rows are stored unchanged. Embeddings come from the released
-features (``import``: rows in the store's action order, or ordered by an index file such as
-CrossTask's) or from MiniLM over the texts as SCHEMA prefixes them (``minilm``). An action no
-task uses (an id no video of the split has, as in COIN's PDPP split) has no name to match: it
-takes its row of action-ordered features, else zeros, and is listed in the report.
-
-The stage reads ``ingest`` (a re-ingest makes it out of date), runs under the dataset's writer
-lock, checks everything before it writes, and records the vocabulary and counts in its manifest
-entry.
+``states/<name>`` float32 [A, 6, Dd] (row a = action a; rows 0-2 "before", 3-5 "after") and the
+table ``state_descriptions_<name>``. Actions are matched to the file's task-steps by name; where
+several merged into one action, its entry is their mean.
+Details: docs/data.md#state-descriptions-for-schema.
 """
 
 from __future__ import annotations

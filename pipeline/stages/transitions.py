@@ -1,28 +1,8 @@
 """The ``transitions`` stage: counts of consecutive action pairs in the train videos' step lists.
 
-Row ``(from_action, to_action, count, first_seen)`` counts how often ``to_action`` directly
-follows ``from_action`` in the full step list (file order, as ingest keeps it) of a counted
-``train`` video; a repeated step counts as a self-loop. Only train videos count, so nothing of
-the test split leaks into a planner built on it (KEPP's procedure knowledge graph, SCHEMA's
-Viterbi matrix). Pairs that never occur have no row; rows are sorted by (from, to).
-
-Which train videos count (``videos``, ``schemas.tables.TRANSITION_VIDEOS``): ``train`` all of
-them; ``features`` those with features (SCHEMA's loaders skip a video without a feature file);
-``kept`` those the windows rules keep (features, and the dataset's drop rule: docs/design.md section
-3), the videos that have windows, as KEPP's ``PKG/graph_creation.py`` builds its CrossTask graph
-from the 1,921 train videos of PDPP's curation, not all 1,943. ``features`` and ``kept`` read
-the feature lengths, so they need a current features stage.
-
-``first_seen`` ranks each pair by its first occurrence, scanning the counted videos in the order
-of the split list that assigned them (``videos.list_position``; the videos table's order where
-there is none) and each video's steps in file order. KEPP adds its graph's edges in that scan and
-its depth-first search visits an action's successors in the order their edges were added, so
-this rank is how it breaks ties between equally probable walks.
-
-The steps are the ``steps`` table as it stands: ingest writes it and ``features import``
-rewrites it where feature files carry their own steps (NIV), so the stage reads ``ingest`` and,
-once committed, ``features``: either changing makes it out of date. It runs under the dataset's
-writer lock.
+One row ``(from_action, to_action, count, first_seen)`` per pair that occurs. Only train videos
+count (which ones: ``videos``), so nothing of the test split leaks into KEPP's graph or SCHEMA's
+Viterbi matrix. Details: docs/data.md#transitions.
 """
 
 from __future__ import annotations
