@@ -1,18 +1,9 @@
 """Planning for new inputs: ``TrainedPlanner.from_checkpoint(path).plan(start, goal, start_text, ...)``.
 
-Observations are feature vectors as the store holds them: ``[O]`` or ``[M, D]`` (M frames of D,
-concatenated), from arrays or ``.npy``/``.npz`` files. Images (M files, or one held for M
-frames as in the ``fmb`` setting) and video clips (the first M seconds for the start, the last
-M for the goal; in the ``fmb`` setting the first or the last second held for M frames) go
-through a visual encoder of ``pipeline.encoders.visual`` named by the caller or by the store's
-features stage (with the input size and weights it recorded). M is the run's (its checkpoint
-records the windows' M).
-
-Descriptions are encoded the way the store encoded its action texts (the checkpoint names the
-text array; the array records its encoder). A description equal to a known action description
-takes that action's stored embedding. Other text needs an encoder that can read it: ``minilm``
-is loaded from ``pipeline.encoders.text`` on first use; imported embeddings have no text model, so new
-text is an error there. ``pipeline`` is imported only inside the functions that need it.
+Observations are feature vectors as the store holds them, or images or video clips through a
+visual encoder of ``pipeline.encoders.visual``; descriptions are encoded the way the store
+encoded its action texts. ``pipeline`` is imported only inside the functions that need it.
+Details: docs/training.md#clad-plan-planning-for-new-inputs.
 """
 
 from __future__ import annotations

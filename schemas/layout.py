@@ -1,29 +1,9 @@
 """Where everything lives in a store. The only place that spells out store paths.
 
-A store is a directory (default ``./features.zarr``) or an fsspec URL. It holds one or more
-datasets; each dataset is a Zarr v3 group ``<store>/<dataset>`` whose tables are Parquet files
-under ``<store>/<dataset>/tables/`` and whose arrays are:
-
-``features``            float32 [total_frames, D]   all videos' frames, concatenated in the
-                        order of the videos table
-``offsets``             int64   [V + 1]             video i owns ``features[offsets[i]:offsets[i+1]]``
-                        (an empty range: no features for that video)
-``text/<encoder>``      float32 [A, Dt]             one embedding per action description
-``states/<name>``       float32 [A, 6, Dd]          per action, 3 "before" then 3 "after" state
-                        descriptions embedded (SCHEMA); their texts are the table
-                        ``state_descriptions_<name>``
-``windows/<name>/obs``      float32 [W, 2, M*D]     o_s and o_g, M frames concatenated (the
-                        ``schema`` setting: the mean of the listed frames, [W, 2, D])
-``windows/<name>/text``     float32 [W, 2, Dt]      N_s and N_g (first / last action texts)
-``windows/<name>/actions``  int32   [W, T]
-``windows/<name>/task``     int32   [W]
-``windows/<name>/split``    int8    [W]             index into ``SPLITS``
-``windows/<name>/{obs,text}_{min,max}`` float32     per-dimension min-max of the train split
-
-``<name>`` is ``<setting>_T<N>`` and row w of every window array is row w of the Parquet table
-``windows_<setting>_T<N>``. ``manifest.json`` in the dataset directory records each stage's
-inputs, parameters and versions; it is written last, so a stage without an entry there is not
-committed.
+A store holds one Zarr v3 group per dataset: Parquet tables under ``tables/``, the arrays
+``features``, ``offsets``, ``text/``, ``states/`` and ``windows/<setting>_T<N>/`` (row w of each
+window array is row w of its table), and ``manifest.json``, written last.
+Details: docs/data.md#the-store.
 """
 
 from __future__ import annotations

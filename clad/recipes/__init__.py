@@ -1,16 +1,8 @@
 """Recipes: the training settings of a method's own code for one dataset, as data.
 
-A recipe is one TOML file per (method, dataset), shipped in this package as ``METHOD-DATASET.toml``
-(``pdpp-coin.toml``); adding a method's recipes is adding its files. A file holds a ``[recipe]``
-table (method, dataset, where its values come from, notes), a ``[config]`` table with the tables
-of ``config.json`` it sets over the method's preset, and optional ``[horizons.T]`` tables that
-override ``[config]`` at one horizon (ActionDiffusion's NIV learning rate differs at T = 3 and 4).
-
-``clad-train`` applies ``METHOD-DATASET`` by itself for the full-size presets (the recipes are the
-peers' GPU runs), or ``METHOD-default`` for a dataset without one; the CPU presets (``tiny``,
-``small``) take one only when ``--recipe`` names it. A recipe may ``extends = "NAME"`` another:
-its tables go over that one's (``kepp-default`` is ``kepp-crosstask``), so a schedule is written
-once.
+One TOML file per (method, dataset), ``METHOD-DATASET.toml`` (and ``METHOD-default.toml``), with
+a ``[recipe]``, a ``[config]`` and optional ``[horizons.T]`` tables; a recipe may ``extends``
+another. Details: docs/recipes.md §1.
 """
 
 from __future__ import annotations

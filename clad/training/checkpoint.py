@@ -1,15 +1,9 @@
 """Run directories and checkpoints: everything needed to rebuild a trained planner and resume it.
 
-A checkpoint holds the run config (its ``method`` names the planner), the data sizes, the store
-facts the model depends on (schema version, digest, normalisation statistics, action
-descriptions and their text embeddings, task names), the planner's weights (every network of
-it, one state dict) and their EMA, and, when training is not finished, the optimiser and RNG
-state. It is loaded with
-``torch.load(weights_only=True)``: plain containers and tensors only, nothing is unpickled.
-
-Format 2 (the planner interface): ``planner`` and ``ema`` are the planner's state dicts, keyed
-``model.*`` (format 1's ``model``) and ``classifier.*`` (format 1's ``classifier``) for CLAD and
-PDPP. Format 1 checkpoints are refused with one line: retrain them.
+A checkpoint holds the run config, the data sizes, the store facts the planner depends on, its
+state dict and EMA, and, while training is unfinished, the optimiser and RNG states. It is loaded
+with ``torch.load(weights_only=True)``; one of another format is refused in one line.
+Details: docs/training.md#the-run-directory.
 """
 
 from __future__ import annotations

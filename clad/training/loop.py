@@ -1,15 +1,9 @@
 """Training: the stages a planner declares (``clad.planners``), in order, through one loop.
 
-Every stage is the same loop (:func:`train_stage`) over its own loss: AdamW with linear warm-up
-and step decay, gradient clipping, bfloat16 autocast on CUDA, DDP under torchrun. A stage may keep
-an EMA of the planner (CLAD's and PDPP's diffusion stage do), validate it (the SR of DDIM
-sampling on a fixed subset) and keep the best as ``best.pt``. ``last.pt`` is written every
-``checkpoint_every`` steps and at each stage's end; a run started again on the same directory
-resumes from it. Batches are a pure function of (seed, stage, step), so a resumed run sees the
-data it would have; ``last.pt`` keeps every rank's RNG state, so it draws the noise it would have
-too (``clad.training.ddp``), and ``metrics.jsonl`` is cut back to the checkpoint (``clad.training.resume``). A run
-directory holds one run: resuming with another config is refused unless forced
-(``clad.training.resume.check_resume``). Its files: ``clad.training.checkpoint.RunDir``.
+Every stage is the same loop (:func:`train_stage`) over its own loss, with an EMA, validation
+and ``best.pt`` where the stage keeps them; ``last.pt`` every ``checkpoint_every`` steps resumes
+a run bitwise (``clad.training.resume``, ``clad.training.ddp``). Its files:
+``clad.training.checkpoint.RunDir``. Details: docs/training.md#clad-train.
 """
 
 from __future__ import annotations

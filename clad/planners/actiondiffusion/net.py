@@ -1,16 +1,9 @@
 """ActionDiffusion's denoiser: the temporal U-Net with self-attention over the horizon.
 
-Read from the ActionDiffusion code (docs/planners/actiondiffusion.md): each level is residual block → attention →
-residual block → 1×1 resampling (the length T never changes), the mid block is residual →
-attention (16 heads) → residual, and the residual blocks apply Dropout(0.5) to their skip
-input. An attention block is GroupNorm → QKV from a kernel-2 conv block → softmax over the
-horizon → a zero-initialised kernel-4 conv block, added to its input. Its conv blocks pad by 1
-whatever the kernel, as that code's do, so the QKV conv sees T + 1 positions and the output
-conv brings them back to T; attention therefore also attends to one padded position, which is
-kept because it is what the published numbers were trained with. The final conv block is
-zero-initialised. ActionDiffusion also keeps an unused task-label embedding (A × dim, 0.05 M at
-CrossTask sizes); it is left out here. With the attention blocks removed this is the paper-size
-U-Net of ``clad.diffusion.unet`` (``UNetConfig(dim=512, dim_mults=(1, 2, 4))``).
+Each level is residual block → attention → residual block → 1×1 resampling, so the length T never
+changes; its conv blocks pad by 1 whatever the kernel, as its code's do, so attention also sees
+one padded position. Without the attention blocks this is the paper-size U-Net of
+``clad.diffusion.unet``. Details: docs/planners/actiondiffusion.md#what-it-is.
 """
 
 from __future__ import annotations

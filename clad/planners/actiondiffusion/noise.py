@@ -1,22 +1,9 @@
 """ActionDiffusion's action-embedding noise: the forward-diffusion noise of its training.
 
-ActionDiffusion (docs/planners/actiondiffusion.md) diffuses a plan with Gaussian noise everywhere except in places
-filled from the text embeddings of the ground-truth actions, so the noise itself says which
-actions the plan holds:
-
-``multi_add``, ``subsample`` (its CrossTask and NIV runs): the action block of row j is the
-    cumulative sum over k ≤ j of ``emb[a_k]`` subsampled to A dimensions at random indices
-    (new indices for every row of every sample).
-``multi_add``, ``slice`` (COIN, A ≥ Dt): a Dt-wide slice of the action block at a random offset
-    becomes the previous row's values there plus ``emb[a_j]``.
-``single_add``: a Dt-wide slice of the whole row at a random offset (``subsample``) or of the
-    action block (``slice``) becomes ``emb[a_j]``, without the sum.
-
-The embeddings are min-max scaled to [-1, 1] over the whole table. Its code re-seeds numpy's
-legacy generator with the run's seed on every call, so every batch gets the same indices and
-offsets: the pattern is a fixed function of (seed, position in the batch), drawn here once with
-the same generator and draws in the same order, and reused. The table is a buffer, so it moves
-with the planner and its checkpoint holds it; the pattern follows from the seed, so it does not.
+Gaussian everywhere except where it is filled from the text embeddings of the true actions
+(``multi_add`` or ``single_add``, placed by ``subsample`` or ``slice``). The pattern is drawn
+once from the run's seed and reused, as its code's re-seeding makes it.
+Details: docs/planners/actiondiffusion.md#what-it-is.
 """
 
 from __future__ import annotations

@@ -1,18 +1,9 @@
 """KEPP's procedure knowledge graph and its path retrieval, for any horizon.
 
-The graph's nodes are actions; the weight of edge ``a -> b`` is how often ``b`` directly
-follows ``a`` in the train videos (the store's ``transitions`` table), normalised over ``a``'s
-out-edges (KEPP's ``train_out_n`` mode). Retrieval returns the ``k`` most probable walks of
-exactly T actions from a start action to an end action, a walk's probability being the product
-of its edge weights; repeats and self-loops are allowed, as in KEPP's search.
-
-KEPP enumerates every walk by depth-first search with T = 4 hard-coded. Here a dynamic program
-keeps, after each step, the ``k`` best walks ending at each node: the k best walks of length
-j + 1 ending at ``v`` extend the k best of length j ending at some predecessor ``u`` (extending
-by ``u -> v`` multiplies every walk from ``u`` by the same weight, so it keeps their order), so
-the search is exact and costs O(T · edges · k) instead of O(A^(T-2)). Ties go to the
-lexicographically smaller walk; products are taken left to right, as a brute-force
-enumeration would, so both give the same floats.
+Edge ``a -> b`` weighs how often ``b`` directly follows ``a`` in the train videos, normalised over
+``a``'s out-edges; retrieval returns the ``k`` most probable walks of exactly T actions. A dynamic
+program makes the search exact at O(T · edges · k), with brute force's ties and floats.
+Details: docs/planners/kepp.md#what-it-is-following-its-code.
 """
 
 from __future__ import annotations

@@ -1,25 +1,9 @@
-"""SCHEMA's networks (Niu et al., "SCHEMA: State CHangEs MAtter for Procedure Planning in
-Instructional Videos", ICLR 2024), as its code (WenliangGuo/SCHEMA ``models/``) has them.
+"""SCHEMA's networks (Niu et al., ICLR 2024), as its code (WenliangGuo/SCHEMA ``models/``) has them.
 
-- :class:`StateEncoder`: the start and end states and every action's 3 "before" and 3 "after"
-  description features into one d-dim space; each state's logits over the actions are the cosine
-  similarities (× a learnt exp(scale), initially 1/0.07) with that action's 3 "before" (start)
-  or 3 "after" (end) descriptions, averaged. Dropout 0.4 on both inputs; the visual path is
-  Linear D -> 2D -> d with no nonlinearity between, the description path Linear Dd -> d without
-  bias.
-- :class:`StateDecoder`: queries [start, 0 × (T-1), end] + sinusoidal PE + a linear map of the
-  (detached) task logits, cross-attending to the A × 6 encoded descriptions; the T-1 middle
-  outputs, projected, are the predicted intermediate states; start and end pass unchanged.
-- :class:`ActionDecoder`: 2T+1 queries [s0, α1, s1, …, αT, sT] (α = 0) + PE + a task embedding,
-  the same memory; a Linear-ReLU-Dropout-Linear classifier at the α positions.
-- Both decoders stack post-LN layers (self-attention, cross-attention, MLP ×2 GELU; each attention
-  output dropped out and layer-normed before its residual sum, as its ``Attention`` does). Its
-  layers are deep copies of one layer, so they start from equal weights: kept.
-
-The unused parameters of its code (the decoders' ``logit_scale``, the action decoder's ``proj``)
-are not built. Its start and end features are means of the frames around the first action's
-start and the last action's end; :class:`SchemaNet` takes the store's observations
-[B, 2, M·D] and averages their M frames (the mapping: ``clad.planners.schema.planner``).
+:class:`StateEncoder`, :class:`StateDecoder` and :class:`ActionDecoder`, composed by
+:class:`SchemaNet`, which averages the M frames of the store's observations [B, 2, M·D] into the
+start and end states. The unused parameters of its code are not built.
+Details: docs/planners/schema.md#its-networks-its-models.
 """
 
 from __future__ import annotations
