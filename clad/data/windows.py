@@ -227,6 +227,15 @@ class WindowStore:
         np.add.at(counts, (table["from_action"], table["to_action"]), table["count"])
         return counts
 
+    def transition_order(self) -> np.ndarray:
+        """int64 [A, A]: each pair's rank in the order the train videos first show it (the
+        table's ``first_seen``; never-seen pairs rank last), KEPP's tie order."""
+        self.reader.require_fresh(self.dataset, stages.TRANSITIONS, "clad-data transitions")
+        table = self.reader.read_table(self.dataset, "transitions").to_pydict()
+        order = np.full((self.meta.n_actions, self.meta.n_actions), np.iinfo(np.int64).max)
+        order[table["from_action"], table["to_action"]] = table["first_seen"]
+        return order
+
     def states(self, name: str) -> np.ndarray:
         """float32 [A, 6, Dd]: ``states/<name>``, each action's 3 "before" and 3 "after"
         description features (the ``states:<name>`` stage, current with the ingest)."""

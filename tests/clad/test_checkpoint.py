@@ -116,7 +116,7 @@ def _reshape_tensor(payload):
         ),
         (
             lambda p: p.update(format_version=2),
-            r"edited.pt \[format_version\]: format version 2; this clad reads 3: train the run "
+            r"edited.pt \[format_version\]: format version 2; this clad reads 4: train the run "
             r"again",
         ),
         (lambda p: p["dims"].pop("n_tasks"), r"edited.pt \[dims\]: fields do not match"),

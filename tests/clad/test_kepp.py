@@ -143,8 +143,11 @@ def test_retrieval_is_the_graphs_two_paths_for_every_pair(horizon):
     planner = hand_planner(horizon, n_actions=7)
     rng = np.random.default_rng(horizon)
     counts = rng.integers(0, 2, (7, 7)) * rng.integers(1, 5, (7, 7))
-    graph = KnowledgeGraph.from_counts(*np.nonzero(counts), counts[np.nonzero(counts)], 7)
+    edges = np.nonzero(counts)
+    first_seen = rng.permutation(len(edges[0]))  # the order the edges were first seen
+    graph = KnowledgeGraph.from_counts(*edges, counts[edges], 7, first_seen=first_seen)
     planner.graph_weights.copy_(torch.from_numpy(graph.weights))
+    planner.graph_order.copy_(torch.from_numpy(graph.order))
     planner._forget_graph()
     pairs = torch.cartesian_prod(torch.arange(7), torch.arange(7))
     expected = [graph.paths(int(s), int(e), horizon) for s, e in pairs]

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import itertools
+import json
 
 import numpy as np
 import pytest
+import test_kepp_graph as kepp_graph
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_kepp_graph import store  # noqa: F401  (the fixture: real CrossTask annotations)
 
 from clad.planners.kepp.graph import KnowledgeGraph, Walk
+from pipeline.stages.transitions import build_transitions
 
 
 def brute_force(graph: KnowledgeGraph, start: int, end: int, length: int, k: int) -> list[Walk]:
@@ -74,3 +78,21 @@ def test_scales_to_coin_sizes():
     for length in range(3, 7):
         for walk in graph.top_walks(int(src[0]), int(dst[1]), length):
             assert len(walk.actions) == length
+
+
+def _graph(store, ties: bool) -> KnowledgeGraph:  # noqa: F811
+    table = store.read_table("crosstask", "transitions").to_pydict()
+    order = table["first_seen"] if ties else None
+    rows = table["from_action"], table["to_action"], table["count"]
+    return KnowledgeGraph.from_counts(*rows, n_actions=105, first_seen=order)
+
+
+@pytest.mark.skipif(not kepp_graph.FIXTURES.is_dir(), reason="needs ../shared/fixtures")
+def test_retrieval_equals_kepps_code_on_every_query_ties_included(store):  # noqa: F811
+    build_transitions(store, "crosstask", videos="kept")  # KEPP's graph videos
+    queries = json.loads(kepp_graph.KEPP_PATHS.read_text())
+    graph = _graph(store, ties=True)
+    for start, end, *paths in queries:
+        assert [list(p) for p in graph.paths(start, end, 4)] == paths, (start, end)
+    by_id = _graph(store, ties=False)  # ties to the smaller action id: 10 queries differ
+    assert sum([list(p) for p in by_id.paths(s, e, 4)] != paths for s, e, *paths in queries) == 10

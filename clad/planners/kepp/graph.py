@@ -9,19 +9,24 @@ Details: docs/planners/kepp.md#what-it-is-following-its-code.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from clad.planners.schema.viterbi import row_normalise
 
 TOP_K = 2  # KEPP keeps the two most probable walks
+UNSEEN = np.iinfo(np.int64).max  # the rank of an edge that never occurs
 
 
 @dataclass(frozen=True)
 class Walk:
     actions: tuple[int, ...]  # [T] action indices, start first
     probability: float  # product of the edge weights along the walk
+    # what breaks a tie of probabilities, smaller first: the first-seen rank of each edge along
+    # the walk (KEPP's DFS visits successors in the order their edges entered its graph), or
+    # without an edge order the actions themselves (the lexicographically smaller walk)
+    ties: tuple[int, ...] = field(default=(), compare=False)
 
 
 @dataclass(frozen=True)
@@ -29,6 +34,9 @@ class KnowledgeGraph:
     """Row-normalised out-edges over A actions."""
 
     weights: np.ndarray  # float64 [A, A]; row a sums to 1, or is all zero (no out-edges)
+    # int64 [A, A]: edge a -> b's rank in the order the edges were first seen (the transitions
+    # table's first_seen); None: ties go to the lexicographically smaller walk
+    order: np.ndarray | None = None
 
     @classmethod
     def from_counts(
@@ -37,18 +45,23 @@ class KnowledgeGraph:
         to_action: Sequence[int],
         count: Sequence[int],
         n_actions: int,
+        first_seen: Sequence[int] | None = None,
     ) -> KnowledgeGraph:
-        """From the rows of a transitions table (``from_action``, ``to_action``, ``count``)."""
+        """From the rows of a transitions table (``from_action``, ``to_action``, ``count`` and,
+        for KEPP's tie order, ``first_seen``)."""
+        pairs = (np.asarray(from_action), np.asarray(to_action))
         counts = np.zeros((n_actions, n_actions), np.float64)
-        np.add.at(
-            counts, (np.asarray(from_action), np.asarray(to_action)), np.asarray(count, np.float64)
-        )
-        return cls.from_matrix(counts)
+        np.add.at(counts, pairs, np.asarray(count, np.float64))
+        order = None
+        if first_seen is not None:
+            order = np.full((n_actions, n_actions), UNSEEN, np.int64)
+            order[pairs] = np.asarray(first_seen, np.int64)
+        return cls.from_matrix(counts, order)
 
     @classmethod
-    def from_matrix(cls, counts: np.ndarray) -> KnowledgeGraph:
+    def from_matrix(cls, counts: np.ndarray, order: np.ndarray | None = None) -> KnowledgeGraph:
         """From counts [A, A] (row a: how often each action follows a), normalised per row."""
-        return cls(row_normalise(counts))
+        return cls(row_normalise(counts), order)
 
     @property
     def n_actions(self) -> int:
@@ -64,14 +77,17 @@ class KnowledgeGraph:
         if length < 1:
             raise ValueError(f"length: a walk has at least one action, got {length}")
         successors = [np.flatnonzero(row) for row in self.weights]
-        beams: dict[int, list[Walk]] = {start: [Walk((start,), 1.0)]}
+        first = () if self.order is not None else (start,)
+        beams: dict[int, list[Walk]] = {start: [Walk((start,), 1.0, first)]}
         for _ in range(length - 1):
             grown: dict[int, list[Walk]] = {}
             for u, walks in beams.items():
                 for v in successors[u]:
                     weight = float(self.weights[u, v])
+                    tie = int(v) if self.order is None else int(self.order[u, v])
                     grown.setdefault(int(v), []).extend(
-                        Walk((*w.actions, int(v)), w.probability * weight) for w in walks
+                        Walk((*w.actions, int(v)), w.probability * weight, (*w.ties, tie))
+                        for w in walks
                     )
             beams = {v: _best(walks, k) for v, walks in grown.items()}
         return beams
@@ -98,4 +114,6 @@ def kepp_paths(
 
 
 def _best(walks: list[Walk], k: int) -> list[Walk]:
-    return sorted(walks, key=lambda w: (-w.probability, w.actions))[:k]
+    # extending by one edge appends the same tie key to every walk from a node, so the k best
+    # at each step contain the k best of the next: the search stays exact, ties included
+    return sorted(walks, key=lambda w: (-w.probability, w.ties))[:k]

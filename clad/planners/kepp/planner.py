@@ -170,12 +170,14 @@ class KeppPlanner(Planner):
 
     gt_ends = True  # a baseline: the paper gives it the GT first and last actions
     graph_weights: torch.Tensor  # float64 [A, A], row-normalised out-edges
+    graph_order: torch.Tensor  # int64 [A, A], the edges' first-seen ranks (ties, as KEPP's DFS)
 
     def __init__(self, config: RunConfig, dims: DataDims):
         super().__init__(config, dims)
         self.step_model = StepModel(config.model, dims)
         self.plan_model = PlanModel(config.model, dims)
         self.register_buffer("graph_weights", torch.zeros(dims.n_actions, dims.n_actions).double())
+        self.register_buffer("graph_order", torch.zeros(dims.n_actions, dims.n_actions).long())
         self._graph: KnowledgeGraph | None = None  # built from graph_weights when first asked
         self._walks: dict[int, dict[int, list[Walk]]] = {}  # start -> end -> its best walks
         self._train_paths: torch.Tensor | None = None  # [R, 2, T] by window row (``prepare``)
@@ -200,8 +202,10 @@ class KeppPlanner(Planner):
 
     def read_store(self, splits: TrainSplits) -> None:
         """The graph from the store's transitions table (one line when it is missing)."""
-        graph = KnowledgeGraph.from_matrix(splits.ws.transitions())
+        graph = KnowledgeGraph.from_matrix(splits.ws.transitions(), splits.ws.transition_order())
         self.graph_weights.copy_(torch.from_numpy(graph.weights))
+        assert graph.order is not None  # made from the table's first_seen just above
+        self.graph_order.copy_(torch.from_numpy(graph.order))
         self._forget_graph()
 
     def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
@@ -214,7 +218,8 @@ class KeppPlanner(Planner):
     def retrieve(self, ends: torch.Tensor) -> torch.Tensor:
         """KEPP's two paths of the model's horizon per (start, end): [B, 2] -> [B, 2, T] int64."""
         if self._graph is None:
-            self._graph = KnowledgeGraph(self.graph_weights.cpu().numpy())
+            order = self.graph_order.cpu().numpy()
+            self._graph = KnowledgeGraph(self.graph_weights.cpu().numpy(), order)
         horizon, found = self.dims.horizon, []
         for start, end in ends.tolist():
             if start not in self._walks:  # one search from a start serves all its ends
