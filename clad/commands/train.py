@@ -8,6 +8,7 @@ import click
 
 from clad.config import DEVICES, PRESET_NAMES, SELECTS
 from clad.planners import PLANNERS
+from clad.protocols import protocol_names
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType
 from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
 
@@ -60,6 +61,14 @@ if TYPE_CHECKING:
     help="The method's training recipe for a dataset (clad/recipes: pdpp-coin, clad-niv, ...) "
     "or a recipe file; none: the preset alone [default: METHOD-DATASET for the full-size "
     "presets when it exists, else METHOD-default; none for tiny and small].",
+)
+@click.option(
+    "--protocol",
+    type=click.Choice(protocol_names()),
+    default=None,
+    help="A published protocol over the options (clad/protocols): its curation (the store's "
+    "DATASET or DATASET-schema), window setting and checkpoint selection, each with its source; "
+    "--dry-run shows them beside the recipe's values.",
 )
 @click.option(
     "--config",
@@ -136,6 +145,7 @@ def train(
     method: str | None,
     preset: str | None,
     recipe: str | None,
+    protocol: str | None,
     config_file: str | None,
     overrides: tuple[str, ...],
     out_dir: str | None,
@@ -170,6 +180,7 @@ def train(
       clad-train --dataset sim --preset small --method pdpp  # the PDPP baseline
       clad-train --dataset sim --preset small --method actiondiffusion  # ActionDiffusion
       clad-train --dataset niv --method pdpp --dry-run  # the pdpp-niv recipe, resolved
+      clad-train --dataset crosstask --method schema --protocol schema --dry-run  # as SCHEMA ran
       clad-train --dataset sim --preset small --set model.vae.inputs=visual    # ablation
       clad-train --dataset sim --preset small --set model.vae.inputs=language  # ablation
       torchrun --nproc_per_node 4 -m clad.commands.train --dataset crosstask --T 4
@@ -187,7 +198,7 @@ def train(
         base["out_dir"] = out_dir
     train_options = {"device": device, "compile": compile_, "seed": seed, "select": select}
     base["train"] = {k: v for k, v in train_options.items() if v is not None}
-    resolved = resolve(method, preset, recipe, config_file, overrides, base)
+    resolved = resolve(method, preset, recipe, config_file, overrides, base, protocol)
     config = resolved.config
     if dry_run:
         _print_dry_run(resolved, as_json)

@@ -3,7 +3,8 @@
 Each layer goes over the last: the planner's defaults (its options, typed by the registry:
 ``clad.planners``), the preset's sizes, the recipe (``clad.recipes``: the method's schedule for
 the dataset, or ``METHOD-default``), the ``--config`` file (TOML, or a saved ``config.json``),
-the command's options (``--store``, ``--T``, ``--seed``, ...), then each ``--set``. A value's
+the command's options (``--store``, ``--T``, ``--seed``, ...), the protocol (``clad.protocols``:
+the curation, setting and selection it fixes, each with its source), then each ``--set``. A value's
 source is the last layer that names it, so ``--dry-run`` can say where every key came from.
 """
 
@@ -12,7 +13,7 @@ from __future__ import annotations
 import json
 import tomllib
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,6 +32,8 @@ class Resolved:
     config: RunConfig
     sources: dict[str, str]  # dotted key of config.json -> "preset NAME", "recipe NAME", ...
     recipe: Recipe | None
+    # dotted key -> (value, source) a protocol replaced: what the recipe or options had said
+    replaced: dict[str, tuple[Any, str]] = field(default_factory=dict)
 
 
 def default_config(method: str) -> RunConfig:
@@ -56,6 +59,7 @@ def resolve(
     config_file: str | Path | None = None,
     overrides: Iterable[str] = (),
     base: Mapping[str, Any] | None = None,
+    protocol: str | None = None,
 ) -> Resolved:
     """The run's config, layer by layer. ``recipe``: a name or file, ``none``, or None for the
     method's recipe for the dataset (full-size presets only: ``clad.recipes.pick_recipe``).
@@ -82,16 +86,42 @@ def resolve(
     if chosen is not None:
         recipe_layer = {**chosen.for_horizon(data.get("horizon", 3)), "recipe": chosen.name}
         layers = [(f"recipe {chosen.name}", recipe_layer), *later]
+    layer_sources: dict[str, dict[str, str]] = {}
+    if protocol:
+        layers, layer_sources = _with_protocol(layers, protocol, method, data.get("dataset", ""))
+    replaced: dict[str, tuple[Any, str]] = {}
     for source, layer in layers:
+        before = dict(flatten(to_dict(config))) if source in layer_sources else {}
         config = merge(config, layer, "" if source in ("option", "--set") else f"{source}: ")
-        sources.update((key, source) for key, _ in flatten(layer))
+        after = dict(flatten(to_dict(config))) if before else {}
+        replaced |= {
+            k: (before[k], sources[k]) for k, _ in flatten(layer)
+            if k in before and before[k] != after.get(k) and k != "protocol"
+        }  # fmt: skip
+        cited = layer_sources.get(source, {})
+        sources.update((key, cited.get(key, source)) for key, _ in flatten(layer))
     if config.method != method:
         raise ConfigError(
             f"method: {config.method!r} set after the config was built for {method!r}"
         )
     if chosen is not None and chosen.method != config.method:
         raise ConfigError(f"recipe {chosen.name}: is {chosen.method}'s, not {config.method}'s")
-    return Resolved(config, sources, chosen)
+    return Resolved(config, sources, chosen, replaced)
+
+
+def _with_protocol(
+    layers: list[Layer], name: str, method: str, dataset: str
+) -> tuple[list[Layer], dict[str, dict[str, str]]]:
+    """``layers`` with the protocol's after the options and before every ``--set``; the
+    source of each key it sets is the protocol's file and line."""
+    from clad.protocols import load_protocol
+
+    applied = load_protocol(name).for_method(method)
+    source = f"protocol {name}"
+    layer = {**applied.run_layer(dataset), "protocol": name}
+    at = next((i for i, (s, _) in enumerate(layers) if s == "--set"), len(layers))
+    named = {key: f"{source}: {cite}" for key, cite in applied.sources().items()}
+    return [*layers[:at], (source, layer), *layers[at:]], {source: named}
 
 
 def build_config(
@@ -101,9 +131,10 @@ def build_config(
     base: Mapping[str, Any] | None = None,
     method: str | None = None,
     recipe: str | None = None,
+    protocol: str | None = None,
 ) -> RunConfig:
     """:func:`resolve`'s config alone."""
-    return resolve(method, preset_name, recipe, config_file, overrides, base).config
+    return resolve(method, preset_name, recipe, config_file, overrides, base, protocol).config
 
 
 def flatten(data: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:

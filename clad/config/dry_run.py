@@ -91,6 +91,7 @@ def dry_run(resolved: Resolved) -> dict[str, Any]:
     return {
         "config": to_dict(config),
         "sources": resolved.sources,
+        "replaced": {k: {"value": v, "source": src} for k, (v, src) in resolved.replaced.items()},
         "recipe": resolved.recipe.to_json() if resolved.recipe else None,
         "dims": dataclasses.asdict(dims),
         "parameters": module_parameters(planner),
@@ -119,8 +120,14 @@ def render_dry_run(info: Mapping[str, Any]) -> str:
     recipe = info["recipe"]["name"] if info["recipe"] else "none"
     lines = [f"config (recipe: {recipe}), each value with its source:"]
     width = max(len(key) for key in sources)
+    replaced = info.get("replaced", {})
     for key, value in flatten(info["config"]):
         lines.append(f"  {key:<{width}} = {value!r:<24} [{sources.get(key, '?')}]")
+        if key in replaced:  # the protocol's value beside what the recipe or options said
+            was = replaced[key]
+            lines.append(
+                f"  {'':<{width}}   {'(was ' + repr(was['value']) + ')':<24} [{was['source']}]"
+            )
     lines.append(f"parameters (built on the {info['built_on']} device):")
     for name, n in info["parameters"].items():
         lines.append(f"  {name or 'planner':<{width}}   {format_count(n)} ({n:,})")

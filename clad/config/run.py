@@ -19,6 +19,9 @@ Select = Literal["val", "test-peer", "last"]
 SELECTS: tuple[str, ...] = typing.get_args(Select)
 Device = Literal["auto", "cpu", "cuda"]
 DEVICES: tuple[str, ...] = typing.get_args(Device)
+# an equal SR: replaces the kept weights unless its mAcc is lower (PDPP's save_max and its
+# descendants'), or never (SCHEMA's "SR > max_SR")
+SelectTies = Literal["macc", "none"]
 
 
 @dataclass(frozen=True)
@@ -33,17 +36,19 @@ class TrainConfig:
     ema_start: int = 400  # before this step the EMA copies the weights
     checkpoint_every: int = 1000
     eval_every: int = 2000  # validation SR of the EMA weights; picks best.pt
+    eval_every_epochs: int = 0  # > 0: validate every N epochs of the train windows instead
     val_windows: int = 512  # validation subset sampled for model selection (0: all)
     log_every: int = 50
     seed: int = 0
     device: Device = "auto"
     amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)
     select: Select = "val"  # which weights best.pt keeps (SELECTS); recorded in run.json
+    select_ties: SelectTies = "macc"  # what an equal SR does to the kept weights
     compile: bool = False  # torch.compile the networks
 
     def __post_init__(self) -> None:
         at_least(self, 1, "batch_size", "ema_every", "checkpoint_every", "eval_every", "log_every")
-        at_least(self, 0, "grad_clip", "ema_start", "val_windows")
+        at_least(self, 0, "grad_clip", "ema_start", "val_windows", "eval_every_epochs")
         require(0 <= self.ema_decay <= 1, "ema_decay", f"must be in [0, 1], got {self.ema_decay!r}")
 
 
@@ -51,7 +56,7 @@ class TrainConfig:
 class DataConfig:
     store: str = "features.zarr"
     dataset: str = ""
-    setting: Literal["pdpp", "kepp", "fmb"] = "kepp"  # schemas.layout.SETTINGS
+    setting: Literal["pdpp", "kepp", "fmb", "schema"] = "kepp"  # schemas.layout.SETTINGS
     horizon: int = 3
     # "carve": validation = a seeded fraction of the train videos (the store's own "val" videos,
     # such as the annotated videos in no PDPP list, are then used by nothing);
@@ -79,6 +84,7 @@ class RunConfig:
     train: Any = None  # its TrainConfig subclass: the loop's settings and its stages
     out_dir: str = ""  # the run directory; "" lets clad-train name it
     recipe: str = ""  # the recipe applied over the preset (clad.recipes); "" for none
+    protocol: str = ""  # the protocol applied over the options (clad.protocols); "" for none
 
 
 @dataclass(frozen=True)

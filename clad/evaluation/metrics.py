@@ -2,8 +2,9 @@
 
 Every metric takes ``pred`` and ``gt`` as integer arrays ``[N, T]`` (N windows, horizon T) and
 returns a percentage in [0, 100]. Metrics are computed per window and then averaged over
-windows, except ``batch_miou``: the peers' "mIoU", an IoU over the action sets of a whole batch,
-kept only for comparison with published numbers, which depends on the batch size it is given.
+windows, except ``batch_miou``: the PDPP family's "mIoU", an IoU over the action sets of a whole
+batch, which depends on the batch size it is given; ``schema_miou`` is SCHEMA's, a bitwise IoU of
+the integer ids. Both are kept only for comparison with published numbers.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ METRIC_NAMES = {
     "macc": "mAcc",
     "msiou": "mSIoU",
     "miou_batch": "mIoU (batch)",
+    "miou_schema": "mIoU (SCHEMA)",
     "acc_first": "Acc a1",
     "acc_last": "Acc aT",
 }
@@ -98,6 +100,18 @@ def batch_miou(pred: np.ndarray, gt: np.ndarray, batch_size: int) -> float:
     return 100.0 * total / len(pred)
 
 
+def schema_miou(pred: np.ndarray, gt: np.ndarray) -> float:
+    """SCHEMA's "MIoU" (its ``metrics.acc_iou(aggregate=False)``, averaged over windows): per
+    window, the popcount-free ratio ``sum(pred & gt) / sum(pred | gt)`` of the ids' bitwise AND
+    and OR, with its 1e-6 in both. It measures the ids' bit patterns, not the plans' sets, so it
+    means something only on SCHEMA's own numbering (its curation's vocabulary)."""
+    pred, gt = _check(pred, gt)
+    eps = 1e-6
+    inter = (pred & gt).sum(axis=1).astype(np.float64)
+    union = (pred | gt).sum(axis=1).astype(np.float64)
+    return float(((inter + eps) / (union + eps) * 100.0).mean())
+
+
 def confusion(pred_step: np.ndarray, gt_step: np.ndarray, n_actions: int) -> np.ndarray:
     """int64 ``[A, A]``: row = ground-truth action, column = predicted action, entries = counts."""
     pred_step, gt_step = np.asarray(pred_step).ravel(), np.asarray(gt_step).ravel()
@@ -126,6 +140,7 @@ class PlanMetrics:
     macc: float  # mean accuracy over plan positions
     msiou: float  # per-window set IoU, averaged
     miou_batch: float  # the peers' batch-level IoU at ``batch_size``
+    miou_schema: float  # SCHEMA's bitwise IoU of the ids
     acc_first: float  # accuracy of the first action
     acc_last: float  # accuracy of the last action
     n_windows: int
@@ -142,6 +157,7 @@ def plan_metrics(pred: np.ndarray, gt: np.ndarray, batch_size: int) -> PlanMetri
         macc=mean_accuracy(pred, gt),
         msiou=msiou(pred, gt),
         miou_batch=batch_miou(pred, gt, batch_size),
+        miou_schema=schema_miou(pred, gt),
         acc_first=first_step_accuracy(pred, gt),
         acc_last=last_step_accuracy(pred, gt),
         n_windows=int(np.asarray(pred).shape[0]),

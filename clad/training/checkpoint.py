@@ -26,7 +26,9 @@ if TYPE_CHECKING:
     from clad.planners.base import Planner
 
 FORMAT = "clad-checkpoint"
-FORMAT_VERSION = 4  # 3: the config holds only the planner's own options; 4: KEPP keeps its tie order
+FORMAT_VERSION = (
+    4  # 3: the config holds only the planner's own options; 4: KEPP keeps its tie order
+)
 LAST, BEST = "last.pt", "best.pt"
 
 

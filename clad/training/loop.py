@@ -27,6 +27,7 @@ from clad.data.meta import RunMeta
 from clad.data.splits import TrainSplits, data_dims, open_windows, select_splits
 from clad.evaluation.metrics import mean_accuracy, success_rate
 from clad.planners import planner_class
+from clad.protocols import epoch_steps
 from clad.planners.base import Planner, Stage, TrainWindows
 from clad.training import ddp
 from clad.training.checkpoint import (
@@ -251,7 +252,7 @@ def _after_step(
     else:
         logged = None
     selects = stage.validates and train_cfg.select != "last"
-    if selects and (step % train_cfg.eval_every == 0 or last_step):
+    if selects and (step % eval_period(run) == 0 or last_step):
         _validate_and_keep_best(run, sr, step)
     if step % train_cfg.checkpoint_every == 0 or last_step:
         # the optimiser state is kept at a stage's end too, so a run can be extended
@@ -276,7 +277,7 @@ def _validate_and_keep_best(run: Run, sr: StageRun, step: int) -> None:
         values = {key.replace("val_", "test_", 1): value for key, value in values.items()}
     run.log.write("val", step, values)
     sr.module.train()
-    if _better(values, state.best, run.config.train.select):
+    if _better(values, state.best, run.config.train.select, run.config.train.select_ties):
         key = "test" if run.config.train.select == "test-peer" else "val"
         state.best = {f"{key}_sr": values[f"{key}_sr"], "step": float(step)}
         if key == "test":
@@ -284,13 +285,24 @@ def _validate_and_keep_best(run: Run, sr: StageRun, step: int) -> None:
         _save(run, run.files.best)
 
 
-def _better(values: dict[str, float], best: dict[str, float], select: str) -> bool:
-    """A higher SR; under test-peer an equal SR with a higher mAcc too (the peers' save_max
-    breaks ties on its top-1 action accuracy)."""
+def eval_period(run: Run) -> int:
+    """Steps between validations: ``eval_every``, or ``eval_every_epochs`` epochs of the run's
+    train windows (SCHEMA validates every epoch)."""
+    train = run.config.train
+    if train.eval_every_epochs == 0:
+        return train.eval_every
+    return train.eval_every_epochs * epoch_steps(len(run.splits.train), train.batch_size)
+
+
+def _better(values: dict[str, float], best: dict[str, float], select: str, ties: str) -> bool:
+    """A higher SR; under test-peer with ``ties = "macc"`` an equal SR unless its mAcc is lower
+    too (the peers' save_max breaks ties on its top-1 action accuracy, the later one winning)."""
     if select != "test-peer":
         return values["val_sr"] > best.get("val_sr", -1.0)
     sr, best_sr = values["test_sr"], best.get("test_sr", -1.0)
-    return sr > best_sr or (sr == best_sr and values["test_macc"] > best.get("test_macc", -1.0))
+    if sr > best_sr or ties == "none":
+        return sr > best_sr
+    return sr == best_sr and values["test_macc"] >= best.get("test_macc", -1.0)
 
 
 @torch.no_grad()
