@@ -27,8 +27,8 @@ from clad.data.meta import RunMeta
 from clad.data.splits import TrainSplits, data_dims, open_windows, select_splits
 from clad.evaluation.metrics import mean_accuracy, success_rate
 from clad.planners import planner_class
-from clad.protocols import epoch_steps
 from clad.planners.base import Planner, Stage, TrainWindows
+from clad.protocols import epoch_steps
 from clad.training import ddp
 from clad.training.checkpoint import (
     BEST,
