@@ -75,19 +75,36 @@ def simulate_config(out: Path, world: Mapping[str, Any]) -> SimulateConfig:
 
 
 def build_store(
-    out: Path, world: Mapping[str, Any], say: Callable[[str], None] = print, total: int = 2
+    out: Path,
+    world: Mapping[str, Any],
+    say: Callable[[str], None] = print,
+    total: int = 2,
+    curations: Mapping[str, tuple[str, ...]] | None = None,
 ) -> tuple[Path, str, dict[int, int]]:
     """The simulated release ``<out>/sim``, then its store ``<out>/features.zarr`` through
-    ``pipeline.build``; (release, store URL, T -> windows)."""
+    ``pipeline.build``; (release, store URL, T -> windows). ``curations`` (name -> the window
+    settings its protocols read): each built side by side (``schemas.curations``); None: the
+    demo's store alone."""
+    from pipeline.build import curated
     from pipeline.store import Store
+    from schemas.curations import CURATIONS
 
     banner(1, total, "simulate the default dataset", say)
     sim = simulate(simulate_config(out / "sim", world))
     say(f"{sim.n_tasks} tasks, {sim.n_actions} actions, {sim.n_videos} videos -> {sim.out}")
     store_url = str(out / "features.zarr")
     banner(2, total, "build the store: ingest -> features -> text -> windows -> states", say)
-    built = build(Store(store_url), store_config(sim), say)
-    counts = {h: built.windows[windows_table(SETTING, h)] for h in HORIZONS}
+    configs = [store_config(sim)]
+    if curations:
+        configs = [
+            replace(curated(configs[0], CURATIONS[name]), settings=settings)
+            for name, settings in curations.items()
+        ]
+    counts: dict[int, int] = {}
+    for config in configs:
+        built = build(Store(store_url), config, say)
+        if config.store_name == DATASET and SETTING in config.settings:
+            counts = {h: built.windows[windows_table(SETTING, h)] for h in HORIZONS}
     return sim.release_dir, store_url, counts
 
 

@@ -105,6 +105,13 @@ class StoreReader:
             raise StoreError(where, f"dataset {dataset!r} is not in this store", "dataset")
         return self.manifest(dataset)
 
+    def provenance(self, dataset: str) -> dict[str, Any]:
+        """Where a dataset's tables came from, as its ingest recorded it (``simulated``, the
+        ``generator``, the ``release`` folder, the ``curation``); {} for an older store."""
+        record = self.manifest(dataset).get(stages.INGEST) or {}
+        found = (record.get("report") or {}).get("provenance")
+        return dict(found) if isinstance(found, dict) else {}
+
     def stage_digest(self, dataset: str, stage: str) -> str | None:
         record = self.manifest(dataset).get(stage)
         return record["digest"] if record else None

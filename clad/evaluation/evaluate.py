@@ -49,6 +49,7 @@ class EvalConfig:
     sampler: SamplerSpec = dataclasses.field(default_factory=SamplerSpec)
     checkpoint: Literal["best", "last"] = "best"  # best.pt falls back to last.pt
     gt_ends: bool = True  # give the baselines the ground-truth first and last actions
+    gt_ends_for: Literal["baselines", "all"] = "baselines"  # all: every planner, CLAD too
     baselines: tuple[str, ...] = BASELINES
     nn_distance: Literal["cosine", "l2"] = "cosine"
     split: str = "test"
@@ -221,7 +222,7 @@ def run_results(
 ) -> list[MethodResult]:
     """A model's row, then one per variant of its plans ("SCHEMA (argmax)"), from its plans
     per seed, the GT ends applied when it is a baseline (PDPP)."""
-    gt_ends = config.gt_ends and run.is_baseline
+    gt_ends = config.gt_ends and (run.is_baseline or config.gt_ends_for == "all")
     sampler = run.loaded.planner.sampler_label(config.sampler)
     rows = []
     for label, plans in labelled_plans(run, windows, config, device).items():

@@ -41,6 +41,13 @@ class Cell:
     evaluation: dict[str, Any]  # seeds, sampler, checkpoint, gt_ends, device
     digest: str
     config_digest: str  # the same without the windows: what the spec and the code decide
+    store_dataset: str = (
+        ""  # the dataset's name in the store (its protocol's curation); "": dataset
+    )
+
+    @property
+    def stored_as(self) -> str:
+        return self.store_dataset or self.dataset
 
     def path(self, out: Path) -> Path:
         return out / CELLS / f"{self.key}-{self.digest[:12]}"
@@ -54,39 +61,112 @@ def expand(
     from clad.config import resolve
 
     cells = []
+    digests: dict[tuple[str, str, int], str] = {}
     for dataset in spec.datasets:
         for horizon in spec.horizons:
-            windows = (windows_of or windows_digest)(store, dataset, spec.setting, horizon)
             for m in spec.methods:
                 if m.datasets and dataset not in m.datasets:
                     continue
+                where = _Where.of(spec, m, dataset)
+                if where is None:  # its protocol has no settings for this dataset
+                    continue
+                at = (where.store_dataset, where.setting, horizon)
+                if at not in digests:
+                    digests[at] = (windows_of or windows_digest)(store, *at)
                 for seed in (None,) if m.is_baseline else spec.training_seeds:
                     config = None
                     if not m.is_baseline:
                         data = {"store": store, "dataset": dataset, "setting": spec.setting}
                         train = {"seed": seed, "select": m.select, "device": spec.device}
                         base = {"data": {**data, "horizon": horizon}, "train": train}
-                        resolved = resolve(m.method, m.preset, m.recipe, None, m.overrides, base)
+                        resolved = resolve(
+                            m.method, m.preset, m.recipe, None, m.overrides, base, where.protocol
+                        )
                         config = to_dict(resolved.config)
-                    cells.append(_cell(spec, m, dataset, horizon, seed, store, windows, config))
+                    cells.append(_cell(spec, m, where, horizon, seed, store, digests[at], config))
     return cells
 
 
-def _cell(spec, m, dataset, horizon, seed, store, windows, config) -> Cell:
+def curations_of(spec: ExperimentSpec) -> dict[str, tuple[str, ...]] | None:
+    """The curations the spec's protocols read, each with its window settings (PDPP's first);
+    None when no method runs under a protocol (the plain store serves them all)."""
+    from clad.protocols import load_protocol
+
+    needed: dict[str, dict[str, None]] = {}
+    for m in spec.methods:
+        name = spec.protocol_of(m)
+        if name is None:
+            needed.setdefault("pdpp", {})[spec.setting] = None
+            continue
+        applied = load_protocol(name).for_method(m.method)
+        curation = applied.get("curation", "pdpp")
+        needed.setdefault(curation, {})[applied.get("setting", spec.setting)] = None
+    if not any(spec.protocol_of(m) for m in spec.methods):
+        return None
+    ordered = sorted(needed, key=lambda name: name != "pdpp")
+    return {name: tuple(needed[name]) for name in ordered}
+
+
+@dataclass(frozen=True)
+class _Where:
+    """What a method's protocol decides of its cells on one dataset."""
+
+    dataset: str  # the spec's (its tables)
+    store_dataset: str  # the curation's name in the store
+    setting: str
+    protocol: str | None
+    evaluation: dict[str, Any]  # seeds, gt_ends ("both": two evaluations), variants
+
+    @classmethod
+    def of(cls, spec: ExperimentSpec, m: MethodSpec, dataset: str) -> _Where | None:
+        name = spec.protocol_of(m)
+        plain = {"seeds": spec.sampling_seeds, "gt_ends": m.gt_ends, "variants": []}
+        if name is None:
+            return cls(dataset, dataset, spec.setting, None, plain)
+        from clad.protocols import load_protocol
+
+        applied = load_protocol(name).for_method(m.method)
+        if applied.protocol.datasets and dataset not in applied.protocol.datasets:
+            return None
+        evaluation = {
+            "seeds": applied.get("sampling_seeds", spec.sampling_seeds),
+            "gt_ends": applied.get("gt_ends", m.gt_ends),
+            "variants": list(applied.get("metric_variants", [])),
+        }
+        setting = applied.get("setting", spec.setting)
+        return cls(dataset, applied.store_dataset(dataset), setting, name, evaluation)
+
+
+def _cell(spec, m, where: _Where, horizon, seed, store, windows, config) -> Cell:
     evaluation = {
-        "seeds": spec.sampling_seeds,
+        "seeds": where.evaluation["seeds"],
         "sampler": spec.sampler,
         "checkpoint": spec.checkpoint,
-        "gt_ends": m.gt_ends,
+        "gt_ends": where.evaluation["gt_ends"],
         "device": spec.device,
     }
+    if where.protocol is not None:  # absent otherwise: the cells of plain specs keep their digest
+        evaluation |= {"protocol": where.protocol, "variants": where.evaluation["variants"]}
     # the store's URL is not in the digest: a moved store with the same windows is the same cell
-    content: dict[str, Any] = {"method": asdict(m), "config": _portable(config)}
-    content |= {"evaluation": evaluation, "cell": [dataset, spec.setting, horizon, seed]}
+    content: dict[str, Any] = {"method": _method_content(m), "config": _portable(config)}
+    content |= {"evaluation": evaluation, "cell": [where.dataset, spec.setting, horizon, seed]}
+    if where.store_dataset != where.dataset or where.setting != spec.setting:
+        content["curation"] = [where.store_dataset, where.setting]
     config_digest = _sha(content)
     digest = _sha({**content, "windows": windows})
-    key = f"{dataset}_{spec.setting}_T{horizon}_{m.name}" + ("" if seed is None else f"_s{seed}")
-    return Cell(key, dataset, spec.setting, horizon, m, seed, store, windows, config, evaluation, digest, config_digest)  # fmt: skip
+    key = f"{where.store_dataset}_{where.setting}_T{horizon}_{m.name}"
+    key += "" if seed is None else f"_s{seed}"
+    stored = "" if where.store_dataset == where.dataset else where.store_dataset
+    return Cell(key, where.dataset, where.setting, horizon, m, seed, store, windows, config, evaluation, digest, config_digest, stored)  # fmt: skip
+
+
+def _method_content(m: MethodSpec) -> dict[str, Any]:
+    """The method's part of a cell's digest; a field at its default is left out, so that the
+    cells of specs written before it existed keep their digest."""
+    content = asdict(m)
+    if content.get("protocol") is None:
+        content.pop("protocol")
+    return content
 
 
 def _sha(content: dict[str, Any]) -> str:
@@ -167,26 +247,49 @@ def _train_and_evaluate(cell: Cell, path: Path) -> dict[str, Any]:
 
     ev, m = cell.evaluation, cell.spec_method
     common = dict(seeds=ev["seeds"], sampler=SamplerSpec.parse(ev["sampler"]), device=ev["device"])
-    common |= dict(checkpoint=ev["checkpoint"], gt_ends=ev["gt_ends"], out_dir=None)
+    common |= dict(checkpoint=ev["checkpoint"], out_dir=None)
+    both = ev["gt_ends"] == "both"  # the fair protocol: every method without, then with them
     engine: list[str] = []
     try:
         if cell.config is None:
-            config = EvalConfig(store=cell.store, dataset=cell.dataset, setting=cell.setting,
-                                horizons=(cell.horizon,), baselines=(m.method,), **common)  # fmt: skip
+            config = EvalConfig(store=cell.store, dataset=cell.stored_as, setting=cell.setting,
+                                horizons=(cell.horizon,), baselines=(m.method,),
+                                gt_ends=False if both else ev["gt_ends"], **common)  # fmt: skip
         else:
             run = replace(config_from_dict(cell.config), out_dir=str(path / "run"))
             train(run, report=say)
             engine = engine_lines(run)
-            config = EvalConfig(runs=(run.out_dir,), store=cell.store, baselines=(), **common)
+            config = EvalConfig(runs=(run.out_dir,), store=cell.store, baselines=(),
+                                gt_ends=False if both else ev["gt_ends"], **common)  # fmt: skip
         # a planner's row first, then one per variant of its plans ("SCHEMA (argmax)")
         result, *variants = evaluate(config, report=say).results
+        with_ends = None
+        if both:
+            ended = replace(config, gt_ends=True, gt_ends_for="all")
+            with_ends = [r.to_json() for r in evaluate(ended, report=say).results]
     finally:
         log.close()
     select = "-" if cell.config is None else cell.config["train"]["select"]
-    return {
+    record = {
         "key": cell.key, "state": "done", "digest": cell.digest, "name": m.name,
         "dataset": cell.dataset, "setting": cell.setting, "horizon": cell.horizon,
         "seed": cell.seed, "select": select, "recipe": (cell.config or {}).get("recipe", ""),
         "engine": engine, "result": result.to_json(),
         "variants": [v.to_json() for v in variants],
     }  # fmt: skip
+    if "protocol" in ev:  # plain specs' records stay as they were
+        record |= {"protocol": ev["protocol"], "metric_variants": ev["variants"]}
+        record |= {"store_dataset": cell.stored_as, "with_ends": with_ends}
+        record |= {"select_every": _select_every(cell.config)}
+    return record
+
+
+def _select_every(config: dict[str, Any] | None) -> str:
+    """The selection period a run used, as a protocol states it."""
+    if config is None:
+        return "-"
+    train = config["train"]
+    if train["select"] == "last":
+        return "-"
+    epochs = train.get("eval_every_epochs", 0)
+    return f"{epochs} epochs" if epochs else f"{train['eval_every']} steps"

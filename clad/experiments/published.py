@@ -64,8 +64,19 @@ def _norm(label: str) -> str:
     return re.sub(r"[^a-z0-9()]+", "", label.lower())
 
 
-def published(dataset: str, label: str) -> dict[int, dict[str, float]]:
-    """The paper's numbers of ``label`` (ours: ``random`` matches its ``Random``), or {}."""
+def paper_gt_ends(label: str) -> bool:
+    """Whether the paper's row of ``label`` had the ground-truth ends: every baseline's did
+    (clad-paper.tex:L265), CLAD's and random's did not (L262, L282)."""
+    name = _norm(label)
+    return not (name.startswith("clad") or name == "random")
+
+
+def published(dataset: str, label: str, gt_ends: bool | None = None) -> dict[int, dict[str, float]]:
+    """The paper's numbers of ``label`` (ours: ``random`` matches its ``Random``), or {}; with
+    ``gt_ends``, only when the paper's row had the same ends (a row is set beside a published
+    row of the same protocol only)."""
+    if gt_ends is not None and gt_ends != paper_gt_ends(label):
+        return {}
     for (d, name), values in PUBLISHED.items():
         if d == dataset and _norm(name) == _norm(label):
             return values

@@ -28,12 +28,24 @@ def prepare_store(spec: ExperimentSpec, store: str | None, out: Path, say: Calla
         if store:
             raise ConfigError(f"spec {spec.name}: builds its own store (store = 'simulate')")
         from clad.demo import build_store
+        from clad.experiments.cells import curations_of
 
-        _, url, _ = build_store(out / "store", spec.world.settings(), say)
+        curations = curations_of(spec)
+        _, url, _ = build_store(out / "store", spec.world.settings(), say, curations=curations)
         return url
     if not store:
         raise ConfigError(f"spec {spec.name}: needs --store")
     return store
+
+
+def any_simulated(store: str, cells: list[Any]) -> bool:
+    """Whether the store says (its ingest's provenance) that any dataset the cells read was
+    made by the simulator: then no published number is set beside them."""
+    from schemas.reader import StoreReader
+
+    reader = StoreReader(store)
+    names = {cell.stored_as for cell in cells}
+    return any(reader.provenance(name).get("simulated", False) for name in names)
 
 
 def run_experiment(
@@ -55,7 +67,7 @@ def run_experiment(
     cells = expand(spec, url)
     experiment = {
         "spec": spec.name,
-        "simulated": spec.simulated,
+        "simulated": spec.simulated or any_simulated(url, cells),
         "store": url,
         "spec_digest": spec_digest(cells, spec.world.settings()),
         "cells": [{"key": c.key, "dir": str(c.path(out).relative_to(out))} for c in cells],

@@ -4,6 +4,9 @@ A spec names ``datasets``, a ``setting``, ``horizons``, ``training_seeds``, the 
 protocol (``sampling_seeds``, ``sampler``, ``checkpoint``) and ``[methods.NAME]`` tables: a
 planner (``method``, default NAME) with an optional ``recipe``, ``preset`` and ``set`` overrides,
 ``select`` and ``gt_ends``; or a baseline (``random``, ``nearest-neighbour``), trained by nobody.
+``protocol`` (the spec's, or a method's own) runs a method under a named protocol
+(``clad.protocols``; ``own``: each method under the protocol named after it), which fixes its
+curation, setting, selection, ends and sampling seeds.
 ``store = "simulate"`` builds the simulated default (what ``demo`` does), its size set by an
 optional ``[simulate]`` table (``tasks``, ``videos_per_task``, ``dim``); any other spec takes
 ``--store``. Shipped specs live in ``specs/`` (``clad-exp run demo``).
@@ -33,6 +36,7 @@ class MethodSpec:
     select: str = "val"  # checkpoint selection (train.select)
     gt_ends: bool = True  # the paper's protocol: baselines get the GT first and last actions
     datasets: tuple[str, ...] = ()  # only these of the spec's datasets; () for all
+    protocol: str | None = None  # clad.protocols name or "own"; None: the spec's
 
     @property
     def is_baseline(self) -> bool:
@@ -68,17 +72,29 @@ class ExperimentSpec:
     checkpoint: str = "best"  # best.pt (falls back to last.pt) or last.pt
     device: str = "auto"
     about: str = ""
+    protocol: str | None = None  # every method's protocol unless it names its own
 
     @property
     def simulated(self) -> bool:
         return self.store == "simulate"
 
+    def protocol_of(self, method: MethodSpec) -> str | None:
+        """The protocol ``method`` runs under (``own`` resolved), or None for the spec's plain
+        settings; an untrained baseline follows the protocol of the spec."""
+        name = method.protocol or self.protocol
+        if name == OWN:
+            from clad.protocols import protocol_names
+
+            return method.method if method.method in protocol_names() else None
+        return name
+
 
 SPEC_KEYS = {
     "name", "about", "datasets", "horizons", "methods", "setting", "store", "training_seeds",
-    "sampling_seeds", "sampler", "checkpoint", "device", "simulate",
+    "sampling_seeds", "sampler", "checkpoint", "device", "simulate", "protocol",
 }  # fmt: skip
-METHOD_KEYS = {"method", "recipe", "preset", "set", "select", "gt_ends", "datasets"}
+METHOD_KEYS = {"method", "recipe", "preset", "set", "select", "gt_ends", "datasets", "protocol"}
+OWN = "own"  # protocol = "own": each method under its own published protocol
 
 
 def spec_names() -> list[str]:
@@ -117,6 +133,7 @@ def parse_spec(text: str, where: str) -> ExperimentSpec:
     lists = {k: tuple(data[k]) for k in keys if k in data}
     scalars = {k: data[k] for k in SPEC_KEYS - set(keys) - {"methods", "simulate"} if k in data}
     world = _world(data, where)
+    _check_protocol(data.get("protocol"), f"spec {where}: protocol")
     return ExperimentSpec(
         **{"name": Path(where).stem, **scalars, **lists, "methods": methods, "world": world}
     )
@@ -148,6 +165,14 @@ def _world(data: dict[str, Any], where: str) -> WorldSpec:
     return world
 
 
+def _check_protocol(name: Any, where: str) -> None:
+    from clad.protocols import protocol_names
+
+    known = [*protocol_names(), OWN]
+    if name is not None and name not in known:
+        raise ConfigError(f"{where}: unknown {name!r} (known: {', '.join(known)})")
+
+
 def _method(name: str, table: dict[str, Any], where: str) -> MethodSpec:
     unknown = set(table) - METHOD_KEYS
     if unknown:
@@ -164,4 +189,10 @@ def _method(name: str, table: dict[str, Any], where: str) -> MethodSpec:
         select=select,
         gt_ends=bool(table.get("gt_ends", True)),
         datasets=tuple(table.get("datasets", ())),
+        protocol=_checked_protocol(table.get("protocol"), f"spec {where}: methods.{name}.protocol"),
     )
+
+
+def _checked_protocol(name: Any, where: str) -> str | None:
+    _check_protocol(name, where)
+    return name

@@ -32,21 +32,34 @@ README_BEGIN = (
 README_END = "<!-- clad-exp report --readme: end -->"
 
 
+NAMES = {"crosstask": "CrossTask", "coin": "COIN", "niv": "NIV", "fmb": "FMB"}
+PAPER_PROTOCOL = "clad-paper"
+ENDS_TITLES = {"no": " — without the GT ends", "yes": " — with the GT ends"}
+
+
 def build_tables(
     spec: str, simulated: bool, records: list[dict[str, Any]], spec_digest: str
 ) -> dict[str, Any]:
-    """tables.json's content from the cells' records (failed or unfinished cells left out)."""
+    """tables.json's content from the cells' records (failed or unfinished cells left out);
+    the fair protocol's cells (evaluated without and with the GT ends) give two tables."""
     done = [row for r in records if r.get("state") == "done" for row in _rows_of(r)]
     tables = []
-    for dataset in dict.fromkeys(r["dataset"] for r in done):
-        mine = [r for r in done if r["dataset"] == dataset]
+    for dataset, ends in dict.fromkeys((r["dataset"], r.get("ends_table")) for r in done):
+        mine = [r for r in done if r["dataset"] == dataset and r.get("ends_table") == ends]
         horizons = sorted({r["horizon"] for r in mine})
         metrics = {t: list(LAYOUT.get(dataset, {}).get(t, METRICS)) for t in horizons}
         names = dict.fromkeys(r["name"] for r in mine)
         rows = [_row(dataset, [r for r in mine if r["name"] == n], simulated) for n in names]
-        title = TITLES.get(dataset, dataset) + (" (simulated)" if simulated else "")
-        tables.append({"title": title, "dataset": dataset, "horizons": horizons,
-                       "metrics": {str(t): m for t, m in metrics.items()}, "rows": rows})  # fmt: skip
+        protocols = list(dict.fromkeys(r["protocol"] for r in rows if r.get("protocol")))
+        title = TITLES.get(dataset, dataset)  # the paper's table, as the paper ran it or plain
+        if protocols and protocols != [PAPER_PROTOCOL]:
+            title = f"{NAMES.get(dataset, dataset)}: protocol {', '.join(protocols)}"
+        title += (" (simulated)" if simulated else "") + ENDS_TITLES.get(ends or "", "")
+        table = {"title": title, "dataset": dataset, "horizons": horizons,
+                 "metrics": {str(t): m for t, m in metrics.items()}, "rows": rows}  # fmt: skip
+        if protocols:
+            table["protocols"] = {n: protocol_note(n) for n in protocols}
+        tables.append(table)
     engine = {r["name"]: r["engine"] for r in done if r.get("engine")}
     return {
         "spec": spec,
@@ -60,10 +73,26 @@ def build_tables(
 
 
 def _rows_of(record: dict[str, Any]) -> list[dict[str, Any]]:
-    """A cell's record, then one per variant of its plans, each a row of its own."""
+    """A cell's record, then one per variant of its plans, each a row of its own; a cell
+    evaluated without and with the GT ends (the fair protocol) gives both sets, tagged."""
     variants = record.get("variants", [])
     extra = [{**record, "name": f"{record['name']}:{v['method']}", "result": v} for v in variants]
-    return [record, *extra]
+    if record.get("with_ends") is None:
+        return [record, *extra]
+    first, *more = record["with_ends"]
+    ended = [{**record, "result": first, "ends_table": "yes"}]
+    ended += [{**record, "name": f"{record['name']}:{v['method']}", "result": v,
+               "ends_table": "yes"} for v in more]  # fmt: skip
+    return [{**r, "ends_table": "no"} for r in (record, *extra)] + ended
+
+
+def protocol_note(name: str) -> str:
+    """One line on a protocol under the table its rows are in."""
+    from clad.protocols import load_protocol
+
+    protocol = load_protocol(name)
+    peer = f" ({protocol.peer})" if protocol.peer else ""
+    return f"{protocol.about}{peer}"
 
 
 def _row(dataset: str, records: list[dict[str, Any]], simulated: bool) -> dict[str, Any]:
@@ -79,8 +108,8 @@ def _row(dataset: str, records: list[dict[str, Any]], simulated: bool) -> dict[s
         if seeds
         else f"{n_sampling} sampling seeds (no training)"
     )
-    paper = {} if simulated else published(dataset, first["method"])
-    return {
+    protocol = records[0].get("protocol")
+    row = {
         "name": records[0]["name"],
         "method": first["method"],
         "gt_ends": first["gt_ends"],
@@ -89,8 +118,46 @@ def _row(dataset: str, records: list[dict[str, Any]], simulated: bool) -> dict[s
         "sampler": first["sampler"],
         "interval_over": over,
         "values": values,
-        "paper": {str(t): v for t, v in paper.items()},
+        "paper": {},
     }
+    if protocol is None:  # a plain spec: the paper's numbers beside real data
+        paper = {} if simulated else published(dataset, first["method"], first["gt_ends"])
+        return {**row, "paper": {str(t): v for t, v in paper.items()}}
+    return _with_protocol(row, records, protocol, dataset, simulated)
+
+
+def _with_protocol(
+    row: dict[str, Any], records: list[dict[str, Any]], name: str, dataset: str, simulated: bool
+) -> dict[str, Any]:
+    """A row run under a protocol: which, its selection period, its metric variants (ours,
+    beside the rest) and, on real data, the numbers published under that protocol."""
+    from clad.protocols import load_protocol
+
+    protocol = load_protocol(name)
+    variants = list(records[0].get("metric_variants", []))
+    for horizon, by_metric in row["values"].items():
+        at = [r for r in records if str(r["horizon"]) == horizon]
+        by_metric |= {m: _interval(at, m) for m in variants}
+    row |= {"protocol": name, "select_every": records[0].get("select_every", "-")}
+    row |= {"metric_variants": variants, "store_dataset": records[0].get("store_dataset")}
+    if simulated:
+        return row
+    if protocol.paper_published:
+        paper = published(dataset, row["method"], row["gt_ends"])
+        return {**row, "paper": {str(t): v for t, v in paper.items()}}
+    theirs = protocol.published.get(dataset)
+    if theirs is not None and (protocol.method is None or protocol.method == _method_of(row)):
+        row["published"] = {str(t): dict(v) for t, v in theirs.values.items()}
+        row["published_source"] = f"{protocol.peer}: {theirs.source}"
+    return row
+
+
+def _method_of(row: dict[str, Any]) -> str:
+    """The planner name of a row's label (``PDPP`` -> ``pdpp``; a variant row has none)."""
+    from clad.planners import PLANNERS
+
+    label = row["method"].lower().replace(" ", "")
+    return next((name for name in PLANNERS if name == label), "")
 
 
 def _interval(records: list[dict[str, Any]], metric: str) -> dict[str, Any]:
@@ -119,6 +186,9 @@ def render_tables(tables: dict[str, Any], heading: str = "##") -> str:
     """Markdown of ``tables.json``: one table per dataset, ours then the paper's columns."""
     lines = []
     for table in tables["tables"]:
+        if "protocols" in table:
+            lines += _protocol_table(table, heading)
+            continue
         cols = [(t, m) for t in table["horizons"] for m in table["metrics"][str(t)]]
         paper = any(row["paper"] for row in table["rows"])
         head = [f"{METRIC_NAMES[m]} T={t}" for t, m in cols]
@@ -134,6 +204,79 @@ def render_tables(tables: dict[str, Any], heading: str = "##") -> str:
         lines += [f"{heading} {table['title']}", "", *table_lines(head, rows, right), ""]
     lines += [*tables["notes"], ""] if tables["notes"] else []
     return "\n".join(lines)
+
+
+VARIANT = "mIoU†"  # a row's protocol's own mIoU (METRIC_NAMES of its metric_variants)
+
+
+def _protocol_table(table: dict[str, Any], heading: str) -> list[str]:
+    """A table whose rows ran under protocols: per row the protocol, the GT ends and the
+    selection (split, period); ours per horizon with the protocol's own mIoU; then the published
+    numbers of that protocol, our SR's difference from them, and their sources."""
+    horizons = table["horizons"]
+    cols = [(t, m) for t in horizons for m in table["metrics"][str(t)]]
+    shown = any(row.get("published") for row in table["rows"])
+    paper = any(row["paper"] for row in table["rows"])
+    head = ["method", "protocol", "GT a1/aT", "selection"]
+    variants = any(row.get("metric_variants") for row in table["rows"])
+    head += [f"{METRIC_NAMES[m]} T={t}" for t, m in cols]
+    head += [f"{VARIANT} T={t}" for t in horizons] if variants else []
+    if shown:
+        head += [f"published: {m} T={t}" for t in horizons for m in ("SR", "mAcc", VARIANT)]
+        head += [f"Δ SR T={t}" for t in horizons]
+    if paper:
+        head += [f"paper: {METRIC_NAMES[m]} T={t}" for t, m in cols]
+    rows = []
+    for row in table["rows"]:
+        values = row["values"]
+        variant = (row.get("metric_variants") or [None])[0]
+        select = row["select"] + (f" ({row['select_every']})" if row["select"] != "-" else "")
+        cells = [row["method"], row.get("protocol", "-"), "yes" if row["gt_ends"] else "no"]
+        cells += [select, *(_fmt(values.get(str(t), {}).get(m)) for t, m in cols)]
+        if variants:
+            cells += [
+                _fmt(values.get(str(t), {}).get(variant)) if variant else "-" for t in horizons
+            ]
+        if shown:
+            theirs = row.get("published", {})
+            for t in horizons:
+                got = theirs.get(str(t), {})
+                cells += [_num(got.get("sr")), _num(got.get("macc")), _num(got.get(variant or ""))]
+            cells += [
+                _delta(values.get(str(t), {}).get("sr"), theirs.get(str(t), {})) for t in horizons
+            ]
+        if paper:
+            cells += [str(row["paper"].get(str(t), {}).get(m, "-")) for t, m in cols]
+        rows.append([*cells, row["interval_over"]])
+    head.append("interval over")
+    right = [False] * 4 + [True] * (len(head) - 5) + [False]
+    notes = [f"Protocol {name}: {about}." for name, about in table["protocols"].items()]
+    notes += (
+        [
+            f"{VARIANT}: the mIoU the row's protocol reports (mIoU (batch 256): the PDPP family's "
+            "IoU over each batch's action sets; mIoU (SCHEMA): its bitwise IoU of the action ids)."
+        ]
+        if variants
+        else []
+    )
+    sources = {
+        row["method"]: row["published_source"]
+        for row in table["rows"]
+        if row.get("published_source")
+    }
+    notes += [f"Published {method}: {source}." for method, source in sources.items()]
+    return [f"{heading} {table['title']}", "", *table_lines(head, rows, right), "", *notes, ""]
+
+
+def _num(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def _delta(ours: dict[str, Any] | None, theirs: dict[str, float]) -> str:
+    """Our SR's mean minus the published SR, with our interval's half-width."""
+    if ours is None or "sr" not in theirs:
+        return "-"
+    return format_interval(ours["mean"] - theirs["sr"], ours["half_width"], 1)
 
 
 def render_readme(tables: dict[str, Any]) -> str:

@@ -282,6 +282,7 @@ def generate_fmb(config: FmbGenerateConfig) -> FmbGenerated:
         np.save(out / rel, np.array(episode, dtype=object), allow_pickle=True)
         written.append(rel)
         total += len(episode["primitive"])
-    record = {**asdict(config), "out": None, "episodes_written": [str(p) for p in written]}
+    record = {"generator": "pipeline.simulate.fmb", **asdict(config), "out": None}
+    record["episodes_written"] = [str(p) for p in written]
     (out / RECORD_FILE).write_text(json.dumps(record, indent=2, default=str) + "\n")
     return FmbGenerated(out, tuple(written), total)

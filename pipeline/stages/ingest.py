@@ -12,6 +12,7 @@ from collections import Counter
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import pyarrow.compute as pc
 
@@ -59,7 +60,9 @@ def run_ingest(store: Store, config: IngestConfig) -> IngestResult:
         inputs=input_hashes(ingested.input_files, Path(config.raw)),
         params=_params(config),
         outputs=tuple(tables),
-        report={"raw": str(Path(config.raw).resolve())},  # where from; not in the digest
+        # where from, and whether the simulator made it (reports never set published numbers
+        # beside simulated data); not in the digest
+        report={"raw": str(Path(config.raw).resolve()), "provenance": provenance(config)},
     )
     result = IngestResult(
         dataset=name,
@@ -82,6 +85,38 @@ def run_ingest(store: Store, config: IngestConfig) -> IngestResult:
         store.write_tables(name, tables, extra_metadata={"videos": metadata})
         store.commit(name, record)
     return result
+
+
+SIMULATION_RECORDS = ("simulation.json", "generation.json")  # pipeline.simulate's records
+
+
+def provenance(config: IngestConfig) -> dict[str, Any]:
+    """What the store will say about where a dataset came from: simulated or not (the
+    simulator's record beside the release), the release folder, and the curation."""
+    raw = Path(config.raw).resolve()
+    folder = raw if raw.is_dir() else raw.parent
+    generator = None
+    for place in (folder, folder.parent):
+        for name in SIMULATION_RECORDS:
+            record = place / name
+            if generator is None and record.is_file():
+                generator = _generator(record)
+    curation = {"split": _params(config)["split"], **dict(config.options)}
+    return {"simulated": generator is not None, "generator": generator, "release": raw.name,
+            "curation": curation | ({"name": config.name} if config.name else {})}  # fmt: skip
+
+
+def _generator(record: Path) -> str | None:
+    """The simulator that wrote ``record``, or None when it is not one of ours."""
+    try:
+        generator = json.loads(record.read_text()).get("generator")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return (
+        generator
+        if isinstance(generator, str) and generator.startswith("pipeline.simulate")
+        else None
+    )
 
 
 def check_ingested(ingested: Ingested, dataset: str) -> None:
