@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import click
@@ -50,6 +50,7 @@ class DatasetSummary:
     video_meta: Mapping[str, str]  # the videos table's clad.* metadata
     stages: tuple[StageSummary, ...]
     arrays: tuple[ArraySummary, ...]
+    provenance: Mapping[str, Any] = field(default_factory=dict)  # ingest's: simulated, curation
 
 
 def summarize(store: StoreReader) -> list[DatasetSummary]:
@@ -89,7 +90,8 @@ def _summarize_dataset(store: StoreReader, dataset: str) -> DatasetSummary:
         for stage, rec in manifest.items()
     )
     arrays = _arrays(store, dataset, manifest)
-    return DatasetSummary(dataset, tuple(tables), splits, video_meta, stages, arrays)
+    provenance = store.provenance(dataset)
+    return DatasetSummary(dataset, tuple(tables), splits, video_meta, stages, arrays, provenance)
 
 
 def _writers(manifest: Mapping[str, Any], table: str) -> tuple[str, ...]:
@@ -146,11 +148,20 @@ def _inputs(inputs: Mapping[str, str], shown: int = 4) -> str:
     return (", ".join(parts[:shown]) + more) or "none"
 
 
+def _provenance(found: Mapping[str, Any]) -> str:
+    """``simulated (pipeline.simulate.crosstask), release crosstask_release, split plate, ...``"""
+    made = f"simulated ({found.get('generator')})" if found.get("simulated") else "a release"
+    curation = ", ".join(f"{k} {v}" for k, v in found.get("curation", {}).items())
+    return f"{made}, folder {found.get('release', '?')}" + (f", {curation}" if curation else "")
+
+
 def render(store_url: str, datasets: list[DatasetSummary]) -> list[str]:
     """The lines ``info`` prints."""
     lines = [f"store {store_url}: {len(datasets)} dataset(s)"]
     for ds in datasets:
         lines.append(f"\n{ds.name}")
+        if ds.provenance:
+            lines.append("  provenance: " + _provenance(ds.provenance))
         if ds.splits:
             lines.append("  splits: " + ", ".join(f"{s} {n}" for s, n in ds.splits.items()))
         for key in ("drop_rule", "ingest_notes"):

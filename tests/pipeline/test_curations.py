@@ -69,6 +69,23 @@ def test_two_curations_of_crosstask_in_one_store(raw, tmp_path):
     assert (splits.count("train"), splits.count("test")) == (12293, 2030)
     assert not store.has_table("crosstask", "windows_schema_T3")
     assert store.manifest("crosstask-schema")["ingest"]["params"]["name"] == "crosstask-schema"
+    assert store.provenance("crosstask-schema") == {
+        "simulated": False, "generator": None, "release": "crosstask_release",
+        "curation": {"split": "plate", "vocabulary": "schema", "name": "crosstask-schema"},
+    }  # fmt: skip
+
+
+def test_the_store_says_when_the_simulator_made_a_dataset(tmp_path):
+    from pipeline.simulate.crosstask import SimulateConfig, simulate
+
+    sim = simulate(SimulateConfig(out=tmp_path / "sim", tasks=2, videos_per_task=4, dim=8))
+    url = str(tmp_path / "s.zarr")
+    assert _run("ingest", "crosstask", "--raw", str(sim.release_dir), "--store", url,
+                "--split", str(sim.out / "split.txt")).exit_code == 0  # fmt: skip
+    found = Store(url).provenance("crosstask")
+    assert found["simulated"] and found["generator"] == "pipeline.simulate.crosstask"
+    info = _run("info", "--store", url)
+    assert "provenance: simulated (pipeline.simulate.crosstask)" in info.output
 
 
 def test_an_unnamed_ingest_records_what_it_did_before(raw, tmp_path):
