@@ -89,6 +89,10 @@ class Stage:
     before: Callable[[], None] | None = None  # at the stage's start, e.g. freeze what it reads
     # after ``before`` when steps remain (again on resume: it must not draw from the global RNG)
     prepare: Callable[[TrainWindows], None] | None = None
+    # under the peers' selection (train.select = "test-peer"): the plans [B, T] by which this
+    # stage's own weights are scored every validation period, the best restored at its end
+    # (KEPP's step model: its ends around zeroed middles, as its step/main_distributed.py scores)
+    own_plans: Callable[[Planner, Batch, SamplerSpec, torch.Generator], torch.Tensor] | None = None
 
 
 class Planner(nn.Module, ABC):

@@ -67,6 +67,8 @@ class RunState:
     best: dict[str, float] = field(default_factory=dict)
     resume: dict[str, Any] = field(default_factory=dict)  # optimiser state of a stage under way
     forced: list[str] = field(default_factory=list)  # what --force-resume let differ, so far
+    # a stage that selects its own weights (Stage.own_plans): its best scores, step and weights
+    stage_best: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 @dataclass
@@ -176,6 +178,7 @@ def train_stage(run: Run, stage: Stage) -> None:
         )
     start, total = state.progress.get(stage.name, 0), stage.optim.steps
     if start >= total:
+        _restore_stage_best(run, stage)  # again on resume: the weights every later stage read
         return
     if stage.prepare is not None:
         averaged = state.ema.model if state.ema is not None else None
@@ -200,6 +203,7 @@ def train_stage(run: Run, stage: Stage) -> None:
             bar.set_postfix(loss=f"{logged:.4g}")
     bar.close()
     sr.module.eval()
+    _restore_stage_best(run, stage)
 
 
 def _start_stage(run: Run, stage: Stage) -> StageRun:
@@ -254,6 +258,9 @@ def _after_step(
     selects = stage.validates and train_cfg.select != "last"
     if selects and (step % eval_period(run) == 0 or last_step):
         _validate_and_keep_best(run, sr, step)
+    own = stage.own_plans is not None and train_cfg.select == "test-peer"
+    if own and (step % eval_period(run) == 0 or last_step):
+        _keep_stage_best(run, sr, step)
     if step % train_cfg.checkpoint_every == 0 or last_step:
         # the optimiser state is kept at a stage's end too, so a run can be extended
         rng = ddp.gather_rng_states(run.ctx)  # every rank takes part
@@ -294,6 +301,40 @@ def eval_period(run: Run) -> int:
     return train.eval_every_epochs * epoch_steps(len(run.splits.train), train.batch_size)
 
 
+def _keep_stage_best(run: Run, sr: StageRun, step: int) -> None:
+    """Score the stage's own plans (Stage.own_plans) on the test subset, as the peer's code does,
+    and keep a copy of its averaged weights when they are the best so far."""
+    state, stage = run.state, sr.stage
+    model = state.ema.model if state.ema is not None else state.planner
+    values = validate(model, run, stage.own_plans)
+    values = {key.replace("val_", "test_", 1): value for key, value in values.items()}
+    run.log.write(f"{stage.name}-select", step, values)
+    sr.module.train()
+    kept = state.stage_best.get(stage.name, {})
+    if _better(values, kept.get("values", {}), "test-peer", run.config.train.select_ties):
+        weights = model.get_submodule(stage.module).state_dict()
+        state.stage_best[stage.name] = {
+            "values": values, "step": step,
+            "weights": {key: value.detach().clone() for key, value in weights.items()},
+        }  # fmt: skip
+
+
+def _restore_stage_best(run: Run, stage: Stage) -> None:
+    """A stage that selects its own weights ends with its best ones, in the planner and its EMA
+    (KEPP's plan model trains on the paths of the selected step model, as in its code)."""
+    kept = run.state.stage_best.get(stage.name)
+    if kept is None:
+        return
+    targets = [run.state.planner, *([run.state.ema.model] if run.state.ema is not None else [])]
+    for planner in targets:
+        planner.get_submodule(stage.module).load_state_dict(kept["weights"])
+    values = kept["values"]
+    run.report(
+        f"{stage.name}: the weights of step {kept['step']} (test SR {values['test_sr']:.1f}, "
+        f"mAcc {values['test_macc']:.1f}), selected as the peer's code does"
+    )
+
+
 def _better(values: dict[str, float], best: dict[str, float], select: str, ties: str) -> bool:
     """A higher SR; under test-peer with ``ties = "macc"`` an equal SR unless its mAcc is lower
     too (the peers' save_max breaks ties on its top-1 action accuracy, the later one winning)."""
@@ -306,8 +347,11 @@ def _better(values: dict[str, float], best: dict[str, float], select: str, ties:
 
 
 @torch.no_grad()
-def validate(planner: Planner, run: Run) -> dict[str, float]:
-    """SR / mAcc (and the task accuracy of ĉ) of ``planner`` on the validation subset."""
+def validate(
+    planner: Planner, run: Run, own_plans: Callable[..., torch.Tensor] | None = None
+) -> dict[str, float]:
+    """SR / mAcc (and the task accuracy of ĉ) of ``planner`` on the validation subset; with
+    ``own_plans``, of the plans it makes instead of ``planner.sample``'s (a stage's own)."""
     planner.eval()
     diffusion = getattr(run.config.model, "diffusion", None)  # SCHEMA samples nothing
     sampler = SamplerSpec(diffusion.sampler, diffusion.sample_steps) if diffusion else SamplerSpec()
@@ -315,6 +359,10 @@ def validate(planner: Planner, run: Run) -> dict[str, float]:
     generator = torch.Generator(run.ctx.device).manual_seed(run.config.train.seed)
     for batch in run.batches.in_order(run.splits.val_subset):
         with autocast(run.config, run.ctx):
+            if own_plans is not None:
+                preds.append(own_plans(planner, batch, sampler, generator).cpu().numpy())
+                gts.append(batch.actions.cpu().numpy())
+                continue
             plan = planner.sample(batch, sampler, generator)
         preds.append(plan.actions.cpu().numpy())
         gts.append(batch.actions.cpu().numpy())
@@ -339,7 +387,12 @@ def _save(run: Run, path: Path, training: dict[str, Any] | None = None) -> None:
         planner=state.planner,
         progress=state.progress,
         ema=state.ema.model if state.ema is not None else None,
-        training={**(training or {}), "best": dict(state.best), "forced": state.forced},
+        training={
+            **(training or {}),
+            "best": dict(state.best),
+            "forced": state.forced,
+            "stage_best": state.stage_best,
+        },  # fmt: skip
     )
 
 
@@ -375,7 +428,8 @@ def _initial_state(
     training = loaded.training
     best = training.get("best", {})
     forced = [*training.get("forced", []), *forced]
-    return RunState(loaded.planner, ema, loaded.progress, best, training, forced)
+    stage_best = dict(training.get("stage_best", {}))
+    return RunState(loaded.planner, ema, loaded.progress, best, training, forced, stage_best)
 
 
 def _restore_rng(training: dict[str, Any], ctx: ddp.DistContext) -> bool:

@@ -7,6 +7,7 @@ features import, text, windows, materialise, transitions).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -24,7 +25,7 @@ from clad.evaluation.evaluate import EvalConfig, evaluate
 from clad.inference import TrainedPlanner as PlanRunner
 from clad.planners.base import PlanInputs, TrainWindows
 from clad.planners.kepp.graph import KnowledgeGraph
-from clad.planners.kepp.planner import KeppPlanner, path_blocks
+from clad.planners.kepp.planner import KeppPlanner, path_blocks, step_plans
 from clad.training.checkpoint import load_checkpoint
 from clad.training.loop import train
 
@@ -247,3 +248,38 @@ def test_the_kepp_preset_is_its_crosstask_recipe_for_both_models():
     assert (unet.dim, unet.dim_mults, unet.updown_kernel) == (256, (1, 2, 4), 2)
     assert config.model.diffusion.n_steps == 200 and config.model.kepp.plan_end_weight == 5.0
     assert config.model.diffusion.end_action_weight == 10.0  # the step model's
+
+
+def test_under_test_peer_the_step_model_is_selected_as_its_code_does(kepp, tmp_path, monkeypatch):
+    """Its step stage is scored every period by its ends around zeroed middles (KEPP's
+    step/main_distributed.py), and the kept weights are the step model's when its stage ends:
+    here the first scoring is made the best, so the run must end with those weights."""
+    from clad.training import loop
+
+    store, _ = kepp
+    kept: dict[str, torch.Tensor] = {}
+    original = loop._keep_stage_best
+
+    def first_is_best(run, sr, step):
+        original(run, sr, step)
+        if not kept:
+            kept.update(run.state.stage_best["step"]["weights"])
+            live = run.state.ema.model.step_model.state_dict()
+            assert all(torch.equal(live[k], v) for k, v in kept.items())  # a copy of the EMA
+
+    monkeypatch.setattr(loop, "_keep_stage_best", first_is_best)
+    monkeypatch.setattr(loop, "_better", lambda values, best, select, ties: not best)
+    sets = ["train.select=test-peer", "train.eval_every=1"]
+    train(build_config("tiny", method="kepp", overrides=sets, base=base(store, tmp_path)),
+          report=lambda _: None)  # fmt: skip
+    lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    scored = [line for line in lines if line["stage"] == "step-select"]
+    assert [line["step"] for line in scored] == [1, 2, 3, 4]
+    plans = step_plans(load_checkpoint(tmp_path / "checkpoints" / "last.pt").planner,
+                       WindowStore.open(store, DATASET, "kepp", 3).get(np.arange(4)),
+                       SamplerSpec("ddim", 4), torch.Generator().manual_seed(0))  # fmt: skip
+    assert (plans[:, 1:-1] == 0).all()  # its middles: the argmax of zeroed rows
+    final = load_checkpoint(tmp_path / "checkpoints" / "last.pt", weights="raw")
+    for name, tensor in kept.items():  # the EMA and the raw weights alike
+        assert torch.equal(final.ema_state[f"step_model.{name}"], tensor), name
+        assert torch.equal(final.raw_state[f"step_model.{name}"], tensor), name

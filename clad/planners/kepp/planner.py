@@ -160,6 +160,19 @@ class PlanModel(Engine):
         return PlanSample(actions=scores.argmax(dim=-1), action_scores=scores)
 
 
+def step_plans(
+    planner: Planner, batch: Batch, sampler: SamplerSpec, generator: torch.Generator
+) -> torch.Tensor:
+    """What KEPP's code scores its step model by (``step/main_distributed.py:L263-305``, PDPP's
+    ``validate`` on the step model's output): the predicted ends around middle rows that its
+    projection zeroed, whose argmax is action 0. [B, T] int64."""
+    assert isinstance(planner, KeppPlanner)
+    ends = planner.step_model.predict_ends(batch.obs, sampler, generator)
+    plans = ends.new_zeros(ends.shape[0], planner.dims.horizon)
+    plans[:, 0], plans[:, -1] = ends[:, 0], ends[:, 1]
+    return plans
+
+
 def step_loss(model: Callable[..., Any], batch: Batch) -> StageLoss:
     out = model(batch.obs, batch.actions)
     return StageLoss(out.loss, {"action_error": out.action_error})
@@ -188,7 +201,7 @@ class KeppPlanner(Planner):
 
     def stages(self, train: TrainConfig) -> list[Stage]:
         return [
-            Stage("step", "step_model", step_loss, train.step, ema=True),
+            Stage("step", "step_model", step_loss, train.step, ema=True, own_plans=step_plans),
             Stage(
                 "plan",
                 "plan_model",
