@@ -94,3 +94,34 @@ def test_the_papers_protocol_gives_the_baselines_the_ends_and_not_clad_or_random
     selects = {row["method"]: row["select"] for row in table["rows"]}
     assert selects == {"CLAD": "val", "PDPP": "test-peer", "random": "-"}
     assert table["title"].startswith("Table I: CrossTask")
+
+
+def _record(name: str, method: str, seed: int, sr: float, protocol: str, gt_ends: bool) -> dict:
+    metric = {"mean": sr, "half_width": 0.0, "n_seeds": 1}
+    metrics = {m: metric for m in ("sr", "macc", "msiou", "miou_batch", "miou_schema")}
+    result = {"method": method, "gt_ends": gt_ends, "sampler": "ddim:10", "seeds": [0],
+              "metrics": metrics}  # fmt: skip
+    return {"key": f"{name}_s{seed}", "state": "done", "digest": "d", "name": name,
+            "dataset": "crosstask", "setting": "schema", "horizon": 3, "seed": seed,
+            "select": "test-peer", "recipe": "", "engine": [], "result": result,
+            "protocol": protocol, "metric_variants": ["miou_schema"], "select_every": "1 epochs",
+            "store_dataset": "crosstask-schema", "with_ends": None}  # fmt: skip
+
+
+def test_on_a_real_release_a_row_stands_beside_the_number_of_its_own_protocol():
+    from clad.experiments.tables import build_tables, render_tables
+
+    records = [_record("schema", "SCHEMA", s, 30.0 + 2 * s, "schema", False) for s in (0, 1)]
+    records += [_record("pdpp", "PDPP", 0, 40.0, "clad-paper", True)]
+    records += [_record("random", "random", 0, 0.0, "clad-paper", True)]  # not the paper's ends
+    tables = build_tables("x", False, records, "digest")
+    schema, pdpp, random = tables["tables"][0]["rows"]
+    assert schema["published"]["3"] == {"sr": 31.83, "macc": 57.31, "miou_schema": 78.33}
+    assert schema["published_source"].startswith("WenliangGuo/SCHEMA@15e64be0d3: README.md:L95")
+    assert pdpp["paper"]["3"]["sr"] == 50.94 and "published" not in pdpp  # the paper's Table I
+    assert random["paper"] == {}  # the paper's random row had no GT ends
+    md = render_tables(tables)
+    assert "| SCHEMA | schema | no | test-peer (1 epochs) | 31.0 ± 12.7 |" in md
+    # published SR, mAcc, its mIoU, then our SR's difference from theirs with our interval
+    assert "| 31.83 | 57.31 | 78.33 | -0.8 ± 12.7 |" in md
+    assert "Published SCHEMA: WenliangGuo/SCHEMA@15e64be0d3: README.md:L95-96" in md
