@@ -2,18 +2,43 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import re
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from clad.config import DEVICES, PRESET_NAMES, SELECTS
-from clad.planners import PLANNERS
+from clad.planners import IMPORT_PATH, PLANNERS, methods
 from clad.protocols import protocol_names
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType
 from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
 
 if TYPE_CHECKING:
     from clad.config import Resolved
+
+
+class MethodChoice(click.Choice):
+    """``--method``: a planner's name (built in, registered, or an installed package's
+    ``clad.planners`` entry point), or ``package.module:Class``; listing them imports no torch."""
+
+    def __init__(self) -> None:
+        super().__init__(())
+
+    @property  # read when used: a planner registered after this module loaded is a choice too
+    def choices(self) -> tuple[str, ...]:
+        return tuple(methods())
+
+    @choices.setter
+    def choices(self, _: Any) -> None:  # click.Choice.__init__ sets it
+        pass
+
+    def get_metavar(self, param: click.Parameter, *args: Any, **kwargs: Any) -> str:
+        return "[" + "|".join((*self.choices, "package.module:Class")) + "]"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if isinstance(value, str) and IMPORT_PATH.fullmatch(value):
+            return value
+        return super().convert(value, param, ctx)
 
 
 @click.command(
@@ -41,10 +66,11 @@ if TYPE_CHECKING:
 )
 @click.option(
     "--method",
-    type=click.Choice(tuple(PLANNERS)),
+    type=MethodChoice(),
     default=None,
-    help="The planner [default: clad; the method of --recipe NAME or of a --preset that names "
-    "a method].",
+    help="The planner: a name, or package.module:Class of a planner outside clad "
+    "(docs/adding-a-planner.md) [default: clad; the method of --recipe NAME or of a --preset "
+    "that names a method].",
 )
 @click.option(
     "--preset",
@@ -224,8 +250,11 @@ def _print_dry_run(resolved: Resolved, as_json: bool) -> None:
 
 def run_name(method: str, preset: str) -> str:
     """The default run directory's last part: the preset, and the method when it is not CLAD
-    (``tiny-pdpp``), so the runs of two methods do not share a directory."""
-    return preset if method == "clad" else f"{preset}-{method}"
+    (``tiny-pdpp``; ``tiny-pkg-planner-Toy`` for ``pkg.planner:Toy``), so the runs of two
+    methods do not share a directory."""
+    if method == "clad":
+        return preset
+    return f"{preset}-{re.sub(r'[^A-Za-z0-9_]+', '-', method).strip('-')}"  # pkg.mod:Cls: a name
 
 
 if __name__ == "__main__":

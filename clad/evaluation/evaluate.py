@@ -281,6 +281,7 @@ def evaluate(config: EvalConfig, report: Callable[[str], None] = print) -> EvalR
         split=config.split,
         miou_batch_size=config.miou_batch_size,
         task_names=task_names,
+        action_names=tuple(windows.store.action_descriptions()),
         results=tuple(results),
         config=config.to_json(),
         versions=_versions(),

@@ -118,6 +118,7 @@ class EvalReport:
     versions: Mapping[str, str] = field(default_factory=dict)
     store_digests: Mapping[int, str] = field(default_factory=dict)  # T -> windows digest
     notes: tuple[str, ...] = ()  # warnings worth reading beside the numbers
+    action_names: tuple[str, ...] = ()  # [A]: the actions' descriptions (confusion matrices)
 
     @property
     def horizons(self) -> list[int]:
@@ -135,6 +136,7 @@ class EvalReport:
             "split": self.split,
             "miou_batch_size": self.miou_batch_size,
             "task_names": list(self.task_names),
+            "action_names": list(self.action_names),
             "config": dict(self.config),
             "versions": dict(self.versions),
             "results": [r.to_json() for r in self.results],

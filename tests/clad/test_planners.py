@@ -95,3 +95,17 @@ def test_method_and_preset_imply_each_other():
 def test_cli_lists_the_registered_methods():
     result = CliRunner().invoke(train_command, ["--dataset", "x", "--method", "nope"])
     assert result.exit_code == 2 and "'clad', 'pdpp'" in result.output
+
+
+def test_a_planner_named_by_its_import_path_needs_no_registry_line():
+    config = build_config("tiny", method="toy_planner.planner:ToyPlanner")
+    assert config.method == "toy_planner.planner:ToyPlanner" and to_dict(config)["model"] == {
+        "bias": True
+    }
+    assert planners.planner_class(config.method).__name__ == "ToyPlanner"
+    with pytest.raises(ConfigError, match=r"method nope\.planner:X: cannot import nope\.options"):
+        build_config("tiny", method="nope.planner:X")
+    with pytest.raises(ConfigError, match="is not a clad.planners.base.Planner"):
+        planners.planner_class("toy_planner.options:Model")
+    with pytest.raises(ConfigError, match=r"or package\.module:Class"):
+        planners.check_method("toy_planner")
