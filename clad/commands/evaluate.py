@@ -76,7 +76,7 @@ def evaluate(
     over sampling seeds with a 95 % t-interval. Baselines (PDPP, ActionDiffusion and KEPP runs,
     random, nearest neighbour) get the ground-truth first and last actions unless --no-gt-ends,
     and their rows say so; CLAD never does. Writes OUT/report.md, OUT/report.json and
-    OUT/plots/*.png.
+    OUT/plots/ (PNG, with PDF and SVG twins).
 
     \b
     Example:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from clad.evaluation.render import FORMATS, Format
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, GuardedGroup
 
 OUT_HELP = "Experiment directory [default: experiments/<spec name>]."
@@ -81,12 +82,28 @@ def status(out_dir: str) -> None:
               show_default=True, help="The experiment directory.")  # fmt: skip
 @click.option("--readme", is_flag=True, help="Print the README's results section instead.")
 @click.option("--json", "as_json", is_flag=True, help="Print tables.json.")
-def report(out_dir: str, readme: bool, as_json: bool) -> None:
-    """Render OUT/tables.{md,json} and plots from the finished cells, in the paper's layout.
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="md", show_default=True,
+              help="md, latex (booktabs: \\usepackage{booktabs}) or csv.")  # fmt: skip
+@click.option("--intervals/--no-intervals", default=True, show_default=True,
+              help="Print each mean's ± 95 % half-width.")  # fmt: skip
+@click.option("--bold-best/--no-bold-best", default=None,
+              help="Each column's best mean in bold [default: in latex only].")  # fmt: skip
+def report(
+    out_dir: str,
+    readme: bool,
+    as_json: bool,
+    fmt: Format,
+    intervals: bool,
+    bold_best: bool | None,
+) -> None:
+    """Render OUT/tables.{md,tex,csv,json} and plots (PNG, PDF, SVG) from the finished cells,
+    in the paper's layout, and print the tables in --format.
 
     \b
     Example:
       clad-exp report --out experiments/demo --readme
+      clad-exp report --out experiments/demo --format latex > table.tex
+      clad-exp report --out experiments/demo --format csv --no-intervals
     """
     from clad.experiments.report import report_experiment
     from clad.experiments.tables import render_readme, render_tables
@@ -94,8 +111,10 @@ def report(out_dir: str, readme: bool, as_json: bool) -> None:
     tables = report_experiment(Path(out_dir))
     if as_json:
         click.echo(json.dumps(tables, indent=2))
+    elif readme:
+        click.echo(render_readme(tables))
     else:
-        click.echo(render_readme(tables) if readme else render_tables(tables))
+        click.echo(render_tables(tables, fmt=fmt, intervals=intervals, bold_best=bold_best))
 
 
 if __name__ == "__main__":

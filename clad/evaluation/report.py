@@ -1,6 +1,7 @@
-"""The evaluation report: one Markdown table per horizon, a JSON twin, and PNG plots.
+"""The evaluation report: one Markdown table per horizon, a JSON twin, and plots (PNG, PDF, SVG).
 
-``write_report`` writes ``report.md``, ``report.json`` and ``plots/*.png`` into a directory.
+``write_report`` writes ``report.md``, ``report.json`` and ``plots/*.{png,pdf,svg}`` into a
+directory.
 Everything is first written into a staging directory beside it and then renamed into place, so
 an interrupted run leaves the previous report (or nothing), never half of a new one.
 """
@@ -22,7 +23,17 @@ import numpy as np
 
 from clad.evaluation.intervals import Interval, mean_interval
 from clad.evaluation.metrics import METRIC_NAMES, confusion, per_task_success_rate, plan_metrics
-from clad.evaluation.render import method_label, plot_sr_per_horizon, pyplot, table_lines
+from clad.evaluation.render import (
+    dataset_title,
+    method_colour,
+    method_label,
+    plot_sr_per_horizon,
+    pyplot,
+    save_figure,
+    table_lines,
+)
+
+CONFUSION_ACTIONS = 30  # the most frequent ground-truth actions a confusion plot names
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,6 +50,8 @@ class MethodResult:
     per_task_sr: tuple[float, ...]  # [C] mean SR over seeds, NaN where a task has no windows
     confusion_first: np.ndarray  # int64 [A, A] gt x pred of the first step, summed over seeds
     confusion_last: np.ndarray  # same for the last step
+    # the same over the middle steps 2..T-1, the ones a planner given the GT ends predicts
+    confusion_middle: np.ndarray | None = None
     run: str | None = None  # the run directory a model was loaded from
 
     @property
@@ -99,6 +112,9 @@ def summarize_plans(
         confusion_last=np.sum(
             [confusion(p[:, -1], gt[:, -1], n_actions) for p in plans.values()], 0
         ),
+        confusion_middle=np.sum(
+            [confusion(p[:, 1:-1], gt[:, 1:-1], n_actions) for p in plans.values()], 0
+        ),
         run=run,
     )
 
@@ -150,7 +166,8 @@ class ReportFiles:
 
     markdown: Path
     json: Path
-    plots: tuple[Path, ...]
+    plots: tuple[Path, ...]  # PNGs
+    vectors: tuple[Path, ...] = ()  # their PDF and SVG twins, for papers
 
 
 def _table(report: EvalReport, horizon: int) -> list[str]:
@@ -199,18 +216,18 @@ def _label(r: MethodResult) -> str:
     return method_label(r.method, r.gt_ends)
 
 
-def _plot_sr_per_horizon(report: EvalReport, path: Path) -> None:
+def _plot_sr_per_horizon(report: EvalReport, path: Path) -> list[Path]:
     """SR against T, one line per method, error bars = the 95 % interval."""
     lines = {}
     for label in sorted({_label(r) for r in report.results}):
         rs = sorted((r for r in report.results if _label(r) == label), key=lambda r: r.horizon)
         lines[label] = [(r.horizon, r.metrics["sr"].mean, r.metrics["sr"].half_width) for r in rs]
-    title = f"{report.dataset}: success rate per horizon"
-    plot_sr_per_horizon(lines, report.horizons, title, path)
+    title = f"{dataset_title(report.dataset)}: success rate per horizon"
+    return plot_sr_per_horizon(lines, report.horizons, title, path)
 
 
-def plot_sr_per_task(report: EvalReport, horizon: int, path: Path) -> None:
-    """Grouped bars: SR of each task, one bar per method."""
+def plot_sr_per_task(report: EvalReport, horizon: int, path: Path) -> list[Path]:
+    """Grouped bars: SR of each task, one bar per method in its colour (hatched: GT ends)."""
     plt = pyplot()
     results = report.at(horizon)
     n_tasks = len(report.task_names)
@@ -219,48 +236,62 @@ def plot_sr_per_task(report: EvalReport, horizon: int, path: Path) -> None:
     x = np.arange(n_tasks)
     for i, r in enumerate(results):
         ax.bar(
-            x + i * width - 0.4 + width / 2, np.nan_to_num(r.per_task_sr), width, label=_label(r)
-        )
+            x + i * width - 0.4 + width / 2, np.nan_to_num(r.per_task_sr), width, label=_label(r),
+            color=method_colour(r.method), hatch="//" if r.gt_ends else None,
+        )  # fmt: skip
     ax.set_xticks(x, report.task_names, rotation=60, ha="right", fontsize=7)
+    ax.set_ylim(0, 100)
     ax.set_ylabel("SR (%)")
-    ax.set_title(f"{report.dataset}: success rate per task, T = {horizon}")
+    ax.set_title(f"{dataset_title(report.dataset)}: success rate per task, T = {horizon}")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return save_figure(fig, path)
 
 
-def plot_confusion(result: MethodResult, path: Path) -> None:
-    """Row-normalised confusion matrices of the first and last steps, side by side."""
+def plot_confusion(
+    result: MethodResult, path: Path, action_names: tuple[str, ...] = ()
+) -> list[Path]:
+    """Row-normalised confusion of the middle steps (2..T-1: what a planner given the GT ends
+    predicts; the first and last steps of those are the ground truth), over the
+    ``CONFUSION_ACTIONS`` most frequent ground-truth actions, labelled by their descriptions."""
+    matrix = result.confusion_middle
+    if matrix is None or matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
+        raise ValueError(f"{result.method}: no [A, A] confusion of the middle steps")
+    shown = np.argsort(-matrix.sum(axis=1), kind="stable")[:CONFUSION_ACTIONS]
+    shown = np.sort(shown[matrix.sum(axis=1)[shown] > 0])
+    part = matrix[np.ix_(shown, shown)]
+    names = [_short(action_names[a]) if a < len(action_names) else str(a) for a in shown]
     plt = pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.8))
-    for ax, matrix, step in zip(
-        axes, (result.confusion_first, result.confusion_last), ("first", "last"), strict=True
-    ):
-        rows = matrix.sum(axis=1, keepdims=True)
-        image = ax.imshow(matrix / np.maximum(rows, 1), vmin=0, vmax=1, cmap="viridis")
-        ax.set_xlabel("predicted action")
-        ax.set_ylabel("ground-truth action")
-        ax.set_title(f"{step} step")
-    fig.colorbar(image, ax=axes, fraction=0.025)
-    fig.suptitle(f"{_label(result)}, T = {result.horizon}")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    size = max(5.0, 0.28 * len(shown) + 2.5)
+    fig, ax = plt.subplots(figsize=(size + 1.0, size))
+    image = ax.imshow(part / np.maximum(part.sum(axis=1, keepdims=True), 1), vmin=0, vmax=1)
+    ticks = np.arange(len(shown))
+    ax.set_xticks(ticks, names, rotation=70, ha="right", fontsize=6)
+    ax.set_yticks(ticks, names, fontsize=6)
+    ax.set(xlabel="predicted action", ylabel="ground-truth action")
+    fig.colorbar(image, ax=ax, fraction=0.04)
+    steps = "step 2" if result.horizon == 3 else f"steps 2-{result.horizon - 1}"
+    ax.set_title(f"{_label(result)}, T = {result.horizon}: {steps}", fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
-def _write_all(report: EvalReport, staging: Path) -> list[Path]:
+def _short(name: str, width: int = 28) -> str:
+    return name if len(name) <= width else name[: width - 1] + "…"
+
+
+def _write_all(report: EvalReport, staging: Path) -> tuple[list[Path], list[Path]]:
+    """The files under ``staging``: (PNG plots, every other file), relative to it."""
     (staging / "plots").mkdir(parents=True)
     (staging / "report.md").write_text(render_markdown(report))
     (staging / "report.json").write_text(json.dumps(report.to_json(), indent=2) + "\n")
-    plots = [Path("plots/sr_per_horizon.png")]
-    _plot_sr_per_horizon(report, staging / plots[0])
+    written = _plot_sr_per_horizon(report, staging / "plots/sr_per_horizon.png")
     for horizon in report.horizons:
-        plots.append(Path(f"plots/sr_per_task_T{horizon}.png"))
-        plot_sr_per_task(report, horizon, staging / plots[-1])
+        written += plot_sr_per_task(report, horizon, staging / f"plots/sr_per_task_T{horizon}.png")
     for r in report.results:
-        plots.append(Path(f"plots/confusion_{r.key}.png"))
-        plot_confusion(r, staging / plots[-1])
-    return plots
+        written += plot_confusion(r, staging / f"plots/confusion_{r.key}.png", report.action_names)
+    relative = [p.relative_to(staging) for p in written]
+    return [p for p in relative if p.suffix == ".png"], [p for p in relative if p.suffix != ".png"]
 
 
 def write_report(report: EvalReport, out_dir: str | os.PathLike[str]) -> ReportFiles:
@@ -269,10 +300,15 @@ def write_report(report: EvalReport, out_dir: str | os.PathLike[str]) -> ReportF
     out.mkdir(parents=True, exist_ok=True)
     staging = out / f".staging-{uuid.uuid4().hex}"
     try:
-        plots = _write_all(report, staging)
+        plots, vectors = _write_all(report, staging)
         (out / "plots").mkdir(exist_ok=True)
-        for rel in [Path("report.json"), *plots, Path("report.md")]:  # the Markdown last
+        for rel in [Path("report.json"), *plots, *vectors, Path("report.md")]:  # Markdown last
             os.replace(staging / rel, out / rel)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    return ReportFiles(out / "report.md", out / "report.json", tuple(out / p for p in plots))
+    return ReportFiles(
+        out / "report.md",
+        out / "report.json",
+        tuple(out / p for p in plots),
+        tuple(out / p for p in vectors),
+    )

@@ -1,5 +1,6 @@
-"""The report of an experiment: ``tables.json`` (the numbers) and ``tables.md`` (rendered from
-it), in the paper's layout, with a plot of SR per horizon.
+"""The report of an experiment: ``tables.json`` (the numbers) and ``tables.md``, ``tables.tex``
+(booktabs, best in bold) and ``tables.csv`` (rendered from it by ``clad.evaluation.render``), in
+the paper's layout, with a plot of SR per horizon.
 
 A row is one method on one dataset. With training seeds, each seed's value is its cell's mean
 over the sampling seeds, and the row gives the mean and a 95 % t-interval over the training
@@ -18,7 +19,15 @@ from typing import Any
 
 from clad.evaluation.intervals import mean_interval
 from clad.evaluation.metrics import METRIC_NAMES
-from clad.evaluation.render import format_interval, method_label, plot_sr_per_horizon, table_lines
+from clad.evaluation.render import (
+    Cell,
+    Format,
+    Value,
+    latex_escape,
+    method_label,
+    plot_sr_per_horizon,
+    render_table,
+)
 from clad.experiments.published import LAYOUT, TITLES, published
 
 METRICS = ("sr", "macc", "msiou")
@@ -111,28 +120,62 @@ def spec_digest(cells: list[Any], world: dict[str, int] | None = None) -> str:
     return hashlib.sha256("\n".join(keys).encode()).hexdigest()
 
 
-def _fmt(v: dict[str, Any] | None) -> str:
-    return "-" if v is None else format_interval(v["mean"], v["half_width"], 1)
+def _value(v: dict[str, Any] | None) -> Value | None:
+    return None if v is None else Value(v["mean"], v["half_width"])
 
 
-def render_tables(tables: dict[str, Any], heading: str = "##") -> str:
-    """Markdown of ``tables.json``: one table per dataset, ours then the paper's columns."""
+def table_cells(table: dict[str, Any]) -> tuple[list[str], list[list[Cell]], list[bool]]:
+    """One table of ``tables.json`` as (head, rows, right-aligned columns): ours, then the
+    paper's columns when a row has any, for :func:`clad.evaluation.render.render_table`."""
+    cols = [(t, m) for t in table["horizons"] for m in table["metrics"][str(t)]]
+    paper = any(row["paper"] for row in table["rows"])
+    head = [f"{METRIC_NAMES[m]} T={t}" for t, m in cols]
+    head += [f"paper: {METRIC_NAMES[m]} T={t}" for t, m in cols] if paper else []
+    rows: list[list[Cell]] = []
+    for row in table["rows"]:
+        ours = [_value(row["values"].get(str(t), {}).get(m)) for t, m in cols]
+        theirs = [str(row["paper"].get(str(t), {}).get(m, "-")) for t, m in cols]
+        cells: list[Cell] = [row["method"], "yes" if row["gt_ends"] else "no", row["select"]]
+        rows.append([*cells, *ours, *(theirs if paper else []), row["interval_over"]])
+    head = ["method", "GT a1/aT", "selection", *head, "interval over"]
+    right = [False] * 3 + [True] * (len(head) - 4) + [False]
+    return head, rows, right
+
+
+def render_tables(
+    tables: dict[str, Any],
+    heading: str = "##",
+    fmt: Format = "md",
+    intervals: bool = True,
+    bold_best: bool | None = None,
+) -> str:
+    """``tables.json`` in ``fmt`` (``md``, ``latex``: booktabs, one float per dataset;
+    ``csv``: one block per dataset under a ``# title`` line), one table per dataset, ours then
+    the paper's columns. ``bold_best`` (default: in LaTeX only) sets each column's best in
+    bold; ``intervals`` keeps the ± half-widths."""
+    bold = fmt == "latex" if bold_best is None else bold_best
     lines = []
     for table in tables["tables"]:
-        cols = [(t, m) for t in table["horizons"] for m in table["metrics"][str(t)]]
-        paper = any(row["paper"] for row in table["rows"])
-        head = [f"{METRIC_NAMES[m]} T={t}" for t, m in cols]
-        head += [f"paper: {METRIC_NAMES[m]} T={t}" for t, m in cols] if paper else []
-        rows = []
-        for row in table["rows"]:
-            ours = [_fmt(row["values"].get(str(t), {}).get(m)) for t, m in cols]
-            theirs = [str(row["paper"].get(str(t), {}).get(m, "-")) for t, m in cols]
-            cells = [row["method"], "yes" if row["gt_ends"] else "no", row["select"], *ours]
-            rows.append(cells + (theirs if paper else []) + [row["interval_over"]])
-        head = ["method", "GT a1/aT", "selection", *head, "interval over"]
-        right = [False] * 3 + [True] * (len(head) - 4) + [False]
-        lines += [f"{heading} {table['title']}", "", *table_lines(head, rows, right), ""]
-    lines += [*tables["notes"], ""] if tables["notes"] else []
+        head, rows, right = table_cells(table)
+        options: dict[str, Any] = {"intervals": intervals, "bold_best": bold}
+        if fmt == "latex":
+            lines += [
+                render_table(head, rows, right, "latex", caption=table["title"], **options),
+                "",
+            ]
+        elif fmt == "csv":
+            lines += [f"# {table['title']}", render_table(head, rows, right, "csv", **options)]
+        else:
+            lines += [
+                f"{heading} {table['title']}",
+                "",
+                render_table(head, rows, right, **options),
+                "",
+            ]
+    notes = [latex_escape(n) if fmt == "latex" else n for n in tables["notes"]]
+    if fmt == "csv":
+        return "\n".join([*lines, *(f"# {n}" for n in notes)]) + "\n"
+    lines += [*notes, ""] if notes else []
     return "\n".join(lines)
 
 
@@ -142,18 +185,21 @@ def render_readme(tables: dict[str, Any]) -> str:
 
 
 def write_report(tables: dict[str, Any], out: Path) -> list[Path]:
-    """``tables.json``, ``tables.md`` and ``plots/sr_per_horizon_<dataset>.png`` under ``out``."""
+    """``tables.json``, ``tables.{md,tex,csv}`` and ``plots/sr_per_horizon_<dataset>.png`` (with
+    its PDF and SVG twins) under ``out``."""
     (out / "plots").mkdir(parents=True, exist_ok=True)
     (out / "tables.json").write_text(json.dumps(tables, indent=2) + "\n")
-    (out / "tables.md").write_text(render_tables(tables))
-    paths = [out / "tables.json", out / "tables.md"]
+    paths = [out / "tables.json"]
+    formats: tuple[tuple[str, Format], ...] = (("md", "md"), ("tex", "latex"), ("csv", "csv"))
+    for suffix, fmt in formats:
+        paths.append(out / f"tables.{suffix}")
+        paths[-1].write_text(render_tables(tables, fmt=fmt))
     for table in tables["tables"]:
-        paths.append(out / "plots" / f"sr_per_horizon_{table['dataset']}.png")
-        _plot(table, paths[-1])
+        paths += _plot(table, out / "plots" / f"sr_per_horizon_{table['dataset']}.png")
     return paths
 
 
-def _plot(table: dict[str, Any], path: Path) -> None:
+def _plot(table: dict[str, Any], path: Path) -> list[Path]:
     """SR against T, one line per row, error bars = the row's 95 % interval."""
     lines = {}
     for row in table["rows"]:
@@ -162,4 +208,4 @@ def _plot(table: dict[str, Any], path: Path) -> None:
         points = [(t, v["mean"], v["half_width"]) for t, v in zip(ts, srs, strict=True)]
         label = method_label(row["method"], row["gt_ends"])
         lines[f"{label} [{row['name']}]" if label in lines else label] = points
-    plot_sr_per_horizon(lines, table["horizons"], table["title"], path)
+    return plot_sr_per_horizon(lines, table["horizons"], table["title"], path)

@@ -177,3 +177,19 @@ def test_a_simulated_worlds_size_is_in_the_spec_digest():
     }
     cells = expand(spec, "-", windows_of=lambda *_: "")
     assert spec_digest(cells) != spec_digest(cells, spec.world.settings())
+
+
+def test_report_prints_latex_csv_and_markdown(grid):
+    _, _, out = grid
+    runner = CliRunner()
+    latex = runner.invoke(exp, ["report", "--out", str(out), "--format", "latex"])
+    assert (
+        latex.exit_code == 0 and r"\begin{tabular}" in latex.output and r"\textbf{" in latex.output
+    )
+    plain = runner.invoke(exp, ["report", "--out", str(out), "--format", "latex", "--no-intervals"])
+    assert r"\pm" not in plain.output
+    table = runner.invoke(exp, ["report", "--out", str(out), "--format", "csv"]).output
+    assert "method,GT a1/aT,selection,SR T=3,SR T=3 ±" in table and "\nCLAD,no,val," in table
+    md = runner.invoke(exp, ["report", "--out", str(out), "--bold-best"]).output
+    assert "**" in md and "| CLAD | no | val |" in md
+    assert {"tables.tex", "tables.csv"} <= {p.name for p in out.iterdir()}

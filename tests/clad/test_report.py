@@ -97,7 +97,7 @@ def test_failed_write_leaves_the_previous_report(tmp_path):
     write_report(_report(), out)
     before = (out / "report.md").read_text()
     good = _report()
-    broken = replace(good.results[0], confusion_first=np.zeros(3))  # not a matrix: plot fails
+    broken = replace(good.results[0], confusion_middle=np.zeros(3))  # not a matrix: plot fails
     with pytest.raises(ValueError):
         write_report(replace(good, results=(broken,), dataset="other"), out)
     assert (out / "report.md").read_text() == before
