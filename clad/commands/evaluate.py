@@ -80,9 +80,9 @@ def evaluate(
 
     \b
     Example:
-      clad-eval --run runs/sim_kepp_T3_small --run runs/sim_kepp_T3_pdpp --seeds 5
-      clad-eval --run runs/crosstask_T3 --sampler ddpm --out eval/ddpm
-      clad-eval --store features.zarr --dataset sim --setting kepp --T 3-4   # baselines only
+      clad-eval --run runs/crosstask_kepp_T3_small --run runs/crosstask_kepp_T3_small-pdpp --seeds 5
+      clad-eval --run runs/crosstask_kepp_T3_small --sampler ddpm --out eval/ddpm
+      clad-eval --store features.zarr --dataset crosstask --setting kepp --T 3-4  # baselines only
     """
     from clad.config import SamplerSpec
     from clad.evaluation.evaluate import EvalConfig

@@ -68,7 +68,7 @@ def status(out_dir: str) -> None:
 
     \b
     Example:
-      clad-exp status --out experiments/paper-crosstask
+      clad-exp status --out experiments/demo
     """
     from clad.experiments.report import cell_states
 

@@ -75,14 +75,14 @@ def plan(
     image held for M frames, or a video clip) through a visual encoder: the one the store's
     features stage used, at its input size, unless --encoder names another. Descriptions are
     embedded as the store embedded its action texts; a store with imported embeddings accepts
-    only its own action descriptions.
+    only its own action descriptions (the simulated store's: "stir mixture", "add cheese", ...).
 
     \b
     Example:
-      clad-plan --run runs/sim_kepp_T3_small --start s.npy --goal g.npy \\
-        --start-text "pour water" --goal-text "stir mixture"
-      clad-plan --run runs/sim_kepp_T3_small --start s.npy --goal g.npy \\
-        --start-text "pour water" --goal-text "stir mixture" --json
+      clad-plan --run runs/crosstask_kepp_T3_small --start s.npy --goal g.npy \\
+        --start-text "stir mixture" --goal-text "add cheese"
+      clad-plan --run runs/crosstask_kepp_T3_small --start s.npy --goal g.npy \\
+        --start-text "stir mixture" --goal-text "add cheese" --json
       clad-plan --run runs/fmb_fmb_T3_small --start first.png --goal last.png \\
         --start-text "grasp the round peg" --goal-text "insert the round peg"
     """

@@ -202,13 +202,13 @@ def train(
     \b
     Example:
       clad-train --store features.zarr --dataset crosstask --setting kepp --T 3 --preset paper
-      clad-train --dataset sim --preset small --set train.diffusion.steps=500 --device cpu
-      clad-train --dataset sim --preset small --method pdpp  # the PDPP baseline
-      clad-train --dataset sim --preset small --method actiondiffusion  # ActionDiffusion
-      clad-train --dataset niv --method pdpp --dry-run  # the pdpp-niv recipe, resolved
+      clad-train --dataset crosstask --preset small --set train.diffusion.steps=500 --device cpu
+      clad-train --dataset crosstask --preset small --method pdpp  # the PDPP baseline
+      clad-train --dataset crosstask --preset small --method actiondiffusion  # ActionDiffusion
+      clad-train --dataset crosstask --method pdpp --dry-run  # the pdpp-crosstask recipe, resolved
       clad-train --dataset crosstask --method schema --protocol schema --dry-run  # as SCHEMA ran
-      clad-train --dataset sim --preset small --set model.vae.inputs=visual    # ablation
-      clad-train --dataset sim --preset small --set model.vae.inputs=language  # ablation
+      clad-train --dataset crosstask --preset small --set model.vae.inputs=visual --out runs/visual
+      clad-train --dataset crosstask --preset small --set model.vae.inputs=language --out runs/lang
       torchrun --nproc_per_node 4 -m clad.commands.train --dataset crosstask --T 4
     """
     from dataclasses import replace
