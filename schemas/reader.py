@@ -102,7 +102,10 @@ class StoreReader:
             )
         if not self.fs.exists(self.path(dataset, layout.MANIFEST)):
             where = self.path(dataset, layout.MANIFEST)
-            raise StoreError(where, f"dataset {dataset!r} is not in this store", "dataset")
+            present = ", ".join(self.datasets()) or "none"  # what the user can pick instead
+            raise StoreError(
+                where, f"dataset {dataset!r} is not in this store (present: {present})", "dataset"
+            )
         return self.manifest(dataset)
 
     def stage_digest(self, dataset: str, stage: str) -> str | None:

@@ -160,3 +160,16 @@ def test_windows_attrs_name_the_attribute_that_is_wrong(change, message):
     with pytest.raises(StoreError, match=r"\[digest\]: missing attribute: rerun clad-data windows"):
         WindowsAttrs.from_attrs(missing, "g")
     assert WindowsAttrs.from_attrs(good, "g").text_dim is None
+
+
+def test_an_unknown_dataset_lists_the_datasets_present(tmp_path):
+    from materialise_helpers import DATASET
+    from run_helpers import build_store
+
+    from schemas.reader import StoreReader
+
+    store = build_store(tmp_path, (3,))
+    with pytest.raises(
+        StoreError, match=rf"dataset 'sim' is not in this store \(present: {DATASET}\)"
+    ):
+        StoreReader(str(store)).committed("sim")
