@@ -10,6 +10,7 @@ source is the last layer that names it, so ``--dry-run`` can say where every key
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import tomllib
 from collections.abc import Iterable, Iterator, Mapping
@@ -18,8 +19,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from clad.config.fields import ConfigError, merge, nest, parse_override, to_dict
-from clad.config.presets import PRESETS, preset_table
+from clad.config.presets import CPU_PRESETS, PRESETS, preset_table
 from clad.config.run import RunConfig
+from clad.config.sections import StageConfig
 
 if TYPE_CHECKING:  # clad.recipes reads clad.config's errors and presets: imported when resolving
     from clad.recipes import Recipe
@@ -106,6 +108,7 @@ def resolve(
         )
     if chosen is not None and chosen.method != config.method:
         raise ConfigError(f"recipe {chosen.name}: is {chosen.method}'s, not {config.method}'s")
+    config = _scaled_eval_every(config, sources)
     return Resolved(config, sources, chosen, replaced)
 
 
@@ -122,6 +125,27 @@ def _with_protocol(
     at = next((i for i, (s, _) in enumerate(layers) if s == "--set"), len(layers))
     named = {key: f"{source}: {cite}" for key, cite in applied.sources().items()}
     return [*layers[:at], (source, layer), *layers[at:]], {source: named}
+
+
+EVALS_PER_STAGE = 10  # validations of a CPU preset's longest stage when eval_every is its own
+
+
+def _scaled_eval_every(config: RunConfig, sources: dict[str, str]) -> RunConfig:
+    """A CPU preset's ``eval_every`` (tiny: 3, small: 500) is a floor that grows with the steps:
+    at most ``EVALS_PER_STAGE`` validations of the longest stage, so a 100-step tiny run
+    validates 10 times, not 33. Only when nothing after the preset set it."""
+    if (
+        config.preset not in CPU_PRESETS
+        or sources.get("train.eval_every") != f"preset {config.preset}"
+    ):
+        return config
+    stages = [getattr(config.train, f.name) for f in dataclasses.fields(config.train)]
+    longest = max((s.steps for s in stages if isinstance(s, StageConfig)), default=0)
+    every = max(config.train.eval_every, longest // EVALS_PER_STAGE)
+    if every == config.train.eval_every:
+        return config
+    sources["train.eval_every"] += f" (scaled: 1/{EVALS_PER_STAGE} of {longest} steps)"
+    return replace(config, train=replace(config.train, eval_every=every))
 
 
 def build_config(

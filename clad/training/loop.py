@@ -29,7 +29,7 @@ from clad.evaluation.metrics import mean_accuracy, success_rate
 from clad.planners import planner_class
 from clad.planners.base import Planner, Stage, TrainWindows
 from clad.protocols import epoch_steps
-from clad.training import ddp
+from clad.training import ddp, probe
 from clad.training.checkpoint import (
     BEST,
     LAST,
@@ -111,6 +111,9 @@ def train(
     ctx = ddp.setup(config.train.device)
     try:
         run = open_run(config, ctx, resume, report, force_resume)
+        if probe.needs_guard(run):  # a full-size run on a CPU: say how long, and the way out
+            for line in probe.guard_lines(run):
+                run.report(line)
         for stage in run.state.planner.stages(config.train):
             train_stage(run, stage)
         return finish(run)

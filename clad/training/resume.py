@@ -28,6 +28,9 @@ RESUMABLE = frozenset(
         "data.store",
         "data.memory_limit_bytes",
         "data.allow_stale",  # the store's staleness is checked again on every start
+        # validation draws from its own generator: how often it runs changes no weight so far
+        # (a CPU preset's eval_every grows with the steps an extended run asks for)
+        "train.eval_every",
     }
 )
 # never forced: the checkpoint's planner, weights and splits depend on them

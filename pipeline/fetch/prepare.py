@@ -150,11 +150,25 @@ def _text_config(config: PrepareConfig, s3d: Path | None) -> TextConfig:
 
 
 def _next_command(config: PrepareConfig, horizons: tuple[int, ...]) -> str:
+    """The clad-train line to paste: the paper preset with a GPU; on a CPU-only machine the
+    small one (the paper's 165 M parameters train for days on a CPU)."""
     setting = "kepp" if "kepp" in config.settings else config.settings[0]
     horizon = min(horizons)
     extra = " --set model.diffusion.n_steps=50" if config.dataset == "niv" else ""
+    gpu = has_gpu()
+    preset, suffix = ("paper", "") if gpu else ("small", "_small")
+    note = "" if gpu else "   # no GPU here: the paper preset trains for days on a CPU"
     return (
         f"clad-train --store {config.store} --dataset {config.dataset} --setting {setting} "
-        f"--T {horizon} --preset paper --out runs/{config.dataset}_clad_{setting}_T{horizon}"
-        f"{extra}"
+        f"--T {horizon} --preset {preset} --out runs/{config.dataset}_clad_{setting}_T{horizon}"
+        f"{suffix}{extra}{note}"
     )
+
+
+def has_gpu() -> bool:
+    """Whether torch sees a CUDA device (imported only here, when the chain is done)."""
+    try:
+        import torch
+    except ImportError:
+        return False
+    return bool(torch.cuda.is_available())

@@ -155,7 +155,8 @@ def test_prepare_ingest_counts_are_the_readmes(prepared):
     assert kepp.index("windows_kepp_T3: ") < kepp.index("; windows_kepp_T6: ")
 
 
-def test_a_rerun_is_a_no_op_that_says_so(prepared, crosstask):
+def test_a_rerun_is_a_no_op_that_says_so(prepared, crosstask, monkeypatch):
+    monkeypatch.setattr("pipeline.fetch.prepare.has_gpu", lambda: True)  # the paper preset
     result, _ = prepared
     server, _, work = crosstask
     store = Store(result.store)
@@ -174,6 +175,13 @@ def test_a_rerun_is_a_no_op_that_says_so(prepared, crosstask):
     )
     assert len(server.requests) == before and store.manifest("crosstask") == manifest
     assert (work / "raw" / "clad-sources.lock").is_file()
+    monkeypatch.setattr("pipeline.fetch.prepare.has_gpu", lambda: False)  # a CPU-only machine
+    out = CliRunner().invoke(main, args)
+    assert out.output.strip().splitlines()[-1] == (
+        f"next: clad-train --store {result.store} --dataset crosstask --setting kepp --T 3 "
+        "--preset small --out runs/crosstask_clad_kepp_T3_small   # no GPU here: the paper "
+        "preset trains for days on a CPU"
+    )
 
 
 def rerun_args(result, crosstask) -> list[str]:
@@ -237,7 +245,7 @@ def test_prepare_niv_offline_from_archives_on_disk(tmp_path):
     assert sorted(result.windows) == [
         "windows_kepp_T3", "windows_kepp_T4", "windows_pdpp_T3", "windows_pdpp_T4",
     ]  # fmt: skip
-    assert result.next_command.endswith("--set model.diffusion.n_steps=50")
+    assert "--set model.diffusion.n_steps=50" in result.next_command
     videos = Store(result.store).read_table("niv", "videos")
     assert videos.num_rows == 148
 
