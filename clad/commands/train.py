@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import click
@@ -54,7 +55,7 @@ class MethodChoice(click.Choice):
     show_default=True,
     help="Store directory or fsspec URL.",
 )
-@click.option("--dataset", required=True, help="Dataset inside the store.")
+@click.option("--dataset", default=None, help="Dataset inside the store (required without --run).")
 @click.option("--setting", type=click.Choice(SETTINGS), default="kepp", show_default=True)
 @click.option(
     "--T",
@@ -158,6 +159,14 @@ class MethodChoice(click.Choice):
     "the differences are recorded in run.json.",
 )
 @click.option(
+    "--run",
+    "run_dir",
+    type=click.Path(exists=True, file_okay=False),
+    default=None,
+    help="Continue or extend RUN_DIR with its saved config.json: only the options given here "
+    "and each --set change it (e.g. --set train.diffusion.steps=30000).",
+)
+@click.option(
     "--allow-stale",
     is_flag=True,
     help="Train on windows whose upstream stages changed since (clad-data validate: stale); "
@@ -183,6 +192,7 @@ def train(
     as_json: bool,
     resume: bool,
     force_resume: bool,
+    run_dir: str | None,
     allow_stale: bool,
 ) -> None:
     """Train a planner's stages on a store's windows: CLAD's VAE, task classifier and
@@ -209,21 +219,25 @@ def train(
       clad-train --dataset crosstask --method schema --protocol schema --dry-run  # as SCHEMA ran
       clad-train --dataset crosstask --preset small --set model.vae.inputs=visual --out runs/visual
       clad-train --dataset crosstask --preset small --set model.vae.inputs=language --out runs/lang
+      clad-train --run runs/visual --set train.diffusion.steps=8  # extend a run
       torchrun --nproc_per_node 4 -m clad.commands.train --dataset crosstask --T 4
     """
     from dataclasses import replace
 
     from clad.config import resolve
 
-    base: dict = {
-        "data": {"store": store_url, "dataset": dataset, "setting": setting, "horizon": horizon}
-    }
+    data = {"store": store_url, "dataset": dataset, "setting": setting, "horizon": horizon}
     if allow_stale:
-        base["data"]["allow_stale"] = True
+        data["allow_stale"] = True
+    train_options = {"device": device, "compile": compile_, "seed": seed, "select": select}
+    base: dict = {"data": data, "train": {k: v for k, v in train_options.items() if v is not None}}
     if out_dir:
         base["out_dir"] = out_dir
-    train_options = {"device": device, "compile": compile_, "seed": seed, "select": select}
-    base["train"] = {k: v for k, v in train_options.items() if v is not None}
+    if run_dir is not None:  # the saved config, with only what this command line names over it
+        base = _given(click.get_current_context(), base) | {"out_dir": out_dir or run_dir}
+        config_file, recipe = str(Path(run_dir) / "config.json"), "none"
+    elif dataset is None:
+        raise click.UsageError("Missing option '--dataset' (or --run RUN_DIR).")
     resolved = resolve(method, preset, recipe, config_file, overrides, base, protocol)
     config = resolved.config
     if dry_run:
@@ -237,6 +251,23 @@ def train(
     result = run_training(config, resume=resume, force_resume=force_resume, report=click.echo)
     if result.is_main:  # under torchrun only rank 0 reports
         click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")
+
+
+# options -> the config field they set, for --run (which keeps every field the user did not give)
+_FIELDS = {"store_url": ("data", "store"), "dataset": ("data", "dataset"),
+           "setting": ("data", "setting"), "horizon": ("data", "horizon")}  # fmt: skip
+
+
+def _given(ctx: click.Context, base: dict) -> dict:
+    """``base`` without the data fields whose options were left at their defaults."""
+    data = {
+        key: value
+        for name, (_, key) in _FIELDS.items()
+        if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
+        and (value := base["data"].get(key)) is not None
+    }
+    data |= {k: v for k, v in base["data"].items() if k == "allow_stale"}
+    return {**base, "data": data}
 
 
 def _print_dry_run(resolved: Resolved, as_json: bool) -> None:

@@ -40,6 +40,7 @@ from clad.training.checkpoint import (
 )
 from clad.training.parts import EMA, MetricsLog, autocast, lr_factor
 from clad.training.resume import check_resume, trim_metrics
+from clad.versions import code_version
 from schemas import StoreError
 
 
@@ -386,6 +387,11 @@ def _restore_rng(training: dict[str, Any], ctx: ddp.DistContext) -> bool:
     return ddp.restore_rng_state(training.get("rng"), ctx)
 
 
+def _absolute(store: str) -> str:
+    """A local store path made absolute; a URL (``s3://...``) as it is."""
+    return store if "://" in store else str(Path(store).resolve())
+
+
 def finish(run: Run) -> TrainResult:
     """The selected checkpoint, and ``run.json`` saying which and what the run was."""
     state, files, splits = run.state, run.files, run.splits
@@ -416,6 +422,7 @@ def finish(run: Run) -> TrainResult:
                 "val_source": splits.val_source,
             },
             "store": {
+                "path": _absolute(run.config.data.store),  # config.json keeps it as given
                 "digest": run.meta.store_digest,
                 "schema_version": run.meta.schema_version,
                 "stale": list(splits.ws.stale),  # trained anyway: data.allow_stale
@@ -423,6 +430,7 @@ def finish(run: Run) -> TrainResult:
             "forced_resume": state.forced,  # fields --force-resume let differ
             "world_size": run.ctx.world_size,
             "device": str(run.ctx.device),
+            "code": code_version(),  # clad, its git commit (and dirty flag), the dependencies
         }
         files.summary.write_text(json.dumps(summary, indent=2) + "\n")
         best = "" if result.best_val_sr is None else f", best val SR {result.best_val_sr:.1f}"

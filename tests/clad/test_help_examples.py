@@ -78,7 +78,8 @@ def budget(args: list[str]) -> list[str]:
     """What is appended to a training example: a dry run at full size, else 2 steps a stage."""
     if "--dry-run" in args:
         return []
-    if "paper" in args[args.index("--preset") + 1 : args.index("--preset") + 2]:
+    preset = args[args.index("--preset") + 1] if "--preset" in args else "paper"
+    if preset == "paper" and "--run" not in args:  # --run: the saved run's preset
         return ["--dry-run"]
     method = args[args.index("--method") + 1] if "--method" in args else "clad"
     _, train = option_types(method)
