@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import copy
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -18,7 +18,10 @@ from clad.config import CPU_PRESETS
 
 if TYPE_CHECKING:
     from clad.planners.base import Stage
-    from clad.training.loop import Run
+
+# ``run`` below is a clad.training.loop.Run (config, ctx, state, batches); typed Any because the
+# loop imports this module, and an import back, even a type-time one, would be a cycle
+Run = Any
 
 PROBE_STEPS = 2  # timed steps a stage, after one untimed (the first step allocates)
 

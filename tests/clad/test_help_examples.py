@@ -39,6 +39,9 @@ NOT_RUN = {
     "clad-plan --run runs/fmb_fmb_T3_small --start first.png --goal last.png "
     '--start-text "grasp the round peg" --goal-text "insert the round peg"': "an FMB store",
     "clad-exp run demo": "minutes of training (./dev.sh demo runs it)",
+    "clad-train --dataset crosstask --method schema --protocol schema --dry-run": (
+        "a store with SCHEMA's curation (crosstask-schema: clad-data prepare --curation schema)"
+    ),
     "clad-exp run ablations --store features.zarr --scheduler distributed "
     "--address tcp://h:8786": "a dask cluster",
 }
