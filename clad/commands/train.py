@@ -2,18 +2,44 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import re
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from clad.config import DEVICES, PRESET_NAMES, SELECTS
-from clad.planners import PLANNERS
+from clad.planners import IMPORT_PATH, PLANNERS, methods
 from clad.protocols import protocol_names
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType
 from schemas.layout import DEFAULT_STORE, HORIZONS, SETTINGS
 
 if TYPE_CHECKING:
     from clad.config import Resolved
+
+
+class MethodChoice(click.Choice):
+    """``--method``: a planner's name (built in, registered, or an installed package's
+    ``clad.planners`` entry point), or ``package.module:Class``; listing them imports no torch."""
+
+    def __init__(self) -> None:
+        super().__init__(())
+
+    @property  # read when used: a planner registered after this module loaded is a choice too
+    def choices(self) -> tuple[str, ...]:
+        return tuple(methods())
+
+    @choices.setter
+    def choices(self, _: Any) -> None:  # click.Choice.__init__ sets it
+        pass
+
+    def get_metavar(self, param: click.Parameter, *args: Any, **kwargs: Any) -> str:
+        return "[" + "|".join((*self.choices, "package.module:Class")) + "]"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if isinstance(value, str) and IMPORT_PATH.fullmatch(value):
+            return value
+        return super().convert(value, param, ctx)
 
 
 @click.command(
@@ -29,7 +55,7 @@ if TYPE_CHECKING:
     show_default=True,
     help="Store directory or fsspec URL.",
 )
-@click.option("--dataset", required=True, help="Dataset inside the store.")
+@click.option("--dataset", default=None, help="Dataset inside the store (required without --run).")
 @click.option("--setting", type=click.Choice(SETTINGS), default="kepp", show_default=True)
 @click.option(
     "--T",
@@ -41,10 +67,11 @@ if TYPE_CHECKING:
 )
 @click.option(
     "--method",
-    type=click.Choice(tuple(PLANNERS)),
+    type=MethodChoice(),
     default=None,
-    help="The planner [default: clad; the method of --recipe NAME or of a --preset that names "
-    "a method].",
+    help="The planner: a name, or package.module:Class of a planner outside clad "
+    "(docs/adding-a-planner.md) [default: clad; the method of --recipe NAME or of a --preset "
+    "that names a method].",
 )
 @click.option(
     "--preset",
@@ -132,6 +159,14 @@ if TYPE_CHECKING:
     "the differences are recorded in run.json.",
 )
 @click.option(
+    "--run",
+    "run_dir",
+    type=click.Path(exists=True, file_okay=False),
+    default=None,
+    help="Continue or extend RUN_DIR with its saved config.json: only the options given here "
+    "and each --set change it (e.g. --set train.diffusion.steps=30000).",
+)
+@click.option(
     "--allow-stale",
     is_flag=True,
     help="Train on windows whose upstream stages changed since (clad-data validate: stale); "
@@ -157,6 +192,7 @@ def train(
     as_json: bool,
     resume: bool,
     force_resume: bool,
+    run_dir: str | None,
     allow_stale: bool,
 ) -> None:
     """Train a planner's stages on a store's windows: CLAD's VAE, task classifier and
@@ -176,28 +212,32 @@ def train(
     \b
     Example:
       clad-train --store features.zarr --dataset crosstask --setting kepp --T 3 --preset paper
-      clad-train --dataset sim --preset small --set train.diffusion.steps=500 --device cpu
-      clad-train --dataset sim --preset small --method pdpp  # the PDPP baseline
-      clad-train --dataset sim --preset small --method actiondiffusion  # ActionDiffusion
-      clad-train --dataset niv --method pdpp --dry-run  # the pdpp-niv recipe, resolved
+      clad-train --dataset crosstask --preset small --set train.diffusion.steps=500 --device cpu
+      clad-train --dataset crosstask --preset small --method pdpp  # the PDPP baseline
+      clad-train --dataset crosstask --preset small --method actiondiffusion  # ActionDiffusion
+      clad-train --dataset crosstask --method pdpp --dry-run  # the pdpp-crosstask recipe, resolved
       clad-train --dataset crosstask --method schema --protocol schema --dry-run  # as SCHEMA ran
-      clad-train --dataset sim --preset small --set model.vae.inputs=visual    # ablation
-      clad-train --dataset sim --preset small --set model.vae.inputs=language  # ablation
+      clad-train --dataset crosstask --preset small --set model.vae.inputs=visual --out runs/visual
+      clad-train --dataset crosstask --preset small --set model.vae.inputs=language --out runs/lang
+      clad-train --run runs/visual --set train.diffusion.steps=8  # extend a run
       torchrun --nproc_per_node 4 -m clad.commands.train --dataset crosstask --T 4
     """
     from dataclasses import replace
 
     from clad.config import resolve
 
-    base: dict = {
-        "data": {"store": store_url, "dataset": dataset, "setting": setting, "horizon": horizon}
-    }
+    data = {"store": store_url, "dataset": dataset, "setting": setting, "horizon": horizon}
     if allow_stale:
-        base["data"]["allow_stale"] = True
+        data["allow_stale"] = True
+    train_options = {"device": device, "compile": compile_, "seed": seed, "select": select}
+    base: dict = {"data": data, "train": {k: v for k, v in train_options.items() if v is not None}}
     if out_dir:
         base["out_dir"] = out_dir
-    train_options = {"device": device, "compile": compile_, "seed": seed, "select": select}
-    base["train"] = {k: v for k, v in train_options.items() if v is not None}
+    if run_dir is not None:  # the saved config, with only what this command line names over it
+        base = _given(click.get_current_context(), base) | {"out_dir": out_dir or run_dir}
+        config_file, recipe = str(Path(run_dir) / "config.json"), "none"
+    elif dataset is None:
+        raise click.UsageError("Missing option '--dataset' (or --run RUN_DIR).")
     resolved = resolve(method, preset, recipe, config_file, overrides, base, protocol)
     config = resolved.config
     if dry_run:
@@ -213,6 +253,23 @@ def train(
         click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")
 
 
+# options -> the config field they set, for --run (which keeps every field the user did not give)
+_FIELDS = {"store_url": ("data", "store"), "dataset": ("data", "dataset"),
+           "setting": ("data", "setting"), "horizon": ("data", "horizon")}  # fmt: skip
+
+
+def _given(ctx: click.Context, base: dict) -> dict:
+    """``base`` without the data fields whose options were left at their defaults."""
+    data = {
+        key: value
+        for name, (_, key) in _FIELDS.items()
+        if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
+        and (value := base["data"].get(key)) is not None
+    }
+    data |= {k: v for k, v in base["data"].items() if k == "allow_stale"}
+    return {**base, "data": data}
+
+
 def _print_dry_run(resolved: Resolved, as_json: bool) -> None:
     import json
 
@@ -224,8 +281,11 @@ def _print_dry_run(resolved: Resolved, as_json: bool) -> None:
 
 def run_name(method: str, preset: str) -> str:
     """The default run directory's last part: the preset, and the method when it is not CLAD
-    (``tiny-pdpp``), so the runs of two methods do not share a directory."""
-    return preset if method == "clad" else f"{preset}-{method}"
+    (``tiny-pdpp``; ``tiny-pkg-planner-Toy`` for ``pkg.planner:Toy``), so the runs of two
+    methods do not share a directory."""
+    if method == "clad":
+        return preset
+    return f"{preset}-{re.sub(r'[^A-Za-z0-9_]+', '-', method).strip('-')}"  # pkg.mod:Cls: a name
 
 
 if __name__ == "__main__":

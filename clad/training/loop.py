@@ -29,7 +29,7 @@ from clad.evaluation.metrics import mean_accuracy, success_rate
 from clad.planners import planner_class
 from clad.planners.base import Planner, Stage, TrainWindows
 from clad.protocols import epoch_steps
-from clad.training import ddp
+from clad.training import ddp, probe
 from clad.training.checkpoint import (
     BEST,
     LAST,
@@ -40,6 +40,7 @@ from clad.training.checkpoint import (
 )
 from clad.training.parts import EMA, MetricsLog, autocast, lr_factor
 from clad.training.resume import check_resume, trim_metrics
+from clad.versions import code_version
 from schemas import StoreError
 
 
@@ -113,6 +114,9 @@ def train(
     ctx = ddp.setup(config.train.device)
     try:
         run = open_run(config, ctx, resume, report, force_resume)
+        if probe.needs_guard(run):  # a full-size run on a CPU: say how long, and the way out
+            for line in probe.guard_lines(run):
+                run.report(line)
         for stage in run.state.planner.stages(config.train):
             train_stage(run, stage)
         return finish(run)
@@ -437,6 +441,11 @@ def _restore_rng(training: dict[str, Any], ctx: ddp.DistContext) -> bool:
     return ddp.restore_rng_state(training.get("rng"), ctx)
 
 
+def _absolute(store: str) -> str:
+    """A local store path made absolute; a URL (``s3://...``) as it is."""
+    return store if "://" in store else str(Path(store).resolve())
+
+
 def finish(run: Run) -> TrainResult:
     """The selected checkpoint, and ``run.json`` saying which and what the run was."""
     state, files, splits = run.state, run.files, run.splits
@@ -467,6 +476,7 @@ def finish(run: Run) -> TrainResult:
                 "val_source": splits.val_source,
             },
             "store": {
+                "path": _absolute(run.config.data.store),  # config.json keeps it as given
                 "digest": run.meta.store_digest,
                 "schema_version": run.meta.schema_version,
                 "stale": list(splits.ws.stale),  # trained anyway: data.allow_stale
@@ -474,6 +484,7 @@ def finish(run: Run) -> TrainResult:
             "forced_resume": state.forced,  # fields --force-resume let differ
             "world_size": run.ctx.world_size,
             "device": str(run.ctx.device),
+            "code": code_version(),  # clad, its git commit (and dirty flag), the dependencies
         }
         files.summary.write_text(json.dumps(summary, indent=2) + "\n")
         best = "" if result.best_val_sr is None else f", best val SR {result.best_val_sr:.1f}"
