@@ -17,8 +17,10 @@ Simulated S3D-format files (pickled dicts with ``frames_features`` [n, 512] floa
   ``clad.data.windows.WindowStore`` in memory and streamed (memory limit below the tensor's size),
   and a plain numpy gather from the same window bytes already in memory;
 - full epochs as ``clad.data.batches`` plans them (in memory and streamed): a shuffled training epoch
-  (``WindowStore.get`` per batch of a permutation) and a validation pass in store order
-  (``WindowStore.read``, each chunk read whole once).
+  (``WindowStore.get`` per batch of a permutation), a chunk-shuffled one (``train.shuffle_buffer``
+  = ``--shuffle-buffer``: ``clad.data.shuffle.ChunkStream``, whole chunks read in a shuffled order
+  on a background thread) and a validation pass in store order (``WindowStore.read``, each chunk
+  read whole once), the baseline of the chunk-shuffled epoch (target >= 0.5x).
 
 Page cache is warm for every path (each reads the same bytes once before timing). Medians of
 ``--repeat`` timings; ratios are against the PDPP-style loader and the in-memory gather.
@@ -67,6 +69,7 @@ class BenchConfig:
     seed: int = 0
     torch_threads: int = 0  # intra-op threads (0: torch's default; the reader must not care)
     reads: int = 1  # 0: the import rows only (no windows, no read paths)
+    shuffle_buffer: int = 2048  # windows of the chunk-shuffled epoch's buffer
 
 
 # -- the corpus ----------------------------------------------------------------------------
@@ -192,13 +195,19 @@ def rate(fn: Callable[[np.ndarray], object], batches: list[np.ndarray], repeat: 
     return sum(len(b) for b in batches) / statistics.median(times)
 
 
-def epoch_rate(ws, indices: np.ndarray, repeat: int, shuffle: bool) -> float:
+def epoch_rate(ws, indices: np.ndarray, repeat: int, shuffle: str, buffer: int = 0) -> float:
+    """Windows/s of a whole epoch: ``shuffle`` "permutation", "chunks" (``buffer``) or "none"."""
     from clad.data.batches import in_order
+    from clad.data.shuffle import ChunkStream, chunk_order
 
     def one_epoch(seed: int) -> int:
-        if not shuffle:
+        rng = np.random.default_rng(seed)
+        if shuffle == "none":
             return sum(len(b) for b in ws.read(in_order(indices, BATCH)))
-        order = np.random.default_rng(seed).permutation(indices)
+        if shuffle == "chunks":
+            order = chunk_order(indices, ws.chunk, buffer, rng)
+            return sum(len(b) for b in ChunkStream(ws, order, BATCH, len(indices) // BATCH))
+        order = rng.permutation(indices)
         return sum(len(ws.get(rows)) for rows in in_order(order, BATCH))
 
     one_epoch(0)
@@ -347,10 +356,20 @@ def run(config: BenchConfig, work: Path) -> None:
     ]
     every = np.arange(n)
     epochs = [
-        ("epoch: shuffled, in memory", epoch_rate(memory, every, config.repeat, True)),
-        ("epoch: shuffled, streamed", epoch_rate(streamed, every, config.repeat, True)),
-        ("epoch: in order, in memory", epoch_rate(memory, every, config.repeat, False)),
-        ("epoch: in order, streamed", epoch_rate(streamed, every, config.repeat, False)),
+        ("epoch: shuffled, in memory", epoch_rate(memory, every, config.repeat, "permutation")),
+        ("epoch: shuffled, streamed", epoch_rate(streamed, every, config.repeat, "permutation")),
+        ("epoch: in order, in memory", epoch_rate(memory, every, config.repeat, "none")),
+    ]
+    # the chunk-shuffled stream against the in-order one, alternated, medians of each
+    buffer = config.shuffle_buffer
+    streams: dict[str, list[float]] = {"none": [], "chunks": []}
+    for _ in range(config.repeat):
+        for kind, values in streams.items():
+            values.append(epoch_rate(streamed, every, 1, kind, buffer))
+    in_order_rate, chunked = (statistics.median(v) for v in streams.values())
+    epochs += [
+        ("epoch: in order, streamed", in_order_rate),
+        (f"epoch: chunk-shuffled (buffer {buffer}), streamed", chunked),
     ]
     _print(config, rows, epochs, import_s, n, limit)
 
@@ -361,9 +380,9 @@ def _print(config, rows, epochs, import_s: float, n_windows: int, limit: int) ->
         f"\n{n_windows} windows (pdpp, T=3), batch {BATCH}; streamed memory limit "
         f"{limit / 1e6:.0f} MB; torch threads {_threads()}; load {os.getloadavg()[0]:.1f}"
     )
-    print(f"{'read path':40s} {'windows/s':>12s} {'x PDPP':>8s} {'/ gather':>9s}")
+    print(f"{'read path':46s} {'windows/s':>12s} {'x PDPP':>8s} {'/ gather':>9s}")
     for name, value in rows + epochs:
-        print(f"{name:40s} {value:12,.0f} {value / pdpp:8.1f} {value / gather:9.2f}")
+        print(f"{name:46s} {value:12,.0f} {value / pdpp:8.1f} {value / gather:9.2f}")
     store_random = rows[2][1]
     targets = [
         (f"import < 60 s on {config.workers} cores", import_s < 60, f"{import_s:.1f} s"),
@@ -374,10 +393,15 @@ def _print(config, rows, epochs, import_s: float, n_windows: int, limit: int) ->
             f"{store_random / gather:.2f}x the gather",
         ),
         ("streamed pass >= 10,000 windows/s", epochs[3][1] >= 10_000, f"{epochs[3][1]:,.0f}/s"),
+        (
+            "chunk-shuffled >= 0.5x in-order stream",
+            epochs[4][1] >= 0.5 * epochs[3][1],
+            f"{epochs[4][1] / epochs[3][1]:.2f}x the in-order stream",
+        ),
     ]
     print()
     for name, ok, value in targets:
-        print(f"{'PASS' if ok else 'FAIL'}  {name:36s} {value}")
+        print(f"{'PASS' if ok else 'FAIL'}  {name:38s} {value}")
 
 
 def _threads() -> int:

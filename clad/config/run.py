@@ -45,10 +45,16 @@ class TrainConfig:
     select: Select = "val"  # which weights best.pt keeps (SELECTS); recorded in run.json
     select_ties: SelectTies = "macc"  # what an equal SR does to the kept weights
     compile: bool = False  # torch.compile the networks
+    # 0: each epoch a uniform permutation of the windows; N > 0: chunks in a shuffled order and
+    # windows shuffled within N of their read position (clad.data.shuffle), so a store too large
+    # for memory streams whole chunks in order instead of reading every chunk every batch
+    shuffle_buffer: int = 0
 
     def __post_init__(self) -> None:
         at_least(self, 1, "batch_size", "ema_every", "checkpoint_every", "eval_every", "log_every")
-        at_least(self, 0, "grad_clip", "ema_start", "val_windows", "eval_every_epochs")
+        at_least(
+            self, 0, "grad_clip", "ema_start", "val_windows", "eval_every_epochs", "shuffle_buffer"
+        )
         require(0 <= self.ema_decay <= 1, "ema_decay", f"must be in [0, 1], got {self.ema_decay!r}")
 
 

@@ -113,8 +113,11 @@ def train(
     ctx = ddp.setup(config.train.device)
     try:
         run = open_run(config, ctx, resume, report, force_resume)
-        for stage in run.state.planner.stages(config.train):
-            train_stage(run, stage)
+        try:
+            for stage in run.state.planner.stages(config.train):
+                train_stage(run, stage)
+        finally:
+            run.batches.close()  # the streamed reader's thread, if one runs
         return finish(run)
     finally:
         ddp.teardown(ctx)
@@ -148,6 +151,11 @@ def open_run(
             report(f"warning: training on a stale store (--allow-stale): {line}")
         for line in text_warnings(config, ws.meta.text_encoder, int(ws.meta.text_dim or 0)):
             report(f"warning: {line}")
+        if not ws.in_memory and not config.train.shuffle_buffer:
+            report(
+                "warning: the windows are streamed and a full permutation reads every chunk "
+                "every batch; --set train.shuffle_buffer=N reads whole chunks (docs/training.md)"
+            )
         report(
             state.planner.parameter_summary()
             + f" | train {len(splits.train)} "
@@ -269,6 +277,8 @@ def _after_step(
             "optimizer": sr.optimizer.state_dict(),
             "scheduler": sr.scheduler.state_dict(),
             "rng": rng,  # one state per rank, in rank order
+            # where the data order is (recomputed from it on resume: a pure function of it)
+            "data": run.batches.state(stage.name, step),
         }
         _save(run, run.files.last, training)
         ddp.barrier(run.ctx)

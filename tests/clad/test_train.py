@@ -97,6 +97,33 @@ def test_interrupted_run_resumes_to_the_same_weights(store, tmp_path):
     assert steps == [2, 3, 4, 6]  # logged every 2 and at each stage end, never twice
 
 
+def test_a_chunk_shuffled_streamed_run_resumes_to_the_in_memory_run(store, tmp_path):
+    """train.shuffle_buffer: the same tensors streamed or in memory, cut and resumed or not;
+    last.pt records where the data order is."""
+    shuffled = ("train.shuffle_buffer=8", "train.batch_size=16")
+    streamed = (*shuffled, "data.memory_limit_bytes=1")
+    memory = train(_config(store, tmp_path / "memory", *shuffled), report=lambda _: None)
+    cut, lines = tmp_path / "cut", []
+    train(_config(store, cut, *streamed, "train.diffusion.steps=3"), report=lines.append)
+    assert not any("shuffle_buffer" in line for line in lines)  # shuffled by chunks: no warning
+    resumed = train(_config(store, cut, *streamed), report=lambda _: None)
+    a = load_checkpoint(memory.last_checkpoint, weights="raw")
+    b = load_checkpoint(resumed.last_checkpoint, weights="raw")
+    for key, value in a.raw_state.items():
+        assert torch.equal(value, b.raw_state[key]), key
+    data = b.training["data"]
+    assert data["order"] == "chunks" and data["shuffle_buffer"] == 8 and data["stream"] == 2
+    epoch, batch = divmod(6, data["batches_per_epoch"])
+    assert (data["epoch"], data["batch"]) == (epoch, batch)
+
+
+def test_a_streamed_run_with_a_full_permutation_is_warned(store, tmp_path):
+    lines: list[str] = []
+    config = _config(store, tmp_path / "run", "data.memory_limit_bytes=1", "train.vae.steps=1")
+    train(config, report=lines.append)
+    assert any("train.shuffle_buffer=N" in line for line in lines)
+
+
 def _metrics(run: Path) -> list[dict]:
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     return [{k: v for k, v in row.items() if k != "time"} for row in rows]
