@@ -24,7 +24,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
-def build_store(root: Path, n_videos: int = 40, per_video: int = 40) -> str:
+def build_store(root: Path, n_videos: int = 40, per_video: int = 40, test_every: int = 0) -> str:
+    """CrossTask-size windows (T = 3): every 5th video val, every ``test_every``-th test."""
     import materialise_helpers as mh  # tiny real writers, here at CrossTask's sizes
 
     from pipeline.stages.materialise import materialise_windows
@@ -33,6 +34,8 @@ def build_store(root: Path, n_videos: int = 40, per_video: int = 40) -> str:
     mh.DIM, mh.N_ACTIONS, mh.TEXT_DIM = 512, 105, 512
     lengths = [60 + i for i in range(n_videos)]
     splits = ["train" if i % 5 else "val" for i in range(n_videos)]
+    if test_every:
+        splits = ["test" if i % test_every == 1 else s for i, s in enumerate(splits)]
     store = Store(root / "bench.zarr")
     mh.write_base(store, lengths, splits, n_actions=105)
     mh.write_features(store, lengths)

@@ -16,6 +16,7 @@ import torch
 
 from clad.diffusion.layout import PlanLayout
 from clad.diffusion.schedule import NoiseSchedule
+from clad.diffusion.seeds import Generators
 
 
 @dataclass
@@ -41,12 +42,12 @@ def denoise(
     predict_x0: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     project: Callable[[torch.Tensor], torch.Tensor],
     kind: str,
-    generator: torch.Generator | None,
+    generator: Generators,
 ) -> torch.Tensor:
     """From noise x [B, T, W]: project, then per timestep predict x0, step, project again.
 
     ``predict_x0(x_t [B, T, W], t [B] int64)`` is the network; ``kind`` "ddpm" draws from
-    ``generator``, "ddim" is deterministic. Returns the final plan [B, T, W].
+    ``generator`` (a ``SeedBatch``: each seed's rows from its own), "ddim" is deterministic. Returns the final plan [B, T, W].
     """
     x = project(x)
     for i, t in enumerate(timesteps):

@@ -14,6 +14,7 @@ from typing import Literal
 import torch
 
 from clad.config import DdimSpacing
+from clad.diffusion.seeds import Generators, randn
 
 
 def cosine_betas(n_steps: int, s: float = 0.008) -> torch.Tensor:
@@ -89,13 +90,13 @@ class NoiseSchedule:
         x0_pred: torch.Tensor,
         x_t: torch.Tensor,
         t: int,
-        generator: torch.Generator | None = None,
+        generator: Generators = None,
     ) -> torch.Tensor:
         """Ancestral step x_t -> x_{t-1}, drawn from the posterior (no noise at t = 0)."""
         mean = self.posterior_coef_x0[t] * x0_pred + self.posterior_coef_xt[t] * x_t
         if t == 0:
             return mean.to(x_t.dtype)
-        noise = torch.randn(x_t.shape, generator=generator, device=x_t.device, dtype=x_t.dtype)
+        noise = randn(tuple(x_t.shape), generator, x_t.device, x_t.dtype)
         std = math.exp(0.5 * float(self.posterior_log_variance[t]))
         return (mean + std * noise).to(x_t.dtype)
 

@@ -53,7 +53,10 @@ class EvalConfig:
     baselines: tuple[str, ...] = BASELINES
     nn_distance: Literal["cosine", "l2"] = "cosine"
     split: str = "test"
-    batch_size: int = 256  # windows per model call
+    batch_size: int = 256  # windows per batch (each seed's noise is drawn per batch)
+    # rows (windows x seeds) per model call when seeds share calls; 0: 256 on the CPU, where
+    # larger calls measured slower (cache), 16384 on a GPU (benchmarks/inference.py)
+    call_rows: int = 0
     miou_batch_size: int = 256  # batch size of the peers' batch-level mIoU column
     device: str = "auto"
     out_dir: str | None = "eval"  # where the report goes; None: do not write one
@@ -63,6 +66,8 @@ class EvalConfig:
             raise ValueError(f"seeds: need at least 1, got {self.seeds}")
         if self.batch_size < 1 or self.miou_batch_size < 1:
             raise ValueError("batch_size and miou_batch_size must be >= 1")
+        if self.call_rows < 0:
+            raise ValueError(f"call_rows: must be >= 0, got {self.call_rows}")
         unknown = set(self.baselines) - set(BASELINES)
         if unknown:
             raise ValueError(
@@ -160,17 +165,22 @@ def labelled_plans(
     """Plans int64 [N, T] per label and seed: "" the planner's, then its ``variants``.
 
     Each seed has one generator for the whole pass (never re-seeded per batch), so a seed's
-    plans depend only on the window order and the batch size.
+    plans depend only on the window order and the batch size. Every seed of a batch is sampled
+    in as few calls as ``config.call_rows`` allows (``Planner.sample_seeds``: each seed's noise
+    from its own generator, what does not depend on the noise computed once), which gives the
+    plans one call per seed gave.
     """
     planner, spec = run.loaded.planner, config.sampler
-    generators = {s: torch.Generator(device=device).manual_seed(s) for s in range(config.seeds)}
+    rows = config.call_rows or (16384 if str(device).startswith("cuda") else 256)
+    generators = [torch.Generator(device=device).manual_seed(s) for s in range(config.seeds)]
     plans: dict[str, dict[int, list[np.ndarray]]] = {}
     starts = range(0, len(windows), config.batch_size)
     for lo in tqdm(starts, desc=f"{run.method} T={run.horizon}", leave=False):
         part = slice(lo, lo + config.batch_size)
         inputs = PlanInputs(windows.batch.obs[part].to(device), windows.batch.text[part].to(device))
-        for seed, generator in generators.items():
-            sample = planner.sample(inputs, spec, generator)
+        with torch.inference_mode():  # no autograd bookkeeping at all, not just no graph
+            samples = planner.sample_seeds(inputs, spec, generators, rows)
+        for seed, sample in enumerate(samples):
             for label, actions in {"": sample.actions, **sample.variants}.items():
                 parts = plans.setdefault(label, {}).setdefault(seed, [])
                 parts.append(actions.cpu().numpy().astype(np.int64))
@@ -181,7 +191,27 @@ def labelled_plans(
 
 
 def nearest_neighbour_plans(windows: EvalWindows, config: EvalConfig) -> np.ndarray:
-    """int64 [N, T]: the plan of the nearest train window of each evaluated window."""
+    """int64 [N, T]: the plan of the nearest train window of each evaluated window.
+
+    Kept for the process (the last ``NN_CACHE`` of them), by the windows' digest and the
+    evaluated rows: a sweep that evaluates the same windows again (``clad-exp``'s cells in one
+    process) reads the train windows and computes the distances once.
+    """
+    ws = windows.store
+    key = (ws.meta.digest, ws.dataset, ws.meta.setting, ws.meta.horizon, config.nn_distance,
+           windows.batch.index.numpy().tobytes())  # fmt: skip
+    if key not in _NN_PLANS:
+        _NN_PLANS[key] = _nearest_neighbour_plans(windows, config)
+        while len(_NN_PLANS) > NN_CACHE:
+            del _NN_PLANS[next(iter(_NN_PLANS))]
+    return _NN_PLANS[key].copy()
+
+
+NN_CACHE = 4
+_NN_PLANS: dict[tuple[object, ...], np.ndarray] = {}
+
+
+def _nearest_neighbour_plans(windows: EvalWindows, config: EvalConfig) -> np.ndarray:
     ws = windows.store
     train = ws.split("train")
     if len(train) == 0:

@@ -8,7 +8,7 @@ training loop (``clad.training.loop``) runs the stages it declares, in order, ea
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from clad.config import DataDims, RunConfig, SamplerSpec, StageConfig
+from clad.diffusion.seeds import ALIGN, Generators, SeedBatch
 
 if TYPE_CHECKING:
     from clad.data.meta import RunMeta
@@ -99,6 +100,9 @@ class Planner(nn.Module, ABC):
     """The interface of a planner; subclasses are registered in ``clad.planners.PLANNERS``."""
 
     gt_ends: ClassVar[bool] = False  # the paper's protocol gives it the GT first and last actions
+    # ``sample`` takes a SeedBatch (its draws go through clad.diffusion.seeds): one call samples
+    # every seed of clad-eval; otherwise one call per seed
+    batches_seeds: ClassVar[bool] = False
 
     def __init__(self, config: RunConfig, dims: DataDims):
         super().__init__()
@@ -115,10 +119,30 @@ class Planner(nn.Module, ABC):
         options: a resumed run's own, which may extend the steps of the checkpointed config)."""
 
     @abstractmethod
-    def sample(
-        self, inputs: Conditions, sampler: SamplerSpec, generator: torch.Generator | None
-    ) -> PlanSample:
-        """Plans of the model's horizon for ``inputs``; ``generator`` seeds every draw."""
+    def sample(self, inputs: Conditions, sampler: SamplerSpec, generator: Generators) -> PlanSample:
+        """Plans of the model's horizon for ``inputs``; ``generator`` seeds every draw (a
+        ``SeedBatch`` of S seeds, where ``batches_seeds``: S·B plans, seed-major)."""
+
+    def sample_seeds(
+        self,
+        inputs: Conditions,
+        sampler: SamplerSpec,
+        generators: Sequence[torch.Generator],
+        max_rows: int = 0,
+    ) -> list[PlanSample]:
+        """One sample per generator, each what ``sample`` with that generator alone gives
+        (bitwise on the CPU). Where the planner ``batches_seeds`` and the batch size is a
+        multiple of ``clad.diffusion.seeds.ALIGN``, as many seeds as fit in ``max_rows`` rows
+        (0: all) share one call."""
+        rows = int(inputs.obs.shape[0])
+        per_call = len(generators) if max_rows <= 0 else max(1, max_rows // max(rows, 1))
+        if not self.batches_seeds or per_call < 2 or rows % ALIGN:
+            return [self.sample(inputs, sampler, g) for g in generators]
+        samples = []
+        for lo in range(0, len(generators), per_call):
+            seeds = SeedBatch(tuple(generators[lo : lo + per_call]))
+            samples += split_sample(self.sample(inputs, sampler, seeds), len(seeds))
+        return samples
 
     @abstractmethod
     def sampler_label(self, sampler: SamplerSpec) -> str:
@@ -142,6 +166,17 @@ class Planner(nn.Module, ABC):
     def parameter_summary(self) -> str:
         """One line of parameter counts, printed when training starts."""
         return f"planner {format_count(parameter_count(self))}"
+
+
+def split_sample(sample: PlanSample, n: int) -> list[PlanSample]:
+    """A sample of n·B rows (seed-major) as n samples of B rows."""
+    actions, scores = sample.actions.chunk(n), sample.action_scores.chunk(n)
+    tasks = sample.task.chunk(n) if sample.task is not None else (None,) * n
+    variants = {label: v.chunk(n) for label, v in sample.variants.items()}
+    return [
+        PlanSample(actions[s], scores[s], tasks[s], {k: v[s] for k, v in variants.items()})
+        for s in range(n)
+    ]
 
 
 def parameter_count(module: nn.Module | None) -> int:

@@ -130,3 +130,17 @@ def test_cuda_without_a_gpu_is_a_one_line_error(tiny, tmp_path):
     result = CliRunner().invoke(eval_command, args)
     assert result.exit_code == 1 and not out.exists()
     assert result.output.strip() == "Error: --device: cuda, but no CUDA device is available"
+
+
+def test_the_nearest_neighbour_plans_are_computed_once_per_windows(tiny, monkeypatch):
+    import clad.evaluation.evaluate as evaluation
+
+    windows = EvalWindows.open(str(tiny.store), "toy", "kepp", 3, "test")
+    config = EvalConfig(dataset="toy", setting="kepp", horizons=(3,), out_dir=None)
+    first = evaluation.nearest_neighbour_plans(windows, config)
+    monkeypatch.setattr(evaluation, "NearestNeighbourPlanner", None)  # would fail if called
+    again = EvalWindows.open(str(tiny.store), "toy", "kepp", 3, "test")
+    np.testing.assert_array_equal(evaluation.nearest_neighbour_plans(again, config), first)
+    other = EvalConfig(dataset="toy", setting="kepp", horizons=(3,), nn_distance="l2")
+    with pytest.raises(TypeError):  # another distance is another entry: computed again
+        evaluation.nearest_neighbour_plans(again, other)

@@ -24,6 +24,7 @@ from clad.diffusion.classifier import TaskClassifier
 from clad.diffusion.engine import LossOutput, denoise, weighted_loss
 from clad.diffusion.layout import PlanLayout
 from clad.diffusion.schedule import NoiseSchedule
+from clad.diffusion.seeds import Generators, expand, randn
 from clad.planners.actiondiffusion.net import AttentionUNet
 from clad.planners.actiondiffusion.noise import ActionNoise
 from clad.planners.actiondiffusion.options import Model as ModelConfig
@@ -81,12 +82,13 @@ class ActionDiffusionModel(nn.Module):
         obs: torch.Tensor,
         task: torch.Tensor,
         sampler: SamplerSpec,
-        generator: torch.Generator | None = None,
+        generator: Generators = None,
     ) -> PlanSample:
-        """Plans for obs [B, 2, O], task [B] (ĉ), from pure noise drawn from ``generator``."""
-        condition = self.layout.condition(obs, task, self.horizon)
-        shape = (obs.shape[0], self.horizon, self.layout.width)
-        x = torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)
+        """Plans for obs [B, 2, O], task [B] (ĉ), from pure noise drawn from ``generator`` (a
+        ``SeedBatch``: [S·B] plans, the condition built once)."""
+        condition = expand(generator, self.layout.condition(obs, task, self.horizon))
+        shape = (condition.shape[0], self.horizon, self.layout.width)
+        x = randn(shape, generator, obs.device, obs.dtype)
         spacing = self.cfg.diffusion.ddim_spacing
         timesteps = self.schedule.timesteps(sampler.kind, sampler.steps, spacing)
         project = partial(self.layout.project, condition=condition)
@@ -131,13 +133,14 @@ class ActionDiffusionPlanner(Planner):
             raise ConfigError(NO_TEXT)
         self.model.noise.set_embeddings(meta.action_text)
 
+    batches_seeds = True
+
     @torch.no_grad()
-    def sample(
-        self, inputs: Conditions, sampler: SamplerSpec, generator: torch.Generator | None
-    ) -> PlanSample:
-        """ĉ from the classifier, then the diffusion model's plan for it."""
+    def sample(self, inputs: Conditions, sampler: SamplerSpec, generator: Generators) -> PlanSample:
+        """ĉ from the classifier (once for every seed), then the diffusion model's plan for it."""
         task = self.classifier.predict(inputs.obs)
-        return replace(self.model.sample(inputs.obs, task, sampler, generator), task=task)
+        plan = self.model.sample(inputs.obs, task, sampler, generator)
+        return replace(plan, task=expand(generator, task))
 
     def sampler_label(self, sampler: SamplerSpec) -> str:
         return sampler.label(self.config.model.diffusion.n_steps)

@@ -17,6 +17,7 @@ from clad.config import DataDims, Sampler
 from clad.diffusion.engine import LossOutput, denoise, weighted_loss
 from clad.diffusion.layout import PlanLayout
 from clad.diffusion.schedule import NoiseSchedule
+from clad.diffusion.seeds import Generators, SeedBatch, expand, randn
 from clad.diffusion.unet import TemporalUNet
 from clad.planners.base import PlanSample
 from clad.planners.clad.options import Model as ModelConfig
@@ -83,6 +84,19 @@ class CLAD(nn.Module):
             z = self.vae.latents(obs, text, sample=sample, generator=generator)
         return self.constraint(z)
 
+    def _seed_codes(
+        self, obs: torch.Tensor, text: torch.Tensor, draw: bool, generator: Generators
+    ) -> torch.Tensor | None:
+        """z_c of every seed's rows: drawn per seed (before its x, as an unbatched call draws)
+        when ``draw``, else the means' z_c once."""
+        if not isinstance(generator, SeedBatch):
+            return self.constraint_code(obs, text, sample=draw, generator=generator)
+        if not draw:
+            z_c = self.constraint_code(obs, text, sample=False)
+            return None if z_c is None else generator.repeat(z_c)
+        codes = [self.constraint_code(obs, text, True, g) for g in generator.generators]
+        return torch.cat([c for c in codes if c is not None])
+
     def forward(
         self, obs: torch.Tensor, text: torch.Tensor, task: torch.Tensor, actions: torch.Tensor
     ) -> LossOutput:
@@ -110,22 +124,24 @@ class CLAD(nn.Module):
         task_index: torch.Tensor,
         sampler: Sampler = "ddim",
         steps: int = 10,
-        generator: torch.Generator | None = None,
+        generator: Generators = None,
         horizon: int | None = None,
     ) -> PlanSample:
         """Plans for obs [B, 2, O], text [B, 2, Dt], task_index [B] (ĉ at test time).
 
         ``sampler`` is "ddim" (``steps`` deterministic steps) or "ddpm" (all N ancestral
         steps); ``generator`` seeds the initial noise (and DDPM's). The horizon defaults to the
-        one the model was built for.
+        one the model was built for. With a ``SeedBatch`` of S generators the plans are
+        [S·B] (seed-major); what draws no noise (the condition, z_c from the means) is computed
+        once.
         """
         horizon = horizon or self.dims.horizon
-        condition = self.layout.condition(obs, task_index, horizon)
+        condition = expand(generator, self.layout.condition(obs, task_index, horizon))
         # the paper's Eq. 6 draws z_s, z_g; the default takes the posterior mean
         draw = self.vae is not None and self.cfg.vae.test_latent == "sample"
-        z_c = self.constraint_code(obs, text, sample=draw, generator=generator)
-        shape = (obs.shape[0], horizon, self.layout.width)
-        x = torch.randn(shape, generator=generator, device=obs.device, dtype=obs.dtype)
+        z_c = self._seed_codes(obs, text, draw, generator)
+        shape = (condition.shape[0], horizon, self.layout.width)
+        x = randn(shape, generator, obs.device, obs.dtype)
         timesteps = self.schedule.timesteps(sampler, steps, self.cfg.diffusion.ddim_spacing)
         x = denoise(
             x,

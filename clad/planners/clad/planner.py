@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from clad.config import DataDims, RunConfig, SamplerSpec
 from clad.data.windows import Batch
 from clad.diffusion.classifier import TaskClassifier
+from clad.diffusion.seeds import Generators, expand
 from clad.planners.base import (
     Conditions,
     Planner,
@@ -89,16 +90,17 @@ class CladPlanner(Planner):
         if self.model.vae is not None:
             self.model.vae.set_normalization(meta.normalization())
 
+    batches_seeds = True
+
     @torch.no_grad()
-    def sample(
-        self, inputs: Conditions, sampler: SamplerSpec, generator: torch.Generator | None
-    ) -> PlanSample:
-        """ĉ from the classifier, then the diffusion model's plan for it."""
+    def sample(self, inputs: Conditions, sampler: SamplerSpec, generator: Generators) -> PlanSample:
+        """ĉ from the classifier (once for every seed of a ``SeedBatch``), then the diffusion
+        model's plan for it."""
         task = self.classifier.predict(inputs.obs)
         plan = self.model.sample(
             inputs.obs, inputs.text, task, sampler.kind, sampler.steps, generator
         )
-        return replace(plan, task=task)
+        return replace(plan, task=expand(generator, task))
 
     def sampler_label(self, sampler: SamplerSpec) -> str:
         return sampler.label(self.config.model.diffusion.n_steps)

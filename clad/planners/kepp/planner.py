@@ -22,6 +22,7 @@ from clad.config import DataDims, RunConfig, SamplerSpec
 from clad.diffusion.engine import LossOutput, denoise, weighted_loss
 from clad.diffusion.layout import PlanLayout
 from clad.diffusion.schedule import NoiseSchedule
+from clad.diffusion.seeds import Generators, expand, randn
 from clad.diffusion.unet import TemporalUNet
 from clad.planners.base import (
     Conditions,
@@ -81,11 +82,12 @@ class Engine(nn.Module):
         return weighted_loss(pred, x0, self.loss_weights, self.layout)
 
     def denoise(
-        self, condition: torch.Tensor, sampler: SamplerSpec, generator: torch.Generator | None
+        self, condition: torch.Tensor, sampler: SamplerSpec, generator: Generators
     ) -> torch.Tensor:
-        """A plan [B, T, W] from pure noise, projected after every step; condition [B, T, C+O]."""
+        """A plan [B, T, W] from pure noise, projected after every step; condition [B, T, C+O]
+        (with a ``SeedBatch``, every seed's rows: [S·B, T, C+O])."""
         shape = (condition.shape[0], condition.shape[1], self.layout.width)
-        x = torch.randn(shape, generator=generator, device=condition.device, dtype=condition.dtype)
+        x = randn(shape, generator, condition.device, condition.dtype)
         spacing = self.cfg.diffusion.ddim_spacing
         timesteps = self.schedule.timesteps(sampler.kind, sampler.steps, spacing)
         project = partial(self.project, condition=condition)
@@ -122,10 +124,11 @@ class StepModel(Engine):
 
     @torch.no_grad()
     def predict_ends(
-        self, obs: torch.Tensor, sampler: SamplerSpec, generator: torch.Generator | None
+        self, obs: torch.Tensor, sampler: SamplerSpec, generator: Generators
     ) -> torch.Tensor:
-        """The predicted (a_1, a_T): obs [B, 2, O] -> [B, 2] int64."""
-        scores = self.layout.action_scores(self.denoise(self.condition(obs), sampler, generator))
+        """The predicted (a_1, a_T): obs [B, 2, O] -> [B, 2] int64 ([S·B, 2] for a SeedBatch)."""
+        condition = expand(generator, self.condition(obs))
+        scores = self.layout.action_scores(self.denoise(condition, sampler, generator))
         return scores[:, [0, -1]].float().argmax(dim=-1)
 
 
@@ -152,9 +155,10 @@ class PlanModel(Engine):
         obs: torch.Tensor,
         paths: torch.Tensor,
         sampler: SamplerSpec,
-        generator: torch.Generator | None,
+        generator: Generators,
     ) -> PlanSample:
-        """Plans [B, T] for obs [B, 2, O] given the retrieved paths [B, 2, T]."""
+        """Plans [B, T] for obs [B, 2, O] given the retrieved paths [B, 2, T] (with a
+        ``SeedBatch``: obs and paths of every seed's rows)."""
         plan = self.denoise(self.condition(obs, paths), sampler, generator)
         scores = self.layout.action_scores(plan).float()
         return PlanSample(actions=scores.argmax(dim=-1), action_scores=scores)
@@ -262,13 +266,15 @@ class KeppPlanner(Planner):
         out = model(batch.obs, self._train_paths[batch.index], batch.actions)
         return StageLoss(out.loss, {"action_error": out.action_error})
 
+    batches_seeds = True
+
     @torch.no_grad()
-    def sample(
-        self, inputs: Conditions, sampler: SamplerSpec, generator: torch.Generator | None
-    ) -> PlanSample:
-        """The step model's ends, their two paths, the plan model's plan (one generator)."""
+    def sample(self, inputs: Conditions, sampler: SamplerSpec, generator: Generators) -> PlanSample:
+        """The step model's ends, their two paths, the plan model's plan (one generator; a
+        ``SeedBatch`` retrieves the paths of every seed's ends)."""
         ends = self.step_model.predict_ends(inputs.obs, sampler, generator)
-        return self.plan_model.sample(inputs.obs, self.retrieve(ends), sampler, generator)
+        obs = expand(generator, inputs.obs)
+        return self.plan_model.sample(obs, self.retrieve(ends), sampler, generator)
 
     def sampler_label(self, sampler: SamplerSpec) -> str:
         return sampler.label(self.config.model.diffusion.n_steps)

@@ -12,6 +12,7 @@ docs/planners/schema.md.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import replace
 from functools import partial
 from typing import TYPE_CHECKING, Any
@@ -21,6 +22,7 @@ import torch
 
 from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec
 from clad.data.windows import Batch
+from clad.diffusion.seeds import Generators
 from clad.planners.base import (
     Conditions,
     Planner,
@@ -89,10 +91,18 @@ class SchemaPlanner(Planner):
         loss = partial(schema_loss, decode_weight=self.config.model.schema.state_decode_weight)
         return [Stage("schema", "net", loss, train.schema.stage(per_epoch), validates=True)]
 
+    def sample_seeds(
+        self,
+        inputs: Conditions,
+        sampler: SamplerSpec,
+        generators: Sequence[torch.Generator],
+        max_rows: int = 0,
+    ) -> list[PlanSample]:
+        """It draws nothing: every seed's plans are the one computed once."""
+        return [self.sample(inputs, sampler, None)] * len(generators)
+
     @torch.no_grad()
-    def sample(
-        self, inputs: Conditions, sampler: SamplerSpec, generator: torch.Generator | None
-    ) -> PlanSample:
+    def sample(self, inputs: Conditions, sampler: SamplerSpec, generator: Generators) -> PlanSample:
         """Deterministic: Viterbi over the softmax, its argmax as the ``argmax`` variant."""
         out = self.net(inputs.obs)
         probs = out.action_logits.float().softmax(-1)  # [B, T, A]
