@@ -55,6 +55,12 @@ from schemas.layout import SETTINGS
     help="Batch size of the peers' batch-level mIoU column.",
 )
 @click.option("--device", type=click.Choice(DEVICES), default="auto")
+@click.option(
+    "--threads",
+    type=click.IntRange(0),
+    default=0,
+    help="Torch threads [default: the cores this process may use: affinity and cgroup quota].",
+)
 def evaluate(
     runs: tuple[str, ...],
     store_url: str | None,
@@ -69,6 +75,7 @@ def evaluate(
     batch_size: int,
     miou_batch_size: int,
     device: str,
+    threads: int,
 ) -> None:
     """Evaluate runs on the test split beside random and nearest-neighbour baselines.
 
@@ -84,6 +91,9 @@ def evaluate(
       clad-eval --run runs/crosstask_T3 --sampler ddpm --out eval/ddpm
       clad-eval --store features.zarr --dataset sim --setting kepp --T 3-4   # baselines only
     """
+    from clad.training import threads as thread_policy
+
+    thread_policy.quiet_waits()  # before torch loads its OpenMP runtime
     from clad.config import SamplerSpec
     from clad.evaluation.evaluate import EvalConfig
     from clad.evaluation.evaluate import evaluate as run_evaluation
@@ -103,6 +113,7 @@ def evaluate(
         batch_size=batch_size,
         miou_batch_size=miou_batch_size,
         device=device,
+        threads=thread_policy.share(threads).threads,
         out_dir=out_dir,
     )
     report = run_evaluation(config, report=lambda line: click.echo(line, err=True))

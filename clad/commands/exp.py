@@ -36,11 +36,14 @@ def exp() -> None:
 @click.option("--store", "store_url", default=None, help="Store (not for a simulate spec).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None, help=OUT_HELP)
 @click.option("--jobs", type=click.IntRange(1), default=1, show_default=True,
-              help="Cells at once (local processes, each with cores / jobs torch threads).")  # fmt: skip
+              help="Cells at once (local processes, each with its share of --threads).")  # fmt: skip
 @click.option("--scheduler", type=click.Choice(["local", "distributed"]), default="local",
               show_default=True, help="distributed: a dask cluster, one cell per GPU resource.")  # fmt: skip
 @click.option("--address", default=None, help="The dask scheduler, tcp://HOST:PORT.")
-def run(spec_name, store_url, out_dir, jobs, scheduler, address) -> None:
+@click.option("--threads", type=click.IntRange(0), default=0,
+              help="Torch threads of all the jobs together, each job its share [default: the "
+              "cores this process may use: affinity and cgroup quota].")  # fmt: skip
+def run(spec_name, store_url, out_dir, jobs, scheduler, address, threads) -> None:
     """Train and evaluate every cell of SPEC (a shipped name or a TOML file), then report.
 
     A finished cell is skipped, an interrupted one resumes, a changed store or recipe is a new
@@ -51,9 +54,16 @@ def run(spec_name, store_url, out_dir, jobs, scheduler, address) -> None:
       clad-exp run demo
       clad-exp run ablations --store features.zarr --scheduler distributed --address tcp://h:8786
     """
+    from clad.training import threads as thread_policy
+
+    thread_policy.quiet_waits()  # inherited by the job processes, before torch loads OpenMP
     from clad.experiments.report import run_experiment
 
-    out = run_experiment(spec_name, store_url, out_dir, jobs, scheduler, address, click.echo)
+    plan = thread_policy.share(threads, jobs)
+    click.echo(plan.describe())
+    out = run_experiment(
+        spec_name, store_url, out_dir, jobs, scheduler, address, click.echo, plan.threads
+    )
     click.echo((out / "tables.md").read_text())
     click.echo(f"report: {out}/tables.md, {out}/tables.json, {out}/plots/")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import TYPE_CHECKING
 
 import click
@@ -137,6 +138,13 @@ if TYPE_CHECKING:
     help="Train on windows whose upstream stages changed since (clad-data validate: stale); "
     "recorded as data.allow_stale and in run.json.",
 )
+@click.option(
+    "--threads",
+    type=click.IntRange(0),
+    default=0,
+    help="Torch threads [default: the cores this process may use: affinity and cgroup quota]; "
+    "recorded as train.threads.",
+)
 def train(
     store_url: str,
     dataset: str,
@@ -158,6 +166,7 @@ def train(
     resume: bool,
     force_resume: bool,
     allow_stale: bool,
+    threads: int,
 ) -> None:
     """Train a planner's stages on a store's windows: CLAD's VAE, task classifier and
     diffusion model; PDPP's classifier and diffusion model (--method pdpp, a baseline).
@@ -187,6 +196,9 @@ def train(
     """
     from dataclasses import replace
 
+    from clad.training import threads as thread_policy
+
+    thread_policy.quiet_waits()  # before torch loads its OpenMP runtime
     from clad.config import resolve
 
     base: dict = {
@@ -196,7 +208,8 @@ def train(
         base["data"]["allow_stale"] = True
     if out_dir:
         base["out_dir"] = out_dir
-    train_options = {"device": device, "compile": compile_, "seed": seed, "select": select}
+    train_options = {"device": device, "compile": compile_, "seed": seed, "select": select,
+                     "threads": threads or None}  # fmt: skip
     base["train"] = {k: v for k, v in train_options.items() if v is not None}
     resolved = resolve(method, preset, recipe, config_file, overrides, base, protocol)
     config = resolved.config
@@ -208,6 +221,8 @@ def train(
         config = replace(config, out_dir=name)
     from clad.training.loop import train as run_training
 
+    ranks = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))  # torchrun: the ranks share the cores
+    click.echo(thread_policy.configure(config.train.threads, ranks).describe())
     result = run_training(config, resume=resume, force_resume=force_resume, report=click.echo)
     if result.is_main:  # under torchrun only rank 0 reports
         click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")

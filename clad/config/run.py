@@ -49,11 +49,21 @@ class TrainConfig:
     # windows shuffled within N of their read position (clad.data.shuffle), so a store too large
     # for memory streams whole chunks in order instead of reading every chunk every batch
     shuffle_buffer: int = 0
+    # torch threads; 0: as the process has them (clad-train: the cores available to it,
+    # clad.training.threads); never changes what is computed, so a resume may change it
+    threads: int = 0
 
     def __post_init__(self) -> None:
         at_least(self, 1, "batch_size", "ema_every", "checkpoint_every", "eval_every", "log_every")
         at_least(
-            self, 0, "grad_clip", "ema_start", "val_windows", "eval_every_epochs", "shuffle_buffer"
+            self,
+            0,
+            "grad_clip",
+            "ema_start",
+            "val_windows",
+            "eval_every_epochs",
+            "shuffle_buffer",
+            "threads",
         )
         require(0 <= self.ema_decay <= 1, "ema_decay", f"must be in [0, 1], got {self.ema_decay!r}")
 

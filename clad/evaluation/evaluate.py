@@ -26,6 +26,7 @@ from clad.config import SamplerSpec
 from clad.evaluation.report import EvalReport, MethodResult, summarize_plans, write_report
 from clad.evaluation.untrained import NearestNeighbourPlanner, random_plans, with_gt_ends
 from clad.planners.base import PlanInputs
+from clad.training import threads
 from clad.training.checkpoint import LoadedRun, RunDir, load_checkpoint, resolve_device
 from schemas import SCHEMA_VERSION, StoreError
 from schemas.layout import DEFAULT_STORE
@@ -59,6 +60,7 @@ class EvalConfig:
     call_rows: int = 0
     miou_batch_size: int = 256  # batch size of the peers' batch-level mIoU column
     device: str = "auto"
+    threads: int = 0  # torch threads; 0: as the process has them (clad-eval: the cores available)
     out_dir: str | None = "eval"  # where the report goes; None: do not write one
 
     def __post_init__(self) -> None:
@@ -66,6 +68,8 @@ class EvalConfig:
             raise ValueError(f"seeds: need at least 1, got {self.seeds}")
         if self.batch_size < 1 or self.miou_batch_size < 1:
             raise ValueError("batch_size and miou_batch_size must be >= 1")
+        if self.threads < 0:
+            raise ValueError(f"threads: must be >= 0, got {self.threads}")
         if self.call_rows < 0:
             raise ValueError(f"call_rows: must be >= 0, got {self.call_rows}")
         unknown = set(self.baselines) - set(BASELINES)
@@ -282,6 +286,8 @@ def _check_fits(run: ModelRun, windows: EvalWindows) -> list[str]:
 
 def evaluate(config: EvalConfig, report: Callable[[str], None] = print) -> EvalReport:
     """Evaluate every run and the baselines per horizon; write the report to ``out_dir``."""
+    if config.threads:
+        threads.configure(config.threads)
     device = resolve_device(config.device)
     runs = load_runs(config, device)
     if config.runs and not runs:

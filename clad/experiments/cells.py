@@ -211,13 +211,13 @@ def _write_state(path: Path, **state: Any) -> None:
 def run_cell(cell: Cell, out: str, threads: int) -> dict[str, Any]:
     """Train (unless done) and evaluate one cell with ``threads`` torch threads; the result's
     record, or the error's line when it failed (the other cells go on)."""
-    import torch
+    from clad.training.threads import configure
 
     path = cell.path(Path(out))
     result = path / "result.json"
     if result.is_file():
         return json.loads(result.read_text())
-    torch.set_num_threads(max(1, threads))
+    configure(max(1, threads))
     os.environ["TQDM_DISABLE"] = "1"  # progress bars of parallel cells would interleave
     _write_state(path, state="running", key=cell.key, pid=os.getpid(), host=socket.gethostname())
     try:

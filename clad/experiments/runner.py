@@ -1,6 +1,7 @@
 """Running cells as independent tasks: in this process, in N local processes, or on dask.
 
-Local: ``--jobs N`` processes (spawned: no forked torch state), each with cores / N torch threads
+Local: ``--jobs N`` processes (spawned: no forked torch state), each with its share of the cores
+available (``clad.training.threads``) as torch threads
 so N cells share the machine's cores instead of each taking all of them. Distributed: every cell
 is a dask.distributed task asking for one ``GPU`` worker resource (start workers with
 ``--resources GPU=1``, one per GPU), so a GPU trains one cell at a time. A cell's outcome depends
@@ -10,7 +11,6 @@ only on the cell and its thread count, so every way gives the same tables.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 from clad.config import ConfigError
 from clad.experiments.cells import Cell, run_cell
+from clad.training.threads import share
 
 Scheduler = Literal["local", "distributed"]
 RESOURCE = "GPU"
@@ -36,7 +37,7 @@ def run_cells(
     """Run the cells that have no result yet; every cell's record, in the cells' order."""
     todo = [c for c in cells if not (c.path(out) / "result.json").is_file()]
     say(f"{len(cells)} cells: {len(cells) - len(todo)} done, {len(todo)} to run")
-    threads = threads or max(1, (os.cpu_count() or 1) // max(1, jobs))
+    threads = threads or share(0, jobs).threads
     if scheduler == "distributed":
         _on_dask(todo, out, address, threads, say)
     elif jobs <= 1:

@@ -29,7 +29,7 @@ from clad.evaluation.metrics import mean_accuracy, success_rate
 from clad.planners import planner_class
 from clad.planners.base import Planner, Stage, TrainWindows
 from clad.protocols import epoch_steps
-from clad.training import ddp
+from clad.training import ddp, threads
 from clad.training.checkpoint import (
     BEST,
     LAST,
@@ -110,6 +110,8 @@ def train(
 
     ``force_resume`` resumes although training fields differ from the saved run's (recorded).
     """
+    if config.train.threads:
+        threads.configure(config.train.threads)
     ctx = ddp.setup(config.train.device)
     try:
         run = open_run(config, ctx, resume, report, force_resume)

@@ -25,6 +25,7 @@ RESUMABLE = frozenset(
         "out_dir",
         "train.device",
         "train.compile",
+        "train.threads",
         "data.store",
         "data.memory_limit_bytes",
         "data.allow_stale",  # the store's staleness is checked again on every start
