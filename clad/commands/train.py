@@ -222,7 +222,7 @@ def train(
     from clad.training.loop import train as run_training
 
     ranks = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))  # torchrun: the ranks share the cores
-    click.echo(thread_policy.configure(config.train.threads, ranks).describe())
+    thread_policy.configure(config.train.threads, ranks)  # the first report line names it
     result = run_training(config, resume=resume, force_resume=force_resume, report=click.echo)
     if result.is_main:  # under torchrun only rank 0 reports
         click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")

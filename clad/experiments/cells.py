@@ -176,7 +176,14 @@ def _sha(content: dict[str, Any]) -> str:
 def _portable(config: dict[str, Any] | None) -> dict[str, Any] | None:
     if config is None:
         return None
-    return {**config, "data": {**config["data"], "store": ""}, "out_dir": ""}
+    # what changes no result leaves a cell the same cell: the thread count, and the data order
+    # the runs before train.shuffle_buffer had (0)
+    train = {
+        key: value
+        for key, value in config["train"].items()
+        if key != "threads" and not (key == "shuffle_buffer" and value == 0)
+    }
+    return {**config, "data": {**config["data"], "store": ""}, "train": train, "out_dir": ""}
 
 
 def windows_digest(store: str, dataset: str, setting: str, horizon: int) -> str:

@@ -162,6 +162,7 @@ def open_run(
             state.planner.parameter_summary()
             + f" | train {len(splits.train)} "
             + _selection(run_splits=splits, select=config.train.select)
+            + f" | torch threads {torch.get_num_threads()}"
         )
     report_fn = report if ctx.is_main else (lambda _: None)
     batches = StepBatches(ws, splits.train, config, ctx)

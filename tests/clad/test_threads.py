@@ -103,5 +103,5 @@ def test_clad_train_records_threads(tmp_path):
     finally:
         torch.set_num_threads(before)
     assert result.exit_code == 0, result.output
-    assert "torch threads 1 (" in result.output
+    assert "| torch threads 1" in result.output
     assert json.loads((out / "config.json").read_text())["train"]["threads"] == 1
