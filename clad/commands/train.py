@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -172,6 +173,13 @@ class MethodChoice(click.Choice):
     help="Train on windows whose upstream stages changed since (clad-data validate: stale); "
     "recorded as data.allow_stale and in run.json.",
 )
+@click.option(
+    "--threads",
+    type=click.IntRange(0),
+    default=0,
+    help="Torch threads [default: the cores this process may use: affinity and cgroup quota]; "
+    "recorded as train.threads.",
+)
 def train(
     store_url: str,
     dataset: str,
@@ -194,6 +202,7 @@ def train(
     force_resume: bool,
     run_dir: str | None,
     allow_stale: bool,
+    threads: int,
 ) -> None:
     """Train a planner's stages on a store's windows: CLAD's VAE, task classifier and
     diffusion model; PDPP's classifier and diffusion model (--method pdpp, a baseline).
@@ -224,6 +233,9 @@ def train(
     """
     from dataclasses import replace
 
+    from clad.training import threads as thread_policy
+
+    thread_policy.quiet_waits()  # before torch loads its OpenMP runtime
     from clad.config import resolve
 
     data = {"store": store_url, "dataset": dataset, "setting": setting, "horizon": horizon}
@@ -233,6 +245,8 @@ def train(
     base: dict = {"data": data, "train": {k: v for k, v in train_options.items() if v is not None}}
     if out_dir:
         base["out_dir"] = out_dir
+    if threads:
+        base["train"]["threads"] = threads
     if run_dir is not None:  # the saved config, with only what this command line names over it
         base = _given(click.get_current_context(), base) | {"out_dir": out_dir or run_dir}
         config_file, recipe = str(Path(run_dir) / "config.json"), "none"
@@ -248,6 +262,8 @@ def train(
         config = replace(config, out_dir=name)
     from clad.training.loop import train as run_training
 
+    ranks = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))  # torchrun: the ranks share the cores
+    thread_policy.configure(config.train.threads, ranks)  # the first report line names it
     result = run_training(config, resume=resume, force_resume=force_resume, report=click.echo)
     if result.is_main:  # under torchrun only rank 0 reports
         click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")

@@ -176,7 +176,14 @@ def _sha(content: dict[str, Any]) -> str:
 def _portable(config: dict[str, Any] | None) -> dict[str, Any] | None:
     if config is None:
         return None
-    return {**config, "data": {**config["data"], "store": ""}, "out_dir": ""}
+    # what changes no result leaves a cell the same cell: the thread count, and the data order
+    # the runs before train.shuffle_buffer had (0)
+    train = {
+        key: value
+        for key, value in config["train"].items()
+        if key != "threads" and not (key == "shuffle_buffer" and value == 0)
+    }
+    return {**config, "data": {**config["data"], "store": ""}, "train": train, "out_dir": ""}
 
 
 def windows_digest(store: str, dataset: str, setting: str, horizon: int) -> str:
@@ -211,13 +218,13 @@ def _write_state(path: Path, **state: Any) -> None:
 def run_cell(cell: Cell, out: str, threads: int) -> dict[str, Any]:
     """Train (unless done) and evaluate one cell with ``threads`` torch threads; the result's
     record, or the error's line when it failed (the other cells go on)."""
-    import torch
+    from clad.training.threads import configure
 
     path = cell.path(Path(out))
     result = path / "result.json"
     if result.is_file():
         return json.loads(result.read_text())
-    torch.set_num_threads(max(1, threads))
+    configure(max(1, threads))
     os.environ["TQDM_DISABLE"] = "1"  # progress bars of parallel cells would interleave
     _write_state(path, state="running", key=cell.key, pid=os.getpid(), host=socket.gethostname())
     try:

@@ -29,7 +29,7 @@ from clad.evaluation.metrics import mean_accuracy, success_rate
 from clad.planners import planner_class
 from clad.planners.base import Planner, Stage, TrainWindows
 from clad.protocols import epoch_steps
-from clad.training import ddp, probe
+from clad.training import ddp, probe, threads
 from clad.training.checkpoint import (
     BEST,
     LAST,
@@ -111,14 +111,19 @@ def train(
 
     ``force_resume`` resumes although training fields differ from the saved run's (recorded).
     """
+    if config.train.threads:
+        threads.configure(config.train.threads)
     ctx = ddp.setup(config.train.device)
     try:
         run = open_run(config, ctx, resume, report, force_resume)
         if probe.needs_guard(run):  # a full-size run on a CPU: say how long, and the way out
             for line in probe.guard_lines(run):
                 run.report(line)
-        for stage in run.state.planner.stages(config.train):
-            train_stage(run, stage)
+        try:
+            for stage in run.state.planner.stages(config.train):
+                train_stage(run, stage)
+        finally:
+            run.batches.close()  # the streamed reader's thread, if one runs
         return finish(run)
     finally:
         ddp.teardown(ctx)
@@ -152,10 +157,16 @@ def open_run(
             report(f"warning: training on a stale store (--allow-stale): {line}")
         for line in text_warnings(config, ws.meta.text_encoder, int(ws.meta.text_dim or 0)):
             report(f"warning: {line}")
+        if not ws.in_memory and not config.train.shuffle_buffer:
+            report(
+                "warning: the windows are streamed and a full permutation reads every chunk "
+                "every batch; --set train.shuffle_buffer=N reads whole chunks (docs/training.md)"
+            )
         report(
             state.planner.parameter_summary()
             + f" | train {len(splits.train)} "
             + _selection(run_splits=splits, select=config.train.select)
+            + f" | torch threads {torch.get_num_threads()}"
         )
     report_fn = report if ctx.is_main else (lambda _: None)
     batches = StepBatches(ws, splits.train, config, ctx)
@@ -273,6 +284,8 @@ def _after_step(
             "optimizer": sr.optimizer.state_dict(),
             "scheduler": sr.scheduler.state_dict(),
             "rng": rng,  # one state per rank, in rank order
+            # where the data order is (recomputed from it on resume: a pure function of it)
+            "data": run.batches.state(stage.name, step),
         }
         _save(run, run.files.last, training)
         ddp.barrier(run.ctx)
