@@ -24,7 +24,9 @@ def cosine_betas(n_steps: int, s: float = 0.008) -> torch.Tensor:
     it so our N = 200 schedule equals theirs. Returns float64 [N], clipped to 0.999.
     """
     steps = n_steps + 1
-    x = torch.linspace(0, steps, steps, dtype=torch.float64)
+    # on the CPU whatever device is the default (the dry run builds planners under the meta
+    # device; after some libraries' loaders a meta default met a CPU tensor here)
+    x = torch.linspace(0, steps, steps, dtype=torch.float64, device="cpu")
     alphas_cumprod = torch.cos(((x / steps) + s) / (1 + s) * math.pi * 0.5) ** 2
     alphas_cumprod = alphas_cumprod / alphas_cumprod[0]
     betas = 1 - (alphas_cumprod[1:] / alphas_cumprod[:-1])
@@ -41,7 +43,8 @@ class NoiseSchedule:
         self.betas = cosine_betas(n_steps, cosine_s)
         alphas = 1.0 - self.betas
         self.alphas_cumprod = torch.cumprod(alphas, dim=0)
-        prev = torch.cat([torch.ones(1, dtype=torch.float64), self.alphas_cumprod[:-1]])
+        one = torch.ones(1, dtype=torch.float64, device=self.alphas_cumprod.device)
+        prev = torch.cat([one, self.alphas_cumprod[:-1]])
         self.alphas_cumprod_prev = prev
         # posterior q(x_{t-1} | x_t, x0) = N(coef_x0 * x0 + coef_xt * x_t, variance)
         self.posterior_variance = self.betas * (1 - prev) / (1 - self.alphas_cumprod)
