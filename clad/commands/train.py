@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
-from clad.config import DEVICES, PRESET_NAMES, SELECTS
+from clad.config import DEVICES, LOGGERS, PRESET_NAMES, SELECTS
 from clad.planners import IMPORT_PATH, PLANNERS, methods
 from clad.protocols import protocol_names
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, HorizonType
@@ -141,6 +141,15 @@ class MethodChoice(click.Choice):
     "[default: the config's, val].",
 )
 @click.option(
+    "--logger",
+    "loggers",
+    type=click.Choice(LOGGERS),
+    multiple=True,
+    help="Where the metrics go, repeatable: jsonl (RUN_DIR/metrics.jsonl), csv "
+    "(RUN_DIR/metrics.csv), tensorboard, wandb (offline in RUN_DIR), mlflow (a file store in "
+    "RUN_DIR); the last three: pip install 'clad[track]' [default: jsonl].",
+)
+@click.option(
     "--dry-run",
     is_flag=True,
     help="Resolve the config, build the planner, print every value with its source "
@@ -196,6 +205,7 @@ def train(
     compile_: bool | None,
     seed: int | None,
     select: str | None,
+    loggers: tuple[str, ...],
     dry_run: bool,
     as_json: bool,
     resume: bool,
@@ -214,7 +224,8 @@ def train(
     =language (the VAE on language only); --method pdpp (or --preset pdpp) is the PDPP
     baseline. The full-size presets take the method's recipe for the dataset
     (clad/recipes/METHOD-DATASET.toml: the peers' schedules); --dry-run shows what resolved.
-    Multi-GPU: launch with torchrun (only rank 0 writes and prints). Writes RUN_DIR/{config.json, metrics.jsonl, run.json, checkpoints/{last,best}.pt}.
+    Multi-GPU: launch with torchrun (only rank 0 writes and prints). Writes RUN_DIR/{config.json, metrics.jsonl, run.json, checkpoints/{last,best}.pt}
+    (--logger: metrics.csv, TensorBoard, W&B or MLflow instead of or beside metrics.jsonl).
     Run again on RUN_DIR, it resumes (more steps extend it; other changes need --force-resume);
     a store that clad-data validate reports stale is refused unless --allow-stale.
 
@@ -229,6 +240,7 @@ def train(
       clad-train --dataset crosstask --preset small --set model.vae.inputs=visual --out runs/visual
       clad-train --dataset crosstask --preset small --set model.vae.inputs=language --out runs/lang
       clad-train --run runs/visual --set train.diffusion.steps=8  # extend a run
+      clad-train --dataset crosstask --preset small --logger jsonl --logger csv --out runs/csv
       torchrun --nproc_per_node 4 -m clad.commands.train --dataset crosstask --T 4
     """
     from dataclasses import replace
@@ -241,7 +253,10 @@ def train(
     data = {"store": store_url, "dataset": dataset, "setting": setting, "horizon": horizon}
     if allow_stale:
         data["allow_stale"] = True
-    train_options = {"device": device, "compile": compile_, "seed": seed, "select": select}
+    train_options: dict[str, Any] = {"device": device, "compile": compile_, "seed": seed}
+    train_options["select"] = select
+    if loggers:
+        train_options["loggers"] = list(loggers)
     base: dict = {"data": data, "train": {k: v for k, v in train_options.items() if v is not None}}
     if out_dir:
         base["out_dir"] = out_dir

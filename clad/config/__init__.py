@@ -14,6 +14,7 @@ from clad.config.fields import ConfigError, merge, parse_override, to_dict
 from clad.config.presets import CPU_PRESETS, PRESET_NAMES, PRESETS
 from clad.config.run import (
     DEVICES,
+    LOGGERS,
     SELECTS,
     DataConfig,
     DataDims,
@@ -36,6 +37,7 @@ from clad.config.sections import (
 __all__ = [
     "CPU_PRESETS",
     "DEVICES",
+    "LOGGERS",
     "PRESETS",
     "PRESET_NAMES",
     "SELECTS",

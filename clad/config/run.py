@@ -22,6 +22,10 @@ DEVICES: tuple[str, ...] = typing.get_args(Device)
 # an equal SR: replaces the kept weights unless its mAcc is lower (PDPP's save_max and its
 # descendants'), or never (SCHEMA's "SR > max_SR")
 SelectTies = Literal["macc", "none"]
+# where a run's metrics go (clad.training.loggers): metrics.jsonl, metrics.csv, or a tracker of
+# the track extra (tensorboard, wandb, mlflow: offline or local unless the environment says)
+Logger = Literal["jsonl", "csv", "tensorboard", "wandb", "mlflow"]
+LOGGERS: tuple[str, ...] = typing.get_args(Logger)
 
 
 @dataclass(frozen=True)
@@ -52,8 +56,11 @@ class TrainConfig:
     # torch threads; 0: as the process has them (clad-train: the cores available to it,
     # clad.training.threads); never changes what is computed, so a resume may change it
     threads: int = 0
+    loggers: tuple[Logger, ...] = ("jsonl",)  # LOGGERS; changes nothing a run computes
 
     def __post_init__(self) -> None:
+        names = self.loggers
+        require(len(set(names)) == len(names), "loggers", f"names one twice: {list(names)}")
         at_least(self, 1, "batch_size", "ema_every", "checkpoint_every", "eval_every", "log_every")
         at_least(
             self,

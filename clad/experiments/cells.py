@@ -174,14 +174,16 @@ def _sha(content: dict[str, Any]) -> str:
 
 
 def _portable(config: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The config as the digest takes it: no store URL or directory, nothing that changes no
+    result (so the cells of earlier specs keep their digest)."""
     if config is None:
         return None
-    # what changes no result leaves a cell the same cell: the thread count, and the data order
-    # the runs before train.shuffle_buffer had (0)
+    # what changes no result leaves a cell the same cell: the thread count, where the metrics
+    # go (train.loggers), and the data order the runs before train.shuffle_buffer had (0)
     train = {
         key: value
         for key, value in config["train"].items()
-        if key != "threads" and not (key == "shuffle_buffer" and value == 0)
+        if key not in ("threads", "loggers") and not (key == "shuffle_buffer" and value == 0)
     }
     return {**config, "data": {**config["data"], "store": ""}, "train": train, "out_dir": ""}
 

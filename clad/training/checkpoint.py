@@ -47,12 +47,16 @@ class RunDir:
         return self.path / "metrics.jsonl"  # one record per logged step and validation
 
     @property
+    def metrics_csv(self) -> Path:
+        return self.path / "metrics.csv"  # the same rows, with --logger csv
+
+    @property
     def summary(self) -> Path:
         return self.path / "run.json"  # written when training ends: the selected checkpoint
 
     @property
     def tensorboard(self) -> Path:
-        return self.path / "tensorboard"
+        return self.path / "tensorboard"  # with --logger tensorboard
 
     @property
     def checkpoints(self) -> Path:

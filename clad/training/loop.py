@@ -38,7 +38,8 @@ from clad.training.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from clad.training.parts import EMA, MetricsLog, autocast, lr_factor
+from clad.training.loggers import MetricsLog, check_available
+from clad.training.parts import EMA, autocast, lr_factor
 from clad.training.resume import check_resume, trim_metrics
 from clad.versions import code_version
 from schemas import StoreError
@@ -111,20 +112,22 @@ def train(
 
     ``force_resume`` resumes although training fields differ from the saved run's (recorded).
     """
+    check_available(config.train.loggers)  # a missing tracker before any work
     if config.train.threads:
         threads.configure(config.train.threads)
     ctx = ddp.setup(config.train.device)
     try:
         run = open_run(config, ctx, resume, report, force_resume)
-        if probe.needs_guard(run):  # a full-size run on a CPU: say how long, and the way out
-            for line in probe.guard_lines(run):
-                run.report(line)
-        try:
-            for stage in run.state.planner.stages(config.train):
-                train_stage(run, stage)
-        finally:
-            run.batches.close()  # the streamed reader's thread, if one runs
-        return finish(run)
+        with run.log:  # every logger closed, marked failed when an exception leaves
+            if probe.needs_guard(run):  # a full-size run on a CPU: say how long, and the way out
+                for line in probe.guard_lines(run):
+                    run.report(line)
+            try:
+                for stage in run.state.planner.stages(config.train):
+                    train_stage(run, stage)
+            finally:
+                run.batches.close()  # the streamed reader's thread, if one runs
+            return finish(run)
     finally:
         ddp.teardown(ctx)
 
@@ -152,7 +155,8 @@ def open_run(
         files.path.mkdir(parents=True, exist_ok=True)
         files.config.write_text(json.dumps(to_dict(config), indent=2) + "\n")
         validated = [s.name for s in state.planner.stages(config.train) if s.validates]
-        trim_metrics(files.metrics, state.progress, validated[0] if validated else None)
+        for metrics in (files.metrics, files.metrics_csv):
+            trim_metrics(metrics, state.progress, validated[0] if validated else None)
         for line in ws.stale:
             report(f"warning: training on a stale store (--allow-stale): {line}")
         for line in text_warnings(config, ws.meta.text_encoder, int(ws.meta.text_dim or 0)):
@@ -170,7 +174,7 @@ def open_run(
         )
     report_fn = report if ctx.is_main else (lambda _: None)
     batches = StepBatches(ws, splits.train, config, ctx)
-    log = MetricsLog(files.metrics, files.tensorboard, enabled=ctx.is_main)
+    log = MetricsLog.open(config, files, enabled=ctx.is_main)
     return Run(config, ctx, dims, meta, splits, batches, files, log, state, report_fn)
 
 

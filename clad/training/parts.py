@@ -1,4 +1,5 @@
-"""The training loop's helpers, each testable alone: EMA, LR schedule, metrics log, autocast.
+"""The training loop's helpers, each testable alone: EMA, LR schedule, autocast (the metrics
+log: ``clad.training.loggers``).
 
 They live beside ``clad.training.loop`` rather than in it to keep the loop's file under ~350 lines.
 """
@@ -7,11 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import json
-import time
 from collections.abc import Callable
-from pathlib import Path
-from typing import Any
 
 import torch
 from torch import nn
@@ -62,33 +59,6 @@ def lr_factor(stage: StageConfig) -> Callable[[int], float]:
         return stage.decay_gamma ** ((step - stage.warmup_steps) // stage.decay_every)
 
     return factor
-
-
-class MetricsLog:
-    """Appends one JSON object per record to ``metrics.jsonl`` (and TensorBoard when installed)."""
-
-    def __init__(self, path: Path, board: Path, enabled: bool):
-        self.path = path
-        self.enabled = enabled
-        self.board = _tensorboard(board) if enabled else None
-
-    def write(self, stage: str, step: int, values: dict[str, float]) -> None:
-        if not self.enabled:
-            return
-        record = {"stage": stage, "step": step, "time": round(time.time(), 3), **values}
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
-        if self.board is not None:
-            for key, value in values.items():
-                self.board.add_scalar(f"{stage}/{key}", value, step)
-
-
-def _tensorboard(folder: Path) -> Any:
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        return None
-    return SummaryWriter(str(folder))
 
 
 def autocast(config: RunConfig, ctx: ddp.DistContext) -> contextlib.AbstractContextManager:

@@ -1,4 +1,4 @@
-"""What a resumed run must match, and what it trims: the saved config and ``metrics.jsonl``.
+"""What a resumed run must match, and what it trims: the saved config and the metrics files.
 
 A run directory holds one run. Started again, it resumes from ``checkpoints/last.pt`` only when
 the requested config equals the saved one field by field, apart from the fields that do not change
@@ -10,6 +10,7 @@ differences are then recorded in the checkpoints and ``run.json``.
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 from collections.abc import Mapping
@@ -32,6 +33,7 @@ RESUMABLE = frozenset(
         # validation draws from its own generator: how often it runs changes no weight so far
         # (a CPU preset's eval_every grows with the steps an extended run asks for)
         "train.eval_every",
+        "train.loggers",  # where the metrics go, not what was computed
     }
 )
 # never forced: the checkpoint's planner, weights and splits depend on them
@@ -118,24 +120,48 @@ def trim_metrics(
 ) -> None:
     """Keep the records up to ``progress`` (the checkpoint resumed from), so the log reads as
     the uninterrupted run's: a killed run's rows past its checkpoint are logged again.
+    ``metrics.jsonl`` line by line, ``metrics.csv`` (``--logger csv``) row by row.
 
     Validation rows count as steps of the stage that validates (``validated``: CLAD's
     diffusion); with no progress the log starts empty.
     """
     if not path.is_file():
         return
-    lines = path.read_text().splitlines()
-    kept = [line for line in lines if _before(line, progress, validated)]
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(f"{line}\n" for line in kept))
+    if path.suffix == ".csv":
+        _trim_csv(path, tmp, progress, validated)
+    else:
+        lines = path.read_text().splitlines()
+        kept = [line for line in lines if _kept(_json(line), progress, validated)]
+        tmp.write_text("".join(f"{line}\n" for line in kept))
     os.replace(tmp, path)
 
 
-def _before(line: str, progress: Mapping[str, int], validated: str | None) -> bool:
+def _trim_csv(path: Path, tmp: Path, progress: Mapping[str, int], validated: str | None) -> None:
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+        columns = list(reader.fieldnames or [])
+    kept = [row for row in rows if _kept(_csv_record(row), progress, validated)]
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, columns)
+        writer.writeheader()
+        writer.writerows(kept)
+
+
+def _json(line: str) -> Any:
     try:
-        record = json.loads(line)
+        return json.loads(line)
     except ValueError:  # a line cut short by the kill
-        return False
+        return None
+
+
+def _csv_record(row: dict[str, str]) -> dict[str, Any]:
+    step = row.get("step") or ""
+    return {**row, "step": int(step) if step.isdigit() else None}  # a row cut short: no step
+
+
+def _kept(record: Any, progress: Mapping[str, int], validated: str | None) -> bool:
     if not isinstance(record, dict) or not isinstance(record.get("step"), int):
         return False
     stage = validated if record.get("stage") == "val" else record.get("stage")
