@@ -1,4 +1,5 @@
-"""``clad-exp``: run an experiment spec's cells, list their states, render the paper's tables."""
+"""``clad-exp``: run an experiment spec's cells, list their states, render the paper's tables,
+compare two experiments."""
 
 from __future__ import annotations
 
@@ -16,11 +17,12 @@ OUT_HELP = "Experiment directory [default: experiments/<spec name>]."
 @click.group(
     cls=GuardedGroup,
     context_settings=CONTEXT_SETTINGS,
-    short_help="Run an experiment spec's cells, list their states, render tables.",
+    short_help="Run an experiment spec's cells, list their states, render tables, compare two.",
 )
 @click.version_option(package_name="clad")
 def exp() -> None:
-    """Experiments from a spec: clad-exp run SPEC, clad-exp status, clad-exp report.
+    """Experiments from a spec: clad-exp run SPEC, clad-exp status, clad-exp report, and
+    clad-exp compare A B (the metric deltas of two experiments, with their intervals).
 
     \b
     Example:
@@ -29,6 +31,7 @@ def exp() -> None:
       clad-exp run paper-crosstask --store features.zarr --jobs 4
       clad-exp status --out experiments/demo
       clad-exp report --out experiments/demo --readme
+      clad-exp compare experiments/demo experiments/demo-lr
     """
 
 
@@ -125,6 +128,34 @@ def report(
         click.echo(render_readme(tables))
     else:
         click.echo(render_tables(tables, fmt=fmt, intervals=intervals, bold_best=bold_best))
+
+
+@exp.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)
+@click.argument("a", type=click.Path(exists=True))
+@click.argument("b", type=click.Path(exists=True))
+@click.option("--json", "as_json", is_flag=True, help="Print the comparison as JSON.")
+def compare(a: str, b: str, as_json: bool) -> None:
+    """Compare two experiments (or clad-eval reports) row by row: per (dataset, method, T,
+    metric) both means with their 95 % intervals and B - A with its 95 % Welch interval
+    (unpaired, unequal variances), then the rows that only one side has.
+
+    A and B are experiment directories (clad-exp run --out), clad-eval output directories or
+    their report.json files. A trained row's interval is over training seeds, a baseline's over
+    sampling seeds, as in the report.
+
+    \b
+    Example:
+      clad-exp compare eval eval/ddpm  # two clad-eval reports: the rows both have
+      clad-exp compare experiments/demo experiments/demo-lr --json
+    """
+    from clad.experiments.compare import compare as run_compare
+    from clad.experiments.compare import render_comparison
+
+    comparison = run_compare(a, b)
+    if as_json:
+        click.echo(json.dumps(comparison.to_json(), indent=2))
+    else:
+        click.echo(render_comparison(comparison), nl=False)
 
 
 if __name__ == "__main__":

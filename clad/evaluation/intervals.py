@@ -1,4 +1,5 @@
-"""Mean and 95 % confidence interval of a metric across sampling seeds (Student's t).
+"""Mean and 95 % confidence interval of a metric across seeds (Student's t), and the Welch
+interval of the difference of two such means (``clad-exp compare``).
 
 The seeds of one evaluation are few (5 by default), so the interval uses the t distribution
 with n - 1 degrees of freedom, not the normal one. Critical values are the standard table for
@@ -77,3 +78,47 @@ def mean_interval(values: Sequence[float]) -> Interval:
         return Interval(mean=mean, half_width=math.nan, n=1, std=math.nan)
     std = math.sqrt(math.fsum((v - mean) ** 2 for v in values) / (n - 1))
     return Interval(mean=mean, half_width=t_critical_95(n - 1) * std / math.sqrt(n), n=n, std=std)
+
+
+@dataclass(frozen=True)
+class Difference:
+    """``b - a`` of two means with the 95 % Welch interval of the difference: unpaired, unequal
+    variances, the Welch-Satterthwaite degrees of freedom rounded down (which widens it a
+    little); ``half_width`` and ``df`` are NaN when a side has one value."""
+
+    mean: float
+    half_width: float
+    df: float
+
+    @property
+    def low(self) -> float:
+        return self.mean - self.half_width
+
+    @property
+    def high(self) -> float:
+        return self.mean + self.half_width
+
+    def to_json(self) -> dict[str, float | None]:
+        def clean(x: float) -> float | None:
+            return x if math.isfinite(x) else None
+
+        return {
+            "mean": self.mean,
+            "ci95_low": clean(self.low),
+            "ci95_high": clean(self.high),
+            "half_width": clean(self.half_width),
+            "df": clean(self.df),
+        }
+
+
+def welch_difference(a: Interval, b: Interval) -> Difference:
+    """``b.mean - a.mean`` with its 95 % Welch interval from each side's std and n (two sets of
+    training seeds, or of sampling seeds: they need not be the same seeds or as many)."""
+    delta = b.mean - a.mean
+    if a.n < 2 or b.n < 2 or math.isnan(a.std) or math.isnan(b.std):
+        return Difference(delta, math.nan, math.nan)
+    va, vb = a.std**2 / a.n, b.std**2 / b.n
+    if va + vb == 0:  # both sides constant: the difference is exact
+        return Difference(delta, 0.0, math.inf)
+    df = (va + vb) ** 2 / (va**2 / (a.n - 1) + vb**2 / (b.n - 1))
+    return Difference(delta, t_critical_95(max(1, math.floor(df))) * math.sqrt(va + vb), df)

@@ -52,7 +52,7 @@ def build_tables(
 ) -> dict[str, Any]:
     """tables.json's content from the cells' records (failed or unfinished cells left out);
     the fair protocol's cells (evaluated without and with the GT ends) give two tables."""
-    done = [row for r in records if r.get("state") == "done" for row in _rows_of(r)]
+    done = [row for r in records if r.get("state") == "done" for row in rows_of(r)]
     tables = []
     for dataset, ends in dict.fromkeys((r["dataset"], r.get("ends_table")) for r in done):
         mine = [r for r in done if r["dataset"] == dataset and r.get("ends_table") == ends]
@@ -82,7 +82,7 @@ def build_tables(
     }
 
 
-def _rows_of(record: dict[str, Any]) -> list[dict[str, Any]]:
+def rows_of(record: dict[str, Any]) -> list[dict[str, Any]]:
     """A cell's record, then one per variant of its plans, each a row of its own; a cell
     evaluated without and with the GT ends (the fair protocol) gives both sets, tagged."""
     variants = record.get("variants", [])

@@ -44,6 +44,9 @@ NOT_RUN = {
     ),
     "clad-exp run ablations --store features.zarr --scheduler distributed "
     "--address tcp://h:8786": "a dask cluster",
+    "clad-exp compare experiments/demo experiments/demo-lr --json": (
+        "a second experiment (minutes of training); tests/clad/test_exp_compare.py compares two"
+    ),
 }
 
 
@@ -73,6 +76,7 @@ ORDER = (
     "clad-plan",
     "clad-exp status",
     "clad-exp report",
+    "clad-exp compare",
     "clad-exp run",
 )
 
