@@ -17,7 +17,7 @@ OUT_HELP = "Experiment directory [default: experiments/<spec name>]."
 @click.group(
     cls=GuardedGroup,
     context_settings=CONTEXT_SETTINGS,
-    short_help="Run an experiment spec's cells, list their states, render tables, compare two.",
+    short_help="Run a spec's cells, list their states, render and compare tables.",
 )
 @click.version_option(package_name="clad")
 def exp() -> None:
