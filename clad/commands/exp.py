@@ -47,20 +47,30 @@ def exp() -> None:
 @click.option("--threads", type=click.IntRange(0), default=0,
               help="Torch threads of all the jobs together, each job its share [default: the "
               "cores this process may use: affinity and cgroup quota].")  # fmt: skip
-def run(spec_name, store_url, out_dir, jobs, scheduler, address, threads) -> None:
+@click.option("--dry-run", is_flag=True,
+              help="List the cells that would run, resume or are done (protocol, curation, "
+              "steps, a probed time estimate on a CPU), and the grid's size; write nothing.")  # fmt: skip
+def run(spec_name, store_url, out_dir, jobs, scheduler, address, threads, dry_run) -> None:
     """Train and evaluate every cell of SPEC (a shipped name or a TOML file), then report.
 
     A finished cell is skipped, an interrupted one resumes, a changed store or recipe is a new
-    cell. Writes OUT/experiment.json, OUT/cells/*, OUT/tables.{md,json}, OUT/plots/.
+    cell. Writes OUT/experiment.json, OUT/cells/*, OUT/tables.{md,json}, OUT/plots/
+    (--dry-run: nothing).
 
     \b
     Example:
       clad-exp run demo
+      clad-exp run demo --dry-run  # the cells it would run, resume or skip, with times
       clad-exp run ablations --store features.zarr --scheduler distributed --address tcp://h:8786
     """
     from clad.training import threads as thread_policy
 
     thread_policy.quiet_waits()  # inherited by the job processes, before torch loads OpenMP
+    if dry_run:
+        from clad.experiments.plan import plan_experiment, render_plan
+
+        render_plan(plan_experiment(spec_name, store_url, out_dir), click.echo)
+        return
     from clad.experiments.report import run_experiment
 
     plan = thread_policy.share(threads, jobs)

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from clad.config import CPU_PRESETS
+from clad.config import CPU_PRESETS, RunConfig
 
 if TYPE_CHECKING:
     from clad.planners.base import Stage
@@ -84,7 +84,7 @@ def guard_lines(run: Run) -> list[str]:
         f"--T {data.horizon} --preset small" + ("" if method == "clad" else f" --method {method}")
     )
     return [
-        f"warning: the {run.config.preset} preset on a CPU: about {_duration(total)} for "
+        f"warning: the {run.config.preset} preset on a CPU: about {duration(total)} for "
         f"{sum(left.values()):,} steps (measured: {PROBE_STEPS} steps a stage, "
         f"{mean:.2f} s a step), validation not counted",
         f"  minutes on a CPU instead: {small}",
@@ -92,8 +92,36 @@ def guard_lines(run: Run) -> list[str]:
     ]
 
 
-def _duration(seconds: float) -> str:
+def duration(seconds: float) -> str:
     for unit, size in (("days", 86400), ("hours", 3600), ("minutes", 60)):
         if seconds >= 2 * size:
             return f"{seconds / size:.1f} {unit}"
     return f"{seconds:.0f} s"
+
+
+def probe_config(config: RunConfig) -> dict[str, tuple[int, float | None]]:
+    """Each stage's steps and measured seconds a step (None: not timed, a stage that must
+    ``prepare`` first) for a run of ``config`` on this machine's CPU, writing nothing: the
+    planner built and timed as :func:`seconds_per_step` times it (``clad-exp run --dry-run``)."""
+    from types import SimpleNamespace
+
+    from clad.data.batches import StepBatches
+    from clad.data.meta import RunMeta
+    from clad.data.splits import data_dims, open_windows, select_splits
+    from clad.planners import planner_class
+    from clad.training.checkpoint import build_planner
+    from clad.training.ddp import DistContext
+
+    ws = open_windows(config.data)
+    splits = select_splits(ws, config.data, config.train)
+    dims = planner_class(config.method).store_dims(config, data_dims(ws), ws)
+    planner = build_planner(config, dims)
+    planner.start_from_store(RunMeta.from_store(ws))
+    planner.read_store(splits)
+    ctx = DistContext(0, 1, 0, torch.device("cpu"))
+    state = SimpleNamespace(planner=planner, progress={})
+    run = SimpleNamespace(
+        config=config, state=state, batches=StepBatches(ws, splits.train, config, ctx)
+    )
+    measured = seconds_per_step(run)
+    return {s.name: (s.optim.steps, measured.get(s.name)) for s in planner.stages(config.train)}

@@ -12,7 +12,7 @@ from run_helpers import build_store
 from clad.config import build_config
 from clad.training.checkpoint import load_checkpoint
 from clad.training.loop import train
-from clad.training.probe import _duration
+from clad.training.probe import duration
 
 
 def test_a_full_size_run_on_a_cpu_is_estimated_first_and_trains_the_same(tmp_path):
@@ -42,5 +42,5 @@ def test_a_full_size_run_on_a_cpu_is_estimated_first_and_trains_the_same(tmp_pat
 
 
 def test_durations_read_as_a_person_would_say_them():
-    assert _duration(30) == "30 s" and _duration(600) == "10.0 minutes"
-    assert _duration(3 * 3600) == "3.0 hours" and _duration(5 * 86400) == "5.0 days"
+    assert duration(30) == "30 s" and duration(600) == "10.0 minutes"
+    assert duration(3 * 3600) == "3.0 hours" and duration(5 * 86400) == "5.0 days"
