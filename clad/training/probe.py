@@ -120,8 +120,9 @@ def probe_config(config: RunConfig) -> dict[str, tuple[int, float | None]]:
     planner.read_store(splits)
     ctx = DistContext(0, 1, 0, torch.device("cpu"))
     state = SimpleNamespace(planner=planner, progress={})
-    run = SimpleNamespace(
-        config=config, state=state, batches=StepBatches(ws, splits.train, config, ctx)
-    )
-    measured = seconds_per_step(run)
+    batches = StepBatches(ws, splits.train, config, ctx)
+    try:
+        measured = seconds_per_step(SimpleNamespace(config=config, state=state, batches=batches))
+    finally:
+        batches.close()  # the streamed reader's thread, if one runs
     return {s.name: (s.optim.steps, measured.get(s.name)) for s in planner.stages(config.train)}
