@@ -93,6 +93,11 @@ def states_options(func):
     help="Horizon(s): T, A-B or A,B, repeatable (default: the paper's for DATASET).",
 )
 @states_options
+@click.option(
+    "--dry-run",
+    is_flag=True,
+    help="List what would be fetched and which stages are committed already; fetch and write nothing.",
+)
 @click.option("--workers", type=int, default=None, help="features import threads (default: cores).")
 @source_options
 def prepare(
@@ -109,6 +114,7 @@ def prepare(
     states_features: Path | None,
     states_indices: Path | None,
     states_name: str | None,
+    dry_run: bool,
     workers: int | None,
     **kw: Any,
 ) -> None:
@@ -127,6 +133,7 @@ def prepare(
       clad-data prepare crosstask --store features.zarr
       clad-data prepare niv --from ~/Downloads --text-encoder s3d
       clad-data prepare crosstask --curation pdpp --curation schema   # every protocol's store
+      clad-data prepare crosstask --dry-run   # what it would fetch and build
       clad-data prepare crosstask --states-from SCHEMA/data/crosstask_cot_description.json \\
           --states-features SCHEMA/data/state_description_features/crosstask_state_prompt_features.npy \\
           --states-indices SCHEMA/data/crosstask_idices.json --states-name clip
@@ -159,5 +166,11 @@ def prepare(
         wait=wait,
         **fetch_settings(kw),
     )
+    if dry_run:
+        from pipeline.fetch.prepare import plan_prepare
+
+        for line in plan_prepare(config):
+            click.echo(line)
+        return
     result = run(config, say=click.echo)
     click.echo(f"\nnext: {result.next_command}")

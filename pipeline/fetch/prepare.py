@@ -132,6 +132,56 @@ def prepare_dataset(config: PrepareConfig, say: Callable[[str], None] = print) -
     return result
 
 
+def plan_prepare(config: PrepareConfig) -> list[str]:
+    """``prepare --dry-run``: what a run would fetch and which stages of each curation are
+    committed already; nothing is fetched, read beyond the records, or written. A committed
+    stage is still re-checked by a real run (changed inputs make it run again)."""
+    from pipeline.fetch.lockfile import LockFile
+    from pipeline.fetch.place import FetchState, is_done
+    from schemas import stages
+    from schemas.reader import StoreReader
+
+    registry = load_registry(config.registry)
+    entries = [config.dataset] + ([S3D] if config.text_encoder == S3D else [])
+    entries += [PEER_LISTS] if "schema" in config.curations else []
+    lines, missing = [], 0
+    for name in entries:
+        fetch = config.fetch_config(name)
+        records, lock = FetchState(Path(config.raw_dir), name).records(), LockFile(fetch.lock_path)
+        for artifact in registry.get(name).artifacts:
+            entry = lock.get(artifact.key)
+            expected = artifact.sha256 or (entry.sha256 if entry else None)
+            if is_done(records.get(artifact.name), expected, fetch.dataset_dir):
+                lines.append(f"[fetch] {artifact.key}: up to date")
+                continue
+            size = artifact.size or (entry.size if entry else None)
+            missing += size or 0
+            known = f"{size / 1e6:,.1f} MB" if size else "size unknown until it is downloaded"
+            lines.append(f"[fetch] {artifact.key}: would fetch {artifact.file} ({known})")
+    reader = StoreReader(config.store)
+    horizons = config.horizons or registry.get(config.dataset).horizons
+    for name in config.curations:
+        curated_as = curation(name)
+        store_name = curated_as.store_name(config.dataset)
+        settings = config.settings if name == "pdpp" else curated_as.settings
+        committed = set(reader.manifest(store_name)) if store_name in reader.datasets() else set()
+        chain = [stages.INGEST, stages.FEATURES]
+        chain += [stages.text_stage(config.text_encoder)] if curated_as.text else []
+        chain += [stages.windows_stage(s, h) for s in settings for h in horizons]
+        chain += [stages.TRANSITIONS]
+        chain += [stages.states_stage(config.states.array_name)] if config.states else []
+        for stage in chain:
+            state = (
+                "committed (a real run re-checks its inputs)" if stage in committed else "would run"
+            )
+            lines.append(f"[{store_name}] {stage}: {state}")
+    if missing:
+        lines.append(
+            f"to download: at least {missing / 1e9:,.2f} GB (the time depends on the network)"
+        )
+    return lines
+
+
 def _fetch(config: PrepareConfig, name: str, roots: dict[str, Path], say) -> tuple[bool, str]:
     result = fetch_dataset(config.fetch_config(name), say=say)
     roots[name] = result.root

@@ -270,3 +270,25 @@ def test_a_horizon_that_cannot_be_materialised_stops_its_setting_before_any_writ
         t for t in store.tables("niv") if t.startswith("windows")
     ]  # T3 checked, not written
     assert not [s for s in store.manifest("niv") if "windows" in s]
+
+
+def test_a_dry_run_lists_what_would_be_fetched_and_built_and_writes_nothing(prepared, tmp_path):
+    from pipeline.fetch.prepare import plan_prepare
+
+    result, _ = prepared
+    done = PrepareConfig("crosstask", raw_dir=Path(result.store).parent / "raw",
+                         store=result.store, text_encoder="import", text_embeddings=EMB)  # fmt: skip
+    lines = plan_prepare(done)
+    assert "[fetch] crosstask/annotations: up to date" in lines
+    assert "[crosstask] windows:kepp_T6: committed (a real run re-checks its inputs)" in lines
+    assert "[crosstask] text:import: committed (a real run re-checks its inputs)" in lines
+    fresh = tmp_path / "fresh"
+    args = ["prepare", "crosstask", "--raw-dir", str(fresh / "raw"), "--store",
+            str(fresh / "s.zarr"), "--curation", "schema", "--dry-run"]  # fmt: skip
+    out = CliRunner().invoke(main, args)
+    assert out.exit_code == 0, out.output
+    assert "[fetch] crosstask/annotations: would fetch crosstask_release.zip" in out.output
+    assert "[fetch] schema/crosstask.crosstask_idices.json: would fetch" in out.output
+    assert "[crosstask-schema] windows:schema_T3: would run" in out.output
+    assert "[crosstask-schema] text" not in out.output  # SCHEMA's curation has no text stage
+    assert not fresh.exists()  # nothing fetched, nothing written
