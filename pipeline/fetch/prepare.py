@@ -69,6 +69,7 @@ class PrepareConfig:
         return FetchConfig(
             dataset, to=Path(self.raw_dir), mirrors=self.mirrors, sources=self.sources,
             lock=self.lock, registry=self.registry, download=self.download, limits=self.limits,
+            wait=self.wait,  # fetch takes the dataset's download lock: the same --wait
         )  # fmt: skip
 
 

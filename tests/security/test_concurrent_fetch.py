@@ -14,11 +14,13 @@ from pathlib import Path
 import pytest
 from test_fetch import ARCHIVE, FEATURES
 
+from pipeline.fetch.download import DownloadError, DownloadOptions
 from pipeline.fetch.place import FetchLocked, FetchState
 from pipeline.fetch.prepare import PrepareConfig, prepare_dataset
 from security.servers import Hostile, Reply, one_artifact, wait_for
 
 CLI = "from pipeline.cli import main; main()"
+NO_RETRY = DownloadOptions(retries=0, backoff=0.0, timeout=5.0, progress=False)
 
 
 def start(tmp_path: Path, registry: Path, *extra: str) -> subprocess.Popen:
@@ -92,3 +94,28 @@ def test_prepare_refuses_while_a_fetch_of_its_dataset_runs(tmp_path):
     with holder, refused:
         prepare_dataset(config, say=lambda _: None)
     assert not (tmp_path / "s.zarr").exists()
+
+
+def test_prepare_gives_its_fetch_the_same_wait(tmp_path):
+    """``prepare --wait``: the fetch waits for a fetch of its dataset as long as the stages wait
+    for a writer; the holder lets go in time, so the run goes on to the (unreachable) server."""
+    registry = one_artifact(tmp_path, "zip", "toy.zip", "http://127.0.0.1:9/toy.zip")
+    config = PrepareConfig("toy", raw_dir=tmp_path / "raw", store=str(tmp_path / "s.zarr"),
+                           registry=registry, wait=30.0, download=NO_RETRY)  # fmt: skip
+    assert config.fetch_config("toy").wait == 30.0
+    taken, release = threading.Event(), threading.Event()
+
+    def hold() -> None:  # a lock is let go by the thread that took it
+        with FetchState(tmp_path / "raw", "toy").writing(tmp_path / "raw" / "toy", 0.0):
+            taken.set()
+            release.wait(10)
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    taken.wait(10)
+    threading.Timer(0.5, release.set).start()
+    started = time.monotonic()
+    with pytest.raises(DownloadError, match="every URL failed"):
+        prepare_dataset(config, say=lambda _: None)
+    holder.join(10)
+    assert time.monotonic() - started < 20  # it waited for the holder, not the whole 30 s
