@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from schemas import InputError, StoreError, layout, stages
+from schemas.arrays import Expect, load_checked
 from schemas.reader import StoreReader
 
 if TYPE_CHECKING:
@@ -58,17 +59,21 @@ class StoredText:
     where: str = ""  # the array's location, for errors
 
     @classmethod
-    def read(cls, store_url: str, dataset: str, array: str) -> StoredText:
-        """From ``<store>/<dataset>/text/<array>``; the array name alone when the store or the
+    def read(cls, store_url: str, dataset: str, array: str, shape: tuple[int, int]) -> StoredText:
+        """From ``<store>/<dataset>/text/<array>``, checked to be the run's ``shape`` [A, Dt],
+        every chunk stored and every value finite; the array name alone when the store or the
         array is missing (known descriptions then need an encoder that can re-embed them)."""
         reader = StoreReader(store_url)
-        where = reader.path(dataset, layout.text_array(array))
+        path = layout.text_array(array)
+        where = reader.path(dataset, path)
         try:
-            stored = reader.read_array(dataset, layout.text_array(array))
+            stored = reader.read_array(dataset, path)
         except StoreError:
             return cls(encoder=array, embeddings=None, where=where)
         encoder = str(stored.attrs.get("encoder", array))
-        return cls(encoder=encoder, embeddings=np.asarray(stored[:]), where=where)
+        why = "the run's actions and text dimension"
+        expect = Expect(shape, "f", why, f"clad-data text --dataset {dataset}")
+        return cls(encoder, load_checked(reader, dataset, path, expect, None), where)
 
 
 class TextEmbedder:
@@ -273,7 +278,8 @@ class TrainedPlanner:
         loaded = load_checkpoint(checkpoint, map_location=device)
         meta = loaded.meta
         store_url = store or loaded.config.data.store
-        stored = StoredText.read(store_url, meta.dataset, meta.text_encoder)
+        text_shape = (len(meta.action_descriptions), int(loaded.dims.text_dim))
+        stored = StoredText.read(store_url, meta.dataset, meta.text_encoder, text_shape)
         text = TextEmbedder(stored, meta.action_descriptions, meta.dataset)
         spec = store_encoder(store_url, meta.dataset)
         if visual_encoder and (spec is None or spec.name != visual_encoder):

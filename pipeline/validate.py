@@ -1,8 +1,10 @@
 """``validate_store``: check a whole store against ``schemas`` and report every problem found.
 
-Tables against their contracts and each other, arrays against their tables, the manifest's
-commits and upstream digests, and (unless ``quick``) every checksum the manifest records.
-Details: docs/data.md#validate-and-info.
+First, a local dataset holding anything but regular files and directories (a FIFO, a device,
+a link) is reported and nothing of it opened. Then tables against their contracts and each
+other, arrays against their tables (the window arrays as every reader checks them:
+``schemas.windows``), the manifest's commits, upstream digests and recorded outputs, and
+(unless ``quick``) every checksum the manifest records. Details: docs/data.md#validate-and-info.
 """
 
 from __future__ import annotations
@@ -18,17 +20,27 @@ import pyarrow.compute as pc
 
 from pipeline.store import Store
 from schemas import CladDataError, layout
+from schemas.objects import special_entries
 from schemas.stages import (
     FEATURES,
     INGEST,
     MATERIALISE,
+    STATES,
+    TEXT,
+    TRANSITIONS,
     WINDOWS,
     split_stage,
     stage_name,
     text_stage,
 )
 from schemas.tables import BASE_TABLES
-from schemas.validate import check_dense_index, check_references, validate_table
+from schemas.validate import (
+    check_dense_index,
+    check_references,
+    check_transitions,
+    validate_table,
+)
+from schemas.windows import open_windows
 
 WINDOWS_RE = re.compile(r"^windows_(?P<name>[a-z]+_T(?P<T>\d+))$")
 WINDOW_TABLE_RE = re.compile(r"^windows_(?P<name>[a-z]+_T\d+)(_drops)?$")
@@ -66,6 +78,11 @@ def validate_store(
 
 
 def _dataset_problems(store: Store, dataset: str, quick: bool) -> Iterator[Problem]:
+    if store.local:  # a FIFO would block the first read of it, a link lead out: open nothing
+        special = [Problem(path, problem) for path, problem in special_entries(store.path(dataset))]
+        if special:
+            yield from special
+            return
     tables = yield from _read_tables(store, dataset)
     yield from _check(lambda: _check_indices(store, dataset, tables))
     yield from _check_window_frames(store, dataset, tables)
@@ -77,6 +94,7 @@ def _dataset_problems(store: Store, dataset: str, quick: bool) -> Iterator[Probl
     yield from _check_committed_tables(store, dataset, tables, committed)
     yield from _check_arrays(store, dataset, tables, committed)
     yield from _check_manifest(store, dataset, committed)
+    yield from _check_outputs(store, dataset, committed)
     if not quick:
         yield from _check_checksums(store, dataset, committed)
 
@@ -128,6 +146,11 @@ def _check_indices(store: Store, dataset: str, tables: dict[str, pa.Table]) -> l
         problems.append(Problem(path("videos"), "duplicate video ids", "video_id"))
     for name, table in tables.items():
         problems.extend(_references(path(name), table, n_tasks, n_actions, video_ids))
+    if "transitions" in tables and n_actions is not None:
+        try:  # ids in the vocabulary, counts >= 1: what every reader of the table checks
+            check_transitions(tables["transitions"], n_actions, path("transitions"))
+        except CladDataError as exc:
+            problems.append(Problem(exc.path, exc.problem, exc.field))
     return problems
 
 
@@ -221,7 +244,13 @@ def _check_offsets(store: Store, dataset: str, group, videos: pa.Table | None) -
             store.path(dataset), "features and offsets must both be present", layout.OFFSETS
         )
         return
-    features, offsets = group[layout.FEATURES], group[layout.OFFSETS][:]
+    features, offsets_array = group[layout.FEATURES], group[layout.OFFSETS]
+    if videos is not None and offsets_array.shape[0] > videos.num_rows + 1:
+        # not read: zarr.json may claim any length, and reading would allocate all of it
+        found, expected = offsets_array.shape[0], videos.num_rows
+        yield Problem(where, f"{found} offsets for {expected} videos (expected V + 1)")
+        return
+    offsets = offsets_array[:]
     if features.ndim != 2 or features.dtype != np.float32:
         yield Problem(
             store.path(dataset, layout.FEATURES),
@@ -264,23 +293,42 @@ def _check_windows(
             yield Problem(where, f"no valid table {table_name!r} for these window arrays")
             continue
         windows = group[layout.WINDOWS_GROUP][name]
-        yield from _check_materialised(store, dataset, name, windows, committed)
-        rows = tables[table_name].num_rows
-        with_text = windows.attrs.get("text_encoder") is not None
-        for array in layout.WINDOW_ARRAYS:
-            if array == "text" and not with_text and array not in windows:
-                continue  # materialised without a text stage: a supported, reported choice
-            if array not in windows:
-                yield Problem(f"{where}/{array}", "missing window array")
-            elif windows[array].shape[0] != rows:
-                yield Problem(
-                    f"{where}/{array}", f"{windows[array].shape[0]} rows, table has {rows}"
-                )
-        match = WINDOWS_RE.match(table_name)
-        if match and "actions" in windows and windows["actions"].shape[1:] != (int(match["T"]),):
-            yield Problem(
-                f"{where}/actions", f"shape {windows['actions'].shape}, expected [W, {match['T']}]"
-            )
+        found = [*_check_materialised(store, dataset, name, windows, committed)]
+        found += _check_window_rows(where, windows, tables[table_name].num_rows, table_name)
+        yield from found
+        if not found and "tasks" in tables and "actions" in tables:
+            vocabulary = (tables["tasks"].num_rows, tables["actions"].num_rows)
+            yield from _check_window_values(store, dataset, name, committed, vocabulary)
+
+
+def _check_window_rows(where: str, windows, rows: int, table_name: str) -> Iterator[Problem]:
+    """Every window array is there with the table's rows, and actions are [W, T]."""
+    with_text = windows.attrs.get("text_encoder") is not None
+    for array in layout.WINDOW_ARRAYS:
+        if array == "text" and not with_text and array not in windows:
+            continue  # materialised without a text stage: a supported, reported choice
+        if array not in windows:
+            yield Problem(f"{where}/{array}", "missing window array")
+        elif windows[array].shape[0] != rows:
+            yield Problem(f"{where}/{array}", f"{windows[array].shape[0]} rows, table has {rows}")
+    match = WINDOWS_RE.match(table_name)
+    if match and "actions" in windows and windows["actions"].shape[1:] != (int(match["T"]),):
+        yield Problem(
+            f"{where}/actions", f"shape {windows['actions'].shape}, expected [W, {match['T']}]"
+        )
+
+
+def _check_window_values(
+    store: Store, dataset: str, name: str, committed: Manifest, vocabulary: tuple[int, int]
+) -> Iterator[Problem]:
+    """What every reader checks before it trusts the windows (``schemas.windows``): shapes,
+    every chunk stored whole, ids in the vocabularies, a finite min-max."""
+    setting, _, horizon = name.rpartition("_T")
+    record = committed[stage_name(MATERIALISE, name)]
+    try:
+        open_windows(store, dataset, setting, int(horizon), record, vocabulary)
+    except CladDataError as exc:
+        yield Problem(exc.path, exc.problem, exc.field)
 
 
 def _check_materialised(
@@ -326,6 +374,17 @@ def _check_manifest(store: Store, dataset: str, stages: Manifest) -> Iterator[Pr
                 )
 
 
+def _check_outputs(store: Store, dataset: str, stages: Manifest) -> Iterator[Problem]:
+    """Committed stages whose recorded outputs are not in the store: not to be trusted."""
+    for stage, record in sorted(stages.items()):
+        for output in store.missing_outputs(dataset, dict(record)):
+            yield Problem(
+                output,
+                f"committed by the {stage} stage, but missing: re-run {_command(stage)}",
+                f"stages.{stage}.outputs",
+            )
+
+
 def _check_checksums(store: Store, dataset: str, stages: Manifest) -> Iterator[Problem]:
     """Each stored object is what its stage wrote (a truncated or altered file differs)."""
     for stage, record in sorted(stages.items()):
@@ -342,6 +401,21 @@ def _check_checksums(store: Store, dataset: str, stages: Manifest) -> Iterator[P
                     f"{what}: its checksum differs from the manifest's; re-run {_rerun(stage)}",
                     f"stages.{stage}.checksums",
                 )
+
+
+_COMMANDS = {  # the command that rewrites a stage's outputs, by the stage's kind
+    INGEST: "clad-data ingest",
+    FEATURES: "clad-data features import --force (or features encode)",
+    TEXT: "clad-data text",
+    WINDOWS: "clad-data windows --force",
+    MATERIALISE: "clad-data windows --force",
+    TRANSITIONS: "clad-data transitions",
+    STATES: "clad-data states",
+}
+
+
+def _command(stage: str) -> str:
+    return _COMMANDS.get(split_stage(stage)[0], f"the {stage} stage")
 
 
 def _rerun(stage: str) -> str:

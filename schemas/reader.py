@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 
 from schemas import layout, stages
 from schemas.errors import StoreError
+from schemas.objects import METADATA, require_regular
 from schemas.validate import validate_table
 
 if TYPE_CHECKING:
@@ -91,6 +92,7 @@ class StoreReader:
         path = self.path(dataset, layout.MANIFEST)
         if not self.fs.exists(path):
             return {}
+        require_regular(self, path, "manifest")
         return parse_manifest(self.fs.cat_file(path), path)
 
     def committed(self, dataset: str) -> Manifest:
@@ -127,6 +129,12 @@ class StoreReader:
         record = records.get(stage)
         if record is None:
             raise StoreError(where, f"no {stage} stage: run {command} first", stage)
+        for output in self.missing_outputs(dataset, record):
+            raise StoreError(
+                output,
+                f"committed by the {stage} stage, but missing: re-run {command}",
+                stage,
+            )
         for upstream, digest in sorted(record.get("upstream", {}).items()):
             current = records.get(upstream, {}).get("digest")
             if current != digest:
@@ -137,6 +145,28 @@ class StoreReader:
                     stage,
                 )
         return str(record["digest"])
+
+    def missing_outputs(self, dataset: str, record: dict[str, Any]) -> list[str]:
+        """Where the outputs a committed stage record lists should be, for those not in the
+        store (a stage whose outputs are gone must not be trusted)."""
+        outputs = [o for o in record.get("outputs", []) if isinstance(o, str)]
+        return [self.output_path(dataset, o) for o in outputs if not self._present(dataset, o)]
+
+    def output_path(self, dataset: str, output: str) -> str:
+        """Where a stage record's output is: records name a table (``videos``), a table file
+        relative to the store (``<dataset>/tables/x.parquet``) or an array or group inside the
+        dataset (``windows/kepp_T3``)."""
+        if output.endswith(".parquet"):
+            return self.path(output)
+        if "/" not in output and self.fs.exists(self.table_path(dataset, output)):
+            return self.table_path(dataset, output)
+        return self.path(dataset, output)
+
+    def _present(self, dataset: str, output: str) -> bool:
+        if output.endswith(".parquet"):
+            return bool(self.fs.exists(self.path(output)))
+        node = self.fs.exists(self.path(dataset, output, METADATA))
+        return bool(node) or ("/" not in output and self.has_table(dataset, output))
 
     # -- tables --------------------------------------------------------------------------
     def table_path(self, dataset: str, table: str) -> str:
@@ -161,6 +191,7 @@ class StoreReader:
         path = self.table_path(dataset, table)
         if not self.fs.exists(path):
             raise StoreError(path, f"no table {table!r}: run the stage that writes it first")
+        require_regular(self, path, table)
         result = _parquet(path, lambda: pq.read_table(path, filesystem=self.fs))
         if validate:
             validate_table(result, table, path, dataset)
@@ -169,6 +200,7 @@ class StoreReader:
     def table_metadata(self, dataset: str, table: str) -> dict[str, str]:
         """The ``clad.*`` metadata of a table, keys without the prefix."""
         path = self.table_path(dataset, table)
+        require_regular(self, path, table)
         schema = _parquet(path, lambda: pq.read_schema(path, filesystem=self.fs))
         meta = schema.metadata or {}
         return {k.decode()[5:]: v.decode() for k, v in meta.items() if k.startswith(b"clad.")}
@@ -176,6 +208,7 @@ class StoreReader:
     def table_rows(self, dataset: str, table: str) -> int:
         """Rows of a table, from its Parquet footer alone."""
         path = self.table_path(dataset, table)
+        require_regular(self, path, table)
         return int(_parquet(path, lambda: pq.read_metadata(path, filesystem=self.fs)).num_rows)
 
     # -- arrays --------------------------------------------------------------------------
@@ -186,6 +219,7 @@ class StoreReader:
         import zarr
 
         where = "/".join(p for p in (dataset, path) if p)
+        require_regular(self, self.path(where, METADATA))
         try:
             return zarr.open_group(self._read_only(), mode="r", path=where)
         except (FileNotFoundError, zarr.errors.ContainsArrayError) as exc:
@@ -196,6 +230,7 @@ class StoreReader:
         import zarr
 
         where = f"{dataset}/{path}"
+        require_regular(self, self.path(where, METADATA))
         try:
             return zarr.open_array(self._read_only(), mode="r", path=where)
         except (FileNotFoundError, zarr.errors.NodeTypeValidationError) as exc:

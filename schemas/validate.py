@@ -62,3 +62,22 @@ def check_references(values: pa.Array | pa.ChunkedArray, n: int, path: str, fiel
     lo, hi = pc.min(flat).as_py(), pc.max(flat).as_py()
     if lo < 0 or hi >= n:
         raise SchemaError(path, f"index out of range [0, {n}): min {lo}, max {hi}", field)
+
+
+def check_transitions(table: pa.Table, n_actions: int, path: str) -> None:
+    """A transitions table's rows are action pairs of the vocabulary, each once, with a count
+    of at least 1 (its contract; a negative id would index from the end of a matrix, a negative
+    count subtract an edge)."""
+    for column in ("from_action", "to_action"):
+        check_references(table.column(column), n_actions, path, column)
+    counts = table.column("count")
+    if len(counts) and pc.min(counts).as_py() < 1:
+        bad = pc.filter(counts, pc.less(counts, 1))
+        raise SchemaError(
+            path, f"{len(bad)} counts below 1, e.g. {bad[0].as_py()}: re-run clad-data transitions",
+            "count",
+        )  # fmt: skip
+    pairs = pc.add(pc.multiply(pc.cast(table.column("from_action"), pa.int64()), n_actions),
+                   pc.cast(table.column("to_action"), pa.int64()))  # fmt: skip
+    if len(pc.unique(pairs)) != table.num_rows:
+        raise SchemaError(path, "an action pair listed twice", "from_action")

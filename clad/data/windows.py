@@ -22,10 +22,13 @@ import numpy as np
 import torch
 
 from schemas import SPLITS, StoreError, layout, stages
+from schemas.arrays import Expect, check_chunks, check_finite, load_checked
 from schemas.groups import WindowsAttrs
 from schemas.reader import StoreReader
 from schemas.stages import materialise_stage
 from schemas.staleness import stale_links
+from schemas.validate import check_transitions
+from schemas.windows import CheckedWindows, open_windows
 
 if TYPE_CHECKING:
     from schemas.reader import Array
@@ -156,31 +159,22 @@ class WindowStore:
         ``StoreError`` unless ``allow_stale``; ``ws.stale`` lists what is stale either way.
         """
         reader = StoreReader(store_url)
-        digest, stale = _committed_digest(reader, dataset, setting, horizon, allow_stale)
-        arrays = _GroupReader(reader, dataset, layout.window_group(setting, horizon))
-        attrs = WindowsAttrs.from_attrs(arrays.group.attrs, arrays.where)
-        if attrs.digest != digest:
-            raise StoreError(
-                arrays.where, "arrays do not match the manifest: rerun clad-data windows"
-            )
+        record, stale = _committed(reader, dataset, setting, horizon, allow_stale)
         tasks, actions = (reader.read_table(dataset, name) for name in ("tasks", "actions"))
-        meta = WindowsMeta.of(attrs, dataset, tasks.num_rows, actions.num_rows)
+        vocabulary = (tasks.num_rows, actions.num_rows)
+        checked = open_windows(reader, dataset, setting, horizon, record, vocabulary)
+        meta = WindowsMeta.of(checked.attrs, dataset, *vocabulary)
         labels = Labels(
-            actions=arrays.load("actions").astype(np.int64),
-            task=arrays.load("task").astype(np.int64),
-            split=arrays.load("split"),
+            actions=checked.actions.astype(np.int64),
+            task=checked.task.astype(np.int64),
+            split=checked.split.astype(np.int8),
             action_descriptions=tuple(actions.column("description").to_pylist()),
             task_names=tuple(tasks.column("name").to_pylist()),
         )
-        obs = arrays.array("obs")
         limit = _default_memory_limit() if memory_limit_bytes is None else memory_limit_bytes
-        needed = obs.nbytes + (arrays.array("text").nbytes if "text" in arrays.group else 0)
-        memory = None
-        if needed <= limit:
-            empty = np.zeros((meta.n_windows, 2, 0), np.float32)
-            memory = {"obs": arrays.load("obs"), "text": arrays.load("text", empty)}
-        norm = arrays.norm(meta.text_dim)
-        return cls(reader, meta, norm, labels, int(obs.chunks[0]), memory, stale)
+        memory = _in_memory(checked, limit)
+        norm = Norm(**{name: checked.norm.get(name, np.zeros(0, np.float32)) for name in NORMS})
+        return cls(reader, meta, norm, labels, int(checked.obs.chunks[0]), memory, stale)
 
     @property
     def store_url(self) -> str:
@@ -197,8 +191,9 @@ class WindowStore:
     def _handles(self) -> dict[str, Array]:
         """Zarr handles of this process (a forked or unpickled copy opens its own)."""
         if self._pid != os.getpid():
-            arrays = _GroupReader(self.reader, self.dataset, self.group_path)
-            self._arrays = {n: arrays.array(n) for n in ("obs", "text") if n in arrays.group}
+            names = ("obs", "text") if self.meta.text_encoder else ("obs",)
+            path = self.group_path
+            self._arrays = {n: self.reader.read_array(self.dataset, f"{path}/{n}") for n in names}
             self._pid = os.getpid()
         return self._arrays
 
@@ -222,7 +217,10 @@ class WindowStore:
         ``transitions`` stage; refused when missing or built on an older ingest)."""
         command = f"clad-data transitions --dataset {self.dataset}"
         self.reader.require_fresh(self.dataset, stages.TRANSITIONS, command)
-        table = self.reader.read_table(self.dataset, "transitions").to_pydict()
+        table = self.reader.read_table(self.dataset, "transitions")
+        path = self.reader.table_path(self.dataset, "transitions")
+        check_transitions(table, self.meta.n_actions, path)  # a negative id would wrap around
+        table = table.to_pydict()
         counts = np.zeros((self.meta.n_actions, self.meta.n_actions), np.int64)
         np.add.at(counts, (table["from_action"], table["to_action"]), table["count"])
         return counts
@@ -241,7 +239,10 @@ class WindowStore:
         description features (the ``states:<name>`` stage, current with the ingest)."""
         command = f"clad-data states --dataset {self.dataset} --name {name} --from ..."
         self.reader.require_fresh(self.dataset, stages.states_stage(name), command)
-        array = np.asarray(self.reader.read_array(self.dataset, layout.states_array(name))[:])
+        path = layout.states_array(name)
+        handle = self.reader.read_array(self.dataset, path)
+        check_chunks(self.reader, self.reader.path(self.dataset, path), handle, name, command)
+        array = np.asarray(handle[:])
         want = (self.meta.n_actions, layout.STATE_ROWS)
         if array.ndim != 3 or array.shape[:2] != want or not np.isfinite(array).all():
             raise StoreError(
@@ -270,8 +271,13 @@ class WindowStore:
         (``text/<encoder>``); None when the windows were materialised without text."""
         if self.meta.text_encoder is None:
             return None
-        array = self.reader.read_array(self.dataset, layout.text_array(self.meta.text_encoder))
-        return np.asarray(array[:], dtype=np.float32)
+        encoder = self.meta.text_encoder
+        expect = Expect(
+            (self.meta.n_actions, self.meta.text_dim), "f", "A actions, the windows' Dt",
+            f"clad-data text --dataset {self.dataset}",
+        )  # fmt: skip
+        array = load_checked(self.reader, self.dataset, layout.text_array(encoder), expect, None)
+        return array.astype(np.float32)
 
     # -- reading -------------------------------------------------------------------------
     def get(self, indices: np.ndarray) -> Batch:
@@ -320,7 +326,10 @@ class WindowStore:
         arrays = self._handles()
         if name not in arrays:
             return np.zeros((len(rows), 2, 0), np.float32)
-        return np.asarray(arrays[name][part] if part is not None else arrays[name].oindex[rows])
+        values = np.asarray(arrays[name][part] if part is not None else arrays[name].oindex[rows])
+        where = self.reader.path(self.dataset, self.group_path, name)
+        check_finite(values, where, name, rows)  # streamed: each chunk checked as it is read
+        return values
 
     def _check(self, indices: np.ndarray) -> np.ndarray:
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
@@ -340,10 +349,13 @@ class WindowStore:
 
 
 # -- opening -------------------------------------------------------------------------------
-def _committed_digest(
+NORMS = ("obs_min", "obs_max", "text_min", "text_max")
+
+
+def _committed(
     reader: StoreReader, dataset: str, setting: str, horizon: int, allow_stale: bool
-) -> tuple[str, tuple[str, ...]]:
-    """The digest of the windows' materialise stage, and its broken upstream links."""
+) -> tuple[dict[str, Any], tuple[str, ...]]:
+    """The record of the windows' materialise stage, and its broken upstream links."""
     stages = reader.committed(dataset)
     stage = materialise_stage(setting, horizon)
     where = reader.path(dataset, layout.MANIFEST)
@@ -362,32 +374,23 @@ def _committed_digest(
             "or train anyway with --allow-stale",
             links[0].field,
         )
-    return str(stages[stage]["digest"]), tuple(str(link) for link in links)
+    return stages[stage], tuple(str(link) for link in links)
 
 
-class _GroupReader:
-    """The arrays of one windows group, read-only (``StoreError`` when the group is missing)."""
+def _in_memory(checked: CheckedWindows, limit: int) -> dict[str, np.ndarray] | None:
+    """obs and text loaded whole, when together they fit under ``limit`` bytes; else None."""
+    text = checked.text
+    if checked.obs.nbytes + (text.nbytes if text is not None else 0) > limit:
+        return None
+    empty = np.zeros((checked.attrs.n_windows, 2, 0), np.float32)
+    return {
+        "obs": _finite(checked.obs, f"{checked.where}/obs", "obs"),
+        "text": _finite(text, f"{checked.where}/text", "text") if text is not None else empty,
+    }
 
-    def __init__(self, reader: StoreReader, dataset: str, path: str):
-        self.reader, self.dataset, self.path = reader, dataset, path
-        self.where = reader.path(dataset, path)
-        self.group = reader.read_group(dataset, path, "no window arrays: rerun clad-data windows")
 
-    def array(self, name: str) -> Array:
-        return self.reader.read_array(self.dataset, f"{self.path}/{name}")
-
-    def load(self, name: str, default: np.ndarray | None = None) -> np.ndarray:
-        """The whole array ``name``; ``default`` when the group has none (text without text)."""
-        if default is not None and name not in self.group:
-            return default
-        return np.asarray(self.array(name)[:])
-
-    def norm(self, text_dim: int) -> Norm:
-        """The train min-max (empty text ones when materialised without text)."""
-        obs, text = np.zeros(0, np.float32), np.zeros(text_dim, np.float32)
-        return Norm(
-            self.load("obs_min", obs),
-            self.load("obs_max", obs),
-            self.load("text_min", text),
-            self.load("text_max", text),
-        )
+def _finite(array: Array, where: str, field: str) -> np.ndarray:
+    """The whole float array, every value finite (checked once per open, not per batch)."""
+    values = np.asarray(array[:])
+    check_finite(values, where, field)
+    return values

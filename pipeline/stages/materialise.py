@@ -19,8 +19,10 @@ from tqdm import tqdm
 from pipeline.curation import NO_FRAME
 from pipeline.store import StageRecord, Store
 from schemas import SCHEMA_VERSION, SPLITS, StoreError, layout, stages
+from schemas.arrays import EVERY_CHUNK
 from schemas.groups import WindowsAttrs
 from schemas.stages import materialise_stage
+from schemas.windows import REPORT_WINDOWS
 
 if TYPE_CHECKING:
     import zarr
@@ -79,7 +81,8 @@ def materialise_windows(
             f"{where}/{array}": store.checksum(dataset, f"{where}/{array}")
             for array in sorted(out.array_keys())
         }
-        store.commit(dataset, replace(record, checksums=checksums))
+        report = {REPORT_WINDOWS: len(checked.rows)}  # readers check the arrays' shapes by it
+        store.commit(dataset, replace(record, checksums=checksums, report=report))
     return _result(attrs, notes, skipped=False)
 
 
@@ -270,8 +273,9 @@ def _split_codes(windows: pa.Table) -> np.ndarray:
 def _create(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: str) -> zarr.Array:
     chunks = (CHUNK_WINDOWS, *shape[1:])
     return group.create_array(
-        name, shape=shape, chunks=chunks, dtype=dtype, compressors=None, overwrite=True
-    )
+        name, shape=shape, chunks=chunks, dtype=dtype, compressors=None, overwrite=True,
+        config=EVERY_CHUNK,
+    )  # fmt: skip
 
 
 def _write_obs(
@@ -321,6 +325,7 @@ def _write_norm(out: zarr.Group, prefix: str, lo: np.ndarray, hi: np.ndarray) ->
             dtype="float32",
             compressors=None,
             overwrite=True,
+            config=EVERY_CHUNK,
         )
         array[:] = values
 

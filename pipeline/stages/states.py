@@ -26,6 +26,7 @@ from pipeline.encoders.text.states import (
 from pipeline.files.descriptors import Descriptor, Key, match_key, read_descriptors
 from pipeline.store import StageRecord, Store
 from schemas import InputError, StoreError, layout
+from schemas.arrays import EVERY_CHUNK
 from schemas.stages import INGEST, states_stage
 from schemas.tables import STATE_DESCRIPTIONS
 
@@ -243,6 +244,7 @@ def _write_array(
         dtype="float32",
         compressors=None,
         overwrite=True,
+        config=EVERY_CHUNK,  # a chunk not stored is damage, never zeros (schemas.arrays)
     )
     array[:] = emb
     array.attrs.update(

@@ -15,6 +15,7 @@ import numpy as np
 from pipeline.encoders.text.base import TextConfig, build_encoder
 from pipeline.store import StageRecord, Store
 from schemas import InputError, StoreError, layout
+from schemas.arrays import EVERY_CHUNK
 from schemas.stages import INGEST, text_stage
 
 
@@ -76,6 +77,7 @@ def _write(store: Store, config: TextConfig, encoder, emb: np.ndarray) -> None:
         dtype="float32",
         compressors=None,
         overwrite=True,
+        config=EVERY_CHUNK,  # a chunk not stored is damage, never zeros (schemas.arrays)
     )
     array[:] = emb
     array.attrs.update(
