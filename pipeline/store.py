@@ -26,8 +26,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import __version__
-from pipeline.lock import LockTimeout, WriterLock
 from schemas import SCHEMA_VERSION, StoreError, layout
+from schemas.lock import LockTimeout, WriterLock
 from schemas.reader import StoreReader
 from schemas.tables import with_metadata
 from schemas.validate import validate_table

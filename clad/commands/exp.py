@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from clad.evaluation.render import FORMATS, Format
+from clad.experiments import MAX_CELLS
 from schemas.cli import CONTEXT_SETTINGS, GuardedCommand, GuardedGroup
 
 OUT_HELP = "Experiment directory [default: experiments/<spec name>]."
@@ -50,12 +51,19 @@ def exp() -> None:
 @click.option("--dry-run", is_flag=True,
               help="List the cells that would run, resume or are done (protocol, curation, "
               "steps, a probed time estimate on a CPU), and the grid's size; write nothing.")  # fmt: skip
-def run(spec_name, store_url, out_dir, jobs, scheduler, address, threads, dry_run) -> None:
+@click.option("--max-cells", type=click.IntRange(1), default=MAX_CELLS, show_default=True,
+              help="A larger grid is refused unless --yes.")  # fmt: skip
+@click.option("--yes", is_flag=True, help="Run a grid larger than --max-cells.")
+def run(
+    spec_name, store_url, out_dir, jobs, scheduler, address, threads, dry_run, max_cells, yes
+) -> None:
     """Train and evaluate every cell of SPEC (a shipped name or a TOML file), then report.
 
-    A finished cell is skipped, an interrupted one resumes, a changed store or recipe is a new
-    cell. Writes OUT/experiment.json, OUT/cells/*, OUT/tables.{md,json}, OUT/plots/
-    (--dry-run: nothing).
+    The whole spec is checked first (plain names, no repeats, exact types) and the grid's size
+    printed; a grid over --max-cells needs --yes. A finished cell is skipped, an interrupted one
+    resumes, a changed store or recipe is a new cell; a cell another clad-exp runs is left to
+    it. Writes OUT/experiment.json, OUT/cells/*, OUT/tables.{md,json}, OUT/plots/ (--dry-run:
+    nothing). Exits 1 when a cell failed (or ran elsewhere), listing them.
 
     \b
     Example:
@@ -71,15 +79,20 @@ def run(spec_name, store_url, out_dir, jobs, scheduler, address, threads, dry_ru
 
         render_plan(plan_experiment(spec_name, store_url, out_dir), click.echo)
         return
-    from clad.experiments.report import run_experiment
+    from clad.experiments.report import cell_states, run_experiment
 
     plan = thread_policy.share(threads, jobs)
     click.echo(plan.describe())
-    out = run_experiment(
-        spec_name, store_url, out_dir, jobs, scheduler, address, click.echo, plan.threads
-    )
+    limit = None if yes else max_cells
+    out = run_experiment(spec_name, store_url, out_dir, jobs, scheduler, address, click.echo,
+                         plan.threads, max_cells=limit)  # fmt: skip
     click.echo((out / "tables.md").read_text())
     click.echo(f"report: {out}/tables.md, {out}/tables.json, {out}/plots/")
+    states = cell_states(out)
+    unfinished = [f"{key} ({state['state']})" for key, state in states if state["state"] != "done"]
+    if unfinished:
+        listed = ", ".join(unfinished)
+        raise click.ClickException(f"{len(unfinished)} of {len(states)} cells not done: {listed}")
 
 
 @exp.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)

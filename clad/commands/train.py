@@ -177,6 +177,15 @@ class MethodChoice(click.Choice):
     "and each --set change it (e.g. --set train.diffusion.steps=30000).",
 )
 @click.option(
+    "--wait",
+    type=click.FloatRange(min=0),
+    default=0.0,
+    show_default=True,
+    metavar="SECONDS",
+    help="Wait this long for another process writing the run directory (it has one writer "
+    "at a time), then refuse naming it.",
+)
+@click.option(
     "--allow-stale",
     is_flag=True,
     help="Train on windows whose upstream stages changed since (clad-data validate: stale); "
@@ -211,6 +220,7 @@ def train(
     resume: bool,
     force_resume: bool,
     run_dir: str | None,
+    wait: float,
     allow_stale: bool,
     threads: int,
 ) -> None:
@@ -227,7 +237,8 @@ def train(
     Multi-GPU: launch with torchrun (only rank 0 writes and prints). Writes RUN_DIR/{config.json, metrics.jsonl, run.json, checkpoints/{last,best}.pt}
     (--logger: metrics.csv, TensorBoard, W&B or MLflow instead of or beside metrics.jsonl).
     Run again on RUN_DIR, it resumes (more steps extend it; other changes need --force-resume);
-    a store that clad-data validate reports stale is refused unless --allow-stale.
+    a store that clad-data validate reports stale is refused unless --allow-stale. One run
+    writes a RUN_DIR at a time: a second waits --wait SECONDS, then refuses naming the first.
 
     \b
     Example:
@@ -279,7 +290,9 @@ def train(
 
     ranks = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))  # torchrun: the ranks share the cores
     thread_policy.configure(config.train.threads, ranks)  # the first report line names it
-    result = run_training(config, resume=resume, force_resume=force_resume, report=click.echo)
+    result = run_training(
+        config, resume=resume, force_resume=force_resume, report=click.echo, wait=wait
+    )
     if result.is_main:  # under torchrun only rank 0 reports
         click.echo(f"run directory: {result.run_dir} (selected: {result.selected})")
 

@@ -7,3 +7,5 @@ windows (:mod:`.cells`); cells run as independent tasks, in local processes or o
 dask.distributed cluster (:mod:`.runner`); the report puts them in the paper's layout beside the
 paper's published numbers (:mod:`.tables`, :mod:`.published`).
 """
+
+MAX_CELLS = 500  # a grid larger than this runs only when asked (clad-exp run --yes)

@@ -4,7 +4,9 @@ A cell's directory is ``OUT/cells/<key>-<digest>``, the digest of its resolved c
 recipe, preset and overrides applied), its evaluation protocol and the digest of the store's
 windows: a finished cell (``result.json``) is skipped, an interrupted one resumes (``clad-train``
 resumes ``run/checkpoints/last.pt``), and a changed store or recipe is a new directory. Its state
-is ``cell.json``: running (with the process id), done, or failed with the error's line.
+is ``cell.json``: running (with the process id), done, or failed with the error's line. A
+process running a cell holds the directory's writer lock (``clad.training.lock``), so two
+``clad-exp run`` on one ``--out`` never run a cell twice at once.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from typing import Any
 
 from clad.config import to_dict
 from clad.experiments.spec import ExperimentSpec, MethodSpec
+from clad.training.lock import DirectoryLock, RunLocked
 
 CELLS = "cells"
 
@@ -51,6 +54,17 @@ class Cell:
 
     def path(self, out: Path) -> Path:
         return out / CELLS / f"{self.key}-{self.digest[:12]}"
+
+
+def grid_size(spec: ExperimentSpec) -> int:
+    """How many cells ``expand`` gives, counted from the spec alone (nothing resolved or
+    opened: a huge grid is refused in an instant)."""
+    per_method = {
+        m.name: len(m.datasets or spec.datasets)
+        * (1 if m.is_baseline else len(spec.training_seeds))
+        for m in spec.methods
+    }
+    return len(spec.horizons) * sum(per_method.values())
 
 
 def expand(
@@ -219,13 +233,26 @@ def _write_state(path: Path, **state: Any) -> None:
 
 def run_cell(cell: Cell, out: str, threads: int) -> dict[str, Any]:
     """Train (unless done) and evaluate one cell with ``threads`` torch threads; the result's
-    record, or the error's line when it failed (the other cells go on)."""
-    from clad.training.threads import configure
-
+    record, or the error's line when it failed (the other cells go on). The cell holds its
+    directory's writer lock: a cell another process runs is left to it (state ``busy``)."""
     path = cell.path(Path(out))
     result = path / "result.json"
     if result.is_file():
         return json.loads(result.read_text())
+    try:
+        lock = DirectoryLock(path, f"clad-exp cell {cell.key}").acquire(0.0, "cell")
+    except RunLocked as exc:
+        return {"key": cell.key, "state": "busy", "error": exc.problem}
+    with lock:
+        if result.is_file():  # finished by the process that held it
+            return json.loads(result.read_text())
+        return _run_locked(cell, path, threads)
+
+
+def _run_locked(cell: Cell, path: Path, threads: int) -> dict[str, Any]:
+    from clad.training.threads import configure
+
+    result = path / "result.json"
     configure(max(1, threads))
     os.environ["TQDM_DISABLE"] = "1"  # progress bars of parallel cells would interleave
     _write_state(path, state="running", key=cell.key, pid=os.getpid(), host=socket.gethostname())

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from clad.config import ConfigError
-from clad.experiments.cells import expand, read_state
+from clad.experiments.cells import expand, grid_size, read_state
 from clad.experiments.runner import Scheduler, run_cells
 from clad.experiments.spec import ExperimentSpec, load_spec
 from clad.experiments.tables import build_tables, spec_digest, write_report
@@ -57,14 +57,26 @@ def run_experiment(
     address: str | None = None,
     say: Callable[[str], None] = print,
     threads: int | None = None,
+    max_cells: int | None = None,
 ) -> Path:
     """Run every cell of the spec (a name, a file or a parsed spec) that has no result, then
-    write the report; the directory."""
+    write the report; the directory. The grid's size is said first, and a grid of more than
+    ``max_cells`` (None: no limit) is refused before anything is resolved or written."""
     spec = spec if isinstance(spec, ExperimentSpec) else load_spec(spec)
+    size = grid_size(spec)
+    say(f"{spec.name}: a grid of {size} cells")
+    if max_cells is not None and size > max_cells:
+        raise ConfigError(
+            f"spec {spec.name}: {size} cells, more than --max-cells {max_cells}: "
+            "pass --yes to run them all"
+        )
     out = Path(out_dir or f"experiments/{spec.name}")
     out.mkdir(parents=True, exist_ok=True)
     url = prepare_store(spec, store, out, say)
     cells = expand(spec, url)
+    for cell in cells:  # the spec's names are plain; this keeps it so whatever builds a key
+        if not cell.path(out).resolve().is_relative_to(out.resolve()):
+            raise ConfigError(f"spec {spec.name}: cell {cell.key!r} would leave {out}")
     experiment = {
         "spec": spec.name,
         "simulated": spec.simulated or any_simulated(url, cells),

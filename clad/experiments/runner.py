@@ -75,8 +75,8 @@ def _on_dask(
 
 
 def _report(record: dict[str, Any], say: Callable[[str], None]) -> None:
-    if record.get("state") == "failed":
-        say(f"failed {record['key']}: {record['error']}")
+    if record.get("state") in ("failed", "busy"):
+        say(f"{record['state']} {record['key']}: {record['error']}")
         return
     sr = record["result"]["metrics"]["sr"]["mean"]
     say(f"done {record['key']}: SR {sr:.1f} (selection: {record['select']})")

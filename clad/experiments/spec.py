@@ -14,14 +14,23 @@ optional ``[simulate]`` table (``tasks``, ``videos_per_task``, ``dim``); any oth
 
 from __future__ import annotations
 
+import re
 import tomllib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
-from clad.config import SELECTS, ConfigError, SamplerSpec
+from clad.config import DEVICES, SELECTS, ConfigError, SamplerSpec
 from clad.evaluation.evaluate import BASELINES
+from clad.planners import check_method
+from schemas.layout import HORIZONS, SETTINGS, horizon_message
+
+# a spec's, a method's and a dataset's names become directory names under --out: plain ones
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+SIMULATE = "simulate"
+CHECKPOINTS = ("best", "last")
 
 
 @dataclass(frozen=True)
@@ -105,7 +114,7 @@ def spec_names() -> list[str]:
 def load_spec(name_or_file: str) -> ExperimentSpec:
     """A shipped spec by name (``demo``, ``paper-crosstask``) or a spec file by path."""
     shipped = resources.files(__package__).joinpath("specs", f"{name_or_file}.toml")
-    if shipped.is_file():
+    if NAME.fullmatch(name_or_file) and shipped.is_file():  # a plain name: never ../
         return parse_spec(shipped.read_text(), name_or_file)
     path = Path(name_or_file)
     if not path.is_file():
@@ -114,29 +123,112 @@ def load_spec(name_or_file: str) -> ExperimentSpec:
 
 
 def parse_spec(text: str, where: str) -> ExperimentSpec:
-    """Parse and check a spec; every problem is one line naming ``where`` and the key."""
+    """Parse and check a whole spec before any work; every problem is one line naming
+    ``where`` and the key. Names are plain (they name directories under ``--out``), no list
+    repeats a value, and every value has its exact type (``gt_ends = "no"`` is an error)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"spec {where}: {exc}") from exc
+    check = _Checker(where)
     unknown = set(data) - SPEC_KEYS
     if unknown:
         raise ConfigError(f"spec {where}: unknown key {sorted(unknown)[0]!r}")
-    methods = tuple(_method(name, table, where) for name, table in data.get("methods", {}).items())
-    if not methods or not data.get("datasets") or not data.get("horizons"):
+    methods_table = data.get("methods", {})
+    if not isinstance(methods_table, dict):
+        raise ConfigError(f"spec {where}: methods: a table of [methods.NAME] tables")
+    if not methods_table or not data.get("datasets") or not data.get("horizons"):
         raise ConfigError(f"spec {where}: needs datasets, horizons and [methods.NAME] tables")
-    try:
-        SamplerSpec.parse(data.get("sampler", "ddim:10"))
-    except ValueError as exc:
-        raise ConfigError(f"spec {where}: {exc}") from exc
-    keys = ("datasets", "horizons", "training_seeds")
-    lists = {k: tuple(data[k]) for k in keys if k in data}
-    scalars = {k: data[k] for k in SPEC_KEYS - set(keys) - {"methods", "simulate"} if k in data}
+    datasets = check.names(data["datasets"], "datasets")
+    methods = tuple(_method(name, table, check, datasets) for name, table in methods_table.items())
+    fields = _spec_fields(data, check)
     world = _world(data, where)
-    _check_protocol(data.get("protocol"), f"spec {where}: protocol")
+    name = check.name(data.get("name", Path(where).stem), "name")
     return ExperimentSpec(
-        **{"name": Path(where).stem, **scalars, **lists, "methods": methods, "world": world}
-    )
+        name=name, datasets=datasets, methods=methods, world=world, **fields
+    )  # fmt: skip
+
+
+def _spec_fields(data: dict[str, Any], check: _Checker) -> dict[str, Any]:
+    """The spec's scalar and list fields present in ``data``, each of its exact type."""
+    fields: dict[str, Any] = {"horizons": check.horizons(data["horizons"])}
+    if "training_seeds" in data:
+        fields["training_seeds"] = check.integers(data["training_seeds"], "training_seeds", 0)
+    if "sampling_seeds" in data:
+        fields["sampling_seeds"] = check.integer(data["sampling_seeds"], "sampling_seeds", 1)
+    if "sampler" in data:
+        fields["sampler"] = check.text(data["sampler"], "sampler")
+        try:
+            SamplerSpec.parse(fields["sampler"])
+        except ValueError as exc:
+            raise ConfigError(f"spec {check.where}: {exc}") from exc
+    choices = {"setting": SETTINGS, "checkpoint": CHECKPOINTS, "device": DEVICES}
+    for key, allowed in {**choices, "store": (SIMULATE,), "about": None}.items():
+        if key in data:
+            fields[key] = check.text(data[key], key, allowed)
+    if "protocol" in data:
+        fields["protocol"] = _protocol(data["protocol"], check, "protocol")
+    return fields
+
+
+class _Checker:
+    """Exact-type checks of one spec's values; each failure one line naming the key."""
+
+    def __init__(self, where: str):
+        self.where = where
+
+    def fail(self, key: str, problem: str) -> NoReturn:
+        raise ConfigError(f"spec {self.where}: {key}: {problem}")
+
+    def text(self, value: Any, key: str, choices: tuple[str, ...] | None = None) -> str:
+        if not isinstance(value, str):
+            self.fail(key, f"a string, got {value!r}")
+        if choices is not None and value not in choices:
+            self.fail(key, f"{value!r} not one of {', '.join(choices)}")
+        return value
+
+    def name(self, value: Any, key: str) -> str:
+        """A plain name: it becomes part of a directory name under --out."""
+        if not isinstance(value, str) or not NAME.fullmatch(value):
+            self.fail(key, f"{value!r} is not a plain name (letters, digits, '-' and '_', at "
+                           "most 64; no path separators or '..')")  # fmt: skip
+        return value
+
+    def integer(self, value: Any, key: str, low: int) -> int:
+        if type(value) is not int or value < low:  # type(): a bool is an int to isinstance
+            self.fail(key, f"an integer >= {low}, got {value!r}")
+        return value
+
+    def flag(self, value: Any, key: str) -> bool:
+        if type(value) is not bool:
+            self.fail(key, f"true or false, got {value!r}")
+        return value
+
+    def unique(self, value: Any, key: str, item: Callable[[Any, str], Any]) -> tuple[Any, ...]:
+        """A list of unique items, each checked by ``item(value, key)``."""
+        if not isinstance(value, list):
+            self.fail(key, f"a list, got {value!r}")
+        items = tuple(item(v, f"{key}[{i}]") for i, v in enumerate(value))
+        seen: set[Any] = set()
+        for v in items:
+            if v in seen:
+                self.fail(key, f"{v!r} listed twice")
+            seen.add(v)
+        return items
+
+    def names(self, value: Any, key: str) -> tuple[str, ...]:
+        return self.unique(value, key, self.name)
+
+    def integers(self, value: Any, key: str, low: int) -> tuple[int, ...]:
+        return self.unique(value, key, lambda v, k: self.integer(v, k, low))
+
+    def horizons(self, value: Any) -> tuple[int, ...]:
+        def horizon(v: Any, key: str) -> int:
+            if type(v) is not int or v not in HORIZONS:
+                self.fail(key, horizon_message(v) if type(v) is int else f"an integer T, got {v!r}")
+            return v
+
+        return self.unique(value, "horizons", horizon)
 
 
 def _world(data: dict[str, Any], where: str) -> WorldSpec:
@@ -173,26 +265,40 @@ def _check_protocol(name: Any, where: str) -> None:
         raise ConfigError(f"{where}: unknown {name!r} (known: {', '.join(known)})")
 
 
-def _method(name: str, table: dict[str, Any], where: str) -> MethodSpec:
+def _method(name: str, table: Any, check: _Checker, datasets: tuple[str, ...]) -> MethodSpec:
+    key = f"methods.{name}"
+    check.name(name, "methods")
+    if not isinstance(table, dict):
+        check.fail(key, "a table")
     unknown = set(table) - METHOD_KEYS
     if unknown:
-        raise ConfigError(f"spec {where}: methods.{name}: unknown key {sorted(unknown)[0]!r}")
-    select = table.get("select", "val")
-    if select not in SELECTS:
-        raise ConfigError(f"spec {where}: methods.{name}.select: {select!r} not in {SELECTS}")
+        raise ConfigError(f"spec {check.where}: {key}: unknown key {sorted(unknown)[0]!r}")
+    method = check.text(table.get("method", name), f"{key}.method")
+    if method not in BASELINES:
+        try:
+            check_method(method)
+        except ConfigError as exc:
+            check.fail(f"{key}.method", str(exc))
+    optional = {k: check.text(table[k], f"{key}.{k}") for k in ("recipe", "preset") if k in table}
+    only = check.names(table.get("datasets", []), f"{key}.datasets")
+    for dataset in only:
+        if dataset not in datasets:
+            check.fail(f"{key}.datasets", f"{dataset!r} is not one of the spec's datasets")
     return MethodSpec(
         name=name,
-        method=table.get("method", name),
-        recipe=table.get("recipe"),
-        preset=table.get("preset"),
-        overrides=tuple(table.get("set", ())),
-        select=select,
-        gt_ends=bool(table.get("gt_ends", True)),
-        datasets=tuple(table.get("datasets", ())),
-        protocol=_checked_protocol(table.get("protocol"), f"spec {where}: methods.{name}.protocol"),
+        method=method,
+        overrides=check.unique(table.get("set", []), f"{key}.set", check.text),
+        select=check.text(table.get("select", "val"), f"{key}.select", SELECTS),
+        gt_ends=check.flag(table.get("gt_ends", True), f"{key}.gt_ends"),
+        datasets=only,
+        protocol=_protocol(table.get("protocol"), check, f"{key}.protocol"),
+        **optional,
     )
 
 
-def _checked_protocol(name: Any, where: str) -> str | None:
-    _check_protocol(name, where)
-    return name
+def _protocol(name: Any, check: _Checker, key: str) -> str | None:
+    """A protocol's name (``clad.protocols``, or ``own``), or None when not given."""
+    if name is None:
+        return None
+    _check_protocol(check.text(name, key), f"spec {check.where}: {key}")
+    return str(name)

@@ -8,6 +8,7 @@ Details: docs/training.md#the-run-directory.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 from dataclasses import asdict, dataclass
@@ -141,10 +142,31 @@ def save_checkpoint(
         "ema": ema.state_dict() if ema is not None else None,
         "training": training or {},
     }
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    _write_atomic(path, payload)
     return path
+
+
+def _write_atomic(path: Path, payload: dict[str, Any]) -> None:
+    """``payload`` at ``path`` whole or not at all: a failed write (a full disk) removes its
+    temporary file and keeps the checkpoint that was there, in one line."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        # a file object, not a path: torch then raises the OSError (ENOSPC) itself, where with
+        # a path its zip writer reports an opaque "unexpected pos" RuntimeError
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())  # a full disk may only say so when the data reaches it
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        kept = f"the previous {path.name} is kept" if path.is_file() else "nothing was saved"
+        if exc.errno == errno.ENOSPC:
+            problem = f"no space left on device while saving; {kept}: free space, then re-run"
+            raise StoreError(
+                path, f"{problem} (training resumes from the last checkpoint)"
+            ) from exc
+        raise StoreError(path, f"not saved ({exc.strerror or exc}); {kept}") from exc
 
 
 def load_checkpoint(

@@ -25,6 +25,7 @@ from clad.config.dry_run import text_warnings
 from clad.data.batches import StepBatches
 from clad.data.meta import RunMeta
 from clad.data.splits import TrainSplits, data_dims, open_windows, select_splits
+from clad.data.windows import WindowStore
 from clad.evaluation.metrics import mean_accuracy, success_rate
 from clad.planners import planner_class
 from clad.planners.base import Planner, Stage, TrainWindows
@@ -38,6 +39,7 @@ from clad.training.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from clad.training.lock import DirectoryLock
 from clad.training.loggers import MetricsLog, check_available
 from clad.training.parts import EMA, autocast, lr_factor
 from clad.training.resume import check_resume, trim_metrics
@@ -87,6 +89,7 @@ class Run:
     log: MetricsLog
     state: RunState
     report: Callable[[str], None]
+    lock: DirectoryLock | None = None  # the run directory's writer lock (rank 0 holds it)
 
 
 @dataclass
@@ -107,17 +110,21 @@ def train(
     resume: bool = True,
     force_resume: bool = False,
     report: Callable[[str], None] = print,
+    wait: float = 0.0,
 ) -> TrainResult:
     """Train every stage of ``config``'s planner into ``config.out_dir`` (resuming ``last.pt``).
 
     ``force_resume`` resumes although training fields differ from the saved run's (recorded).
+    The run holds its directory's writer lock throughout (``clad.training.lock``): another
+    process writing there is waited for up to ``wait`` seconds, then refused.
     """
     check_available(config.train.loggers)  # a missing tracker before any work
     if config.train.threads:
         threads.configure(config.train.threads)
     ctx = ddp.setup(config.train.device)
+    run: Run | None = None
     try:
-        run = open_run(config, ctx, resume, report, force_resume)
+        run = open_run(config, ctx, resume, report, force_resume, wait)
         with run.log:  # every logger closed, marked failed when an exception leaves
             if probe.needs_guard(run):  # a full-size run on a CPU: say how long, and the way out
                 for line in probe.guard_lines(run):
@@ -129,6 +136,8 @@ def train(
                 run.batches.close()  # the streamed reader's thread, if one runs
             return finish(run)
     finally:
+        if run is not None and run.lock is not None:
+            run.lock.release()
         ddp.teardown(ctx)
 
 
@@ -138,17 +147,51 @@ def open_run(
     resume: bool,
     report: Callable[[str], None],
     force_resume: bool = False,
+    wait: float = 0.0,
 ) -> Run:
-    """Open the data, build or restore the planner, write ``config.json``, print the sizes."""
+    """Open the data, take the run directory's lock (rank 0, before anything of the directory
+    is read), then build or restore the planner, write ``config.json``, print the sizes."""
     torch.manual_seed(config.train.seed)
     ws = open_windows(config.data)
     splits = select_splits(ws, config.data, config.train)
     dims = planner_class(config.method).store_dims(config, data_dims(ws), ws)
-    meta = RunMeta.from_store(ws)
+    data = RunData(ws, splits, dims, RunMeta.from_store(ws))
     if not config.out_dir:
         raise ConfigError("out_dir: a run needs a directory")
     files = RunDir(Path(config.out_dir))
-    state = _initial_state(config, dims, meta, splits, files, ctx, resume, force_resume)
+    lock = None
+    if ctx.is_main:  # only rank 0 writes
+        lock = DirectoryLock(files.path, f"clad-train --method {config.method}").acquire(wait)
+    try:
+        state = _initial_state(config, data, files, ctx, resume, force_resume)
+        return _start_run(config, ctx, data, files, state, report, lock)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+
+
+@dataclass(frozen=True)
+class RunData:
+    """What a run reads from the store before it touches its directory."""
+
+    ws: WindowStore
+    splits: TrainSplits
+    dims: DataDims
+    meta: RunMeta
+
+
+def _start_run(
+    config: RunConfig,
+    ctx: ddp.DistContext,
+    data: RunData,
+    files: RunDir,
+    state: RunState,
+    report: Callable[[str], None],
+    lock: DirectoryLock | None,
+) -> Run:
+    """Seed, write ``config.json``, cut ``metrics.jsonl`` back to the checkpoint, print."""
+    ws, splits = data.ws, data.splits
     if not _restore_rng(state.resume, ctx):  # a fresh run, or another number of ranks
         ddp.seed_everything(config.train.seed + 7919 * ctx.rank + sum(state.progress.values()))
     if ctx.is_main:
@@ -175,7 +218,9 @@ def open_run(
     report_fn = report if ctx.is_main else (lambda _: None)
     batches = StepBatches(ws, splits.train, config, ctx)
     log = MetricsLog.open(config, files, enabled=ctx.is_main)
-    return Run(config, ctx, dims, meta, splits, batches, files, log, state, report_fn)
+    return Run(
+        config, ctx, data.dims, data.meta, splits, batches, files, log, state, report_fn, lock
+    )
 
 
 def _selection(run_splits: TrainSplits, select: str) -> str:
@@ -419,14 +464,13 @@ def _save(run: Run, path: Path, training: dict[str, Any] | None = None) -> None:
 
 def _initial_state(
     config: RunConfig,
-    dims: DataDims,
-    meta: RunMeta,
-    splits: TrainSplits,
+    data: RunData,
     files: RunDir,
     ctx: ddp.DistContext,
     resume: bool,
     force_resume: bool,
 ) -> RunState:
+    dims, meta, splits = data.dims, data.meta, data.splits
     if files.last.is_file() and not resume:
         raise StoreError(
             files.last, "the run directory already has a checkpoint (resume it or pick --out)"

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from pipeline.fetch.extract import UnsafeArchiveError
-from pipeline.lock import LockTimeout, WriterLock
 from schemas import CladDataError
+from schemas.lock import LockTimeout, WriterLock
 
 STATE_DIR = ".clad-fetch"
 RECORDS_VERSION = 1

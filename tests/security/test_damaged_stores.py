@@ -107,12 +107,16 @@ def chunk(store: Path, name: str) -> Path:
 
 # -- running the readers ------------------------------------------------------------------
 def train_refuses(case: Path, *fragments: str, method: str = "clad") -> None:
-    """clad-train refuses in one line, before writing anything anywhere."""
-    before = digest(case)
+    """clad-train refuses in one line, the copy unchanged; the run directory holds at most the
+    lock a refusal after the lock leaves (KEPP reads its transitions under it)."""
+    before, run = digest(case), case.parent / "run"
     args = ["--store", str(case / "store.zarr"), *TRAIN, "--method", method]
-    result = CliRunner().invoke(train_command, [*args, "--out", str(case.parent / "run")])
+    result = CliRunner().invoke(train_command, [*args, "--out", str(run)])
     assert_refused(result, *fragments)
-    assert digest(case) == before and not (case.parent / "run").exists()
+    assert digest(case) == before
+    assert not run.exists() or [p.name for p in run.iterdir()] == [".writer.lock"]
+    if method == "clad":  # every check of the windows comes before the run directory
+        assert not run.exists()
 
 
 def validate_reports(case: Path, *fragments: str) -> None:

@@ -4,7 +4,9 @@
 holding process exits, ``kill -9`` included, so a crash never leaves a store locked). Beside
 the lock file, the holder writes ``<lock>.json`` (pid, host, stage, since when) so a refused
 writer can say who is in the way; the note is only informative: the lock itself decides.
-The store decides where the lock lives (``pipeline.store``).
+Its users decide where the lock lives: a store's dataset (``pipeline.store``), a fetch's
+download directory (``pipeline.fetch.place``), a run directory (``clad.training.lock``); so it
+is part of the contract both sides share.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ class WriterLock:
             self.holder_file.unlink(missing_ok=True)
         self._lock.release()
 
-    def _write_holder(self, stage: str) -> None:
+    def _write_holder(self, stage: str) -> None:  # stage: what the holder does, for the note
         note = {
             "pid": os.getpid(),
             "host": socket.gethostname(),
