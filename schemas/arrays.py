@@ -1,12 +1,9 @@
 """Arrays checked before they are trusted: metadata first, then the chunks, then the values.
 
-A ``zarr.json`` can claim any shape, so its shape and dtype are compared with what the caller
-knows from the tables and the manifest before anything is read or allocated. Zarr reads a chunk
-that is not stored as the array's fill value (0 here), so a deleted chunk would read as zeros:
-the writers store every chunk (``write_empty_chunks``) and a reader refuses an array with a
-chunk missing or, for the store's uncompressed arrays, of the wrong size (a truncated file);
-listing the chunks opens none of them (``schemas.objects``). Ids are then checked against the
-vocabulary they index and float values for being finite, vectorised, once per read.
+The ``zarr.json`` shape and dtype against what the tables and the manifest give, before anything
+is read or allocated; every chunk stored (zarr would read a missing one as the fill value, 0)
+and, uncompressed, of its exact size, listed without opening any; ids against their vocabulary
+and floats finite, vectorised. Details: docs/reliability.md#a-store-from-someone-else-checked-before-it-is-trusted.
 """
 
 from __future__ import annotations

@@ -13,14 +13,18 @@ from __future__ import annotations
 import os
 import stat
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 from schemas.errors import StoreError
 
-if TYPE_CHECKING:
-    from schemas.reader import StoreReader
-
 METADATA = "zarr.json"  # a Zarr node's metadata document: not a chunk
+
+
+class StoreFiles(Protocol):
+    """What these functions need of a store (``schemas.reader.StoreReader`` has it)."""
+
+    fs: Any  # the store's fsspec filesystem
+    local: bool  # a local directory (the only kind that can hold a FIFO or a link)
 
 
 def kind_of(mode: int) -> str | None:
@@ -59,7 +63,7 @@ def special_entries(top: str) -> Iterator[tuple[str, str]]:
                 yield path, _describe(path, kind)
 
 
-def require_regular(reader: StoreReader, path: str, field: str | None = None) -> None:
+def require_regular(reader: StoreFiles, path: str, field: str | None = None) -> None:
     """``StoreError`` when the local ``path`` exists and is not a regular file (checked before
     it is opened: a FIFO there would block the reader)."""
     if not reader.local:
@@ -75,7 +79,7 @@ def require_regular(reader: StoreReader, path: str, field: str | None = None) ->
         raise StoreError(path, _describe(path, kind), field)
 
 
-def stored_objects(reader: StoreReader, path: str, field: str | None = None) -> dict[str, int]:
+def stored_objects(reader: StoreFiles, path: str, field: str | None = None) -> dict[str, int]:
     """Relative name -> size of every object stored under the folder ``path`` (``zarr.json``
     documents left out); ``StoreError`` naming the first entry that is not a regular file."""
     if not reader.fs.exists(path):

@@ -81,3 +81,9 @@ def check_transitions(table: pa.Table, n_actions: int, path: str) -> None:
                    pc.cast(table.column("to_action"), pa.int64()))  # fmt: skip
     if len(pc.unique(pairs)) != table.num_rows:
         raise SchemaError(path, "an action pair listed twice", "from_action")
+    if (
+        "first_seen" in table.column_names
+        and len(counts)
+        and pc.min(table["first_seen"]).as_py() < 0
+    ):
+        raise SchemaError(path, "a negative rank", "first_seen")

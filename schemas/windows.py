@@ -1,14 +1,10 @@
 """The materialised windows of one setting and horizon, checked before anyone trusts them.
 
-``open_windows`` is what ``clad.data.windows.WindowStore.open`` reads through and what ``clad-data
-validate`` checks with, so the two never disagree. In order, and nothing allocated before its
-size is known to be right: the group is there (a committed stage without its outputs is
-refused), its attributes are those of the committed stage and agree with the windows table's
-rows and the manifest's count; every array's shape and dtype in ``zarr.json`` are what those
-sizes give, and every chunk is stored whole (``schemas.arrays``); then the labels are loaded and
-checked (action ids against the actions table, task ids against the tasks table, split codes
-against ``SPLITS``) and the min-max must be finite. ``obs`` and ``text`` come back as checked
-handles: the caller decides whether they fit in memory and checks their values as it reads.
+``open_windows`` is what ``WindowStore.open`` reads through and ``clad-data validate`` checks
+with, so the two agree: the committed group present, its attributes against the windows table's
+rows and the manifest's count, every array's metadata and chunks (``schemas.arrays``), then the
+labels against the actions and tasks tables and ``SPLITS``. ``obs`` and ``text`` come back as
+checked handles: the caller decides whether they fit in memory and checks values as it reads.
 """
 
 from __future__ import annotations

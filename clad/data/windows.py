@@ -215,12 +215,7 @@ class WindowStore:
     def transitions(self) -> np.ndarray:
         """int64 [A, A]: how often action b directly follows a in the train videos (the
         ``transitions`` stage; refused when missing or built on an older ingest)."""
-        command = f"clad-data transitions --dataset {self.dataset}"
-        self.reader.require_fresh(self.dataset, stages.TRANSITIONS, command)
-        table = self.reader.read_table(self.dataset, "transitions")
-        path = self.reader.table_path(self.dataset, "transitions")
-        check_transitions(table, self.meta.n_actions, path)  # a negative id would wrap around
-        table = table.to_pydict()
+        table = self._transitions()
         counts = np.zeros((self.meta.n_actions, self.meta.n_actions), np.int64)
         np.add.at(counts, (table["from_action"], table["to_action"]), table["count"])
         return counts
@@ -228,11 +223,20 @@ class WindowStore:
     def transition_order(self) -> np.ndarray:
         """int64 [A, A]: each pair's rank in the order the train videos first show it (the
         table's ``first_seen``; never-seen pairs rank last), KEPP's tie order."""
-        self.reader.require_fresh(self.dataset, stages.TRANSITIONS, "clad-data transitions")
-        table = self.reader.read_table(self.dataset, "transitions").to_pydict()
+        table = self._transitions()
         order = np.full((self.meta.n_actions, self.meta.n_actions), np.iinfo(np.int64).max)
         order[table["from_action"], table["to_action"]] = table["first_seen"]
         return order
+
+    def _transitions(self) -> dict[str, list[int]]:
+        """The committed transitions table's columns, checked against the actions first (a
+        negative id would index from the matrix's end, a negative count subtract an edge)."""
+        command = f"clad-data transitions --dataset {self.dataset}"
+        self.reader.require_fresh(self.dataset, stages.TRANSITIONS, command)
+        table = self.reader.read_table(self.dataset, "transitions")
+        path = self.reader.table_path(self.dataset, "transitions")
+        check_transitions(table, self.meta.n_actions, path)
+        return table.to_pydict()
 
     def states(self, name: str) -> np.ndarray:
         """float32 [A, 6, Dd]: ``states/<name>``, each action's 3 "before" and 3 "after"

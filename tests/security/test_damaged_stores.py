@@ -232,6 +232,7 @@ TRANSITIONS = {
     "negative-from": ("from_action", -1, "[from_action]: index out of range [0, 5): min -1"),
     "too-big-to": ("to_action", 5, "[to_action]: index out of range [0, 5)"),
     "negative-count": ("count", -4, "[count]: 1 counts below 1, e.g. -4"),
+    "negative-rank": ("first_seen", -1, "[first_seen]: a negative rank"),  # KEPP's tie order
 }
 
 
