@@ -57,14 +57,13 @@ class Cell:
 
 
 def grid_size(spec: ExperimentSpec) -> int:
-    """How many cells ``expand`` gives, counted from the spec alone (nothing resolved or
-    opened: a huge grid is refused in an instant)."""
-    per_method = {
-        m.name: len(m.datasets or spec.datasets)
-        * (1 if m.is_baseline else len(spec.training_seeds))
-        for m in spec.methods
-    }
-    return len(spec.horizons) * sum(per_method.values())
+    """How many cells ``expand`` gives, counted from the spec and its protocols alone (nothing
+    resolved, no store opened: a huge grid is refused in an instant)."""
+    total = 0
+    for m in spec.methods:
+        datasets = [d for d in m.datasets or spec.datasets if _Where.of(spec, m, d) is not None]
+        total += len(datasets) * (1 if m.is_baseline else len(spec.training_seeds))
+    return len(spec.horizons) * total
 
 
 def expand(
