@@ -80,11 +80,13 @@ def run(
         render_plan(plan_experiment(spec_name, store_url, out_dir), click.echo)
         return
     from clad.experiments.report import cell_states, run_experiment
+    from clad.experiments.spec import load_spec
 
+    spec = load_spec(spec_name)  # the whole spec checked before anything is said or done
     plan = thread_policy.share(threads, jobs)
     click.echo(plan.describe())
     limit = None if yes else max_cells
-    out = run_experiment(spec_name, store_url, out_dir, jobs, scheduler, address, click.echo,
+    out = run_experiment(spec, store_url, out_dir, jobs, scheduler, address, click.echo,
                          plan.threads, max_cells=limit)  # fmt: skip
     click.echo((out / "tables.md").read_text())
     click.echo(f"report: {out}/tables.md, {out}/tables.json, {out}/plots/")

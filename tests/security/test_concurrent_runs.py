@@ -146,7 +146,7 @@ def test_a_failed_cell_makes_the_run_exit_1_listing_it(store, tmp_path):
     result = CliRunner().invoke(exp, ["run", str(spec), "--store", str(store), "--out", str(out)])
     assert result.exit_code == 1
     lines = result.output.strip().splitlines()
-    assert lines[0] == "grid: a grid of 2 cells"
+    assert lines[1] == "grid: a grid of 2 cells"  # the first of the run, after the threads line
     assert f"failed {DATASET}_kepp_T3_clad_s0: FloatingPointError: vae step" in result.output
     assert lines[-1] == f"Error: 1 of 2 cells not done: {DATASET}_kepp_T3_clad_s0 (failed)"
 

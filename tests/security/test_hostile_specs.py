@@ -90,7 +90,7 @@ def test_a_huge_grid_is_refused_at_once_with_its_size_first(store, tmp_path):
     started = time.monotonic()
     result = run(spec, store, tmp_path / "out")
     assert time.monotonic() - started < 30  # counted from the spec: nothing is resolved
-    lines = result.output.strip().splitlines()
+    lines = result.output.strip().splitlines()[1:]  # after the torch-threads line
     assert result.exit_code == 1 and len(lines) == 2, result.output
     assert lines[0] == "huge: a grid of 100000 cells"
     assert lines[1] == (
@@ -107,7 +107,7 @@ def test_over_the_limit_runs_with_yes_and_writes_only_under_out(store, tmp_path)
     before = (digest(store), digest(tmp_path.parent))
     result = run(spec, store, tmp_path / "out", "--max-cells", "1", "--yes")
     assert result.exit_code == 0, result.output
-    assert result.output.splitlines()[0] == "grid: a grid of 2 cells"
+    assert result.output.splitlines()[1] == "grid: a grid of 2 cells"  # after the threads line
     after = digest(tmp_path.parent)
     changed = {k for k in after if before[1].get(k) != after[k]}
     out = str((tmp_path / "out").relative_to(tmp_path.parent))
