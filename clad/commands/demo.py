@@ -49,6 +49,11 @@ def demo(out: Path, quick: bool, seeds: int | None) -> None:
     from clad.demo import DemoConfig, run_demo
 
     config = settings(DemoConfig, out=out, quick=quick, seeds=seeds)
+    from clad.experiments.report import unfinished_cells
+
     out = run_demo(config, say=click.echo)
     click.echo((out / "tables.md").read_text())
+    unfinished = unfinished_cells(out)
+    if unfinished:  # the tables hold the cells that finished; the exit says the rest failed
+        raise click.ClickException(f"{len(unfinished)} cells not done: {', '.join(unfinished)}")
     click.echo(f"demo done: {out}/tables.md, {out}/tables.json, {out}/plots/")

@@ -76,10 +76,14 @@ def run(
     thread_policy.quiet_waits()  # inherited by the job processes, before torch loads OpenMP
     if dry_run:
         from clad.experiments.plan import plan_experiment, render_plan
+        from clad.experiments.report import check_grid
+        from clad.experiments.spec import load_spec
 
-        render_plan(plan_experiment(spec_name, store_url, out_dir), click.echo)
+        spec = load_spec(spec_name)
+        check_grid(spec, None if yes else max_cells, lambda _: None)  # a huge grid: refused now
+        render_plan(plan_experiment(spec, store_url, out_dir), click.echo)
         return
-    from clad.experiments.report import cell_states, run_experiment
+    from clad.experiments.report import cell_states, run_experiment, unfinished_cells
     from clad.experiments.spec import load_spec
 
     spec = load_spec(spec_name)  # the whole spec checked before anything is said or done
@@ -90,11 +94,10 @@ def run(
                          plan.threads, max_cells=limit)  # fmt: skip
     click.echo((out / "tables.md").read_text())
     click.echo(f"report: {out}/tables.md, {out}/tables.json, {out}/plots/")
-    states = cell_states(out)
-    unfinished = [f"{key} ({state['state']})" for key, state in states if state["state"] != "done"]
+    unfinished, total = unfinished_cells(out), len(cell_states(out))
     if unfinished:
         listed = ", ".join(unfinished)
-        raise click.ClickException(f"{len(unfinished)} of {len(states)} cells not done: {listed}")
+        raise click.ClickException(f"{len(unfinished)} of {total} cells not done: {listed}")
 
 
 @exp.command(cls=GuardedCommand, context_settings=CONTEXT_SETTINGS)

@@ -48,6 +48,26 @@ def any_simulated(store: str, cells: list[Any]) -> bool:
     return any(reader.provenance(name).get("simulated", False) for name in names)
 
 
+def check_grid(spec: ExperimentSpec, max_cells: int | None, say: Callable[[str], None]) -> int:
+    """Say the grid's size (counted from the spec alone) and refuse one of more than
+    ``max_cells`` cells (None: no limit) before anything is resolved or written."""
+    size = grid_size(spec)
+    say(f"{spec.name}: a grid of {size} cells")
+    if max_cells is not None and size > max_cells:
+        raise ConfigError(
+            f"spec {spec.name}: {size} cells, more than --max-cells {max_cells}: "
+            "pass --yes to run them all"
+        )
+    return size
+
+
+def unfinished_cells(out: Path) -> list[str]:
+    """``key (state)`` of every cell of the experiment in ``out`` that is not done."""
+    return [
+        f"{key} ({state['state']})" for key, state in cell_states(out) if state["state"] != "done"
+    ]
+
+
 def run_experiment(
     spec: str | ExperimentSpec,
     store: str | None,
@@ -63,13 +83,7 @@ def run_experiment(
     write the report; the directory. The grid's size is said first, and a grid of more than
     ``max_cells`` (None: no limit) is refused before anything is resolved or written."""
     spec = spec if isinstance(spec, ExperimentSpec) else load_spec(spec)
-    size = grid_size(spec)
-    say(f"{spec.name}: a grid of {size} cells")
-    if max_cells is not None and size > max_cells:
-        raise ConfigError(
-            f"spec {spec.name}: {size} cells, more than --max-cells {max_cells}: "
-            "pass --yes to run them all"
-        )
+    check_grid(spec, max_cells, say)
     out = Path(out_dir or f"experiments/{spec.name}")
     out.mkdir(parents=True, exist_ok=True)
     url = prepare_store(spec, store, out, say)

@@ -97,6 +97,9 @@ def test_a_huge_grid_is_refused_at_once_with_its_size_first(store, tmp_path):
         "Error: spec huge: 100000 cells, more than --max-cells 500: pass --yes to run them all"
     )
     assert not (tmp_path / "out").exists()
+    dry = run(spec, store, tmp_path / "out", "--dry-run")  # refused as fast, nothing expanded
+    assert dry.exit_code == 1 and "100000 cells, more than --max-cells 500" in dry.output
+    assert not (tmp_path / "out").exists()
 
 
 def test_over_the_limit_runs_with_yes_and_writes_only_under_out(store, tmp_path):
