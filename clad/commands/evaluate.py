@@ -61,6 +61,12 @@ from schemas.layout import SETTINGS
     default=0,
     help="Torch threads [default: the cores this process may use: affinity and cgroup quota].",
 )
+@click.option(
+    "--peer-metrics",
+    is_flag=True,
+    help="Show the peers' mIoUs in report.md too: the PDPP family's batch IoU and SCHEMA's "
+    "bitwise one (report.json always holds them).",
+)
 def evaluate(
     runs: tuple[str, ...],
     store_url: str | None,
@@ -76,11 +82,12 @@ def evaluate(
     miou_batch_size: int,
     device: str,
     threads: int,
+    peer_metrics: bool,
 ) -> None:
     """Evaluate runs on the test split beside random and nearest-neighbour baselines.
 
-    Every metric (SR, mAcc, mSIoU, the peers' batch mIoU, first/last-step accuracy) is the mean
-    over sampling seeds with a 95 % t-interval. Baselines (PDPP, ActionDiffusion and KEPP runs,
+    Every metric (SR, mAcc, mSIoU, first/last-step accuracy; the peers' mIoUs with
+    --peer-metrics) is the mean over sampling seeds with a 95 % t-interval. Baselines (PDPP, ActionDiffusion and KEPP runs,
     random, nearest neighbour) get the ground-truth first and last actions unless --no-gt-ends,
     and their rows say so; CLAD never does. Writes OUT/report.md, OUT/report.json and
     OUT/plots/ (PNG, with PDF and SVG twins).
@@ -89,6 +96,7 @@ def evaluate(
     Example:
       clad-eval --run runs/crosstask_kepp_T3_small --run runs/crosstask_kepp_T3_small-pdpp --seeds 5
       clad-eval --run runs/crosstask_kepp_T3_small --sampler ddpm --out eval/ddpm
+      clad-eval --run runs/crosstask_kepp_T3_small --peer-metrics  # + the peers' mIoUs
       clad-eval --store features.zarr --dataset crosstask --setting kepp --T 3-4  # baselines only
     """
     from clad.training import threads as thread_policy
@@ -112,6 +120,7 @@ def evaluate(
         gt_ends=gt_ends,
         batch_size=batch_size,
         miou_batch_size=miou_batch_size,
+        peer_metrics=peer_metrics,
         device=device,
         threads=thread_policy.share(threads).threads,
         out_dir=out_dir,

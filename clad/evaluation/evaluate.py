@@ -59,6 +59,7 @@ class EvalConfig:
     # larger calls measured slower (cache), 16384 on a GPU (benchmarks/inference.py)
     call_rows: int = 0
     miou_batch_size: int = 256  # batch size of the peers' batch-level mIoU column
+    peer_metrics: bool = False  # report.md shows the peers' mIoUs too (report.json always has them)
     device: str = "auto"
     threads: int = 0  # torch threads; 0: as the process has them (clad-eval: the cores available)
     out_dir: str | None = "eval"  # where the report goes; None: do not write one

@@ -25,6 +25,11 @@ METRIC_NAMES = {
 }
 
 
+# the peers' own "mIoU"s: kept for comparison with published numbers, shown only on request
+# (a batch IoU is near 100 whenever a batch holds most actions; SCHEMA's compares bit patterns)
+PEER_METRICS = ("miou_batch", "miou_schema")
+
+
 def _check(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     pred, gt = np.asarray(pred), np.asarray(gt)
     if pred.ndim != 2 or pred.shape != gt.shape:

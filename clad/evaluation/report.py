@@ -22,7 +22,13 @@ from typing import Any
 import numpy as np
 
 from clad.evaluation.intervals import Interval, mean_interval
-from clad.evaluation.metrics import METRIC_NAMES, confusion, per_task_success_rate, plan_metrics
+from clad.evaluation.metrics import (
+    METRIC_NAMES,
+    PEER_METRICS,
+    confusion,
+    per_task_success_rate,
+    plan_metrics,
+)
 from clad.evaluation.render import (
     dataset_title,
     method_colour,
@@ -170,13 +176,14 @@ class ReportFiles:
     vectors: tuple[Path, ...] = ()  # their PDF and SVG twins, for papers
 
 
-def _table(report: EvalReport, horizon: int) -> list[str]:
-    headers = [METRIC_NAMES[m] for m in METRIC_NAMES]
-    headers[list(METRIC_NAMES).index("miou_batch")] = f"mIoU (batch {report.miou_batch_size})"
+def _table(report: EvalReport, horizon: int, peer: bool) -> list[str]:
+    shown = [m for m in METRIC_NAMES if peer or m not in PEER_METRICS]
+    names = {**METRIC_NAMES, "miou_batch": f"mIoU (batch {report.miou_batch_size})"}
+    headers = [names[m] for m in shown]
     digest = report.store_digests.get(horizon)
     rows = [
         [r.method, "yes" if r.gt_ends else "no", r.sampler,
-         *(r.metrics[m].format(2) for m in METRIC_NAMES), str(r.n_windows), str(len(r.seeds))]
+         *(r.metrics[m].format(2) for m in shown), str(r.n_windows), str(len(r.seeds))]
         for r in report.at(horizon)
     ]  # fmt: skip
     head = ["method", "GT a1/aT", "sampler", *headers, "windows", "seeds"]
@@ -190,21 +197,28 @@ def _table(report: EvalReport, horizon: int) -> list[str]:
     ]
 
 
-def render_markdown(report: EvalReport) -> str:
-    """The report as Markdown: what was evaluated, then one table per horizon."""
+def render_markdown(report: EvalReport, peer_metrics: bool | None = None) -> str:
+    """The report as Markdown: what was evaluated, then one table per horizon; the peers' mIoUs
+    only with ``peer_metrics`` (default: as the evaluation was asked, ``--peer-metrics``)."""
+    peer = bool(report.config.get("peer_metrics", False)) if peer_metrics is None else peer_metrics
+    about = (
+        f"mSIoU is per window; mIoU (batch {report.miou_batch_size}) is the PDPP family's "
+        "batch-level IoU, which depends on the batch size, and mIoU (SCHEMA) SCHEMA's bitwise "
+        "IoU of the action ids."
+        if peer
+        else "mSIoU is per window (report.json also holds the peers' mIoUs: --peer-metrics)."
+    )
     lines = [
         f"# clad-eval: {report.dataset} ({report.setting}), {report.split} split",
         "",
         f"Store `{report.store}`.",
         "Values are percentages: the mean over sampling seeds ± the half-width of a 95 % "
         "t-interval. *GT a1/aT*: the first and last predicted actions were replaced by the "
-        "ground truth (the paper's protocol for baselines). mSIoU is per window; "
-        f"mIoU (batch {report.miou_batch_size}) is the peers' batch-level IoU, "
-        "which depends on the batch size.",
+        f"ground truth (the paper's protocol for baselines). {about}",
         "",
     ]
     for horizon in report.horizons:
-        lines += _table(report, horizon)
+        lines += _table(report, horizon, peer)
     lines += [f"Note: {note}" for note in report.notes] + ([""] if report.notes else [])
     versions = ", ".join(f"{k} {v}" for k, v in sorted(report.versions.items()))
     if versions:

@@ -66,7 +66,11 @@ def test_summary_of_exact_and_random_plans():
 def test_markdown_has_one_table_per_horizon():
     text = render_markdown(_report())
     assert "## T = 3" in text and "## T = 4" in text
-    assert "mIoU (batch 8)" in text and "abcdef012345" in text and "Note: a note" in text
+    assert "abcdef012345" in text and "Note: a note" in text
+    # the peers' mIoUs (a batch IoU near 100 on most batches) only on request
+    assert "mIoU (batch 8)" not in text and "--peer-metrics" in text
+    peer = render_markdown(_report(), peer_metrics=True)
+    assert "| mIoU (batch 8) | mIoU (SCHEMA) |" in peer
     rows = [line for line in text.splitlines() if line.startswith("| random")]
     assert len(rows) == 2 and all("| yes |" in row and "±" in row for row in rows)
     oracle = next(line for line in text.splitlines() if line.startswith("| oracle"))
