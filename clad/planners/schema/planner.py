@@ -11,7 +11,6 @@ docs/planners/schema.md.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import replace
 from functools import partial
@@ -36,6 +35,7 @@ from clad.planners.schema.loss import schema_losses
 from clad.planners.schema.net import SchemaNet
 from clad.planners.schema.options import Train as TrainConfig
 from clad.planners.schema.viterbi import row_normalise, viterbi
+from clad.protocols import epoch_steps
 
 if TYPE_CHECKING:
     from clad.data.splits import TrainSplits
@@ -87,7 +87,7 @@ class SchemaPlanner(Planner):
         self.train_windows.fill_(len(splits.train))
 
     def stages(self, train: TrainConfig) -> list[Stage]:
-        per_epoch = max(1, math.ceil(int(self.train_windows) / train.batch_size))
+        per_epoch = epoch_steps(int(self.train_windows), train.batch_size)
         loss = partial(schema_loss, decode_weight=self.config.model.schema.state_decode_weight)
         return [Stage("schema", "net", loss, train.schema.stage(per_epoch), validates=True)]
 
