@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import tokenize
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -26,9 +27,12 @@ __all__ = [
     "FeatureFile",
     "FileSteps",
     "RestrictedUnpickler",
+    "check_finite",
     "check_frames",
     "load_feature_file",
     "load_object",
+    "read_npy_header",
+    "split_record",
 ]
 
 FRAMES_KEY = "frames_features"
@@ -72,7 +76,7 @@ def load_feature_file(path: str | Path, data: bytes | None = None) -> FeatureFil
     """Load and check a feature file (``data``: its bytes, when the caller already read them)."""
     path = str(path)
     obj = _parse_file(path, True) if data is None else _parse(path, data, unpickle_ok=True)
-    frames, steps = _split(path, obj)
+    frames, steps = split_record(path, obj)
     return FeatureFile(frames=check_frames(path, frames), steps=steps)
 
 
@@ -149,13 +153,7 @@ def _read_npy(path: str, f: Any, size: int, member: str | None, unpickle_ok: boo
     allocated; an object array is a pickle after the header (refused unless ``unpickle_ok``).
     """
     field = member or "header"
-    try:
-        version = np.lib.format.read_magic(f)
-        if version not in _HEADER_READERS:
-            raise InputError(path, f".npy format version {version} is not supported", field)
-        shape, fortran, dtype = _HEADER_READERS[version](f)
-    except (ValueError, TypeError, SyntaxError, EOFError) as exc:
-        raise InputError(path, f"unreadable .npy header ({_one_line(exc)})", field) from exc
+    shape, fortran, dtype = read_npy_header(path, f, field)
     if dtype.hasobject:
         if not unpickle_ok:
             where = "inside an .npz" if member else "here"
@@ -184,6 +182,18 @@ def _read_npy(path: str, f: Any, size: int, member: str | None, unpickle_ok: boo
         raise InputError(path, f"unreadable array ({_one_line(exc)})", field) from exc
 
 
+def read_npy_header(path: str, f: Any, field: str = "header") -> tuple[tuple, bool, np.dtype]:
+    """The shape, Fortran order and dtype of the ``.npy`` stream ``f`` (read past its header)."""
+    try:
+        version = np.lib.format.read_magic(f)
+        if version not in _HEADER_READERS:
+            raise InputError(path, f".npy format version {version} is not supported", field)
+        return _HEADER_READERS[version](f)
+    # numpy tokenizes a header it cannot parse at once: a TokenError, e.g. for an unclosed bracket
+    except (ValueError, TypeError, SyntaxError, EOFError, tokenize.TokenError) as exc:
+        raise InputError(path, f"unreadable .npy header ({_one_line(exc)})", field) from exc
+
+
 def _read_npz(path: str, data: bytes) -> dict[str, np.ndarray]:
     """The ``.npy`` members of an ``.npz``, by name without ``.npy``; plain arrays only."""
     arrays, member = {}, "zip"
@@ -209,7 +219,7 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
 
 
-def _split(path: str, obj: Any) -> tuple[np.ndarray, FileSteps | None]:
+def split_record(path: str, obj: Any) -> tuple[np.ndarray, FileSteps | None]:
     """The frames array and the optional steps of a parsed file."""
     if isinstance(obj, np.ndarray):
         return obj, None
@@ -277,9 +287,17 @@ def check_frames(path: str, frames: Any) -> np.ndarray:
     if frames.shape[0] == 0:
         raise InputError(path, "no frames", FRAMES_KEY)
     frames = np.ascontiguousarray(frames, dtype=np.float32)
-    finite = np.isfinite(frames)
-    if not finite.all():
-        frame, dim = np.argwhere(~finite)[0]
-        value = frames[frame, dim]
-        raise InputError(path, f"non-finite value {value} at frame {frame} (dim {dim})", FRAMES_KEY)
+    check_finite(path, frames)
     return frames
+
+
+def check_finite(path: str, frames: np.ndarray, first_frame: int = 0) -> None:
+    """An ``InputError`` naming the first non-finite value of ``frames`` [n, D], which are the
+    file's frames from ``first_frame`` on (the import checks each shard's slice of a file)."""
+    if np.isfinite(frames).all():
+        return
+    frame, dim = np.argwhere(~np.isfinite(frames))[0]
+    value = frames[frame, dim]
+    raise InputError(
+        path, f"non-finite value {value} at frame {first_frame + frame} (dim {dim})", FRAMES_KEY
+    )

@@ -71,6 +71,43 @@ def _encode(text: Any, encoding: Any = "utf-8") -> bytes:
     return text.encode("latin1")
 
 
+def _check_dtype_state(inst: np.dtype, state: Any) -> None:
+    """A dtype's state may only be one numpy itself gives the dtype it describes (in either byte
+    order): numpy trusts a state's flags and sizes, and flags that hide an object dtype's
+    references make it read pointers as plain bytes (a crash, or worse)."""
+    if not isinstance(state, tuple) or len(state) not in (8, 9):
+        raise Refused("dtype state is not numpy's (version, byteorder, ..., flags[, unit])")
+    try:
+        own = _described(inst, state).__reduce__()[2]
+        swapped = (own[0], {"<": ">", ">": "<"}.get(own[1], own[1]), *own[2:])
+        consistent = state in (own, swapped)
+    except Exception:  # noqa: BLE001  # a description numpy cannot build
+        consistent = False
+    if not consistent:
+        raise Refused(f"dtype state {str(state)[:80]} is not one numpy gives {inst}")
+
+
+def _described(inst: np.dtype, state: tuple) -> np.dtype:
+    """The dtype numpy builds from what ``state`` describes: ``inst`` itself, a datetime unit,
+    its sub-array, or its fields (aligned or packed, as its flags say)."""
+    _version, _order, subdescr, names, fields, elsize, _alignment, flags = state[:8]
+    if len(state) == 9:  # version 4: a datetime's (metadata, (unit, count, 1, 1))
+        unit, count = state[8][1][:2]
+        return np.dtype(f"{inst.char}8[{int(count)}{unit.decode('ascii')}]")
+    if subdescr is not None:
+        return np.dtype((subdescr[0], subdescr[1]))
+    if names is None:
+        return inst
+    spec: Any = {  # numpy's stubs type a dict spec loosely
+        "names": list(names),
+        "formats": [fields[name][0] for name in names],
+        "offsets": [fields[name][1] for name in names],
+        "titles": [fields[name][2] if len(fields[name]) > 2 else None for name in names],
+        "itemsize": elsize,
+    }
+    return np.dtype(spec, align=bool(flags & 0x80))  # NPY_ALIGNED_STRUCT
+
+
 def _bytearray(*args: Any) -> bytearray:
     """``bytearray(bytes)`` or ``bytearray(str, encoding)``; never ``bytearray(size)``."""
     if not args or not isinstance(args[0], (bytes, str)):
@@ -172,7 +209,9 @@ class RestrictedUnpickler(pickle._Unpickler):
         state, inst = self.stack[-1], self.stack[-2]
         if isinstance(inst, np.ndarray) and type(inst) is np.ndarray:
             _check_array_state(state)
-        elif not isinstance(inst, (np.dtype, np.generic)):
+        elif isinstance(inst, np.dtype):
+            _check_dtype_state(inst, state)
+        elif not isinstance(inst, np.generic):
             raise self._refuse(f"refused BUILD (setting state) on a {type(inst).__name__}")
         super().load_build()  # type: ignore[misc]  # typeshed omits _Unpickler's load_* opcodes
 
@@ -187,9 +226,11 @@ class RestrictedUnpickler(pickle._Unpickler):
         raise self._refuse(f"refused pickle opcode {name}: no array file needs it")
 
 
-def check_plain(path: str, obj: Any, budget: int) -> None:
-    """Every node of ``obj`` is a plain value, container or numpy array; at most ``budget``
-    nodes are visited (a pickle of ``budget`` bytes cannot hold more distinct objects)."""
+def check_plain(path: str, obj: Any, budget: int, leaves: tuple[type, ...] = ()) -> None:
+    """Every node of ``obj`` is a plain value, container or numpy array (or one of ``leaves``:
+    what ``feature_skim`` left unread); at most ``budget`` nodes are visited (a pickle of
+    ``budget`` bytes cannot hold more distinct objects)."""
+    allowed = _LEAVES + leaves
     stack, visited = [obj], 0
     while stack:
         node = stack.pop()
@@ -204,7 +245,7 @@ def check_plain(path: str, obj: Any, budget: int) -> None:
             stack.extend(node.values())
         elif isinstance(node, _CONTAINERS):
             stack.extend(node)
-        elif isinstance(node, type) or not isinstance(node, _LEAVES):
+        elif isinstance(node, type) or not isinstance(node, allowed):
             what = f"the class {node.__name__}" if isinstance(node, type) else type(node).__name__
             raise InputError(path, f"refused {what} as a value", FIELD)
 

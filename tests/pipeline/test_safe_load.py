@@ -170,11 +170,24 @@ def _npy(header: dict, body: bytes) -> bytes:
         ),
         (np.lib.format.magic(1, 0) + b"\x10\x00{'descr': '<f4'", r"\[header\]: unreadable"),
         (np.lib.format.magic(9, 0) + b"\x00" * 16, r"\[header\]: .npy format version"),
+        (  # numpy's header filter tokenizes it: an unclosed bracket is a TokenError
+            _npy({"descr": "|O", "fortran_order": False, "shape": ()}, b"").replace(b"F", b")"),
+            r"\[header\]: unreadable .npy header \(TokenError",
+        ),
         (b"\x93NUMPY", r"\[header\]: unreadable .npy header"),
         (b"\x00garbage bytes\xff" * 8, r"x\.npy: not a readable pickle"),
         (b"", r"x\.npy: not a readable pickle"),
     ],
-    ids=["absurd-shape", "truncated", "bad-header", "version", "magic-only", "garbage", "empty"],
+    ids=[
+        "absurd-shape",
+        "truncated",
+        "bad-header",
+        "version",
+        "unclosed",
+        "magic-only",
+        "garbage",
+        "empty",
+    ],  # fmt: skip
 )
 def test_bad_npy_is_one_input_error_before_allocating(data, message):
     with pytest.raises(InputError, match=message) as raised:

@@ -138,6 +138,29 @@ def object_array_huge_state(_marker: Path) -> bytes:
     return b"\x80\x03" + _reconstruct(0) + state + pickle.BUILD + pickle.STOP
 
 
+def _dtype_with_state(name: str, state: bytes) -> bytes:
+    dtype = (
+        _global("numpy", "dtype") + _str(name) + pickle.NEWFALSE + pickle.NEWTRUE + pickle.TUPLE3
+    )
+    return dtype + pickle.REDUCE + pickle.MARK + state + pickle.TUPLE + pickle.BUILD
+
+
+def _dtype_state(byteorder: str, flags: int) -> bytes:
+    """numpy's dtype state (3, byteorder, None, None, None, -1, -1, flags)."""
+    head = pickle.BININT1 + b"\x03" + _str(byteorder) + pickle.NONE * 3
+    return head + _long(-1) * 2 + _long(flags)
+
+
+def dtype_flags_hide_references(_marker: Path) -> bytes:
+    """An object array whose dtype's state drops the flags that say it holds references: numpy
+    trusts them and reads the pointers as plain bytes (a crash once the array is used)."""
+    dtype = _dtype_with_state("O8", _dtype_state("|", 39))
+    items = pickle.EMPTY_LIST + _str("x") + pickle.APPEND
+    state = pickle.MARK + _long(1) + _long(1) + pickle.TUPLE1 + dtype + pickle.NEWFALSE
+    state += items + pickle.TUPLE
+    return b"\x80\x03" + _reconstruct(0) + state + pickle.BUILD + pickle.STOP
+
+
 def bytearray_of_size(_marker: Path) -> bytes:
     call = _global("builtins", "bytearray") + _long(10**12) + pickle.TUPLE1 + pickle.REDUCE
     return b"\x80\x03" + call + pickle.STOP
@@ -215,6 +238,7 @@ PAYLOADS = (
     Payload("newobj-huge-ndarray", newobj_huge_array, False),
     Payload("reconstruct-huge-shape", reconstruct_huge, False),
     Payload("object-array-huge-state", object_array_huge_state, False),
+    Payload("dtype-flags-hide-references", dtype_flags_hide_references, False),
     Payload("bytearray-of-size", bytearray_of_size, False),
     Payload("class-as-value", class_as_value, False),
     Payload("reference-bomb", reference_bomb, False),
