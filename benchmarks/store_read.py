@@ -6,11 +6,12 @@ Simulated S3D-format files (pickled dicts with ``frames_features`` [n, 512] floa
 ``--seconds``; 2750 x 300 s is about 1.7 GB) and CrossTask-like tables (18 tasks, 105 actions,
 4-12 steps per video). One run measures:
 
-- ``features import`` (hash, check, write) with ``--workers`` processes against a raw copy of
-  the same files (each file's bytes read and appended to one file, one process): the floor no
-  import can beat, since every byte must be read and written once, here with no parsing, no
-  checks, no hashing and no shard layout. ``--repeat`` rounds alternate the two (median each;
-  the ratio is of the medians), then the windows and materialise stages (pdpp, T=3);
+- ``features import`` (skim, then read, hash, check and write each file once) with ``--workers``
+  threads (the CLI's default) and processes against a raw copy of the same files (each file's
+  bytes read and appended to one file, one process): the floor no import can beat, since every
+  byte must be read and written once, here with no parsing, no checks, no hashing and no shard
+  layout. ``--repeat`` rounds alternate the three (median each; the ratio is of the medians),
+  then the windows and materialise stages (pdpp, T=3);
 - random batches of 256 windows (o_s, o_g: 2 x 3 x 512 floats each) from
   the PDPP-style loader (``np.load`` of one pickled per-video file per window, then slice),
   the raw concatenated ``features`` array in the store (one ``oindex`` read per batch),
@@ -239,15 +240,19 @@ def _cpu() -> float:
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
+SCHEDULERS = ("threads", "processes")  # the CLI's default, and spawned worker processes
+
+
 @dataclass(frozen=True)
 class ImportTimes:
     raw: list[tuple[float, float]]  # (seconds, CPU seconds) per raw copy
-    imports: list[tuple[float, float]]  # the same per ``features import`` into a fresh store
+    imports: dict[str, list[tuple[float, float]]]  # the same per ``features import``, by scheduler
     frames: int
 
 
 def time_imports(config: BenchConfig, work: Path, base: Store, paths: list[Path]):
-    """Alternate raw copies and imports (each into a copy of ``base``); the last store stays.
+    """Alternate a raw copy and an import per scheduler (each into a copy of ``base``); the last
+    store stays.
 
     Each timed path starts right after the previous one's 1.7 GB was deleted, and an untimed raw
     copy goes first: on this project's VMs, writing 1.7 GB took 0.4 s of kernel time right
@@ -256,21 +261,26 @@ def time_imports(config: BenchConfig, work: Path, base: Store, paths: list[Path]
     process and its workers) are printed beside the wall time: on 2 cores shared with other
     jobs they vary less.
     """
-    sched = SchedulerConfig("processes", workers=config.workers)
     source = work / "processed_data"
     raw_copy(paths, work / "raw.bin")
-    raw, imports, store = [], [], None
+    raw: list[tuple[float, float]] = []
+    imports: dict[str, list[tuple[float, float]]] = {kind: [] for kind in SCHEDULERS}
+    store = None
     for round_ in range(config.repeat):
-        if store is not None:
-            shutil.rmtree(store.root)
-        store = Store(work / f"store_{round_}.zarr")
-        shutil.copytree(base.root, store.root)
         raw.append(raw_copy(paths, work / "raw.bin"))
-        t0, cpu = time.perf_counter(), _cpu()
-        imported = import_features(
-            store, ImportConfig(DATASET, source, chunk_frames=config.chunk_frames, scheduler=sched)
-        )
-        imports.append((time.perf_counter() - t0, _cpu() - cpu))
+        for kind in SCHEDULERS:
+            if store is not None:
+                shutil.rmtree(store.root)
+            store = Store(work / f"store_{round_}_{kind}.zarr")
+            shutil.copytree(base.root, store.root)
+            sched = SchedulerConfig(kind, workers=config.workers)
+            t0, cpu = time.perf_counter(), _cpu()
+            imported = import_features(
+                store,
+                ImportConfig(DATASET, source, chunk_frames=config.chunk_frames, scheduler=sched),
+            )
+            imports[kind].append((time.perf_counter() - t0, _cpu() - cpu))
+    assert store is not None  # repeat >= 1
     return store, ImportTimes(raw, imports, imported.total_frames)
 
 
@@ -278,24 +288,27 @@ def _print_imports(config: BenchConfig, times: ImportTimes, size_gb: float) -> N
     raw = statistics.median(t for t, _ in times.raw)
     raw_cpu = statistics.median(c for _, c in times.raw)
     print(
-        f"\n{times.frames} frames, {size_gb:.2f} GB; medians of {config.repeat}; "
+        f"\n{times.frames} frames, {size_gb:.2f} GB; medians of {config.repeat}, alternated; "
         f"load {os.getloadavg()[0]:.1f}"
     )
     head = f"{'s':>6s} {'GB/s':>5s} {'x raw':>5s} {'CPU s':>6s} {'x raw':>5s}"
     print(f"{'import path':40s} {head}  runs (s)")
-    for name, runs in (
-        ("raw copy: read files, write one file", times.raw),
-        (f"features import, {config.workers} processes", times.imports),
-    ):
+    rows = [("raw copy: read files, write one file", times.raw)]
+    rows += [(f"features import, {config.workers} {k}", times.imports[k]) for k in SCHEDULERS]
+    for name, runs in rows:
         value, cpu = statistics.median(t for t, _ in runs), statistics.median(c for _, c in runs)
         every = " ".join(f"{t:.2f}" for t, _ in runs)
         print(
             f"{name:40s} {value:6.2f} {size_gb / value:5.2f} {value / raw:5.2f} {cpu:6.2f} "
             f"{cpu / raw_cpu:5.2f}  {every}"
         )
-    imported = statistics.median(t for t, _ in times.imports)
-    ok = imported <= 3 * raw
-    print(f"{'PASS' if ok else 'FAIL'}  import within 3x of the raw copy: {imported / raw:.2f}x")
+    for kind in SCHEDULERS:
+        imported = statistics.median(t for t, _ in times.imports[kind])
+        ok = imported <= 3 * raw
+        print(
+            f"{'PASS' if ok else 'FAIL'}  import ({kind}) within 3x of the raw copy: "
+            f"{imported / raw:.2f}x"
+        )
 
 
 # -- the run -------------------------------------------------------------------------------
@@ -317,7 +330,7 @@ def run(config: BenchConfig, work: Path) -> None:
     _print_imports(config, imports, size_gb)
     if not config.reads:
         return
-    import_s = statistics.median(t for t, _ in imports.imports)
+    import_s = statistics.median(t for t, _ in imports.imports["threads"])
     t0 = time.perf_counter()
     build_windows(store, WindowsConfig(DATASET, "pdpp", 3))
     materialise_windows(store, DATASET, "pdpp", 3)

@@ -50,6 +50,26 @@ def hash_files(paths: Iterable[str | Path], root: str | Path | None = None) -> d
     return digests
 
 
+def checksum_kind(value: str | None) -> str:
+    """The kind of a checksum the manifest records: "crc32c" or "sha256" (older stores: all)."""
+    return "crc32c" if value is not None and value.startswith(layout.CRC32C) else "sha256"
+
+
+class _Crc32c:
+    """crc32c with hashlib's ``update``/``hexdigest`` (8 hex digits)."""
+
+    def __init__(self) -> None:
+        self._value = 0
+
+    def update(self, data: bytes) -> None:
+        import google_crc32c
+
+        self._value = google_crc32c.extend(self._value, data)
+
+    def hexdigest(self) -> str:
+        return f"{self._value:08x}"
+
+
 def digest_of(obj: Any) -> str:
     """A stable sha256 of a JSON-able object."""
     text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
@@ -68,7 +88,7 @@ class StageRecord:
     outputs: tuple[str, ...] = ()  # tables and arrays written
     # what the run found (counts, skipped items); recorded, but not part of the digest
     report: Mapping[str, Any] = field(default_factory=dict)
-    # sha256 of each stored output object (``Store.checksum``), checked by ``validate``
+    # checksum of each stored output object (``Store.checksum``), checked by ``validate``
     checksums: Mapping[str, str | None] = field(default_factory=dict)
 
     @property
@@ -273,10 +293,12 @@ class Store(StoreReader):
         return zarr.open_group(self.zarr_store(), mode="a").require_group(dataset)
 
     # -- integrity -----------------------------------------------------------------------
-    def checksum(self, dataset: str, path: str) -> str | None:
-        """sha256 of the stored objects at ``path`` in the dataset (one object, or every object
-        under a folder, names and bytes, metadata ``zarr.json`` and temporaries left out);
-        None when nothing is stored there (zarr omits chunks that are all fill value)."""
+    def checksum(self, dataset: str, path: str, kind: str = "sha256") -> str | None:
+        """The checksum of the stored objects at ``path`` in the dataset (one object, or every
+        object under a folder, names and bytes, metadata ``zarr.json`` and temporaries left out),
+        spelled as the manifest records it: ``kind`` "sha256" (hex) or "crc32c" (``CRC32C`` and
+        8 hex digits; ``checksum_kind`` tells which a recorded value is). None when nothing is
+        stored there (zarr omits chunks that are all fill value)."""
         base = self.path(dataset, path)
         if self.fs.isfile(base):
             files = [base]
@@ -290,10 +312,10 @@ class Store(StoreReader):
             return None
         if not files:
             return None
-        h = hashlib.sha256()
+        h = _Crc32c() if kind == "crc32c" else hashlib.sha256()
         for file in files:
             h.update(file[len(base) :].encode())
             with self.fs.open(file, "rb") as f:
                 for block in iter(lambda: f.read(1 << 20), b""):
                     h.update(block)
-        return h.hexdigest()
+        return f"{layout.CRC32C}{h.hexdigest()}" if kind == "crc32c" else h.hexdigest()

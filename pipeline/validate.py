@@ -18,7 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from pipeline.store import Store
+from pipeline.store import Store, checksum_kind
 from schemas import CladDataError, layout
 from schemas.objects import special_entries
 from schemas.stages import (
@@ -390,7 +390,7 @@ def _check_checksums(store: Store, dataset: str, stages: Manifest) -> Iterator[P
     for stage, record in sorted(stages.items()):
         for path, expected in sorted(record.get("checksums", {}).items()):
             try:
-                found = store.checksum(dataset, path)
+                found = store.checksum(dataset, path, checksum_kind(expected))
             except OSError as exc:
                 yield Problem(store.path(dataset, path), f"unreadable ({exc})")
                 continue

@@ -12,6 +12,9 @@ DEFAULT_STORE = "features.zarr"
 MANIFEST = "manifest.json"
 WRITER_LOCK = ".writer.lock"  # in the dataset directory: writers hold it (pipeline.store)
 TABLES_DIR = "tables"
+# a manifest checksum is a sha256 in bare hex, or this prefix and a crc32c in 8 hex digits (the
+# features shards since the one-pass import: taken in memory as they are written)
+CRC32C = "crc32c:"
 
 FEATURES = "features"
 OFFSETS = "offsets"

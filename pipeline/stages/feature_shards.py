@@ -1,21 +1,24 @@
 """One shard of the ``features`` array, encoded here: the bytes zarr-python writes, faster.
 
 An uncompressed shard is its rows' bytes followed by an index, so the import fills one buffer per
-shard, hashes it in memory and writes it whole, without zarr-python's per-chunk copies.
+shard, takes its crc32c in memory and writes it whole, without zarr-python's per-chunk copies.
 ``ShardFormat.of`` refuses an array whose metadata says anything else.
 Details: docs/data.md#features, docs/benchmarks.md#import-speed.
 """
 
 from __future__ import annotations
 
-import hashlib
+import contextlib
 import json
+import os
+import uuid
 from dataclasses import dataclass
 
 import google_crc32c
 import numpy as np
 
 from schemas import StoreError
+from schemas.layout import CRC32C
 
 NO_CHUNK = np.iinfo(np.uint64).max
 _LITTLE = {"name": "bytes", "configuration": {"endian": "little"}}
@@ -106,9 +109,29 @@ class ShardFormat:
         return 16 * (self.shard_rows // self.chunk_rows) + 4
 
 
+def write_file(path: str, shard: bytes | np.ndarray | None) -> None:
+    """Store ``shard`` at the local ``path`` as zarr's ``LocalStore`` does (a ``.partial``, then a
+    rename: atomic), without importing zarr; None deletes any stored shard, as zarr-python does
+    for an all-fill shard."""
+    if shard is None:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+        return
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    partial = f"{path}.{uuid.uuid4().hex}.partial"  # what Store._clean_temporaries removes
+    try:
+        with open(partial, "wb") as f:
+            f.write(shard)  # type: ignore[arg-type]  # an ndarray is a buffer (stubs: 3.12+)
+        os.replace(partial, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(partial)
+        raise
+
+
 def write(zarr_store, key: str, shard: bytes | np.ndarray | None) -> None:
-    """Store ``shard`` at ``key`` through zarr's store (atomic on disk: a ``.partial``, then a
-    rename); None deletes any stored shard, as zarr-python does for an all-fill shard."""
+    """Store ``shard`` at ``key`` through zarr's store (an object store); None deletes any
+    stored shard, as zarr-python does for an all-fill shard."""
     from zarr.core.buffer import default_buffer_prototype
     from zarr.core.sync import sync
 
@@ -120,6 +143,6 @@ def write(zarr_store, key: str, shard: bytes | np.ndarray | None) -> None:
 
 
 def checksum(shard: bytes | np.ndarray) -> str:
-    """``Store.checksum`` of a one-object path holding ``shard``: the sha256 of its bytes."""
-    # numpy's stubs declare ndarray's buffer protocol (__buffer__) for Python 3.12+ only
-    return hashlib.sha256(shard).hexdigest()  # type: ignore[arg-type]
+    """``Store.checksum(..., "crc32c")`` of a one-object path holding ``shard``: its crc32c,
+    computed from the bytes about to be written (hardware crc32c: ~14 GB/s, sha256 ~2 GB/s)."""
+    return f"{CRC32C}{google_crc32c.value(shard):08x}"

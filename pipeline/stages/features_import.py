@@ -1,14 +1,17 @@
 """``features import``: released per-video feature files -> one concatenated Zarr array.
 
-The run: match, scan (hash, and check every file before anything is written), plan (one unit per
-shard, so no two writers share one), write (each unit recorded in the array's ``clad.import``
-attribute, so a re-run after ``kill -9`` writes only what is missing), commit (the manifest entry
-last), all under the dataset's writer lock. Details: docs/data.md#features.
+The run: match, scan, plan (one unit per shard, so no two writers share one), write (each unit
+recorded in the array's ``clad.import`` attribute, so a re-run after ``kill -9`` writes only what
+is missing), commit (the manifest entry last), all under the dataset's writer lock. Each file is
+read once: the scan only skims it (``feature_skim``: its layout, dim and steps) and the write
+reads it into its shard, hashing it from the same bytes (``feature_copy``). When an import is
+committed, the scan reads and checks every file whole first instead, so an up-to-date import is a
+no-op and a bad file leaves the committed one intact; a bad file found while writing a first
+import removes what it wrote. Details: docs/data.md#features, docs/benchmarks.md#import-speed.
 """
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -20,8 +23,14 @@ from tqdm import tqdm
 
 from pipeline.distributed import Runner, SchedulerConfig, runner
 from pipeline.files.feature_steps import StepsReport, merge_file_steps
-from pipeline.files.safe_load import FileSteps, load_feature_file
-from pipeline.stages import feature_shards
+from pipeline.stages.feature_copy import (
+    FileScan,
+    Segment,
+    ShardTarget,
+    Unit,
+    scan_batch,
+    write_unit,
+)
 from pipeline.stages.feature_shards import ShardFormat
 from pipeline.store import StageRecord, Store, digest_of
 from schemas import InputError, StoreError, layout, stages
@@ -79,65 +88,48 @@ class ImportResult:
     written_units: int = 0
 
 
-@dataclass(frozen=True)
-class Segment:
-    """Rows ``[src_lo, src_hi)`` of file ``path`` go to unit rows starting at ``dst_lo``."""
-
-    path: str
-    src_lo: int
-    src_hi: int
-    dst_lo: int
-    n_frames: int  # the file's length at scan time (a changed file is an error)
-
-
-@dataclass(frozen=True)
-class Unit:
-    """One shard of ``features``: rows ``[start, stop)``, written whole by one task."""
-
-    index: int
-    start: int
-    stop: int
-    segments: tuple[Segment, ...]
-
-
 def import_features(store: Store, config: ImportConfig) -> ImportResult:
     """Import the feature files of ``config.source`` into ``store`` (see the module docstring)."""
     if not config.scheduler.shares_memory and store.fs.protocol in ("memory", ("memory",)):
         raise StoreError(store.url, "an in-memory store needs --scheduler threads", "scheduler")
-    with store.writing(config.dataset, STAGE):
-        store.require_dataset(config.dataset)
-        videos = store.read_table(config.dataset, "videos")
+    dataset = config.dataset
+    with store.writing(dataset, STAGE):
+        store.require_dataset(dataset)
+        videos = store.read_table(dataset, "videos")
         stems = videos.column("feature_stem").to_pylist()
         files = _match_files(Path(config.source), stems, config.allow_missing)
+        upstream = _upstream(store, dataset)
         with runner(config.scheduler) as run:
-            # nothing committed to compare with (or --force): hash and check in one pass
-            both = config.force or store.stage_digest(config.dataset, STAGE) is None
-            scans = _run_scan(run, files, config, hash_files=True, parse=both)
-            record = StageRecord(
-                STAGE,
-                inputs=_input_digests(files, scans),
-                params=config.params(),
-                upstream=_upstream(store, config.dataset),
-                outputs=(layout.FEATURES, layout.OFFSETS, "videos", "steps"),
-            )
-            if not config.force and store.is_current(config.dataset, record):
-                report = store.manifest(config.dataset)[STAGE]["report"]
-                return _result(config.dataset, report, True)
-            if not both:
-                scans = _run_scan(run, files, config, hash_files=False, parse=True)
+            committed = store.stage_digest(dataset, STAGE) is not None
+            scans = _run_scan(run, files, config, read=committed)
+            if committed and not config.force:
+                record = _record(config, _input_digests(files, scans), upstream)
+                if store.is_current(dataset, record):
+                    report = store.manifest(dataset)[STAGE]["report"]
+                    return _result(dataset, report, True)
             lengths, dim = _check_lengths(files, scans, config)
-            steps = merge_file_steps(store, config.dataset, videos, files, scans)
+            steps = merge_file_steps(store, dataset, videos, files, scans)
             offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-            store.uncommit(config.dataset, STAGE)
-            written = _write_features(store, config, run, files, offsets, dim, record)
-        _write_offsets(store, config.dataset, offsets)
-        _rewrite_tables(store, config.dataset, videos, lengths, steps)
+            store.uncommit(dataset, STAGE)
+            written = _write_or_roll_back(store, config, run, files, scans, offsets, dim, upstream)
+        record = _record(config, _input_digests(files, scans, written.inputs), upstream)
+        _write_offsets(store, dataset, offsets)
+        _rewrite_tables(store, dataset, videos, lengths, steps)
         report = _report(videos, files, offsets, dim, steps.report)
         report["source"] = str(Path(config.source).resolve())  # where from (not in the digest)
         report["allow_missing"] = config.allow_missing
-        record = replace(record, report=report, checksums=written.checksums)
-        store.commit(config.dataset, record)
-    return _result(config.dataset, report, False, written.resumed, written.written)
+        store.commit(dataset, replace(record, report=report, checksums=written.checksums))
+    return _result(dataset, report, False, written.resumed, written.written)
+
+
+def _record(config: ImportConfig, inputs: dict[str, str], upstream: dict[str, str]) -> StageRecord:
+    return StageRecord(
+        STAGE,
+        inputs=inputs,
+        params=config.params(),
+        upstream=upstream,
+        outputs=(layout.FEATURES, layout.OFFSETS, "videos", "steps"),
+    )
 
 
 def _match_files(source: Path, stems: list[str], allow_missing: bool) -> list[str | None]:
@@ -166,13 +158,19 @@ def _match_files(source: Path, stems: list[str], allow_missing: bool) -> list[st
     return matched
 
 
-def _input_digests(files: list[str | None], scans: list[FileScan | None]) -> dict[str, str]:
-    """``{file name: sha256}`` of the matched files (scanned with ``hash_files``)."""
+def _input_digests(
+    files: list[str | None], scans: list[FileScan | None], read: Mapping[str, str] | None = None
+) -> dict[str, str]:
+    """``{file name: sha256}`` of the matched files: the scan's, or those the write ``read``
+    (which must agree with the scan's where it hashed too: else the file changed meanwhile)."""
     digests = {}
     for path, scan in zip(files, scans, strict=True):
-        if path:
-            assert scan is not None and scan.sha256 is not None  # _run_scan(hash_files=True)
-            digests[Path(path).name] = scan.sha256
+        if path is None or scan is None:
+            continue
+        digest = scan.sha256 if read is None else read[path]
+        if digest is None or (scan.sha256 is not None and scan.sha256 != digest):
+            raise InputError(path, "changed during import: run it again", "frames_features")
+        digests[Path(path).name] = digest
     return digests
 
 
@@ -182,54 +180,21 @@ def _upstream(store: Store, dataset: str) -> dict[str, str]:
 
 
 # -- scan ----------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class FileScan:
-    """What the scan learns of one file (small, travels back from workers)."""
-
-    sha256: str | None = None  # when hashed
-    n_frames: int = 0  # the rest when parsed
-    dim: int = 0
-    steps: FileSteps | None = None
-
-
-def _scan_batch(paths: list[str], hash_files: bool, parse: bool) -> list[FileScan]:
-    """Per file: its sha256 (``hash_files``) and what loading and checking it learns (``parse``)."""
-    scans = []
-    for path in paths:
-        digest = _sha256(path) if hash_files else None
-        if not parse:
-            scans.append(FileScan(digest))
-            continue
-        loaded = load_feature_file(path)
-        scans.append(FileScan(digest, loaded.n_frames, loaded.dim, loaded.steps))
-    return scans
-
-
-def _sha256(path: str) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()  # through a small reused buffer
-
-
 def _run_scan(
-    run: Runner, files: list[str | None], config: ImportConfig, hash_files: bool, parse: bool
+    run: Runner, files: list[str | None], config: ImportConfig, read: bool
 ) -> list[FileScan | None]:
-    """Per video row: the file's ``FileScan``, None where there is no file."""
+    """Per video row: the file's ``FileScan`` (read whole when ``read``), None where there is
+    no file."""
     present = [p for p in files if p is not None]
     size = config.files_per_task
     batches = [present[i : i + size] for i in range(0, len(present), size)]
     by_path: dict[str, FileScan] = {}
-    label = " and ".join(w for w, on in (("hashing", hash_files), ("checking", parse)) if on)
+    label = "hashing and checking" if read else "scanning"
     with tqdm(total=len(present), desc=f"{label} feature files", unit="file", disable=None) as bar:
-        for batch, scans in run.map_unordered(_scan_tagged, batches, hash_files, parse):
+        for batch, scans in run.map_unordered(scan_batch, batches, read):
             by_path.update(zip(batch, scans, strict=True))
             bar.update(len(batch))
     return [None if p is None else by_path[p] for p in files]
-
-
-def _scan_tagged(
-    batch: list[str], hash_files: bool, parse: bool
-) -> tuple[list[str], list[FileScan]]:
-    return batch, _scan_batch(batch, hash_files, parse)
 
 
 def _check_lengths(
@@ -250,7 +215,9 @@ def _check_lengths(
 
 
 # -- write ---------------------------------------------------------------------------------
-def plan_units(files: list[str | None], offsets: np.ndarray, shard_frames: int) -> list[Unit]:
+def plan_units(
+    files: list[str | None], scans: list[FileScan | None], offsets: np.ndarray, shard_frames: int
+) -> list[Unit]:
     """One unit per shard of ``[0, offsets[-1])``, listing the file rows that fall in it."""
     total = int(offsets[-1])
     units = []
@@ -262,53 +229,57 @@ def plan_units(files: list[str | None], offsets: np.ndarray, shard_frames: int) 
         for row in range(first, last):
             lo, hi = max(int(offsets[row]), start), min(int(offsets[row + 1]), stop)
             if hi > lo:
-                path = files[row]
-                assert path is not None  # a row with frames has a file (no file: 0 frames)
-                n = int(offsets[row + 1] - offsets[row])
+                path, scan = files[row], scans[row]
+                assert path is not None and scan is not None  # a row with frames has a file
                 base = int(offsets[row])
-                segments.append(Segment(path, lo - base, hi - base, lo - start, n))
+                segments.append(Segment(path, lo - base, hi - base, lo - start, scan))
         units.append(Unit(index, start, stop, tuple(segments)))
     return units
 
 
-def write_unit(
-    unit: Unit, store_url: str, dataset: str, fmt: ShardFormat
-) -> tuple[int, str, str | None]:
-    """Load the unit's file slices into its shard and write the shard whole (runs on a worker).
-
-    Returns the unit's index, its shard's path in the dataset and the shard's checksum (None:
-    every chunk is fill, nothing stored).
-    """
-    room = fmt.buffer(unit.stop - unit.start)
-    rows = fmt.rows(room)
-    for seg in unit.segments:
-        frames = load_feature_file(seg.path).frames
-        if frames.shape[0] != seg.n_frames:
-            raise InputError(
-                seg.path, f"changed during import: {frames.shape[0]} frames, was {seg.n_frames}"
-            )
-        rows[seg.dst_lo : seg.dst_lo + seg.src_hi - seg.src_lo] = frames[seg.src_lo : seg.src_hi]
-    shard, path = fmt.encode(room), f"{layout.FEATURES}/{fmt.key(unit.index)}"
-    feature_shards.write(Store(store_url).zarr_store(), f"{dataset}/{path}", shard)
-    return unit.index, path, None if shard is None else feature_shards.checksum(shard)
-
-
 class Progress(TypedDict):
     """The ``clad.import`` attribute of ``features`` (the progress marker): the plan digest it
-    belongs to, the units written and ``{unit: [its shard's path, checksum]}``."""
+    belongs to, the units written, ``{unit: [its shard's path, checksum]}`` and ``{unit: the
+    sha256 of each of its files, in segment order, in one string}`` (one JSON string a unit:
+    the marker is rewritten after every unit, by zarr's pure-Python indented JSON encoder)."""
 
     plan: str
     done: list[int]
     checksums: NotRequired[dict[str, list[str | None]]]
+    inputs: NotRequired[dict[str, str]]
 
 
 @dataclass(frozen=True)
 class Written:
-    """What ``_write_features`` did: units found done, units written, every shard's checksum."""
+    """What ``_write_features`` did: units found done, units written, every shard's checksum,
+    the sha256 of every file read (by path)."""
 
     resumed: int
     written: int
     checksums: dict[str, str | None]
+    inputs: dict[str, str]
+
+
+def _write_or_roll_back(
+    store: Store,
+    config: ImportConfig,
+    run: Runner,
+    files: list[str | None],
+    scans: list[FileScan | None],
+    offsets: np.ndarray,
+    dim: int,
+    upstream: dict[str, str],
+) -> Written:
+    """``_write_features``; a bad file found meanwhile removes the array (nothing is committed,
+    and what a bad file's import wrote is no use to a resume) once running writes have ended."""
+    try:
+        return _write_features(store, config, run, files, scans, offsets, dim, upstream)
+    except InputError:
+        run.close()
+        group = store.group(config.dataset)
+        if layout.FEATURES in group:
+            del group[layout.FEATURES]
+        raise
 
 
 def _write_features(
@@ -316,33 +287,71 @@ def _write_features(
     config: ImportConfig,
     run: Runner,
     files: list[str | None],
+    scans: list[FileScan | None],
     offsets: np.ndarray,
     dim: int,
-    record: StageRecord,
+    upstream: dict[str, str],
 ) -> Written:
     """Write every unit not already recorded as done (the record keeps their checksums)."""
-    units = plan_units(files, offsets, config.shard_frames)
-    plan = digest_of({"record": record.digest, "offsets": offsets.tolist(), "dim": dim})
+    units = plan_units(files, scans, offsets, config.shard_frames)
+    plan = _plan_digest(config, files, scans, offsets, dim, upstream)
     array = _open_or_create(store, config, (int(offsets[-1]), dim), plan)
     fmt = ShardFormat.of(array)
     # written by _open_or_create and below; Zarr types attributes as any JSON
     marker = cast(Progress, array.attrs[PROGRESS_ATTR])
     done, checksums = set(marker["done"]), dict(marker.get("checksums", {}))
-    todo = [u for u in units if u.index not in done or str(u.index) not in checksums]
-    url = store.root if store.local else store.url
+    inputs = dict(marker.get("inputs", {}))
+    todo = [u for u in units if str(u.index) not in checksums or str(u.index) not in inputs]
+    done -= {u.index for u in todo}
+    target = ShardTarget(store.root if store.local else store.url, store.local, config.dataset, fmt)
+    segments = {u.index: u.segments for u in units}
     with tqdm(total=len(units), initial=len(done), desc="writing shards", disable=None) as bar:
-        for index, shard, checksum in run.map_unordered(write_unit, todo, url, config.dataset, fmt):
-            done.add(index)
-            checksums[str(index)] = [shard, checksum]
-            array.update_attributes(
-                {PROGRESS_ATTR: {"plan": plan, "done": sorted(done), "checksums": checksums}}
+        for result in run.map_unordered(write_unit, todo, target):
+            done.add(result.index)
+            checksums[str(result.index)] = [result.shard, result.checksum]
+            inputs[str(result.index)] = "".join(
+                result.inputs[s.path] for s in segments[result.index]
             )
+            progress = Progress(plan=plan, done=sorted(done), checksums=checksums, inputs=inputs)
+            array.update_attributes({PROGRESS_ATTR: cast(dict, progress)})
             bar.update(1)
     by_shard: dict[str, str | None] = {}
     for shard, checksum in sorted(checksums.values()):  # [shard path, checksum]
         assert shard is not None  # write_unit's path (only the checksum may be None)
         by_shard[shard] = checksum
-    return Written(len(units) - len(todo), len(todo), by_shard)
+    return Written(len(units) - len(todo), len(todo), by_shard, _agreed(units, inputs))
+
+
+def _agreed(units: list[Unit], inputs: Mapping[str, str]) -> dict[str, str]:
+    """``{path: sha256}`` from the units' records; a file two units read must have hashed the
+    same (else it changed between them)."""
+    digests: dict[str, str] = {}
+    for unit in units:
+        record = inputs[str(unit.index)]
+        for k, seg in enumerate(unit.segments):
+            digest = record[64 * k : 64 * (k + 1)]
+            if digests.setdefault(seg.path, digest) != digest:
+                raise InputError(seg.path, "changed during import: run it again", "frames_features")
+    return digests
+
+
+def _plan_digest(
+    config: ImportConfig,
+    files: list[str | None],
+    scans: list[FileScan | None],
+    offsets: np.ndarray,
+    dim: int,
+    upstream: dict[str, str],
+) -> str:
+    """What a resumed run must share with the one it resumes: the settings, upstream, offsets,
+    and each file's size, modification time and layout (the files are hashed as they are
+    written, so their digests are not known before)."""
+    fingerprints = [
+        [Path(p).name, *s.fingerprint()] if p and s else None
+        for p, s in zip(files, scans, strict=True)
+    ]
+    plan = {"params": config.params(), "upstream": upstream, "files": fingerprints}
+    return digest_of({**plan, "offsets": offsets.tolist(), "dim": dim})
 
 
 def _open_or_create(

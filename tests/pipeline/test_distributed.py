@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 from pipeline.cli import main
 from pipeline.distributed import MAX_RETRIES, SchedulerConfig, SchedulerError, runner
+from pipeline.stages.feature_copy import FileScan
 from pipeline.stages.features_import import ImportConfig, import_features, plan_units
 from pipeline.store import Store
 from schemas import StoreError
@@ -71,14 +72,16 @@ def test_units_own_whole_shards_and_cover_every_row_once(lengths, shard):
     if not any(lengths):
         return
     files = [f"f{i}" if n else None for i, n in enumerate(lengths)]
+    scans = [FileScan(n, 8, None, None, n * 32, 0) if n else None for n in lengths]
     offsets = np.concatenate([[0], np.cumsum(lengths)])
-    units = plan_units(files, offsets, shard)
+    units = plan_units(files, scans, offsets, shard)
     assert [u.start for u in units] == list(range(0, int(offsets[-1]), shard))
     covered = np.zeros(int(offsets[-1]), dtype=int)
     for unit in units:
         assert unit.stop - unit.start <= shard and unit.start % shard == 0
         for seg in unit.segments:
             row = files.index(seg.path)
+            assert seg.scan is scans[row]
             assert 0 <= seg.src_lo < seg.src_hi <= lengths[row]
             dst = unit.start + seg.dst_lo
             assert dst == offsets[row] + seg.src_lo  # lands where the offsets say

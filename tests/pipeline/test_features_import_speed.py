@@ -1,10 +1,11 @@
 """The import's speed changes change no byte: shards, checksums, inputs and loaded arrays.
 
-Three changes made ``features import`` faster (benchmarks/store_read.py): shards encoded by
-``feature_shards`` instead of zarr-python's sharding codec, one hash-and-check pass on a first
-import, and feature files parsed straight from the file instead of from a copy in memory. Each
-is compared here with what it replaced: zarr-python writing the same array, the two-pass scan,
-and ``load_feature_file`` of the file's bytes.
+The changes that made ``features import`` faster (benchmarks/store_read.py): shards encoded by
+``feature_shards`` instead of zarr-python's sharding codec and checksummed with crc32c as they
+are written, feature files parsed straight from the file instead of from a copy in memory, and
+one read per file (a skim, then frames read straight into their shard, hashed from the same
+bytes). Each is compared here with what it replaced: zarr-python writing the same array, the
+scan that read and checked every file first, and ``load_feature_file`` of the file's bytes.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import hashlib
 import pickle
 from pathlib import Path
 
+import google_crc32c
 import numpy as np
 import pytest
 import zarr
@@ -92,8 +94,12 @@ def test_a_shard_is_the_bytes_zarr_python_writes(tmp_path, rows, chunk, shard):
     theirs = stored(tmp_path / "z", n_shards)
     assert encoded(fmt, rows) == theirs
     assert [None if s is None else checksum(s) for s in theirs] == [
-        None if s is None else hashlib.sha256(s).hexdigest() for s in theirs
+        None if s is None else _crc32c(s) for s in theirs
     ]
+
+
+def _crc32c(data: bytes) -> str:
+    return f"crc32c:{google_crc32c.value(data):08x}"
 
 
 def test_an_array_in_another_layout_is_refused(tmp_path):
@@ -123,34 +129,38 @@ def test_an_import_stores_zarr_pythons_shards_and_their_checksums(tmp_path):
     assert stored(root, n_shards) == stored(tmp_path / "z", n_shards)
     entry = store.manifest("toy")[features_import.STAGE]
     assert entry["checksums"] == {
-        f"features/c/{i}/0": hashlib.sha256(shard).hexdigest()
+        f"features/c/{i}/0": _crc32c(shard)
         for i, shard in enumerate(stored(tmp_path / "z", n_shards))
     }
-    assert all(store.checksum("toy", p) == c for p, c in entry["checksums"].items())
+    assert all(store.checksum("toy", p, "crc32c") == c for p, c in entry["checksums"].items())
+    assert entry["inputs"] == {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in (tmp_path / "feat").iterdir()
+    }
     assert validate_store(store) == []
 
 
-def test_the_one_pass_scan_records_what_the_two_pass_scan_does(tmp_path):
-    """A first import hashes and checks in one pass; a stale one hashes, then checks: the
-    manifest's inputs, checksums and report agree."""
+def test_a_first_import_skims_and_a_reimport_checks_first_and_they_record_the_same(tmp_path):
+    """A first import only skims (each file then read once, into its shard); a stale committed
+    one reads and checks every file before writing: the manifests' inputs, checksums and
+    report agree."""
     write_files(tmp_path / "old", LENGTHS)
     write_files(tmp_path / "new", [n + (row == 3) for row, n in enumerate(LENGTHS)])
-    two_pass, one_pass = Store(tmp_path / "two.zarr"), Store(tmp_path / "one.zarr")
-    for store in (two_pass, one_pass):
+    reimport, first = Store(tmp_path / "re.zarr"), Store(tmp_path / "first.zarr")
+    for store in (reimport, first):
         write_tables(store, "toy", LENGTHS)
-    _import(two_pass, tmp_path / "old")
+    _import(reimport, tmp_path / "old")
     scans = []
-    real = features_import._scan_batch
-    features_import._scan_batch = lambda paths, *flags: scans.append(flags) or real(paths, *flags)
+    real = features_import.scan_batch
+    features_import.scan_batch = lambda paths, read: scans.append(read) or real(paths, read)
     try:
-        _import(two_pass, tmp_path / "new")  # a committed entry, not current: two passes
-        assert set(scans) == {(True, False), (False, True)}
+        _import(reimport, tmp_path / "new")  # a committed entry, not current: read first
+        assert set(scans) == {True}
         scans.clear()
-        _import(one_pass, tmp_path / "new")  # nothing committed: one pass
-        assert set(scans) == {(True, True)}
+        _import(first, tmp_path / "new")  # nothing committed: skimmed
+        assert set(scans) == {False}
     finally:
-        features_import._scan_batch = real
-    ours, theirs = (_entry(s) for s in (one_pass, two_pass))
+        features_import.scan_batch = real
+    ours, theirs = (_entry(s) for s in (first, reimport))
     assert ours == theirs and ours["inputs"] and ours["checksums"]
 
 

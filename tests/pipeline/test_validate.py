@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import replace
 from pathlib import Path
 
+import google_crc32c
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -273,7 +276,32 @@ def _shard_files(store: Store) -> list:
 def test_the_manifest_records_every_shards_checksum(store):
     checksums = store.manifest("toy")["features"]["checksums"]
     assert sorted(checksums) == [f"features/c/{i}/0" for i in range(3)]  # 44 rows, 16 a shard
-    assert len(_shard_files(store)) == 3 and all(len(v) == 64 for v in checksums.values())
+    assert len(_shard_files(store)) == 3
+    for path, value in checksums.items():  # crc32c, taken as the import wrote each shard
+        assert (
+            value == f"crc32c:{google_crc32c.value(Path(store.path('toy', path)).read_bytes()):08x}"
+        )
+
+
+def _as_before(store: Store) -> None:
+    """Rewrite the features entry's checksums as the importer recorded them before crc32c: the
+    sha256 of each shard."""
+    manifest = Path(store.path("toy", layout.MANIFEST))
+    body = json.loads(manifest.read_text())
+    checksums = body["stages"]["features"]["checksums"]
+    for path in checksums:
+        checksums[path] = hashlib.sha256(Path(store.path("toy", path)).read_bytes()).hexdigest()
+    manifest.write_text(json.dumps(body, indent=2))
+
+
+def test_a_store_written_with_sha256_checksums_still_validates(store):
+    _as_before(store)
+    assert all(len(v) == 64 for v in store.manifest("toy")["features"]["checksums"].values())
+    assert _messages(store) == []
+    shard = _shard_files(store)[2]
+    shard.write_bytes(shard.read_bytes()[:-1] + b"\0")
+    (message,) = _messages(store)
+    assert message.startswith(f"{store.path('toy', 'features/c/2/0')} [stages.features.checksums]")
 
 
 @pytest.mark.parametrize("damage", ["truncate", "flip"])

@@ -1,0 +1,144 @@
+"""The work ``features import`` hands its workers: scan the files, then fill and write shards.
+
+A scan either skims a file (``feature_skim``: its layout, nothing of its frames read) or, when a
+committed import must stay intact should a file be bad, reads it once, hashing and checking it
+whole. A unit's write reads each of its files once, frames straight into the shard, hashing the
+file from the same bytes, then writes the shard with its crc32c. This module imports numpy and
+the file readers only, not zarr, pyarrow or the store, so a spawned worker starts quickly.
+Details: docs/data.md#features, docs/benchmarks.md#import-speed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.files.feature_skim import Skim, copy_frames, same_steps, skim
+from pipeline.files.safe_load import FRAMES_KEY, FileSteps, load_feature_file
+from pipeline.stages import feature_shards
+from pipeline.stages.feature_shards import ShardFormat
+from schemas import InputError, layout
+
+
+@dataclass(frozen=True)
+class FileScan:
+    """What the scan learns of one file (small: travels to and from workers)."""
+
+    n_frames: int
+    dim: int
+    steps: FileSteps | None
+    layout: Skim | None  # where its frames lie; None: the write loads the file whole
+    size: int  # bytes, and the time it was last modified: the resume plan's fingerprint
+    mtime_ns: int
+    sha256: str | None = None  # when the scan read the file (a committed import to protect)
+
+    def fingerprint(self) -> list[int | None]:
+        return [self.size, self.mtime_ns, self.layout.frames_at if self.layout else None]
+
+
+def scan_batch(paths: list[str], read: bool) -> tuple[list[str], list[FileScan]]:
+    """``paths`` and each one's ``FileScan``: skimmed, or (``read``) hashed and checked whole."""
+    return paths, [_scan(path, read) for path in paths]
+
+
+def _scan(path: str, read: bool) -> FileScan:
+    try:
+        stat = os.stat(path)
+        data = _read(path) if read else None
+    except OSError as exc:
+        raise InputError(path, f"cannot read ({exc.strerror or type(exc).__name__})") from exc
+    found = skim(path, data)
+    if found is not None and data is None:
+        return FileScan(found.n_frames, found.dim, found.steps, found, found.size, stat.st_mtime_ns)
+    loaded = load_feature_file(path, data)  # every check of a whole load, and its errors
+    digest = None if data is None else hashlib.sha256(data).hexdigest()
+    return FileScan(
+        loaded.n_frames, loaded.dim, loaded.steps, found, stat.st_size, stat.st_mtime_ns, digest
+    )
+
+
+def _read(path: str) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Rows ``[src_lo, src_hi)`` of file ``path`` go to unit rows starting at ``dst_lo``."""
+
+    path: str
+    src_lo: int
+    src_hi: int
+    dst_lo: int
+    scan: FileScan  # the file as the scan found it (a changed file is an error)
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One shard of ``features``: rows ``[start, stop)``, written whole by one task."""
+
+    index: int
+    start: int
+    stop: int
+    segments: tuple[Segment, ...]
+
+
+@dataclass(frozen=True)
+class ShardTarget:
+    """Where a unit's shard goes: ``root`` is a local directory (``local``) or a store URL."""
+
+    root: str
+    local: bool
+    dataset: str
+    fmt: ShardFormat
+
+
+@dataclass(frozen=True)
+class UnitResult:
+    """A written unit: its shard's path in the dataset, its checksum (None: all fill, nothing
+    stored) and the sha256 of each file it read."""
+
+    index: int
+    shard: str
+    checksum: str | None
+    inputs: dict[str, str]
+
+
+def write_unit(unit: Unit, target: ShardTarget) -> UnitResult:
+    """Fill the unit's shard from its files, one read each, and store it (runs on a worker)."""
+    fmt = target.fmt
+    room = fmt.buffer(unit.stop - unit.start)
+    rows = fmt.rows(room)
+    inputs = {}
+    for seg in unit.segments:
+        inputs[seg.path] = _copy(seg, rows[seg.dst_lo : seg.dst_lo + seg.src_hi - seg.src_lo])
+    shard, key = fmt.encode(room), f"{layout.FEATURES}/{fmt.key(unit.index)}"
+    if target.local:
+        feature_shards.write_file(os.path.join(target.root, target.dataset, key), shard)
+    else:
+        from pipeline.store import Store  # an object store: zarr's own writer
+
+        feature_shards.write(Store(target.root).zarr_store(), f"{target.dataset}/{key}", shard)
+    checksum = None if shard is None else feature_shards.checksum(shard)
+    return UnitResult(unit.index, key, checksum, inputs)
+
+
+def _copy(seg: Segment, out: np.ndarray) -> str:
+    """Rows ``[src_lo, src_hi)`` of ``seg``'s file into ``out``; the sha256 of the whole file."""
+    scan = seg.scan
+    try:
+        if scan.layout is not None:
+            return copy_frames(seg.path, scan.layout, out, seg.src_lo)
+        data = _read(seg.path)
+    except OSError as exc:
+        raise InputError(seg.path, f"cannot read ({exc.strerror or type(exc).__name__})") from exc
+    loaded = load_feature_file(seg.path, data)
+    if (loaded.n_frames, loaded.dim) != (scan.n_frames, scan.dim) or not same_steps(
+        loaded.steps, scan.steps
+    ):
+        raise InputError(seg.path, "changed during import: run it again", FRAMES_KEY)
+    out[:] = loaded.frames[seg.src_lo : seg.src_hi]
+    return hashlib.sha256(data).hexdigest()
