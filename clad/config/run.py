@@ -57,11 +57,28 @@ class TrainConfig:
     # clad.training.threads); never changes what is computed, so a resume may change it
     threads: int = 0
     loggers: tuple[Logger, ...] = ("jsonl",)  # LOGGERS; changes nothing a run computes
+    # AdamW's kernels: "foreach" (torch's multi-tensor ones, bitwise equal to its per-parameter
+    # loop, which CPU runs used before: tested) or "fused" (one kernel a step, faster on a CPU and
+    # a GPU; its last bits differ, so a run is not bitwise the foreach one)
+    optimizer: Literal["foreach", "fused"] = "foreach"
+    # steps between checks that the loss is finite, each a host sync on a GPU (a sync every
+    # step keeps the host from queueing the next step); also checked on every logging,
+    # validation and checkpoint step and at a stage's end, so no checkpoint holds a NaN's weights
+    check_every: int = 10
 
     def __post_init__(self) -> None:
         names = self.loggers
         require(len(set(names)) == len(names), "loggers", f"names one twice: {list(names)}")
-        at_least(self, 1, "batch_size", "ema_every", "checkpoint_every", "eval_every", "log_every")
+        at_least(
+            self,
+            1,
+            "batch_size",
+            "ema_every",
+            "checkpoint_every",
+            "eval_every",
+            "log_every",
+            "check_every",
+        )
         at_least(
             self,
             0,

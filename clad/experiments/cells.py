@@ -192,11 +192,15 @@ def _portable(config: dict[str, Any] | None) -> dict[str, Any] | None:
     if config is None:
         return None
     # what changes no result leaves a cell the same cell: the thread count, where the metrics
-    # go (train.loggers), and the data order the runs before train.shuffle_buffer had (0)
+    # go (train.loggers), how often the loss is checked, and the defaults of the fields added
+    # since (the data order and the optimiser kernels of the runs before train.shuffle_buffer
+    # and train.optimizer: 0, "foreach")
+    before = {"shuffle_buffer": 0, "optimizer": "foreach"}
     train = {
         key: value
         for key, value in config["train"].items()
-        if key not in ("threads", "loggers") and not (key == "shuffle_buffer" and value == 0)
+        if key not in ("threads", "loggers", "check_every")
+        and not (key in before and value == before[key])
     }
     return {**config, "data": {**config["data"], "store": ""}, "train": train, "out_dir": ""}
 

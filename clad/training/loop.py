@@ -9,7 +9,6 @@ a run bitwise (``clad.training.resume``, ``clad.training.ddp``). Its files:
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +40,7 @@ from clad.training.checkpoint import (
 )
 from clad.training.lock import DirectoryLock
 from clad.training.loggers import MetricsLog, check_available
-from clad.training.parts import EMA, autocast, lr_factor
+from clad.training.parts import EMA, LossWatch, autocast, lr_factor
 from clad.training.resume import check_resume, trim_metrics
 from clad.versions import code_version
 from schemas import StoreError
@@ -102,6 +101,7 @@ class StageRun:
     params: list[nn.Parameter]
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LambdaLR
+    watch: LossWatch  # whether the losses are finite, checked every train.check_every steps
 
 
 def train(
@@ -275,8 +275,15 @@ def _start_stage(run: Run, stage: Stage) -> StageRun:
     module = run.state.planner.get_submodule(stage.module)
     module.train()
     params = [p for p in module.parameters() if p.requires_grad]
-    optim = stage.optim
-    optimizer = torch.optim.AdamW(params, lr=optim.lr, weight_decay=optim.weight_decay)
+    optim, kernels = stage.optim, run.config.train.optimizer
+    optimizer = torch.optim.AdamW(
+        params,
+        lr=optim.lr,
+        weight_decay=optim.weight_decay,
+        # torch picks foreach on a GPU and the per-parameter loop on a CPU, bitwise equal
+        foreach=kernels == "foreach",
+        fused=kernels == "fused",
+    )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(optim))
     if run.state.resume.get("stage") == stage.name:
         optimizer.load_state_dict(run.state.resume["optimizer"])
@@ -284,10 +291,12 @@ def _start_stage(run: Run, stage: Stage) -> StageRun:
     forward: Callable[..., Any] = ddp.wrap(module, run.ctx)
     if run.config.train.compile:
         forward = torch.compile(forward)
-    return StageRun(stage, module, forward, params, optimizer, scheduler)
+    watch = LossWatch(stage.name, run.ctx.device)
+    return StageRun(stage, module, forward, params, optimizer, scheduler, watch)
 
 
-def _train_step(run: Run, sr: StageRun, step: int) -> tuple[float, dict[str, torch.Tensor]]:
+def _train_step(run: Run, sr: StageRun, step: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One optimiser step; the loss (detached, on the device: read on logging steps)."""
     batch = run.batches(sr.stage.name, step)
     with autocast(run.config, run.ctx):
         out = sr.stage.loss(sr.forward, batch)
@@ -296,36 +305,40 @@ def _train_step(run: Run, sr: StageRun, step: int) -> tuple[float, dict[str, tor
     if run.config.train.grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(sr.params, run.config.train.grad_clip)
     sr.optimizer.step()
-    value = float(out.loss.detach())
-    if not math.isfinite(value):
-        raise FloatingPointError(f"{sr.stage.name} step {step}: loss is {value}")
-    return value, out.extras
+    loss = out.loss.detach()
+    sr.watch.add(loss, step)
+    return loss, out.extras
 
 
 def _after_step(
-    run: Run, sr: StageRun, step: int, loss: float, extras: dict[str, torch.Tensor]
+    run: Run, sr: StageRun, step: int, loss: torch.Tensor, extras: dict[str, torch.Tensor]
 ) -> float | None:
     """EMA, logging, validation and the periodic checkpoint after ``step`` steps; the loss
     logged (the mean across ranks), on logging steps."""
     train_cfg, stage, state = run.config.train, sr.stage, run.state
     last_step = step == stage.optim.steps
+    logs = step % train_cfg.log_every == 0 or last_step
+    saves = step % train_cfg.checkpoint_every == 0 or last_step
+    evaluates = step % eval_period(run) == 0 or last_step
+    if step % train_cfg.check_every == 0 or logs or saves or evaluates:
+        sr.watch.check()  # before anything is logged, saved or validated
     if stage.ema and state.ema is not None:
         state.ema.update(state.planner, stage.module, step)
-    if step % train_cfg.log_every == 0 or last_step:
+    if logs:
         lr = float(sr.scheduler.get_last_lr()[0])
-        values: dict[str, float] = {"loss": ddp.mean_across(loss, run.ctx), "lr": lr}
+        values: dict[str, float] = {"loss": ddp.mean_across(float(loss), run.ctx), "lr": lr}
         values |= {key: float(value) for key, value in extras.items()}
         run.log.write(stage.name, step, values)
         logged: float | None = values["loss"]
     else:
         logged = None
     selects = stage.validates and train_cfg.select != "last"
-    if selects and (step % eval_period(run) == 0 or last_step):
+    if selects and evaluates:
         _validate_and_keep_best(run, sr, step)
     own = stage.own_plans is not None and train_cfg.select == "test-peer"
-    if own and (step % eval_period(run) == 0 or last_step):
+    if own and evaluates:
         _keep_stage_best(run, sr, step)
-    if step % train_cfg.checkpoint_every == 0 or last_step:
+    if saves:
         # the optimiser state is kept at a stage's end too, so a run can be extended
         rng = ddp.gather_rng_states(run.ctx)  # every rank takes part
         training = {

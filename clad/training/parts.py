@@ -33,17 +33,52 @@ class EMA:
 
     @torch.no_grad()
     def update(self, planner: nn.Module, module: str, step: int) -> None:
-        """Average ``planner``'s submodule ``module`` ("" for all of it) after ``step`` steps."""
+        """Average ``planner``'s submodule ``module`` ("" for all of it) after ``step`` steps.
+
+        One multi-tensor kernel per list (``torch._foreach_*``) instead of one per tensor: the
+        same ``lerp`` and ``copy`` per element, so bitwise the per-tensor loop (tested).
+        """
         if step % self.every:
             return
         model, average = planner.get_submodule(module), self.model.get_submodule(module)
+        averages: list[torch.Tensor] = list(average.parameters())
+        weights: list[torch.Tensor] = list(model.parameters())
+        if len(averages) != len(weights):
+            raise ValueError(f"EMA of {module!r}: {len(averages)} parameters, {len(weights)}")
+        copies = [*average.buffers()], [*model.buffers()]
         if step < self.start:
-            average.load_state_dict(model.state_dict())
+            copies = [*averages, *copies[0]], [*weights, *copies[1]]
+        elif averages:
+            torch._foreach_lerp_(averages, weights, 1.0 - self.decay)
+        if copies[0]:
+            torch._foreach_copy_(*copies)
+
+
+class LossWatch:
+    """Whether a stage's losses stay finite, kept on the device until ``check``: reading each
+    loss (``float``) would make the host wait for a GPU every step. ``check`` raises the one
+    ``FloatingPointError`` a non-finite loss always raised, naming its step and value."""
+
+    def __init__(self, stage: str, device: torch.device):
+        self.stage = stage
+        self._first = torch.tensor([-1.0, 0.0], dtype=torch.float64, device=device)
+        self._pending = False
+
+    def add(self, loss: torch.Tensor, step: int) -> None:
+        """Note ``loss`` of ``step``: the first non-finite one is kept (step and value)."""
+        new = ~torch.isfinite(loss) & (self._first[0] < 0)
+        seen = torch.stack([torch.full_like(self._first[0], step), loss.double()])
+        self._first = torch.where(new, seen, self._first)
+        self._pending = True
+
+    def check(self) -> None:
+        """Raise if a loss since the stage began was not finite (one sync)."""
+        if not self._pending:
             return
-        for avg, new in zip(average.parameters(), model.parameters(), strict=True):
-            avg.lerp_(new, 1.0 - self.decay)
-        for buffer, value in zip(average.buffers(), model.buffers(), strict=True):
-            buffer.copy_(value)
+        self._pending = False
+        step, value = self._first.tolist()
+        if step >= 0:
+            raise FloatingPointError(f"{self.stage} step {int(step)}: loss is {value}")
 
 
 def lr_factor(stage: StageConfig) -> Callable[[int], float]:

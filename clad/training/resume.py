@@ -27,6 +27,7 @@ RESUMABLE = frozenset(
         "train.device",
         "train.compile",
         "train.threads",
+        "train.check_every",  # when the loss is checked finite: no weight depends on it
         "data.store",
         "data.memory_limit_bytes",
         "data.allow_stale",  # the store's staleness is checked again on every start
