@@ -3,7 +3,7 @@
 Usage: python benchmarks/store_read.py [--videos 2750] [--seconds 300] [--workers 2]
 
 Simulated S3D-format files (pickled dicts with ``frames_features`` [n, 512] float32, n about
-``--seconds``; 2750 x 300 s is about 1.7 GB) and CrossTask-like tables (18 tasks, 105 actions,
+``--seconds``, in the released archives' byte format; 2750 x 300 s is about 1.7 GB) and CrossTask-like tables (18 tasks, 105 actions,
 4-12 steps per video). One run measures:
 
 - ``features import`` (skim, then read, hash, check and write each file once) with ``--workers``
@@ -44,6 +44,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.distributed import SchedulerConfig
+from pipeline.files.released import write_feature_file
 from pipeline.stages.features_import import ImportConfig, import_features
 from pipeline.stages.materialise import materialise_windows
 from pipeline.stages.windows import WindowsConfig, build_windows
@@ -82,8 +83,8 @@ def write_corpus(config: BenchConfig, source: Path, store: Store) -> list[Path]:
     paths = []
     for row, n in enumerate(lengths):
         frames = rng.random((int(n), config.dim), dtype=np.float32)
-        paths.append(source / f"task{row % 18}_vid{row:05d}.npy")
-        np.save(paths[-1], np.array({"frames_features": frames}, dtype=object), allow_pickle=True)
+        # the byte format of the released S3D archives: a pickled dict under a .npy name
+        paths.append(write_feature_file(source / f"task{row % 18}_vid{row:05d}.npy", frames))
     _write_tables(store, lengths, rng)
     return paths
 
@@ -172,7 +173,7 @@ def pdpp_batch(frames: WindowFrames, idx: np.ndarray) -> np.ndarray:
     """The peers' loader: load the video's pickled file per window, slice, concatenate."""
     out = []
     for w in idx:  # trusted, self-written files: the unrestricted load IS the baseline
-        video = np.load(frames.files[w], allow_pickle=True).item()["frames_features"]
+        video = np.load(frames.files[w], allow_pickle=True)["frames_features"]  # PDPP's own line
         out.append(video[frames.local[w]].reshape(2, -1))
     return np.stack(out)
 

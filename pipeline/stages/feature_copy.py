@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -110,7 +111,7 @@ class UnitResult:
 def write_unit(unit: Unit, target: ShardTarget) -> UnitResult:
     """Fill the unit's shard from its files, one read each, and store it (runs on a worker)."""
     fmt = target.fmt
-    room = fmt.buffer(unit.stop - unit.start)
+    room = fmt.buffer(unit.stop - unit.start, _backing(fmt.shard_bytes))
     rows = fmt.rows(room)
     inputs = {}
     for seg in unit.segments:
@@ -124,6 +125,19 @@ def write_unit(unit: Unit, target: ShardTarget) -> UnitResult:
         feature_shards.write(Store(target.root).zarr_store(), f"{target.dataset}/{key}", shard)
     checksum = None if shard is None else feature_shards.checksum(shard)
     return UnitResult(unit.index, key, checksum, inputs)
+
+
+_worker = threading.local()  # per worker thread (or process): its shard buffer
+
+
+def _backing(size: int) -> np.ndarray:
+    """A shard-sized buffer this thread reuses for every unit it writes: a fresh 32 MiB buffer
+    per shard costs its page faults and the kernel's zeroing again (0.2-0.4 CPU s per 1.7 GB);
+    the shard is written out before ``write_unit`` returns, so the next unit may refill it."""
+    backing = getattr(_worker, "backing", None)
+    if backing is None or backing.size != size:
+        backing = _worker.backing = np.empty(size, np.uint8)
+    return backing
 
 
 def _copy(seg: Segment, out: np.ndarray) -> str:

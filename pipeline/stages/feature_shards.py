@@ -70,13 +70,20 @@ class ShardFormat:
         """The shard's object name under the array (``default`` chunk keys, ``/``)."""
         return f"c/{index}/0"
 
-    def buffer(self, n_rows: int) -> np.ndarray:
+    def buffer(self, n_rows: int, backing: np.ndarray | None = None) -> np.ndarray:
         """uint8 room for ``n_rows`` rows (rounded up to whole chunks, the padding zeroed) and the
-        index; ``rows(room)`` is where the rows go."""
+        index; ``rows(room)`` is where the rows go. ``backing``: uint8 memory to reuse (the room
+        is a view of its start), else a new buffer."""
         used = -(-n_rows // self.chunk_rows)
-        room = np.empty(used * self.chunk_rows * self.dim * 4 + self._index_bytes, np.uint8)
+        size = used * self.chunk_rows * self.dim * 4 + self._index_bytes
+        room = np.empty(size, np.uint8) if backing is None else backing[:size]
         self.rows(room)[n_rows:] = 0
         return room
+
+    @property
+    def shard_bytes(self) -> int:
+        """The largest room ``buffer`` makes: a whole shard and its index."""
+        return self.shard_rows * self.dim * 4 + self._index_bytes
 
     def rows(self, room: np.ndarray) -> np.ndarray:
         """The float32 ``[whole chunks x chunk_rows, dim]`` view of ``room`` the rows go into."""
