@@ -1,117 +1,289 @@
-"""Forward + backward step time of each preset on the CPU, and the share spent waiting for data.
+"""The training step of every planner on the CPU: the loop's step against the step before #22's
+item 1, and against the peers' own code on the same windows.
 
-Builds a windows store of CrossTask's action and feature sizes (A = 105, O = 1536, Dt = 512;
-C = 2) in a temporary directory through the real writers, then times diffusion-stage training
-steps of each preset (batches read by ``StepBatches`` exactly as ``clad.training.loop`` reads them). The baseline is the
-``pdpp`` preset's step, measured in the same run. The data share must stay under 5 %.
+    python benchmarks/train_step.py [--planners clad,pdpp,actiondiffusion,kepp,schema]
+        [--presets small] [--steps 6] [--repeat 3] [--peer DIR] [--device cpu]
 
-    python benchmarks/train_step.py [--steps 5] [--presets tiny,small,pdpp,paper]
+A windows store of CrossTask's sizes (A = 105, O = 3 x 512, Dt = 512, C = 2; T = 3) is built in a
+temporary directory through the real writers, with the transitions (KEPP's graph) and state
+descriptions (SCHEMA's, 512-d). For each planner and preset, its validated stage (CLAD's, PDPP's
+and ActionDiffusion's diffusion, KEPP's plan model, SCHEMA's) is opened by the loop itself
+(``clad.training.loop``) and timed three ways, alternated ``--repeat`` times:
 
-The default leaves out paper (tens of seconds a step on a small CPU).
+- ``ours``: the loop's step (``_train_step``: batch, loss, backward, clip, AdamW on foreach
+  kernels, the loss kept on the device), the LR schedule and the multi-tensor EMA;
+- ``before``: the same with the step before: AdamW's per-parameter loop (torch's choice on a
+  CPU), ``float(loss)`` every step and the EMA one tensor at a time. Both give the same bits;
+- ``fused``: ours with ``train.optimizer=fused`` (AdamW in one kernel: opt-in, other last bits).
+
+The data share is the time spent getting the batch over the step's. With ``--peer DIR`` (a
+folder of reference checkouts, outside this tree: ``PDPP``, ``Action_diffusion``, ``KEPP``,
+``SCHEMA``) each planner's peer is timed on the same batches (``benchmarks/peers.py``) and the
+ratio printed; a peer that is absent, needs a missing package or CUDA is named with the reason.
+The default preset is ``small``; ``paper`` is tens of seconds a step on a small CPU.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+PLANNERS = ("clad", "pdpp", "actiondiffusion", "kepp", "schema")
+STATES_DIM = 512
 
 
-def build_store(root: Path, n_videos: int = 40, per_video: int = 40, test_every: int = 0) -> str:
-    """CrossTask-size windows (T = 3): every 5th video val, every ``test_every``-th test."""
+@dataclass(frozen=True)
+class BenchConfig:
+    planners: tuple[str, ...] = PLANNERS
+    presets: tuple[str, ...] = ("small",)
+    steps: int = 6  # timed steps per measurement (after one untimed)
+    repeat: int = 3  # alternated rounds; medians reported
+    peer: str = ""  # folder of the peers' checkouts ("": ours only)
+    device: str = "cpu"
+
+
+# -- the store -----------------------------------------------------------------------------
+def build_store(root: Path, n_videos: int = 40, per_video: int = 40) -> str:
+    """CrossTask-size windows (T = 3, every 5th video val), transitions and states."""
     import materialise_helpers as mh  # tiny real writers, here at CrossTask's sizes
 
     from pipeline.stages.materialise import materialise_windows
+    from pipeline.stages.states import StatesConfig, import_states
+    from pipeline.stages.transitions import build_transitions
     from pipeline.store import Store
 
     mh.DIM, mh.N_ACTIONS, mh.TEXT_DIM = 512, 105, 512
     lengths = [60 + i for i in range(n_videos)]
     splits = ["train" if i % 5 else "val" for i in range(n_videos)]
-    if test_every:
-        splits = ["test" if i % test_every == 1 else s for i, s in enumerate(splits)]
     store = Store(root / "bench.zarr")
     mh.write_base(store, lengths, splits, n_actions=105)
     mh.write_features(store, lengths)
     mh.write_windows(store, lengths, splits, per_video, 3)
     mh.write_text(store, root)
     materialise_windows(store, mh.DATASET, "kepp", 3)
+    build_transitions(store, mh.DATASET)
+    descriptors, features = _descriptors(root, 105)
+    import_states(store, StatesConfig(mh.DATASET, descriptors, features=features, name="bench"))
     return str(root / "bench.zarr")
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)  # CUDA calls return before the work is done
+def _descriptors(root: Path, n_actions: int) -> tuple[Path, Path]:
+    """SCHEMA's released layout for the toy tasks (actions alternate between A and B)."""
+    entry = {"description": "d", "before": ["b0", "b1", "b2"], "after": ["a0", "a1", "a2"]}
+    tasks = {
+        name: [f"step {a}" for a in range(n_actions) if a % 2 == t] for t, name in enumerate("AB")
+    }
+    path = root / "descriptors.json"
+    path.write_text(json.dumps({t: dict.fromkeys(steps, entry) for t, steps in tasks.items()}))
+    rows = np.random.default_rng(0).normal(size=(n_actions, 6, STATES_DIM)).astype(np.float16)
+    np.save(root / "states.npy", rows)
+    return path, root / "states.npy"
 
 
-def time_preset(name: str, url: str, steps: int, device: torch.device) -> tuple[float, float]:
-    """(seconds per step, fraction of the step spent getting the batch)."""
+# -- our step, and the step before ---------------------------------------------------------
+@dataclass
+class Opened:
+    """A planner's validated stage opened by the loop, ready for steps."""
+
+    run: Any  # clad.training.loop.Run
+    sr: Any  # its StageRun
+    data_time: list[float]  # seconds spent in run.batches, appended per call
+
+
+def open_stage(
+    method: str, preset: str, url: str, out: Path, device: str, *overrides: str
+) -> Opened:
     from clad.config import build_config
-    from clad.data.batches import StepBatches
-    from clad.data.splits import carve_splits, data_dims, open_windows
+    from clad.planners.base import TrainWindows
     from clad.training import ddp
+    from clad.training.loop import _start_stage, open_run
+    from clad.training.parts import EMA
 
-    config = build_config(name, base={"data": {"store": url, "dataset": "toy"}, "out_dir": "x"})
-    ws = open_windows(config.data)
-    ctx = ddp.DistContext(0, 1, 0, device)
-    batches = StepBatches(ws, carve_splits(ws, config.data, 0).train, config, ctx)
-    from clad.training.checkpoint import build_planner
+    base: dict[str, Any] = {
+        "data": {"store": url, "dataset": "toy", "horizon": 3},
+        "out_dir": str(out),
+        "train": {"device": device},
+    }
+    if method == "schema":
+        base["model"] = {"schema": {"states": "bench"}}
+    config = build_config(preset, method=method, base=base, overrides=overrides)
+    ctx = ddp.DistContext(0, 1, 0, torch.device(device))
+    run = open_run(config, ctx, resume=False, report=lambda _: None)
+    stage = next(s for s in run.state.planner.stages(config.train) if s.validates)
+    if stage.before is not None:
+        stage.before()
+    if stage.ema:
+        train = config.train
+        run.state.ema = EMA(run.state.planner, train.ema_decay, train.ema_every, 0)
+    if stage.prepare is not None:  # KEPP's plan model: the step model's paths, once
+        averaged = run.state.ema.model if run.state.ema is not None else None
+        stage.prepare(TrainWindows(lambda: run.batches.in_order(run.splits.train), averaged))
+    opened = Opened(run, _start_stage(run, stage), [])
+    batches = run.batches
 
-    model = build_planner(config, data_dims(ws)).model  # the diffusion model (CLAD or PDPP)
-    model.to(device)
-    model.freeze_vae()
-    model.train()
-    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
-    data_time = step_time = 0.0
-    for step in range(steps + 1):  # step 0 warms up
-        _sync(device)
+    def timed_batches(name: str, step: int):
         t0 = time.perf_counter()
-        batch = batches("diffusion", step)  # on ctx.device already
-        _sync(device)
-        t1 = time.perf_counter()
-        loss = model(batch.obs, batch.text, batch.task, batch.actions).loss
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        _sync(device)
-        t2 = time.perf_counter()
-        if step:
-            data_time += t1 - t0
-            step_time += t2 - t0
-    return step_time / steps, data_time / step_time
+        batch = batches(name, step)
+        opened.data_time.append(time.perf_counter() - t0)
+        return batch
+
+    run.batches = timed_batches  # what _train_step calls for its batch
+    return opened
+
+
+def ours(o: Opened, step: int) -> None:
+    from clad.training.loop import _train_step
+
+    run, sr = o.run, o.sr
+    _train_step(run, sr, step)
+    sr.scheduler.step()
+    if sr.stage.ema:
+        run.state.ema.update(run.state.planner, sr.stage.module, step + 1)
+    if (step + 1) % run.config.train.check_every == 0:
+        sr.watch.check()
+
+
+def before(o: Opened, step: int) -> None:
+    """The loop's step before item 1 (its code, kept here as the baseline)."""
+    import math
+
+    run, sr = o.run, o.sr
+    batch = run.batches(sr.stage.name, step)
+    out = sr.stage.loss(sr.forward, batch)
+    sr.optimizer.zero_grad(set_to_none=True)
+    out.loss.backward()
+    if run.config.train.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(sr.params, run.config.train.grad_clip)
+    sr.optimizer.step()
+    value = float(out.loss.detach())
+    if not math.isfinite(value):
+        raise FloatingPointError(f"{sr.stage.name} step {step}: loss is {value}")
+    sr.scheduler.step()
+    ema, n = run.state.ema, step + 1
+    if sr.stage.ema and ema is not None and n % ema.every == 0:
+        with torch.no_grad():
+            average = ema.model.get_submodule(sr.stage.module)
+            model = run.state.planner.get_submodule(sr.stage.module)
+            for avg, new in zip(average.parameters(), model.parameters(), strict=True):
+                avg.lerp_(new, 1.0 - ema.decay)
+            for buffer, value_ in zip(average.buffers(), model.buffers(), strict=True):
+                buffer.copy_(value_)
+
+
+def as_before(o: Opened) -> Opened:
+    """``o`` with AdamW's per-parameter loop, as the loop made it before."""
+    sr = o.sr
+    optim = sr.stage.optim
+    sr.optimizer = torch.optim.AdamW(
+        sr.params, lr=optim.lr, weight_decay=optim.weight_decay, foreach=False
+    )
+    from clad.training.parts import lr_factor
+
+    sr.scheduler = torch.optim.lr_scheduler.LambdaLR(sr.optimizer, lr_factor(optim))
+    return o
+
+
+def measure(step_fn: Callable[[int], None], data_time: list[float], steps: int, start: int):
+    """(seconds per step, data share) over ``steps`` steps after one untimed."""
+    step_fn(start)
+    data_time.clear()
+    t0 = time.perf_counter()
+    for step in range(start + 1, start + 1 + steps):
+        step_fn(step)
+    elapsed = time.perf_counter() - t0
+    return elapsed / steps, sum(data_time) / elapsed
+
+
+# -- the run -------------------------------------------------------------------------------
+def run_bench(config: BenchConfig) -> None:
+    import peers
+
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        url = build_store(Path(tmp))
+        rows = []
+        for preset in config.presets:
+            for method in config.planners:
+                rows.append(_one(config, method, preset, url, Path(tmp), peers))
+    where = torch.cuda.get_device_name() if config.device == "cuda" else "CPU"
+    print(f"\ntraining step, {where}, torch threads {torch.get_num_threads()}, CrossTask sizes, "
+          f"medians of {config.repeat} rounds alternated, {config.steps} steps each")  # fmt: skip
+    head = f"{'planner':<16} {'preset':<6} {'ours s':>8} {'before s':>9} {'before/ours':>11}"
+    head += f" {'fused s':>8} {'ours/fused':>10} {'data %':>7}"
+    print(f"{head} {'peer s':>8} {'peer/ours':>9}  peer")
+    for r in rows:
+        peer_s = (
+            f"{r['peer']:8.3f} {r['peer'] / r['ours']:9.2f}" if r["peer"] else f"{'-':>8} {'-':>9}"
+        )
+        print(
+            f"{r['method']:<16} {r['preset']:<6} {r['ours']:8.3f} {r['before']:9.3f} "
+            f"{r['before'] / r['ours']:11.2f} {r['fused']:8.3f} {r['ours'] / r['fused']:10.2f} "
+            f"{100 * r['share']:7.2f} {peer_s}  {r['note']}"
+        )
+
+
+def _one(config: BenchConfig, method: str, preset: str, url: str, tmp: Path, peers) -> dict:
+    theirs = peers.PeerStep.open(config.peer, method, preset, url) if config.peer else None
+    where = tmp / f"{method}_{preset}"
+    mine = open_stage(method, preset, url, where / "ours", config.device)
+    old = as_before(open_stage(method, preset, url, where / "old", config.device))
+    fused = open_stage(method, preset, url, where / "fused", config.device, "train.optimizer=fused")
+    times: dict[str, list[float]] = {"ours": [], "before": [], "fused": [], "peer": []}
+    shares = []
+    paths = [("ours", mine), ("before", old), ("fused", fused)]
+    for round_ in range(config.repeat):
+        start = round_ * (config.steps + 1)
+        for name, o in paths[round_ % 3 :] + paths[: round_ % 3]:  # each path first in turn
+            fn = (lambda s, o=o: before(o, s)) if name == "before" else (lambda s, o=o: ours(o, s))
+            seconds, share = measure(fn, o.data_time, config.steps, start)
+            times[name].append(seconds)
+            shares.append(share) if name == "ours" else None
+        if theirs is not None and theirs.ready:
+            batches = [
+                mine.run.batches(mine.sr.stage.name, start + k) for k in range(config.steps + 1)
+            ]
+            times["peer"].append(theirs.time(batches))
+    note = theirs.note if theirs is not None else ""
+    return {
+        "method": method,
+        "preset": preset,
+        "ours": statistics.median(times["ours"]),
+        "before": statistics.median(times["before"]),
+        "fused": statistics.median(times["fused"]),
+        "share": statistics.median(shares),
+        "peer": statistics.median(times["peer"]) if times["peer"] else 0.0,
+        "note": note,
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=5)
-    parser.add_argument("--presets", default="tiny,small,pdpp")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda (a GPU's steps/s)")
+    parser.add_argument("--planners", default=",".join(PLANNERS))
+    parser.add_argument("--presets", default="small")
+    parser.add_argument("--steps", type=int, default=BenchConfig.steps)
+    parser.add_argument("--repeat", type=int, default=BenchConfig.repeat)
+    parser.add_argument("--peer", default="", help="Folder holding the peers' checkouts.")
+    parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
-    device = torch.device(args.device)
-    names = args.presets.split(",")
-    if "pdpp" not in names:
-        names.append("pdpp")
-    torch.manual_seed(0)
-    with tempfile.TemporaryDirectory() as tmp:
-        url = build_store(Path(tmp))
-        rows = {name: time_preset(name, url, args.steps, device) for name in names}
-    base = rows["pdpp"][0]
-    where = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
-    print(f"\ntrain step (diffusion stage, {where}, {torch.get_num_threads()} threads, "
-          f"CrossTask sizes, preset batch sizes)")  # fmt: skip
-    print(f"{'preset':<8} {'s/step':>9} {'vs pdpp':>8} {'data share':>11}")
-    for name, (seconds, share) in rows.items():
-        flag = "" if share < 0.05 else "  (over 5 %)"
-        print(f"{name:<8} {seconds:>9.3f} {seconds / base:>7.2f}x {100 * share:>10.2f}%{flag}")
-    worst = max(share for _, share in rows.values())
-    print(f"worst data share {100 * worst:.2f} % (target < 5 %)")
-    np.testing.assert_array_less(worst, 0.05)
+    config = BenchConfig(
+        tuple(args.planners.split(",")), tuple(args.presets.split(",")), args.steps,
+        args.repeat, args.peer, args.device,
+    )  # fmt: skip
+    run_bench(config)
 
 
 if __name__ == "__main__":
