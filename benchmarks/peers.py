@@ -1,19 +1,20 @@
 """The peers' training steps, from their own code in a reference checkout outside this tree.
 
 ``PeerStep.open(folder, method, preset, store)`` finds the peer of one of our planners in
-``folder`` (``PDPP``: MCG-NJU/PDPP; ``Action_diffusion``, ``KEPP``, ``SCHEMA``), imports its
-modules from there (nothing of theirs is copied here) and builds them at our preset's sizes.
-Their ``Trainer.train`` moves every batch with ``.cuda()``, so on a CPU this harness drives
-their own modules as that method does: the batch packed on the host as they pack it, their
-diffusion model's ``loss``, ``backward``, their AdamW (weight decay 0) and LR schedule, their
-EMA every 10 steps, ``loss.item()`` every step. A peer that is absent, needs a package this
-environment lacks, or is not wired yet says so in ``note`` and is not timed.
+``folder`` (``PDPP``: MCG-NJU/PDPP; ``Action_diffusion``: TWWinde/Action_diffusion; ``KEPP``,
+``SCHEMA``), imports its modules from there (nothing of theirs is copied here), builds their
+model at our preset's sizes as their ``main_distributed*.py`` does, and runs their own
+``Trainer.train`` on our batches (in their tuple layout: observations, actions, task). Their
+loops call ``.cuda()`` on every batch and model; on a CPU those calls are made to return the
+tensor or module itself while their loop runs (``_cuda_as_cpu``), nothing else of theirs is
+changed. A peer that is absent, needs a package this environment lacks, or is not wired yet
+says so in ``note`` and is not timed.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
-import copy
 import importlib
 import sys
 import time
@@ -25,9 +26,14 @@ import torch
 
 FOLDERS = {
     "pdpp": "PDPP",
-    "actiondiffusion": "Action_diffusion",
+    "actiondiffusion": "Action_diffusion/action_diffusion",
     "kepp": "KEPP",
     "schema": "SCHEMA",
+}
+NOT_WIRED = {
+    "kepp": "KEPP: its plan model's batches carry LLM and graph path labels (batch[2], batch[3]) "
+    "that this harness does not build yet",
+    "schema": "SCHEMA: its training loop (main.py) is not wired into this harness yet",
 }
 # their checkouts' top-level packages, which clash from one peer to the next
 _THEIR_PACKAGES = ("model", "utils", "dataloader")
@@ -50,34 +56,47 @@ def _their_code(root: Path) -> Iterator[None]:
         forget()
 
 
+@contextlib.contextmanager
+def _cuda_as_cpu() -> Iterator[None]:
+    """``Tensor.cuda`` and ``Module.cuda`` return their object while their loop runs."""
+    saved = torch.Tensor.cuda, torch.nn.Module.cuda
+    torch.Tensor.cuda = lambda self, *args, **kwargs: self  # type: ignore[method-assign]
+    torch.nn.Module.cuda = lambda self, *args, **kwargs: self  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        torch.Tensor.cuda, torch.nn.Module.cuda = saved  # type: ignore[method-assign]
+
+
 class PeerStep:
     """One peer's training step, or the reason it is not timed (``ready`` False)."""
 
-    def __init__(self, note: str, step: Any = None):
-        self.note, self._step, self.ready = note, step, step is not None
+    def __init__(self, note: str, trainer: _TheirTrainer | None = None):
+        self.note, self._trainer, self.ready = note, trainer, trainer is not None
 
     @classmethod
     def open(cls, folder: str, method: str, preset: str, store: str) -> PeerStep:
         if method not in FOLDERS:
             return cls("no peer (ours)")
         root = Path(folder) / FOLDERS[method]
+        name = FOLDERS[method].split("/")[0]
         if not root.is_dir():
-            return cls(f"{FOLDERS[method]}: no checkout in {folder}")
-        if method != "pdpp":
-            return cls(f"{FOLDERS[method]}: present, not wired into this harness yet")
+            return cls(f"{name}: no checkout in {folder}")
+        if method in NOT_WIRED:
+            return cls(NOT_WIRED[method])
         try:
             with _their_code(root):
-                step = _PdppStep(_our_config(method, preset, store))
+                trainer = _TheirTrainer(method, _our_config(method, preset, store))
         except ImportError as exc:
-            return cls(f"PDPP: needs {exc.name} (pip install einops tensorboardX)")
-        return cls("PDPP's modules on the CPU (their Trainer.train needs CUDA)", step)
+            return cls(f"{name}: needs {exc.name} (pip install einops tensorboardX)")
+        return cls(f"{name}'s Trainer.train on the CPU (its .cuda() calls made no-ops)", trainer)
 
     def time(self, batches: list[Any]) -> float:
-        """Seconds per step over ``batches[1:]`` (the first one warms up)."""
-        self._step(batches[0])
+        """Seconds per step of their loop over ``batches[1:]`` (the first one warms up)."""
+        assert self._trainer is not None  # ready
+        self._trainer.run(batches[:1])
         t0 = time.perf_counter()
-        for batch in batches[1:]:
-            self._step(batch)
+        self._trainer.run(batches[1:])
         return (time.perf_counter() - t0) / (len(batches) - 1)
 
 
@@ -88,56 +107,51 @@ def _our_config(method: str, preset: str, store: str) -> Any:
     return build_config(preset, method=method, base=base)
 
 
-class _PdppStep:
-    """PDPP's diffusion step (utils/training.py ``Trainer.train``) on their modules."""
+class _TheirTrainer:
+    """Their ``Trainer`` around their model at our sizes (CrossTask: A 105, O 3 x 512, C 2)."""
 
-    def __init__(self, config: Any):
-        diffusion = importlib.import_module("model.diffusion")
-        temporal = importlib.import_module("model.temporal")
+    def __init__(self, method: str, config: Any):
+        T, C, A, obs = 3, 2, 105, 3 * 512
         helpers = importlib.import_module("model.helpers")
-        training = importlib.import_module("utils.training")
-        meta = config.model
-        self.T, self.C, self.A = 3, 2, 105
-        self.O = 3 * 512
-        net = temporal.TemporalUnet(
-            self.A + self.O + self.C, dim=meta.unet.dim, dim_mults=tuple(meta.unet.dim_mults)
-        )
-        self.model = diffusion.GaussianDiffusion(
-            net, self.T, self.O, self.A, self.C, meta.diffusion.n_steps,
+        stage, ema = config.train.diffusion, config.train
+        if method == "pdpp":
+            diffusion = importlib.import_module("model.diffusion")
+            temporal = importlib.import_module("model.temporal")
+            unet = config.model.unet
+            net = temporal.TemporalUnet(A + obs + C, dim=unet.dim, dim_mults=tuple(unet.dim_mults))
+            extra: dict[str, Any] = {}
+            trainer_module = importlib.import_module("utils.training")
+        else:  # actiondiffusion: its attention U-Net and its text-embedding noise
+            diffusion = importlib.import_module("model.diffusion_act")
+            temporal = importlib.import_module("model.temporal_act")
+            unet = config.model.attention_unet
+            net = temporal.TemporalUnet(
+                A + obs + C, A, dim=unet.dim, dim_mults=tuple(unet.dim_mults)
+            )
+            extra = {"act_emd": torch.randn(A, 512)}  # the action texts' embeddings [A, 512]
+            trainer_module = importlib.import_module("utils.training_act")
+        model = diffusion.GaussianDiffusion(
+            net, T, obs, A, C, config.model.diffusion.n_steps,
             loss_type="Weighted_MSE", clip_denoised=True,
         )  # fmt: skip
-        self.ema, self.ema_model = training.EMA(0.995), copy.deepcopy(self.model)
-        stage = config.train.diffusion
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=stage.lr, weight_decay=0.0)
-        self.scheduler = helpers.get_lr_schedule_with_warmup(self.optimizer, stage.steps)
-        self.step_count = 0
-        self.model.train()
+        self.trainer = trainer_module.Trainer(
+            model, [], ema.ema_decay, stage.lr, 1, ema.ema_start, ema.ema_every, 100, **extra
+        )
+        # their main: both models DataParallel (so ``.module``), here on no GPU
+        self.trainer.model = torch.nn.DataParallel(self.trainer.model)
+        self.trainer.ema_model = torch.nn.DataParallel(self.trainer.ema_model)
+        self.args = argparse.Namespace(
+            class_dim=C, action_dim=A, observation_dim=obs, mask_type="multi_add",
+            dataset="crosstask", seed=0,
+        )  # fmt: skip
+        schedule = helpers.get_lr_schedule_with_warmup  # ActionDiffusion's takes its args first
+        first = (self.args,) if method == "actiondiffusion" else ()
+        self.scheduler = schedule(*first, self.trainer.optimizer, stage.steps)
+        self._module = trainer_module
 
-    def _inputs(self, batch: Any) -> tuple[torch.Tensor, dict[Any, torch.Tensor]]:
-        """The packed [B, T, C + A + O] tensor and its conditions, as their loop builds them."""
-        obs, actions, task = batch.obs, batch.actions, batch.task
-        bs, T, C, A = obs.shape[0], self.T, self.C, self.A
-        x = torch.zeros((bs, T, C + A + self.O))
-        x[:, 0, C + A :] = obs[:, 0, :]
-        x[:, -1, C + A :] = obs[:, -1, :]
-        labels = actions.reshape(-1)
-        onehot = torch.zeros((labels.size(0), A))
-        onehot[torch.arange(len(labels)), labels] = 1.0
-        x[:, :, C : C + A] = onehot.reshape(bs, T, -1)
-        task_onehot = torch.zeros((bs, C))
-        task_onehot[torch.arange(bs), task] = 1.0
-        task_rows = task_onehot.unsqueeze(1).repeat(1, T, 1)
-        x[:, :, :C] = task_rows
-        return x, {0: obs[:, 0, :].float(), T - 1: obs[:, -1, :].float(), "task": task_rows}
-
-    def __call__(self, batch: Any) -> None:
-        x, cond = self._inputs(batch)
-        loss = self.model.loss(x, cond)
-        loss.backward()
-        loss.item()  # their AverageMeter, every step
-        self.optimizer.step()
-        self.optimizer.zero_grad()
-        self.scheduler.step()
-        if self.step_count % 10 == 0:  # update_ema_every; step_start_ema 400 is passed here
-            self.ema.update_model_average(self.ema_model, self.model)
-        self.step_count += 1
+    def run(self, batches: list[Any]) -> None:
+        """Their ``Trainer.train`` over ``batches``, one step each."""
+        theirs = [(b.obs, b.actions, b.task) for b in batches]  # [B, 2, O], [B, T], [B]
+        self.trainer.dataloader = self._module.cycle(theirs)
+        with _cuda_as_cpu():
+            self.trainer.train(len(theirs), False, self.args, self.scheduler)
