@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from features_helpers import write_files, write_tables
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -33,7 +32,7 @@ def _build(store: Store, source, scheduler: SchedulerConfig) -> tuple[np.ndarray
     return group["features"][:], group["offsets"][:]
 
 
-def test_two_worker_local_cluster_equals_single_process_build(tmp_path):
+def test_two_worker_local_cluster_equals_single_process_build(tmp_path, write_files, write_tables):
     write_files(tmp_path / "feat", LENGTHS)
     stores = {name: Store(tmp_path / f"{name}.zarr") for name in ("single", "cluster")}
     for store in stores.values():
@@ -48,7 +47,7 @@ def test_two_worker_local_cluster_equals_single_process_build(tmp_path):
     assert videos[0].equals(videos[1])
 
 
-def test_memory_store_refuses_process_schedulers(tmp_path):
+def test_memory_store_refuses_process_schedulers(tmp_path, write_tables, write_files):
     store = Store(f"memory://{uuid.uuid4().hex}/s.zarr")
     write_tables(store, "toy", LENGTHS)
     write_files(tmp_path / "feat", LENGTHS)
@@ -120,7 +119,7 @@ def test_processes_give_up_after_the_retries_in_one_line():
     assert "\n" not in message
 
 
-def test_an_unreachable_scheduler_is_one_line(tmp_path):
+def test_an_unreachable_scheduler_is_one_line(tmp_path, write_files, write_tables):
     import dask
 
     write_files(tmp_path / "feat", [5])
@@ -143,7 +142,9 @@ def test_an_unreachable_scheduler_is_one_line(tmp_path):
     assert "features" not in store.manifest("toy")
 
 
-def test_disk_full_while_writing_shards_is_one_line_and_a_rerun_resumes(tmp_path, monkeypatch):
+def test_disk_full_while_writing_shards_is_one_line_and_a_rerun_resumes(
+    tmp_path, monkeypatch, write_files, write_tables
+):
     import errno
 
     from pipeline.stages import features_import as importer

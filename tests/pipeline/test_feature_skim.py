@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import hashlib
 import pickle
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
-from features_helpers import frames_for, write_s3d
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -19,16 +19,26 @@ from pipeline.files.released import feature_file_bytes
 from pipeline.files.safe_load import load_feature_file
 from schemas import InputError
 
-FRAMES = frames_for(2, 40, 16)  # 2560 bytes: long enough to be stepped over
 STEPS = {"num_steps": 2, "steps_ids": [1, 2], "steps_starts": [0.5, 3], "steps_ends": [2, 9]}
 
 
-def _layouts(tmp_path: Path) -> dict[str, tuple[Path, bool]]:
+@pytest.fixture(scope="module")
+def long_frames(frames_for) -> np.ndarray:
+    """40 frames of 16 floats, 2560 bytes: long enough to be stepped over."""
+    return frames_for(2, 40, 16)
+
+
+def _layouts(
+    tmp_path: Path, long_frames: np.ndarray, write_s3d: Callable[..., Path]
+) -> dict[str, tuple[Path, bool]]:
     """name -> (file, whether its frames can be copied straight: float32 C order in one string)."""
     files = {
-        "s3d": (write_s3d(tmp_path / "s3d.npy", FRAMES), True),
-        "niv": (write_s3d(tmp_path / "niv.npy", FRAMES, STEPS), True),
-        "small": (write_s3d(tmp_path / "small.npy", FRAMES[:3]), False),  # read, not stepped over
+        "s3d": (write_s3d(tmp_path / "s3d.npy", long_frames), True),
+        "niv": (write_s3d(tmp_path / "niv.npy", long_frames, STEPS), True),
+        "small": (
+            write_s3d(tmp_path / "small.npy", long_frames[:3]),
+            False,
+        ),  # read, not stepped over
         "released": (tmp_path / "rel.npy", True),
         "plain": (tmp_path / "plain.npy", True),
         "float64": (tmp_path / "f8.npy", False),
@@ -36,18 +46,18 @@ def _layouts(tmp_path: Path) -> dict[str, tuple[Path, bool]]:
         "npz": (tmp_path / "arrays.npz", False),
         "many-steps": (tmp_path / "many.npy", True),  # step arrays stepped over too: whole load
     }
-    files["released"][0].write_bytes(feature_file_bytes(FRAMES, STEPS))
-    np.save(files["plain"][0], FRAMES)
-    np.save(files["float64"][0], FRAMES.astype(np.float64))
-    np.save(files["fortran"][0], np.asfortranarray(FRAMES))
-    np.savez(files["npz"][0], frames_features=FRAMES)
+    files["released"][0].write_bytes(feature_file_bytes(long_frames, STEPS))
+    np.save(files["plain"][0], long_frames)
+    np.save(files["float64"][0], long_frames.astype(np.float64))
+    np.save(files["fortran"][0], np.asfortranarray(long_frames))
+    np.savez(files["npz"][0], frames_features=long_frames)
     ids = np.arange(200)
     steps = {"steps_ids": ids, "steps_starts": ids * 1.0, "steps_ends": ids + 0.5}
-    write_s3d(files["many-steps"][0], FRAMES, steps)
+    write_s3d(files["many-steps"][0], long_frames, steps)
     files["many-steps"] = (files["many-steps"][0], False)
     for protocol in (2, 3, 4, 5):
         path = tmp_path / f"p{protocol}.pkl"
-        path.write_bytes(pickle.dumps({"frames_features": FRAMES}, protocol=protocol))
+        path.write_bytes(pickle.dumps({"frames_features": long_frames}, protocol=protocol))
         files[f"pickle-{protocol}"] = (path, protocol in (3, 4))  # 5: out-of-band style buffers
     return files
 
@@ -56,8 +66,10 @@ def _steps(loaded) -> list | None:
     return None if loaded.steps is None else [a.tolist() for a in vars(loaded.steps).values()]
 
 
-def test_the_layout_is_the_whole_loads_and_the_copy_its_rows_and_hash(tmp_path):
-    for name, (path, direct) in _layouts(tmp_path).items():
+def test_the_layout_is_the_whole_loads_and_the_copy_its_rows_and_hash(
+    tmp_path, long_frames, write_s3d
+):
+    for name, (path, direct) in _layouts(tmp_path, long_frames, write_s3d).items():
         found, data = skim(str(path)), path.read_bytes()
         assert (found is not None) == direct, name
         if found is None:
@@ -78,26 +90,26 @@ def _copy(path: Path, found, lo: int = 0, n: int = 40) -> str:
     return copy_frames(str(path), found, np.empty((n, found.dim), np.float32), lo)
 
 
-def test_a_file_changed_after_its_skim_is_an_error(tmp_path):
-    path = write_s3d(tmp_path / "v.npy", FRAMES, STEPS)
+def test_a_file_changed_after_its_skim_is_an_error(tmp_path, long_frames, write_s3d):
+    path = write_s3d(tmp_path / "v.npy", long_frames, STEPS)
     found = skim(str(path))
     assert found is not None
-    write_s3d(path, FRAMES[:39], STEPS)  # shorter
+    write_s3d(path, long_frames[:39], STEPS)  # shorter
     with pytest.raises(InputError, match=r"v\.npy \[frames_features\]: changed during import"):
         _copy(path, found)
-    write_s3d(path, FRAMES, {**STEPS, "steps_ids": [1, 3]})  # same size, other steps
+    write_s3d(path, long_frames, {**STEPS, "steps_ids": [1, 3]})  # same size, other steps
     assert path.stat().st_size == found.size
     with pytest.raises(InputError, match="changed during import"):
         _copy(path, found)
-    other = FRAMES + 1
+    other = long_frames + 1
     write_s3d(path, other, STEPS)  # other frames, same layout: copied, and hashed as they are
     rows = np.empty((40, 16), np.float32)
     assert copy_frames(str(path), found, rows, 0) == hashlib.sha256(path.read_bytes()).hexdigest()
     assert np.array_equal(rows, other)
 
 
-def test_a_non_finite_frame_is_named_by_its_row_in_the_file(tmp_path):
-    frames = FRAMES.copy()
+def test_a_non_finite_frame_is_named_by_its_row_in_the_file(tmp_path, long_frames, write_s3d):
+    frames = long_frames.copy()
     frames[30, 5] = np.inf
     path = write_s3d(tmp_path / "v.npy", frames)
     found = skim(str(path))
@@ -117,14 +129,14 @@ EDIT = st.tuples(
 @settings(max_examples=300, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
 @given(edits=st.lists(EDIT, min_size=1, max_size=3), head=st.booleans(), framed=st.booleans())
-def test_edited_files_skim_as_they_load(tmp_path, edits, head, framed):
+def test_edited_files_skim_as_they_load(tmp_path, long_frames, write_s3d, edits, head, framed):
     """Byte edits (half of them in the first 200 bytes, where the structure is) of a released
     file (protocol 3) or of ``np.save``'s (protocol 4, the frames inside a frame): a skim is None
     or agrees with the whole load, and its copy gives the whole load's rows or its error."""
     if framed:
-        data = bytearray(write_s3d(tmp_path / "saved.npy", FRAMES, STEPS).read_bytes())
+        data = bytearray(write_s3d(tmp_path / "saved.npy", long_frames, STEPS).read_bytes())
     else:
-        data = bytearray(feature_file_bytes(FRAMES, STEPS))
+        data = bytearray(feature_file_bytes(long_frames, STEPS))
     for kind, where, value in edits:
         at = int(where * (200 if head else len(data)))
         if kind == "flip":

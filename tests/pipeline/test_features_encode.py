@@ -13,8 +13,6 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("efficientnet_lite_pytorch")
 pytest.importorskip("av")
 
-from features_helpers import write_tables  # noqa: E402
-
 from pipeline.cli import main  # noqa: E402
 from pipeline.encoders.visual.base import EncoderOptions  # noqa: E402
 from pipeline.encoders.visual.s3d import S3DVideo  # noqa: E402
@@ -104,7 +102,10 @@ def test_fmb_errors_are_one_line_naming_the_field(tmp_path, raw):
 
 
 def _video_dataset(
-    tmp_path: Path, seconds: list[float], write_video: Callable[..., None]
+    tmp_path: Path,
+    seconds: list[float],
+    write_video: Callable[..., None],
+    write_tables: Callable[..., list[str]],
 ) -> tuple[Store, Path]:
     """Videos of 1 feature per second (the table's fps 1), brightness rising with time."""
     store = Store(tmp_path / "v.zarr")
@@ -119,8 +120,8 @@ def _video_dataset(
     return store, media
 
 
-def test_s3d_gives_one_512_feature_per_second_of_video(tmp_path, write_video):
-    store, media = _video_dataset(tmp_path, [2.5, 1.25], write_video)
+def test_s3d_gives_one_512_feature_per_second_of_video(tmp_path, write_video, write_tables):
+    store, media = _video_dataset(tmp_path, [2.5, 1.25], write_video, write_tables)
     weights = tmp_path / "s3d.pth"
     torch.save(S3DVideo().state_dict(), weights)
     options = EncoderOptions(weights=weights, device="cpu", image_size=32)
@@ -130,10 +131,10 @@ def test_s3d_gives_one_512_feature_per_second_of_video(tmp_path, write_video):
     assert store.manifest("toy")["features"]["params"]["encoder"]["clip_len"] == 16
 
 
-def test_image_encoder_on_video_and_on_image_folders(tmp_path, write_video):
+def test_image_encoder_on_video_and_on_image_folders(tmp_path, write_video, write_tables):
     from PIL import Image
 
-    store, media = _video_dataset(tmp_path, [2.5, 1.25], write_video)
+    store, media = _video_dataset(tmp_path, [2.5, 1.25], write_video, write_tables)
     (media / "t0_v001.mp4").unlink()
     (media / "t0_v001").mkdir()  # video 1 as a folder of four images
     for i in range(4):

@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from features_helpers import frames_for, write_files, write_malicious, write_s3d, write_tables
 
 from pipeline.cli import main
 from pipeline.distributed import SchedulerConfig
@@ -48,7 +47,9 @@ def store(request, tmp_path) -> Store:
     return Store(f"memory://{uuid.uuid4().hex}/s.zarr")
 
 
-def test_import_concatenates_in_video_order_and_fills_n_frames(store, tmp_path):
+def test_import_concatenates_in_video_order_and_fills_n_frames(
+    store, tmp_path, write_tables, write_files
+):
     ids = write_tables(store, "toy", LENGTHS)
     files = write_files(tmp_path / "feat", LENGTHS)
     result = import_features(store, _config(tmp_path / "feat"))
@@ -68,7 +69,9 @@ def test_import_concatenates_in_video_order_and_fills_n_frames(store, tmp_path):
     assert store.group("toy", mode="r")["features"].shards == (32, 8)
 
 
-def test_rerun_is_a_noop_and_a_changed_file_invalidates(tmp_path):
+def test_rerun_is_a_noop_and_a_changed_file_invalidates(
+    tmp_path, write_tables, write_files, frames_for, write_s3d
+):
     store = Store(tmp_path / "s.zarr")
     write_tables(store, "toy", LENGTHS)
     write_files(tmp_path / "feat", LENGTHS)
@@ -94,26 +97,24 @@ def test_rerun_is_a_noop_and_a_changed_file_invalidates(tmp_path):
 @pytest.mark.parametrize(
     ("corrupt", "message"),
     [
-        (
-            lambda p: write_s3d(p, np.full((5, 8), np.nan, np.float32)),
-            r"t0_v003\.npy \[frames_features\]: non-finite value nan at frame 0",
-        ),
-        (
-            lambda p: write_s3d(p, frames_for(3, 5, 6)),
-            r"t0_v003\.npy \[frames_features\]: feature dim 6, expected 8",
-        ),
-        (
-            lambda p: write_malicious(p, p.with_suffix(".ran")),
-            r"t0_v003\.npy \[pickle\]: refused to unpickle global (posix|os)\.system",
-        ),
+        ("nan", r"t0_v003\.npy \[frames_features\]: non-finite value nan at frame 0"),
+        ("dim", r"t0_v003\.npy \[frames_features\]: feature dim 6, expected 8"),
+        ("pickle", r"t0_v003\.npy \[pickle\]: refused to unpickle global (posix|os)\.system"),
     ],
     ids=["nan", "dim", "pickle"],
 )
-def test_bad_file_fails_before_anything_is_written(tmp_path, corrupt, message):
+def test_bad_file_fails_before_anything_is_written(
+    tmp_path, corrupt, message, write_tables, write_files, write_s3d, write_malicious, frames_for
+):
+    corruptions = {
+        "nan": lambda p: write_s3d(p, np.full((5, 8), np.nan, np.float32)),
+        "dim": lambda p: write_s3d(p, frames_for(3, 5, 6)),
+        "pickle": lambda p: write_malicious(p, p.with_suffix(".ran")),
+    }
     store = Store(tmp_path / "s.zarr")
     write_tables(store, "toy", LENGTHS)
     write_files(tmp_path / "feat", LENGTHS)
-    corrupt(tmp_path / "feat/t0_v003.npy")
+    corruptions[corrupt](tmp_path / "feat/t0_v003.npy")
     with pytest.raises(InputError, match=message):
         import_features(store, _config(tmp_path / "feat"))
     assert "features" not in store.manifest("toy")
@@ -121,7 +122,7 @@ def test_bad_file_fails_before_anything_is_written(tmp_path, corrupt, message):
     assert not (tmp_path / "feat/t0_v003.ran").exists()
 
 
-def test_no_matching_file_is_an_error(tmp_path):
+def test_no_matching_file_is_an_error(tmp_path, write_tables):
     store = Store(tmp_path / "s.zarr")
     write_tables(store, "toy", LENGTHS)
     (tmp_path / "empty").mkdir()
@@ -129,7 +130,9 @@ def test_no_matching_file_is_an_error(tmp_path):
         import_features(store, _config(tmp_path / "empty"))
 
 
-def test_niv_file_steps_replace_the_csv_steps_and_disagreements_are_reported(tmp_path):
+def test_niv_file_steps_replace_the_csv_steps_and_disagreements_are_reported(
+    tmp_path, write_tables, write_s3d, frames_for
+):
     store = Store(tmp_path / "s.zarr")
     ids = write_tables(store, "toy", [6, 6, 6])
     source = tmp_path / "feat"
@@ -191,7 +194,9 @@ import_features(Store(sys.argv[1]), config)
 """
 
 
-def test_kill_9_mid_import_then_rerun_resumes_and_equals_a_clean_run(tmp_path):
+def test_kill_9_mid_import_then_rerun_resumes_and_equals_a_clean_run(
+    tmp_path, write_files, write_tables
+):
     crashed, clean = Store(tmp_path / "crashed.zarr"), Store(tmp_path / "clean.zarr")
     for store in (crashed, clean):
         write_tables(store, "toy", LENGTHS)
@@ -219,7 +224,9 @@ def test_kill_9_mid_import_then_rerun_resumes_and_equals_a_clean_run(tmp_path):
     assert crashed.read_table("toy", "videos").equals(clean.read_table("toy", "videos"))
 
 
-def test_cli_import_writes_the_store_and_reports_errors_in_one_line(tmp_path):
+def test_cli_import_writes_the_store_and_reports_errors_in_one_line(
+    tmp_path, write_tables, write_files
+):
     store = Store(tmp_path / "s.zarr")
     write_tables(store, "toy", LENGTHS)
     write_files(tmp_path / "feat", LENGTHS)

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import hashlib
 import pickle
+from collections.abc import Callable
 from pathlib import Path
 
 import google_crc32c
 import numpy as np
 import pytest
 import zarr
-from features_helpers import frames_for, write_files, write_s3d, write_tables
 
 from pipeline.distributed import SchedulerConfig
 from pipeline.files.safe_load import load_feature_file, load_object
@@ -118,7 +118,9 @@ def _import(store: Store, source: Path, **kw):
     return import_features(store, config)
 
 
-def test_an_import_stores_zarr_pythons_shards_and_their_checksums(tmp_path):
+def test_an_import_stores_zarr_pythons_shards_and_their_checksums(
+    tmp_path, write_tables, write_files
+):
     store = Store(tmp_path / "s.zarr")
     write_tables(store, "toy", LENGTHS)
     files = write_files(tmp_path / "feat", LENGTHS)
@@ -139,7 +141,9 @@ def test_an_import_stores_zarr_pythons_shards_and_their_checksums(tmp_path):
     assert validate_store(store) == []
 
 
-def test_a_first_import_skims_and_a_reimport_checks_first_and_they_record_the_same(tmp_path):
+def test_a_first_import_skims_and_a_reimport_checks_first_and_they_record_the_same(
+    tmp_path, write_files, write_tables
+):
     """A first import only skims (each file then read once, into its shard); a stale committed
     one reads and checks every file before writing: the manifests' inputs, checksums and
     report agree."""
@@ -172,7 +176,9 @@ def _entry(store: Store) -> dict:
     return entry
 
 
-def _feature_files(tmp_path: Path) -> list[Path]:
+def _feature_files(
+    tmp_path: Path, frames_for: Callable[..., np.ndarray], write_s3d: Callable[..., Path]
+) -> list[Path]:
     """Every accepted layout, and broken ones, of one video's features."""
     frames = frames_for(3, 12, 5)
     steps = {"num_steps": 2, "steps_ids": [1, 2], "steps_starts": [0.5, 3], "steps_ends": [2, 9]}
@@ -204,9 +210,9 @@ def _outcome(load, path: Path):
     return loaded.frames.dtype.str, loaded.frames.tolist(), steps
 
 
-def test_a_file_parsed_as_it_is_read_loads_as_its_bytes_do(tmp_path):
+def test_a_file_parsed_as_it_is_read_loads_as_its_bytes_do(tmp_path, frames_for, write_s3d):
     loaded = {"s3d", "niv", "plain", "fortran", "arrays", "raw"}
-    for path in _feature_files(tmp_path):
+    for path in _feature_files(tmp_path, frames_for, write_s3d):
         streamed = _outcome(load_feature_file, path)
         assert streamed == _outcome(lambda p: load_feature_file(p, p.read_bytes()), path), path
         assert isinstance(streamed, tuple) == (path.stem in loaded), (path, streamed)

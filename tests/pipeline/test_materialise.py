@@ -7,7 +7,7 @@ import uuid
 import numpy as np
 import pyarrow as pa
 import pytest
-from materialise_helpers import DATASET, expected_obs, toy_store, write_text
+from builders.toy import DATASET
 
 from pipeline.stages.materialise import materialise_stage, materialise_windows
 from schemas import SPLITS, StoreError, layout
@@ -25,8 +25,8 @@ def _arrays(store, horizon=3):
     return {name: group[name][:] for name in group.array_keys()}, dict(group.attrs)
 
 
-def test_window_arrays_match_the_table_row_by_row(root, tmp_path):
-    toy = toy_store(root, tmp_path)
+def test_window_arrays_match_the_table_row_by_row(root, tmp_path, make_toy_store, expected_obs):
+    toy = make_toy_store(root, tmp_path)
     result = materialise_windows(toy.store, DATASET, "kepp", 3)
     arrays, attrs = _arrays(toy.store)
     n = toy.windows.num_rows
@@ -45,8 +45,8 @@ def test_window_arrays_match_the_table_row_by_row(root, tmp_path):
     assert group["obs"].chunks[0] == 256
 
 
-def test_min_max_is_fitted_on_train_windows_only(tmp_path):
-    toy = toy_store(tmp_path / "s.zarr", tmp_path)
+def test_min_max_is_fitted_on_train_windows_only(tmp_path, make_toy_store):
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path)
     materialise_windows(toy.store, DATASET, "kepp", 3)
     arrays, _ = _arrays(toy.store)
     train = arrays["split"] == SPLITS.index("train")
@@ -58,8 +58,10 @@ def test_min_max_is_fitted_on_train_windows_only(tmp_path):
     assert (arrays["obs"][~train] > arrays["obs_max"]).any()
 
 
-def test_up_to_date_stage_is_skipped_and_upstream_change_redoes_it(tmp_path):
-    toy = toy_store(tmp_path / "s.zarr", tmp_path)
+def test_up_to_date_stage_is_skipped_and_upstream_change_redoes_it(
+    tmp_path, make_toy_store, write_text
+):
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path)
     first = materialise_windows(toy.store, DATASET, "kepp", 3)
     again = materialise_windows(toy.store, DATASET, "kepp", 3)
     assert not first.skipped and again.skipped and again.n_windows == first.n_windows
@@ -70,16 +72,16 @@ def test_up_to_date_stage_is_skipped_and_upstream_change_redoes_it(tmp_path):
     np.testing.assert_array_equal(arrays["text"][:, 0], emb[arrays["actions"][:, 0]])
 
 
-def test_without_text_stage_writes_the_rest_and_says_so(tmp_path):
-    toy = toy_store(tmp_path / "s.zarr", tmp_path, text=False)
+def test_without_text_stage_writes_the_rest_and_says_so(tmp_path, make_toy_store):
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path, text=False)
     result = materialise_windows(toy.store, DATASET, "kepp", 3)
     arrays, attrs = _arrays(toy.store)
     assert result.text_encoder is None and "without text" in result.notes[0]
     assert "text" not in arrays and "obs" in arrays and attrs["text_dim"] is None
 
 
-def test_several_encoders_need_a_name(tmp_path):
-    toy = toy_store(tmp_path / "s.zarr", tmp_path)
+def test_several_encoders_need_a_name(tmp_path, make_toy_store, write_text):
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path)
     other = write_text(toy.store, tmp_path, name="other", seed=3)
     with pytest.raises(StoreError, match="several text encoders.*import, other"):
         materialise_windows(toy.store, DATASET, "kepp", 3)
@@ -90,8 +92,8 @@ def test_several_encoders_need_a_name(tmp_path):
     np.testing.assert_array_equal(arrays["text"][:, 1], other[arrays["actions"][:, -1]])
 
 
-def test_missing_upstream_stage_names_the_command(tmp_path):
-    toy = toy_store(tmp_path / "s.zarr", tmp_path)
+def test_missing_upstream_stage_names_the_command(tmp_path, make_toy_store):
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path)
     with pytest.raises(StoreError, match=r"\[windows:kepp_T4\].*clad-data windows"):
         materialise_windows(toy.store, DATASET, "kepp", 4)
     toy.store.uncommit(DATASET, "features")
@@ -99,8 +101,8 @@ def test_missing_upstream_stage_names_the_command(tmp_path):
         materialise_windows(toy.store, DATASET, "kepp", 3)
 
 
-def test_frame_outside_the_video_is_refused_and_nothing_committed(tmp_path):
-    toy = toy_store(tmp_path / "s.zarr", tmp_path)
+def test_frame_outside_the_video_is_refused_and_nothing_committed(tmp_path, make_toy_store):
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path)
     frames = toy.windows.column("obs_goal_frames").to_pylist()
     frames[0] = [18, 19, 20]  # video v0 has 20 frames
     bad = toy.windows.set_column(

@@ -14,12 +14,12 @@ import math
 import threading
 import time
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from features_helpers import frames_for, write_s3d
 from test_fetch_server import Loopback
 
 from pipeline.cli import main
@@ -41,18 +41,24 @@ pytestmark = [
 ]
 
 
-def simulated_features(out: Path, annotations: list[Path]) -> Path:
-    """One S3D-format file per annotated video, as long as its steps need, with exceptions."""
-    out.mkdir(parents=True)
-    for i, csv in enumerate(sorted(annotations)):
-        rows = [line.split(",") for line in csv.read_text().split("\n") if line.strip()]
-        if i % 41 == 0:
-            continue  # no feature file: dropped as missing_features
-        n = math.ceil(max(float(r[2]) for r in rows)) + 3
-        if i % 53 == 0:
-            n = max(math.floor(float(rows[0][1])), 3)  # the first step starts past the end
-        write_s3d(out / f"{csv.stem}.npy", frames_for(i, n, DIM))
-    return out
+@pytest.fixture(scope="module")
+def simulated_features(frames_for, write_s3d) -> Callable[[Path, list[Path]], Path]:
+    """``simulated_features(out, annotations)``: one S3D-format file per annotated video, as long
+    as its steps need, with exceptions."""
+
+    def simulate(out: Path, annotations: list[Path]) -> Path:
+        out.mkdir(parents=True)
+        for i, csv in enumerate(sorted(annotations)):
+            rows = [line.split(",") for line in csv.read_text().split("\n") if line.strip()]
+            if i % 41 == 0:
+                continue  # no feature file: dropped as missing_features
+            n = math.ceil(max(float(r[2]) for r in rows)) + 3
+            if i % 53 == 0:
+                n = max(math.floor(float(rows[0][1])), 3)  # the first step starts past the end
+            write_s3d(out / f"{csv.stem}.npy", frames_for(i, n, DIM))
+        return out
+
+    return simulate
 
 
 def zip_dir(archive: Path, root: Path, arc_root: str, compress: int) -> Path:
@@ -64,7 +70,7 @@ def zip_dir(archive: Path, root: Path, arc_root: str, compress: int) -> Path:
 
 
 @pytest.fixture(scope="module")
-def crosstask(tmp_path_factory):
+def crosstask(tmp_path_factory, simulated_features):
     """The two CrossTask archives on a loopback server, and the simulated features."""
     work = tmp_path_factory.mktemp("crosstask")
     annotations = sorted((RELEASE / "annotations").glob("*.csv"))
@@ -224,7 +230,7 @@ def test_prepare_waits_for_another_writer_only_with_wait(prepared, crosstask):
     assert "crosstask: nothing to do, every stage is up to date in" in waited.output
 
 
-def niv_offline(tmp_path: Path) -> PrepareConfig:
+def niv_offline(tmp_path: Path, simulated_features: Callable[..., Path]) -> PrepareConfig:
     """The NIV fixture files and simulated features archived, on disk (``--from``)."""
     offline = tmp_path / "offline"
     offline.mkdir()
@@ -240,8 +246,8 @@ def niv_offline(tmp_path: Path) -> PrepareConfig:
     )  # fmt: skip
 
 
-def test_prepare_niv_offline_from_archives_on_disk(tmp_path):
-    result = prepare_dataset(niv_offline(tmp_path), say=lambda _: None)
+def test_prepare_niv_offline_from_archives_on_disk(tmp_path, simulated_features):
+    result = prepare_dataset(niv_offline(tmp_path, simulated_features), say=lambda _: None)
     assert sorted(result.windows) == [
         "windows_kepp_T3", "windows_kepp_T4", "windows_pdpp_T3", "windows_pdpp_T4",
     ]  # fmt: skip
@@ -251,7 +257,7 @@ def test_prepare_niv_offline_from_archives_on_disk(tmp_path):
 
 
 def test_a_horizon_that_cannot_be_materialised_stops_its_setting_before_any_write(
-    tmp_path, monkeypatch
+    tmp_path, monkeypatch, simulated_features
 ):
     from pipeline.stages import materialise
 
@@ -262,7 +268,7 @@ def test_a_horizon_that_cannot_be_materialised_stops_its_setting_before_any_writ
 
     real = materialise.check_materialisable
     monkeypatch.setattr(materialise, "check_materialisable", refuse_t4)
-    config = niv_offline(tmp_path)
+    config = niv_offline(tmp_path, simulated_features)
     with pytest.raises(InputError, match="no train windows"):
         prepare_dataset(config, say=lambda _: None)
     store = Store(config.store)

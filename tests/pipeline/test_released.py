@@ -12,7 +12,6 @@ import pickletools
 
 import numpy as np
 import pytest
-from features_helpers import frames_for, write_s3d
 
 from pipeline.files.released import feature_file_bytes, write_feature_file
 from pipeline.files.safe_load import load_feature_file
@@ -29,7 +28,7 @@ def _globals(data: bytes) -> list[str]:
     return [str(arg) for op, arg, _ in pickletools.genops(data) if op.name == "GLOBAL"]
 
 
-def test_the_peers_loader_indexes_it_by_key(tmp_path):
+def test_the_peers_loader_indexes_it_by_key(tmp_path, frames_for):
     frames = frames_for(0, 5, 4)
     path = write_feature_file(tmp_path / "23521_vid.npy", frames, STEPS)
     loaded = np.load(path, allow_pickle=True)  # PDPP's, SCHEMA's and KEPP's own call
@@ -38,7 +37,7 @@ def test_the_peers_loader_indexes_it_by_key(tmp_path):
     assert loaded["num_steps"] == 2 and loaded["steps_ids"].tolist() == [3, 1]
 
 
-def test_bytes_are_a_plain_protocol_3_pickle_with_numpy_1_globals():
+def test_bytes_are_a_plain_protocol_3_pickle_with_numpy_1_globals(frames_for):
     data = feature_file_bytes(frames_for(1, 3, 2))
     assert data[:2] == b"\x80\x03" and not data.startswith(b"\x93NUMPY")
     names = _globals(data)
@@ -55,7 +54,9 @@ def test_frames_are_stored_as_float32_rows():
 
 
 @pytest.mark.parametrize("released", [True, False], ids=["raw pickle", "object npy"])
-def test_features_import_reads_both_formats_through_the_safe_loader(tmp_path, released):
+def test_features_import_reads_both_formats_through_the_safe_loader(
+    tmp_path, released, frames_for, write_s3d
+):
     frames = frames_for(2, 6, 3)
     path = tmp_path / "v.npy"
     if released:

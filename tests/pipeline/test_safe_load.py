@@ -13,35 +13,37 @@ import zipfile
 
 import numpy as np
 import pytest
-from features_helpers import RunsCode, frames_for, write_s3d
 
 from pipeline.files.safe_load import load_feature_file, load_object
 from schemas import InputError
 
-# every kind of value numpy and pickle write for a dict of arrays, strings and containers
-VALUES = {
-    "frames_features": frames_for(0, 3, 2),
-    "i64": np.int64(2),
-    "f32": np.float32(1.5),
-    "ids": np.array([1, 2]),
-    "str": np.str_("x"),
-    "bytes": b"\x00\xff",
-    "unicode": np.array(["grasp", "insert"]),
-    "objects": np.array([["a", 1], [None, {"k": 2.5}]], dtype=object),
-    "fortran": np.asfortranarray(np.arange(6.0).reshape(2, 3)),
-    "record": np.zeros(2, [("a", "f4"), ("b", "i2")]),
-    "big_endian": np.arange(3, dtype=">i4"),
-    "dtype": np.dtype("f4"),
-    "ordered": collections.OrderedDict(a=1),
-    "set": {1, 2},
-    "frozenset": frozenset({3}),
-    "bytearray": bytearray(b"ab"),
-    "complex": 1 + 2j,
-    "nested": [(1, "two"), {"three": [4.0]}],
-}
+
+@pytest.fixture
+def values(frames_for) -> dict:
+    """Every kind of value numpy and pickle write for a dict of arrays, strings and containers."""
+    return {
+        "frames_features": frames_for(0, 3, 2),
+        "i64": np.int64(2),
+        "f32": np.float32(1.5),
+        "ids": np.array([1, 2]),
+        "str": np.str_("x"),
+        "bytes": b"\x00\xff",
+        "unicode": np.array(["grasp", "insert"]),
+        "objects": np.array([["a", 1], [None, {"k": 2.5}]], dtype=object),
+        "fortran": np.asfortranarray(np.arange(6.0).reshape(2, 3)),
+        "record": np.zeros(2, [("a", "f4"), ("b", "i2")]),
+        "big_endian": np.arange(3, dtype=">i4"),
+        "dtype": np.dtype("f4"),
+        "ordered": collections.OrderedDict(a=1),
+        "set": {1, 2},
+        "frozenset": frozenset({3}),
+        "bytearray": bytearray(b"ab"),
+        "complex": 1 + 2j,
+        "nested": [(1, "two"), {"three": [4.0]}],
+    }
 
 
-def test_pickled_dict_npy_with_steps(tmp_path):
+def test_pickled_dict_npy_with_steps(tmp_path, frames_for, write_s3d):
     frames = frames_for(1, 6, 4)
     steps = {
         "num_steps": np.int64(2),
@@ -54,7 +56,7 @@ def test_pickled_dict_npy_with_steps(tmp_path):
     assert loaded.steps.ids.tolist() == [3, 1] and loaded.steps.ends.tolist() == [1.5, 4.0]
 
 
-def test_raw_pickle_plain_npy_and_npz(tmp_path):
+def test_raw_pickle_plain_npy_and_npz(tmp_path, frames_for):
     frames = frames_for(2, 5, 3)
     with open(tmp_path / "raw.npy", "wb") as f:
         pickle.dump({"frames_features": frames.astype(np.float64)}, f, protocol=2)
@@ -66,9 +68,9 @@ def test_raw_pickle_plain_npy_and_npz(tmp_path):
 
 
 @pytest.mark.parametrize("wrapper", ["npy", "raw"])
-def test_malicious_pickle_is_refused_before_it_runs(tmp_path, wrapper):
+def test_malicious_pickle_is_refused_before_it_runs(tmp_path, wrapper, frames_for, runs_code):
     marker = tmp_path / "ran"
-    payload = {"frames_features": frames_for(0, 3, 2), "x": RunsCode(marker)}
+    payload = {"frames_features": frames_for(0, 3, 2), "x": runs_code(marker)}
     path = tmp_path / "evil.npy"
     if wrapper == "npy":
         np.save(path, np.array(payload, dtype=object), allow_pickle=True)
@@ -81,7 +83,7 @@ def test_malicious_pickle_is_refused_before_it_runs(tmp_path, wrapper):
     assert not marker.exists()
 
 
-def test_nan_names_the_frame(tmp_path):
+def test_nan_names_the_frame(tmp_path, frames_for, write_s3d):
     frames = frames_for(0, 6, 4)
     frames[4, 2] = np.inf
     with pytest.raises(
@@ -98,12 +100,12 @@ def test_nan_names_the_frame(tmp_path):
         (np.zeros((0, 2), np.float32), "no frames"),
     ],
 )
-def test_bad_arrays_are_refused(tmp_path, frames, message):
+def test_bad_arrays_are_refused(tmp_path, frames, message, write_s3d):
     with pytest.raises(InputError, match=message):
         load_feature_file(write_s3d(tmp_path / "f.npy", frames))
 
 
-def test_truncated_and_keyless_files(tmp_path):
+def test_truncated_and_keyless_files(tmp_path, write_s3d, frames_for):
     path = write_s3d(tmp_path / "t.npy", frames_for(0, 50, 8))
     path.write_bytes(path.read_bytes()[:-100])
     with pytest.raises(
@@ -119,8 +121,8 @@ def test_truncated_and_keyless_files(tmp_path):
 
 
 @pytest.mark.parametrize("protocol", range(pickle.HIGHEST_PROTOCOL + 1))
-def test_every_protocol_of_real_values_loads_as_pickle_would(protocol):
-    data = pickle.dumps(VALUES, protocol=protocol)
+def test_every_protocol_of_real_values_loads_as_pickle_would(protocol, values):
+    data = pickle.dumps(values, protocol=protocol)
     loaded, reference = load_object("p.pkl", data), pickle.loads(data)
     assert loaded.keys() == reference.keys()
     for key, expected in reference.items():
@@ -132,9 +134,9 @@ def test_every_protocol_of_real_values_loads_as_pickle_would(protocol):
             assert loaded[key] == expected, key
 
 
-def test_np_save_of_a_dict_and_of_an_object_word_list(tmp_path):
-    np.save(tmp_path / "d.npy", np.array(VALUES, dtype=object), allow_pickle=True)
-    assert sorted(load_object(tmp_path / "d.npy")) == sorted(VALUES)
+def test_np_save_of_a_dict_and_of_an_object_word_list(tmp_path, values):
+    np.save(tmp_path / "d.npy", np.array(values, dtype=object), allow_pickle=True)
+    assert sorted(load_object(tmp_path / "d.npy")) == sorted(values)
     words = np.array(["pour", "water"], dtype=object)
     np.save(tmp_path / "w.npy", words, allow_pickle=True)
     assert load_object(tmp_path / "w.npy").tolist() == ["pour", "water"]
@@ -281,6 +283,6 @@ def test_embeddings_and_plain_only_loads_refuse_pickles(tmp_path):
     ],
     ids=["str-ids", "nan-start", "fractional-id", "dict-ends", "vector-num-steps"],
 )
-def test_bad_step_arrays_name_the_field(tmp_path, steps, message):
+def test_bad_step_arrays_name_the_field(tmp_path, steps, message, write_s3d, frames_for):
     with pytest.raises(InputError, match=message):
         load_feature_file(write_s3d(tmp_path / "s.npy", frames_for(0, 3, 2), steps))

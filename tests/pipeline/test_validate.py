@@ -12,7 +12,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
-from features_helpers import write_files, write_tables
 
 from pipeline.cli import main
 from pipeline.distributed import SchedulerConfig
@@ -28,7 +27,7 @@ LENGTHS = [20, 0, 15, 9]
 
 
 @pytest.fixture
-def store(tmp_path) -> Store:
+def store(tmp_path, write_tables, write_files) -> Store:
     store = Store(tmp_path / "s.zarr")
     write_tables(store, "toy", LENGTHS)
     write_files(tmp_path / "feat", LENGTHS)
@@ -52,7 +51,7 @@ def test_clean_store_has_no_problems(store):
     assert _messages(store) == []
 
 
-def test_tables_only_store_before_import_is_clean(tmp_path):
+def test_tables_only_store_before_import_is_clean(tmp_path, write_tables):
     store = Store(tmp_path / "t.zarr")
     write_tables(store, "toy", LENGTHS)
     assert _messages(store) == []

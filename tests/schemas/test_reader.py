@@ -8,7 +8,7 @@ import uuid
 
 import pyarrow as pa
 import pytest
-from materialise_helpers import DATASET, toy_store
+from builders.toy import DATASET
 
 from pipeline.stages.materialise import materialise_windows
 from pipeline.store import StageRecord, Store
@@ -126,8 +126,8 @@ def test_stage_names_are_spelled_in_one_place():
     assert stages.subjects(committed, stages.TEXT) == ["a", "b"]
 
 
-def test_windows_attrs_round_trip_through_the_group(tmp_path):
-    toy = toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
+def test_windows_attrs_round_trip_through_the_group(tmp_path, make_toy_store):
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
     materialise_windows(toy.store, DATASET, "kepp", 3)
     where = layout.window_group("kepp", 3)
     stored = toy.store.read_group(DATASET, where).attrs
@@ -162,9 +162,8 @@ def test_windows_attrs_name_the_attribute_that_is_wrong(change, message):
     assert WindowsAttrs.from_attrs(good, "g").text_dim is None
 
 
-def test_an_unknown_dataset_lists_the_datasets_present(tmp_path):
-    from materialise_helpers import DATASET
-    from run_helpers import build_store
+def test_an_unknown_dataset_lists_the_datasets_present(tmp_path, build_store):
+    from builders.toy import DATASET
 
     from schemas.reader import StoreReader
 

@@ -12,8 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from features_helpers import write_files, write_tables
-from materialise_helpers import write_base
 
 from pipeline.simulate.fmb import FmbGenerateConfig, generate_fmb
 from pipeline.sources.base import IngestConfig
@@ -23,7 +21,7 @@ from security.cases import LENGTHS, Case, copy_template
 
 
 @pytest.fixture(scope="session")
-def features_template(tmp_path_factory) -> Path:
+def features_template(tmp_path_factory, write_tables, write_files) -> Path:
     """An ingested toy store (``toy``) and a folder of valid S3D feature files."""
     root = tmp_path_factory.mktemp("features")
     write_tables(Store(root / "s.zarr"), "toy", LENGTHS)
@@ -54,7 +52,7 @@ def fmb_case(fmb_template, tmp_path) -> Case:
 
 
 @pytest.fixture(scope="session")
-def text_template(tmp_path_factory) -> Path:
+def text_template(tmp_path_factory, write_base) -> Path:
     """A toy store with four actions, small S3D-format text weights and a valid dictionary."""
     root = tmp_path_factory.mktemp("text")
     write_base(Store(root / "s.zarr"), [10, 10], ["train", "test"], n_actions=4)

@@ -19,9 +19,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from builders.toy import DATASET
 from click.testing import CliRunner
-from materialise_helpers import DATASET
-from run_helpers import build_store
 
 from clad.commands.exp import exp
 from clad.commands.train import train as train_command
@@ -37,7 +36,7 @@ LONGER = ["--set", "train.diffusion.steps=40"]  # long enough to be caught holdi
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory) -> Path:
+def store(tmp_path_factory, build_store) -> Path:
     return build_store(tmp_path_factory.mktemp("runs"), (3,))
 
 

@@ -24,9 +24,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from builders.toy import DATASET
 from click.testing import CliRunner
-from materialise_helpers import DATASET
-from run_helpers import build_store, train_tiny
 
 from clad.commands.evaluate import evaluate as eval_command
 from clad.commands.train import train as train_command
@@ -42,7 +41,7 @@ TRAIN = ["--dataset", DATASET, "--T", "3", "--preset", "tiny", "--device", "cpu"
 
 
 @pytest.fixture(scope="module")
-def template(tmp_path_factory) -> Path:
+def template(tmp_path_factory, build_store, train_tiny) -> Path:
     root = tmp_path_factory.mktemp("damaged")
     store = build_store(root, (3,))
     build_transitions(Store(store), DATASET)

@@ -8,9 +8,8 @@ import time
 from pathlib import Path
 
 import pytest
+from builders.toy import DATASET
 from click.testing import CliRunner
-from materialise_helpers import DATASET
-from run_helpers import build_store
 
 from clad.commands.exp import exp
 from security.cases import assert_refused, digest
@@ -59,7 +58,7 @@ BAD = {  # name -> (the spec's text, what the one line says)
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory) -> Path:
+def store(tmp_path_factory, build_store) -> Path:
     return build_store(tmp_path_factory.mktemp("specs"), (3,))
 
 
