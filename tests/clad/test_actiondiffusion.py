@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from materialise_helpers import DATASET
-from run_helpers import build_store
+from builders.toy import DATASET
 
 import clad.training.loop
 from clad.config import ConfigError, DataDims, SamplerSpec, build_config, resolve
@@ -152,7 +151,7 @@ def _config(store: Path, out: Path, *overrides: str):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> tuple[Path, Path]:
+def trained(tmp_path_factory, build_store) -> tuple[Path, Path]:
     tmp = tmp_path_factory.mktemp("actiondiffusion")
     store = build_store(tmp, (3,))
     train(_config(store, tmp / "run"), report=lambda _: None)

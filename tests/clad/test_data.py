@@ -7,7 +7,7 @@ import pickle
 import numpy as np
 import pytest
 import torch
-from materialise_helpers import DATASET, N_ACTIONS, toy_store
+from builders.toy import DATASET, N_ACTIONS
 
 from clad.data.windows import WindowStore
 from pipeline.stages.materialise import materialise_windows
@@ -17,10 +17,10 @@ from schemas.stages import materialise_stage
 
 
 @pytest.fixture(scope="module")
-def materialised(tmp_path_factory):
+def materialised(tmp_path_factory, make_toy_store):
     """900 windows (4 chunks of 256, the last partial) in a disk store."""
     tmp = tmp_path_factory.mktemp("data")
-    toy = toy_store(tmp / "s.zarr", tmp, per_video=150)
+    toy = make_toy_store(tmp / "s.zarr", tmp, per_video=150)
     materialise_windows(toy.store, DATASET, "kepp", 3)
     group = toy.store.group(DATASET, mode="r")[layout.window_group("kepp", 3)]
     arrays = {name: group[name][:] for name in ("obs", "text", "actions", "task", "split")}
@@ -79,24 +79,24 @@ def test_pickled_store_opens_its_own_handles(materialised):
     _check_rows(copy.get(np.array([7, 300])), arrays)
 
 
-def test_missing_windows_say_what_to_run(tmp_path):
-    toy = toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
+def test_missing_windows_say_what_to_run(tmp_path, make_toy_store):
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
     with pytest.raises(
         StoreError, match="run clad-data windows --dataset toy --setting kepp --T 3"
     ):
         WindowStore.open(toy.store.url, DATASET, "kepp", 3)
 
 
-def test_a_missing_store_or_dataset_is_named(tmp_path):
+def test_a_missing_store_or_dataset_is_named(tmp_path, make_toy_store):
     with pytest.raises(StoreError, match="no store here"):
         WindowStore.open(str(tmp_path / "absent.zarr"), DATASET, "kepp", 3)
-    toy = toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
     with pytest.raises(StoreError, match="dataset 'other' is not in this store"):
         WindowStore.open(toy.store.url, "other", "kepp", 3)
 
 
-def test_no_text_gives_empty_text_and_memory_store_works(tmp_path):
-    toy = toy_store("memory://data-no-text/s.zarr", tmp_path, per_video=5, text=False)
+def test_no_text_gives_empty_text_and_memory_store_works(tmp_path, make_toy_store):
+    toy = make_toy_store("memory://data-no-text/s.zarr", tmp_path, per_video=5, text=False)
     materialise_windows(toy.store, DATASET, "kepp", 3)
     ws = WindowStore.open(toy.store.url, DATASET, "kepp", 3)
     batch = ws.get(np.arange(4))
@@ -104,8 +104,8 @@ def test_no_text_gives_empty_text_and_memory_store_works(tmp_path):
     assert ws.meta.text_encoder is None and ws.norm.text_min.shape == (0,)
 
 
-def test_arrays_not_matching_the_manifest_are_refused(tmp_path):
-    toy = toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
+def test_arrays_not_matching_the_manifest_are_refused(tmp_path, make_toy_store):
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path, per_video=5)
     materialise_windows(toy.store, DATASET, "kepp", 3)
     toy.store.commit(DATASET, StageRecord(materialise_stage("kepp", 3), {}, {"other": 1}))
     with pytest.raises(StoreError, match="do not match the manifest"):

@@ -14,8 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from materialise_helpers import DATASET
-from train_helpers import windows_store
+from builders.toy import DATASET
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow  # torchrun starts 3 processes per run: ~10 s each idle
@@ -55,8 +54,8 @@ def _metrics(run: Path) -> list[dict]:
     return [{k: v for k, v in row.items() if k != "time"} for row in rows]
 
 
-def test_killed_ddp_run_resumes_to_the_uninterrupted_run_bitwise(tmp_path):
-    store = windows_store(tmp_path / "store", per_video=20)
+def test_killed_ddp_run_resumes_to_the_uninterrupted_run_bitwise(tmp_path, make_windows_store):
+    store = make_windows_store(tmp_path / "store", per_video=20)
     module = ["-m", "clad.commands.train"]
     whole = _torchrun(store, tmp_path / "whole", module)
     assert whole.returncode == 0, whole.stderr[-2000:]

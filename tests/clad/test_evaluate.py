@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from run_helpers import tiny_runs
 
 from clad.commands.evaluate import evaluate as eval_command
 from clad.config import SamplerSpec
@@ -18,8 +17,8 @@ from clad.evaluation.untrained import random_plans, with_gt_ends
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return tiny_runs(tmp_path_factory.mktemp("eval"))
+def tiny(tmp_path_factory, make_tiny_runs):
+    return make_tiny_runs(tmp_path_factory.mktemp("eval"))
 
 
 def _run_args(tiny) -> list[str]:

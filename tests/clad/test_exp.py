@@ -9,9 +9,8 @@ import re
 from pathlib import Path
 
 import pytest
+from builders.toy import DATASET
 from click.testing import CliRunner
-from materialise_helpers import DATASET
-from run_helpers import build_store
 
 from clad.commands.exp import exp
 from clad.config import ConfigError
@@ -35,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def grid(tmp_path_factory) -> tuple[Path, str, Path]:
+def grid(tmp_path_factory, build_store) -> tuple[Path, str, Path]:
     """The tiny grid (4 CLAD cells, 2 random ones) run once in this process."""
     tmp = tmp_path_factory.mktemp("exp")
     store = str(build_store(tmp))

@@ -7,9 +7,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from builders.toy import DATASET
 from click.testing import CliRunner
-from materialise_helpers import DATASET
-from run_helpers import build_store
 
 from clad.commands.exp import exp
 from clad.experiments.plan import plan_experiment
@@ -30,7 +29,7 @@ def _files(root: Path) -> dict[str, float]:
     return {str(p.relative_to(root)): p.stat().st_mtime for p in root.rglob("*")}
 
 
-def test_the_dry_run_lists_each_cells_state_and_writes_nothing(tmp_path):
+def test_the_dry_run_lists_each_cells_state_and_writes_nothing(tmp_path, build_store):
     store = str(build_store(tmp_path))
     spec = tmp_path / "grid.toml"
     spec.write_text(GRID)

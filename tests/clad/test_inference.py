@@ -10,7 +10,6 @@ import pytest
 import torch
 from click.testing import CliRunner
 from matplotlib.image import imsave
-from run_helpers import build_store, train_tiny
 
 from clad.commands.plan import plan as plan_command
 from clad.inference import EncoderSpec, StoredText, TextEmbedder, TrainedPlanner, load_features
@@ -20,7 +19,7 @@ OBS_DIM, M, D = 24, 3, 8  # the toy store: M = 3 frames of D = 8
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, build_store, train_tiny):
     tmp = tmp_path_factory.mktemp("plan")
     return train_tiny(build_store(tmp, (3,)), tmp / "clad_T3", 3)
 

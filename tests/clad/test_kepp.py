@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from run_helpers import build_store
 
 from clad.commands.train import train as train_command
 from clad.config import DataDims, SamplerSpec, UNetConfig, build_config
@@ -221,7 +220,7 @@ def test_resumed_in_the_plan_stage_it_ends_where_an_unbroken_run_does(kepp, tmp_
         assert torch.equal(ours.raw_state[name], tensor), name
 
 
-def test_the_cli_trains_it_and_a_store_without_transitions_is_one_line(kepp, tmp_path):
+def test_the_cli_trains_it_and_a_store_without_transitions_is_one_line(kepp, tmp_path, build_store):
     store, _ = kepp
     args = ["--store", str(store), "--dataset", DATASET, "--method", "kepp", "--preset", "tiny",
             "--device", "cpu", "--out", str(tmp_path / "cli")]  # fmt: skip

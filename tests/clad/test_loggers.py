@@ -9,9 +9,8 @@ import json
 from pathlib import Path
 
 import pytest
+from builders.toy import DATASET
 from click.testing import CliRunner
-from materialise_helpers import DATASET
-from train_helpers import windows_store
 
 import clad.training.loop
 from clad.commands.train import train as train_command
@@ -23,8 +22,8 @@ from clad.training.resume import trim_metrics
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory) -> str:
-    return windows_store(tmp_path_factory.mktemp("store"))
+def store(tmp_path_factory, make_windows_store) -> str:
+    return make_windows_store(tmp_path_factory.mktemp("store"))
 
 
 def _config(store: str, out: Path, *overrides: str):

@@ -18,8 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from materialise_helpers import DATASET, DIM
-from run_helpers import build_store
+from builders.toy import DATASET, DIM
 
 ROOT = Path(__file__).resolve().parents[2]
 TOY = Path(__file__).resolve().parent / "toy_planner"
@@ -86,7 +85,7 @@ def cli(env: dict[str, str], command: str, *args: str, cwd: Path) -> str:
     return done.stdout
 
 
-def test_every_cli_runs_an_installed_planner(installed, tmp_path):
+def test_every_cli_runs_an_installed_planner(installed, tmp_path, build_store):
     store = build_store(tmp_path, (3,))
     common = ["--store", str(store), "--dataset", DATASET, "--T", "3", "--device", "cpu"]
     out = cli(installed, "train", *common, "--method", "toyext", "--preset", "tiny",

@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from builders.toy import DATASET
 from click.testing import CliRunner
-from materialise_helpers import DATASET
-from run_helpers import build_store
 
 from clad import planners
 from clad.commands.train import train as train_command
@@ -26,7 +25,7 @@ from clad.training.loop import train
 
 
 @pytest.fixture(scope="module")
-def toy(tmp_path_factory) -> Iterator[tuple[Path, Path]]:
+def toy(tmp_path_factory, build_store) -> Iterator[tuple[Path, Path]]:
     planners.register("toy", "toy_planner.planner:ToyPlanner")  # the registry line, here only
     tmp = tmp_path_factory.mktemp("toy")
     store = build_store(tmp, (3,))

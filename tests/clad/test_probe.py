@@ -6,8 +6,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import torch
-from materialise_helpers import DATASET
-from run_helpers import build_store
+from builders.toy import DATASET
 
 from clad.config import build_config
 from clad.training.checkpoint import load_checkpoint
@@ -15,7 +14,7 @@ from clad.training.loop import train
 from clad.training.probe import duration
 
 
-def test_a_full_size_run_on_a_cpu_is_estimated_first_and_trains_the_same(tmp_path):
+def test_a_full_size_run_on_a_cpu_is_estimated_first_and_trains_the_same(tmp_path, build_store):
     store = build_store(tmp_path, (3,))
     runs = {}
     for preset in ("tiny", "paper"):

@@ -8,10 +8,12 @@ picked by the store's dataset); only the names matter here, not the sizes.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-import materialise_helpers
 import pytest
+from builders.toy import DATASET
 from click.testing import CliRunner
 
 from clad.commands.train import train as train_command
@@ -33,11 +35,10 @@ PEERS = {
 }
 
 
-def named_store(root: Path, dataset: str, horizon: int, monkeypatch: pytest.MonkeyPatch) -> str:
-    """The toy store with its dataset named ``dataset`` (the helpers read the name at call)."""
-    monkeypatch.setattr(materialise_helpers, "DATASET", dataset)
+def named_store(root: Path, dataset: str, horizon: int, make_toy_store: Callable[..., Any]) -> str:
+    """The toy store with its dataset named ``dataset``."""
     root.mkdir(parents=True, exist_ok=True)
-    toy = materialise_helpers.toy_store(root / "store.zarr", root, per_video=4, horizon=horizon)
+    toy = make_toy_store(root / "store.zarr", root, per_video=4, horizon=horizon, dataset=dataset)
     materialise_windows(toy.store, dataset, "kepp", horizon)
     return str(root / "store.zarr")
 
@@ -50,10 +51,10 @@ def dry_run(store: str, dataset: str, horizon: int, *args: str) -> dict:
 
 
 @pytest.mark.parametrize("dataset", ["crosstask", "coin", "niv"])
-def test_dry_run_shows_the_peers_recipe_per_dataset(tmp_path, monkeypatch, dataset):
+def test_dry_run_shows_the_peers_recipe_per_dataset(tmp_path, make_toy_store, dataset):
     horizons = sorted({t for (_, d, t) in PEERS if d == dataset})
     for horizon in horizons:
-        store = named_store(tmp_path / f"T{horizon}", dataset, horizon, monkeypatch)
+        store = named_store(tmp_path / f"T{horizon}", dataset, horizon, make_toy_store)
         for method in ("pdpp", "clad"):
             if (method, dataset, horizon) not in PEERS:
                 continue
@@ -99,9 +100,9 @@ def test_the_warm_up_from_zero_is_pdpps_lambda():
     assert lr_factor(StageConfig(warmup_steps=100))(0) == 0.01  # the presets' default: 1 %
 
 
-def test_sources_follow_the_layers(tmp_path, monkeypatch):
+def test_sources_follow_the_layers(tmp_path, make_toy_store):
     """preset < recipe < file < option < --set; the CPU presets take no recipe by themselves."""
-    store = named_store(tmp_path, "niv", 3, monkeypatch)
+    store = named_store(tmp_path, "niv", 3, make_toy_store)
     file = tmp_path / "c.toml"
     file.write_text("[train.diffusion]\nlr = 2e-4\nsteps = 100\n")
     info = dry_run(
@@ -163,15 +164,13 @@ def test_a_recipe_file_with_a_wrong_field_is_one_line(tmp_path):
 
 @pytest.mark.parametrize("select", ["test-peer", "last"])
 def test_select_is_recorded_and_reads_the_test_split_only_under_test_peer(
-    tmp_path, monkeypatch, select
+    tmp_path, monkeypatch, select, make_windows_store
 ):
     """test-peer: best.pt from the test SR every eval_every steps (train = every train window);
     last: no selection, no best.pt. The protocol is in run.json and in the printed line."""
-    from train_helpers import windows_store
-
-    store = windows_store(tmp_path / "s")
+    store = make_windows_store(tmp_path / "s")
     out = tmp_path / "run"
-    argv = ["--store", store, "--dataset", materialise_helpers.DATASET, "--preset", "tiny",
+    argv = ["--store", store, "--dataset", DATASET, "--preset", "tiny",
             "--out", str(out), "--device", "cpu", "--select", select]  # fmt: skip
     result = CliRunner().invoke(train_command, argv)
     assert result.exit_code == 0, result.output

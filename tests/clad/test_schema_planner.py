@@ -1,7 +1,7 @@
 """SCHEMA as a planner: its networks' shapes, its losses on hand cases, a tiny store trained,
 evaluated (with and without Viterbi), planned from, resumed; FMB refused.
 
-The tiny store is ``run_helpers.build_store``'s toy store (5 actions, tasks A and B) with the
+The tiny store is the ``build_store`` fixture's toy store (5 actions, tasks A and B) with the
 ``transitions`` stage and SCHEMA-format descriptor files imported by ``clad-data states``.
 """
 
@@ -9,15 +9,14 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from builders.toy import DATASET, N_ACTIONS
 from click.testing import CliRunner
-from materialise_helpers import DATASET, N_ACTIONS
-from run_helpers import build_store
 
 from clad.commands.train import train as train_command
 from clad.config import DataDims, SamplerSpec, build_config
@@ -53,7 +52,7 @@ def write_descriptors(folder: Path, seed: int = 0) -> tuple[Path, Path, np.ndarr
     return path, folder / "features.npy", rows.astype(np.float32)
 
 
-def schema_store(tmp: Path) -> tuple[Path, np.ndarray]:
+def schema_store(tmp: Path, build_store: Callable[..., Path]) -> tuple[Path, np.ndarray]:
     root = build_store(tmp, (3,))
     store = Store(root)
     build_transitions(store, DATASET)
@@ -71,9 +70,9 @@ def run_config(store: Path, out: Path, *overrides: str):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> Iterator[tuple[Path, Path, np.ndarray]]:
+def trained(tmp_path_factory, build_store) -> Iterator[tuple[Path, Path, np.ndarray]]:
     tmp = tmp_path_factory.mktemp("schema")
-    store, rows = schema_store(tmp)
+    store, rows = schema_store(tmp, build_store)
     train(run_config(store, tmp / "run"), report=lambda _: None)
     yield store, tmp / "run", rows
 
@@ -247,7 +246,7 @@ def test_it_resumes_and_extends(trained, tmp_path):
     assert logged == sorted(set(logged)) and logged[-1] == steps
 
 
-def test_a_store_without_descriptions_is_one_line(tmp_path):
+def test_a_store_without_descriptions_is_one_line(tmp_path, build_store):
     store = build_store(tmp_path, (3,))
     build_transitions(Store(store), DATASET)
     result = CliRunner().invoke(train_command, [
@@ -258,7 +257,7 @@ def test_a_store_without_descriptions_is_one_line(tmp_path):
     assert "states:toy" in result.output and len(result.output.strip().splitlines()) == 1
 
 
-def test_fmb_is_refused_in_one_line(tmp_path):
+def test_fmb_is_refused_in_one_line(tmp_path, build_store):
     """FMB has no state descriptions; the paper leaves SCHEMA out of it."""
     root = build_store(tmp_path, (3,))
     store = Store(root)

@@ -87,9 +87,9 @@ def test_a_planner_that_draws_nothing_computes_once(monkeypatch):
     np.testing.assert_array_equal(samples[0].actions, samples[4].actions)
 
 
-def test_clad_eval_plans_are_those_of_one_call_per_seed(tmp_path, monkeypatch):
-    from run_helpers import build_store, train_tiny
-
+def test_clad_eval_plans_are_those_of_one_call_per_seed(
+    tmp_path, monkeypatch, build_store, train_tiny
+):
     from clad.evaluation.evaluate import EvalConfig, EvalWindows, labelled_plans, load_runs
     from clad.planners.clad.planner import CladPlanner
 

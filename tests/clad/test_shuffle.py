@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from materialise_helpers import DATASET, toy_store
+from builders.toy import DATASET
 
 from clad.config import RunConfig, build_config
 from clad.data.batches import StepBatches
@@ -65,10 +65,10 @@ def test_neighbours_swap_as_often_as_stated():
 
 
 @pytest.fixture(scope="module")
-def stores(tmp_path_factory):
+def stores(tmp_path_factory, make_toy_store):
     """The same 900 windows (4 chunks of 256) in memory and streamed."""
     tmp = tmp_path_factory.mktemp("shuffle")
-    toy = toy_store(tmp / "s.zarr", tmp, per_video=150)
+    toy = make_toy_store(tmp / "s.zarr", tmp, per_video=150)
     materialise_windows(toy.store, DATASET, "kepp", 3)
     url = toy.store.url
     memory = WindowStore.open(url, DATASET, "kepp", 3)

@@ -85,13 +85,12 @@ def test_configure_sets_torchs_threads():
         torch.set_num_threads(before)
 
 
-def test_clad_train_records_threads(tmp_path):
-    from materialise_helpers import DATASET
-    from train_helpers import windows_store
+def test_clad_train_records_threads(tmp_path, make_windows_store):
+    from builders.toy import DATASET
 
     from clad.commands.train import train as train_command
 
-    store = windows_store(tmp_path / "store")
+    store = make_windows_store(tmp_path / "store")
     out = tmp_path / "run"
     before = torch.get_num_threads()
     try:

@@ -13,9 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from builders.toy import DATASET
 from click.testing import CliRunner
-from materialise_helpers import DATASET
-from train_helpers import windows_store
 
 import clad.training.loop
 from clad.commands.train import train as train_command
@@ -30,8 +29,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory) -> str:
-    return windows_store(tmp_path_factory.mktemp("store"))
+def store(tmp_path_factory, make_windows_store) -> str:
+    return make_windows_store(tmp_path_factory.mktemp("store"))
 
 
 def _config(store: str, out: Path, *overrides: str):
@@ -248,9 +247,9 @@ def test_a_truncated_manifest_is_one_line(store, tmp_path):
     assert len(result.output.splitlines()) == 1
 
 
-def test_store_val_is_used_only_when_asked(tmp_path):
+def test_store_val_is_used_only_when_asked(tmp_path, make_windows_store):
     splits = ["train", "train", "train", "train", "val", "test"]
-    url = windows_store(tmp_path, splits=splits, per_video=10)
+    url = make_windows_store(tmp_path, splits=splits, per_video=10)
     ws = WindowStore.open(url, DATASET, "kepp", 3)
     asked = carve_splits(ws, _config(url, tmp_path / "a", "data.val_source='store'").data, 0)
     assert asked.val_source == "store" and np.array_equal(asked.val, ws.split("val"))
@@ -260,9 +259,9 @@ def test_store_val_is_used_only_when_asked(tmp_path):
     assert not set(default.train) & set(ws.split("val"))
 
 
-def test_validation_is_carved_by_video_when_the_store_has_none(tmp_path):
+def test_validation_is_carved_by_video_when_the_store_has_none(tmp_path, make_windows_store):
     splits = ["train", "train", "train", "train", "test", "train"]
-    url = windows_store(tmp_path, splits=splits, per_video=10)
+    url = make_windows_store(tmp_path, splits=splits, per_video=10)
     ws = WindowStore.open(url, DATASET, "kepp", 3)
     config = _config(url, tmp_path / "run", "data.val_fraction=0.2")
     carved = carve_splits(ws, config.data, val_windows=0)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from materialise_helpers import DATASET, toy_store
+from builders.toy import DATASET
 
 from clad.config import DataDims, build_config
 from clad.training.checkpoint import build_planner
@@ -83,8 +83,10 @@ def test_the_watch_names_the_first_non_finite_loss():
     fine.check()
 
 
-def test_a_diverging_run_stops_in_one_line_before_saving_its_weights(tmp_path: Path):
-    toy = toy_store(tmp_path / "s.zarr", tmp_path, per_video=12)
+def test_a_diverging_run_stops_in_one_line_before_saving_its_weights(
+    tmp_path: Path, make_toy_store
+):
+    toy = make_toy_store(tmp_path / "s.zarr", tmp_path, per_video=12)
     materialise_windows(toy.store, DATASET, "kepp", 3)
     base = {
         "data": {"store": str(tmp_path / "s.zarr"), "dataset": DATASET, "horizon": 3},

@@ -8,14 +8,13 @@ from __future__ import annotations
 import json
 import os
 
+from builders.toy import DATASET
 from click.testing import CliRunner
-from materialise_helpers import DATASET
-from run_helpers import build_store
 
 from clad.commands.train import train
 
 
-def test_run_extends_a_run_with_its_saved_config(tmp_path, monkeypatch):
+def test_run_extends_a_run_with_its_saved_config(tmp_path, monkeypatch, build_store):
     store = build_store(tmp_path, (3,))
     monkeypatch.chdir(tmp_path)
     relative = os.path.relpath(store, tmp_path)
