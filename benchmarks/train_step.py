@@ -59,7 +59,9 @@ class BenchConfig:
 # -- the store -----------------------------------------------------------------------------
 def build_store(root: Path, n_videos: int = 40, per_video: int = 40) -> str:
     """CrossTask-size windows (T = 3, every 5th video val), transitions and states."""
-    import materialise_helpers as mh  # tiny real writers, here at CrossTask's sizes
+    # the tests' toy-store writers (the functions behind the fixtures of tests/builders/stores.py:
+    # no pytest session here), at CrossTask's sizes
+    from builders import stores as mh
 
     from pipeline.stages.materialise import materialise_windows
     from pipeline.stages.states import StatesConfig, import_states
@@ -70,10 +72,10 @@ def build_store(root: Path, n_videos: int = 40, per_video: int = 40) -> str:
     lengths = [60 + i for i in range(n_videos)]
     splits = ["train" if i % 5 else "val" for i in range(n_videos)]
     store = Store(root / "bench.zarr")
-    mh.write_base(store, lengths, splits, n_actions=105)
-    mh.write_features(store, lengths)
-    mh.write_windows(store, lengths, splits, per_video, 3)
-    mh.write_text(store, root)
+    mh._write_base(store, lengths, splits, n_actions=105)
+    mh._write_features(store, lengths)
+    mh._write_windows(store, lengths, splits, per_video, 3)
+    mh._write_text(store, root)
     materialise_windows(store, mh.DATASET, "kepp", 3)
     build_transitions(store, mh.DATASET)
     descriptors, features = _descriptors(root, 105)
