@@ -233,10 +233,10 @@ def descriptions(store: Store, folder: Path) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def loopback(tmp_path_factory):
+def loopback(tmp_path_factory, simulated_features):
     """The CrossTask fixture's two archives on a loopback server (as ``test_prepare`` serves)."""
     from test_fetch_server import Loopback
-    from test_prepare import RELEASE, simulated_features, zip_dir
+    from test_prepare import RELEASE, zip_dir
 
     if not RELEASE.is_dir():
         pytest.skip("no shared fixtures")

@@ -10,7 +10,6 @@ repository, byte-identical) and its features zipped, all given with ``--from`` (
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 import zipfile
@@ -32,33 +31,12 @@ FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures"
 RELEASE = FIXTURES / "crosstask" / "crosstask_release"
 EMB = FIXTURES / "crosstask" / "act_lang_emb.npz"
 NIV = FIXTURES / "niv"
-DIM = 4  # feature dim: small, since the rules and counts do not depend on it
 MANUAL_WINDOWS = (("kepp", 3), ("pdpp", 6))
 FAST = DownloadOptions(retries=1, backoff=0.0, timeout=10.0, progress=False)
 pytestmark = [
     pytest.mark.skipif(not RELEASE.is_dir(), reason="no shared fixtures"),
     pytest.mark.slow,
 ]
-
-
-@pytest.fixture(scope="module")
-def simulated_features(frames_for, write_s3d) -> Callable[[Path, list[Path]], Path]:
-    """``simulated_features(out, annotations)``: one S3D-format file per annotated video, as long
-    as its steps need, with exceptions."""
-
-    def simulate(out: Path, annotations: list[Path]) -> Path:
-        out.mkdir(parents=True)
-        for i, csv in enumerate(sorted(annotations)):
-            rows = [line.split(",") for line in csv.read_text().split("\n") if line.strip()]
-            if i % 41 == 0:
-                continue  # no feature file: dropped as missing_features
-            n = math.ceil(max(float(r[2]) for r in rows)) + 3
-            if i % 53 == 0:
-                n = max(math.floor(float(rows[0][1])), 3)  # the first step starts past the end
-            write_s3d(out / f"{csv.stem}.npy", frames_for(i, n, DIM))
-        return out
-
-    return simulate
 
 
 def zip_dir(archive: Path, root: Path, arc_root: str, compress: int) -> Path:
