@@ -39,7 +39,12 @@ from typing import Any
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+ROOT = Path(__file__).resolve().parents[1]
+# the tests' builders are imported by name from tests/; the repository goes before it, or its
+# tests/pipeline folder would shadow the pipeline package as a namespace package whenever the
+# project is installed editable rather than on the path (a fresh clone's .venv)
+sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 PLANNERS = ("clad", "pdpp", "actiondiffusion", "kepp", "schema")
