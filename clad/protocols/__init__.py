@@ -10,6 +10,7 @@ published numbers stand beside ours. docs/experiments.md#protocols.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import tomllib
@@ -176,8 +177,10 @@ def protocol_names() -> list[str]:
     return sorted(e.name.removesuffix(".toml") for e in files.iterdir() if e.name.endswith(".toml"))
 
 
+@functools.cache
 def load_protocol(name: str) -> Protocol:
-    """A shipped protocol by name; an unknown name lists the known."""
+    """A shipped protocol by name; an unknown name lists the known. Read once per process:
+    expanding a grid asks for it per cell, a report per row."""
     file = resources.files(__package__).joinpath(f"{name}.toml")
     if not file.is_file():
         raise ConfigError(f"protocol: unknown {name!r} (known: {', '.join(protocol_names())})")

@@ -15,6 +15,7 @@ import importlib.util
 import json
 import os
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -31,16 +32,17 @@ EXTRA = "pip install 'clad[track]'"
 Values = Mapping[str, float]
 
 
-class Logger:
+class Logger(ABC):
     """One destination of the metrics; ``start`` and ``close`` do nothing unless it needs them."""
 
-    def start(self, hparams: Mapping[str, Any]) -> None:
+    def start(self, hparams: Mapping[str, Any]) -> None:  # noqa: B027 - a no-op by default
         """The run's flattened config, once, before the first row."""
 
+    @abstractmethod
     def write(self, stage: str, step: int, values: Values, at: float) -> None:
-        raise NotImplementedError
+        """One metrics row of ``stage`` at ``step`` (``at``: its wall-clock time)."""
 
-    def close(self, failed: bool) -> None:
+    def close(self, failed: bool) -> None:  # noqa: B027 - a no-op by default
         """The run ended (``failed``: by an exception)."""
 
 
@@ -105,7 +107,7 @@ class TensorBoardLogger(Logger):
 
         self.writer = SummaryWriter(str(folder))
 
-    def start(self, hparams: Mapping[str, Any]) -> None:
+    def start(self, hparams: Mapping[str, Any]) -> None:  # noqa: B027 - a no-op by default
         plain = {key: _scalar(value) for key, value in hparams.items()}
         table = "\n".join(f"| {key} | {value} |" for key, value in plain.items())
         self.writer.add_text("config", "| key | value |\n|---|---|\n" + table)
@@ -116,7 +118,7 @@ class TensorBoardLogger(Logger):
         for key, value in values.items():
             self.writer.add_scalar(f"{stage}/{key}", value, step, walltime=at)
 
-    def close(self, failed: bool) -> None:
+    def close(self, failed: bool) -> None:  # noqa: B027 - a no-op by default
         self.writer.close()
 
 
@@ -128,7 +130,7 @@ class WandbLogger(Logger):
     def __init__(self, run_dir: Path):
         self.run_dir, self.run, self.stages = run_dir, None, set[str]()
 
-    def start(self, hparams: Mapping[str, Any]) -> None:
+    def start(self, hparams: Mapping[str, Any]) -> None:  # noqa: B027 - a no-op by default
         import wandb
 
         options: dict[str, Any] = {"project": os.environ.get("WANDB_PROJECT", "clad")}
@@ -146,7 +148,7 @@ class WandbLogger(Logger):
             self.stages.add(stage)
         self.run.log({f"{stage}/step": step, **{f"{stage}/{k}": v for k, v in values.items()}})
 
-    def close(self, failed: bool) -> None:
+    def close(self, failed: bool) -> None:  # noqa: B027 - a no-op by default
         if self.run is not None:
             self.run.finish(exit_code=1 if failed else 0)
 
@@ -166,7 +168,7 @@ class MlflowLogger(Logger):
             os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
         self.client, self.run_dir, self.run_id = MlflowClient(tracking_uri=uri), run_dir, ""
 
-    def start(self, hparams: Mapping[str, Any]) -> None:
+    def start(self, hparams: Mapping[str, Any]) -> None:  # noqa: B027 - a no-op by default
         from mlflow.entities import Param
 
         name = os.environ.get("MLFLOW_EXPERIMENT_NAME", "clad")
@@ -183,7 +185,7 @@ class MlflowLogger(Logger):
         metrics = [Metric(f"{stage}/{k}", float(v), stamp, step) for k, v in values.items()]
         self.client.log_batch(self.run_id, metrics=metrics)
 
-    def close(self, failed: bool) -> None:
+    def close(self, failed: bool) -> None:  # noqa: B027 - a no-op by default
         if self.run_id:
             self.client.set_terminated(self.run_id, "FAILED" if failed else "FINISHED")
 
