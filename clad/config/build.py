@@ -51,7 +51,22 @@ def config_from_dict(data: Mapping[str, Any], where: str = "") -> RunConfig:
     method = data.get("method", "clad")
     if not isinstance(method, str):
         raise ConfigError(f"{where}method: expected a string, got {method!r}")
-    return merge(default_config(method), data, where)
+    return merge(default_config(method), _as_run_then(data), where)
+
+
+# defaults that have changed: a saved config without the field was run with the earlier value
+# (AdamW's foreach kernels before the fused ones became the default, issue 22)
+_EARLIER_DEFAULTS = {"train": {"optimizer": "foreach"}}
+
+
+def _as_run_then(data: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``data`` with the earlier default of each changed field it does not name."""
+    filled = dict(data)
+    for section, earlier in _EARLIER_DEFAULTS.items():
+        table = data.get(section)
+        if isinstance(table, Mapping):
+            filled[section] = {**earlier, **table}
+    return filled
 
 
 def resolve(

@@ -57,10 +57,10 @@ class TrainConfig:
     # clad.training.threads); never changes what is computed, so a resume may change it
     threads: int = 0
     loggers: tuple[Logger, ...] = ("jsonl",)  # LOGGERS; changes nothing a run computes
-    # AdamW's kernels: "foreach" (torch's multi-tensor ones, bitwise equal to its per-parameter
-    # loop, which CPU runs used before: tested) or "fused" (one kernel a step, faster on a CPU and
-    # a GPU; its last bits differ, so a run is not bitwise the foreach one)
-    optimizer: Literal["foreach", "fused"] = "foreach"
+    # AdamW's kernels: "fused" (one kernel a step: 6-10 % faster a step on a CPU, fewer launches
+    # on a GPU) or "foreach" (torch's multi-tensor ones, bitwise equal to its per-parameter loop,
+    # which every run saved without this field used: a saved config reads as "foreach" then)
+    optimizer: Literal["foreach", "fused"] = "fused"
     # steps between checks that the loss is finite, each a host sync on a GPU (a sync every
     # step keeps the host from queueing the next step); also checked on every logging,
     # validation and checkpoint step and at a stage's end, so no checkpoint holds a NaN's weights

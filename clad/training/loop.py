@@ -280,7 +280,7 @@ def _start_stage(run: Run, stage: Stage) -> StageRun:
         params,
         lr=optim.lr,
         weight_decay=optim.weight_decay,
-        # torch picks foreach on a GPU and the per-parameter loop on a CPU, bitwise equal
+        # foreach: bitwise torch's per-parameter loop (its choice on a CPU); fused: one kernel
         foreach=kernels == "foreach",
         fused=kernels == "fused",
     )

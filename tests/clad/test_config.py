@@ -20,6 +20,17 @@ def test_presets_round_trip_through_json(name, method):
     assert again == config
 
 
+def test_a_saved_config_without_the_optimizer_field_ran_on_foreach_kernels():
+    """The fused kernels are the default now; a run saved before the field existed used
+    torch's foreach ones (bitwise its per-parameter loop) and resumes on them."""
+    config = build_config("tiny")
+    assert config.train.optimizer == "fused"
+    saved = to_dict(config)
+    del saved["train"]["optimizer"]
+    assert config_from_dict(saved).train.optimizer == "foreach"
+    assert config_from_dict(to_dict(config)).train.optimizer == "fused"  # named: kept
+
+
 def test_presets_are_sizes_only():
     assert set(PRESETS) == {"tiny", "small", "paper"}
     assert build_config("tiny").method == "clad"
