@@ -261,9 +261,14 @@ class KeppPlanner(Planner):
         table[index] = self.retrieve(torch.cat(ends))
         self._train_paths = table
 
-    def _plan_loss(self, model: Callable[..., Any], batch: Batch) -> StageLoss:
+    def train_paths(self, index: torch.Tensor) -> torch.Tensor:
+        """The paths retrieved for train window rows ``index`` [B]: [B, 2, T] int64 (the plan
+        model's training conditions)."""
         assert self._train_paths is not None, "the plan stage's prepare retrieves the paths"
-        out = model(batch.obs, self._train_paths[batch.index], batch.actions)
+        return self._train_paths[index]
+
+    def _plan_loss(self, model: Callable[..., Any], batch: Batch) -> StageLoss:
+        out = model(batch.obs, self.train_paths(batch.index), batch.actions)
         return StageLoss(out.loss, {"action_error": out.action_error})
 
     batches_seeds = True
