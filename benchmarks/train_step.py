@@ -1,5 +1,5 @@
-"""The training step of every planner on the CPU: the loop's step against the step before #22's
-item 1, and against the peers' own code on the same windows.
+"""The training step of every planner: the loop's step against the step before #22's item 1,
+and against the peers' own code on the same windows and the same network.
 
     python benchmarks/train_step.py [--planners clad,pdpp,actiondiffusion,kepp,schema]
         [--presets small] [--steps 6] [--repeat 3] [--peer DIR] [--device cpu]
@@ -16,11 +16,16 @@ and ActionDiffusion's diffusion, KEPP's plan model, SCHEMA's) is opened by the l
   CPU), ``float(loss)`` every step and the EMA one tensor at a time. Both give the same bits;
 - ``fused``: ours with ``train.optimizer=fused`` (AdamW in one kernel: opt-in, other last bits).
 
-The data share is the time spent getting the batch over the step's. With ``--peer DIR`` (a
-folder of reference checkouts, outside this tree: ``PDPP``, ``Action_diffusion``, ``KEPP``,
-``SCHEMA``) each planner's peer is timed on the same batches (``benchmarks/peers.py``) and the
-ratio printed; a peer that is absent, needs a missing package or CUDA is named with the reason.
-The default preset is ``small``; ``paper`` is tens of seconds a step on a small CPU.
+A planner with a peer is opened with the overrides that make its network and step the peer's
+at the preset's sizes (``peers.same_network``: kernel, zero-init, clipping, weight decay, ...),
+printed one line per planner. Each time is wall and process CPU seconds a step (the GPU's queue
+drained before each reading); the data share is the time spent getting the batch over the
+step's. With ``--peer DIR`` (a folder of reference checkouts, outside this tree: ``PDPP``,
+``Action_diffusion``, ``KEPP``, ``SCHEMA``) each planner's peer is built at the same sizes and
+its own training loop timed on the same batches (``benchmarks/peers.py``), with both sides'
+trained parameters (a mismatch is flagged in the note) and the ratios peer/ours of wall and CPU
+time; a peer that is absent, needs a missing package or fails is named with the reason. The
+default preset is ``small``; ``paper`` is tens of seconds a step on a small CPU.
 """
 
 from __future__ import annotations
@@ -111,6 +116,18 @@ class Opened:
     data_time: list[float]  # seconds spent in run.batches, appended per call
 
 
+def stage_base(method: str, url: str, out: Path, device: str) -> dict[str, Any]:
+    """The config's tables the benchmark sets: the store, the run's folder, the device."""
+    base: dict[str, Any] = {
+        "data": {"store": url, "dataset": "toy", "horizon": 3},
+        "out_dir": str(out),
+        "train": {"device": device},
+    }
+    if method == "schema":
+        base["model"] = {"schema": {"states": "bench"}}
+    return base
+
+
 def open_stage(
     method: str, preset: str, url: str, out: Path, device: str, *overrides: str
 ) -> Opened:
@@ -120,14 +137,9 @@ def open_stage(
     from clad.training.loop import _start_stage, open_run
     from clad.training.parts import EMA
 
-    base: dict[str, Any] = {
-        "data": {"store": url, "dataset": "toy", "horizon": 3},
-        "out_dir": str(out),
-        "train": {"device": device},
-    }
-    if method == "schema":
-        base["model"] = {"schema": {"states": "bench"}}
-    config = build_config(preset, method=method, base=base, overrides=overrides)
+    config = build_config(
+        preset, method=method, base=stage_base(method, url, out, device), overrides=overrides
+    )
     ctx = ddp.DistContext(0, 1, 0, torch.device(device))
     run = open_run(config, ctx, resume=False, report=lambda _: None)
     stage = next(s for s in run.state.planner.stages(config.train) if s.validates)
@@ -204,15 +216,17 @@ def as_before(o: Opened) -> Opened:
     return o
 
 
-def measure(step_fn: Callable[[int], None], data_time: list[float], steps: int, start: int):
-    """(seconds per step, data share) over ``steps`` steps after one untimed."""
+def measure(
+    step_fn: Callable[[int], None], data_time: list[float], steps: int, start: int, clock: Any
+) -> tuple[Any, float]:
+    """(wall and CPU seconds per step, data share) over ``steps`` steps after one untimed."""
     step_fn(start)
     data_time.clear()
-    t0 = time.perf_counter()
+    t0 = clock.now()
     for step in range(start + 1, start + 1 + steps):
         step_fn(step)
-    elapsed = time.perf_counter() - t0
-    return elapsed / steps, sum(data_time) / elapsed
+    timing = clock.per_step(t0, clock.now(), steps)
+    return timing, sum(data_time) / (timing.wall * steps)
 
 
 # -- the run -------------------------------------------------------------------------------
@@ -229,52 +243,85 @@ def run_bench(config: BenchConfig) -> None:
     where = torch.cuda.get_device_name() if config.device == "cuda" else "CPU"
     print(f"\ntraining step, {where}, torch threads {torch.get_num_threads()}, CrossTask sizes, "
           f"medians of {config.repeat} rounds alternated, {config.steps} steps each")  # fmt: skip
-    head = f"{'planner':<16} {'preset':<6} {'ours s':>8} {'before s':>9} {'before/ours':>11}"
-    head += f" {'fused s':>8} {'ours/fused':>10} {'data %':>7}"
-    print(f"{head} {'peer s':>8} {'peer/ours':>9}  peer")
     for r in rows:
-        peer_s = (
-            f"{r['peer']:8.3f} {r['peer'] / r['ours']:9.2f}" if r["peer"] else f"{'-':>8} {'-':>9}"
-        )
+        if r["overrides"]:
+            print(f"{r['method']} {r['preset']}: the peer's network: {' '.join(r['overrides'])}")
+    head = f"{'planner':<16} {'preset':<6} {'ours s':>8} {'ours cpu':>8} {'before s':>9}"
+    print(f"{head} {'before/ours':>11} {'fused s':>8} {'ours/fused':>10} {'data %':>7}")
+    for r in rows:
+        ours = r["ours"]
         print(
-            f"{r['method']:<16} {r['preset']:<6} {r['ours']:8.3f} {r['before']:9.3f} "
-            f"{r['before'] / r['ours']:11.2f} {r['fused']:8.3f} {r['ours'] / r['fused']:10.2f} "
-            f"{100 * r['share']:7.2f} {peer_s}  {r['note']}"
+            f"{r['method']:<16} {r['preset']:<6} {ours.wall:8.3f} {ours.cpu:8.3f} "
+            f"{r['before'].wall:9.3f} {r['before'].wall / ours.wall:11.2f} "
+            f"{r['fused'].wall:8.3f} {ours.wall / r['fused'].wall:10.2f} {100 * r['share']:7.2f}"
         )
+    if config.peer:
+        _print_peers(rows)
+
+
+def _print_peers(rows: list[dict]) -> None:
+    """Ours against the peer's own loop: parameters trained, wall and CPU seconds a step."""
+    print("\nthe peers' own training code on the same batches (params: trained ones)")
+    head = f"{'planner':<16} {'preset':<6} {'params':>9} {'peer params':>11} {'ours s':>8}"
+    head += f" {'peer s':>8} {'peer/ours':>9} {'ours cpu':>8} {'peer cpu':>8} {'cpu peer/ours':>13}"
+    print(f"{head}  peer")
+    for r in rows:
+        ours, peer = r["ours"], r["peer"]
+        theirs = (
+            f"{r['peer_params'][0]:11,} {ours.wall:8.3f} {peer.wall:8.3f} "
+            f"{peer.wall / ours.wall:9.2f} {ours.cpu:8.3f} {peer.cpu:8.3f} {peer.cpu / ours.cpu:13.2f}"
+            if peer is not None
+            else f"{'-':>11} {ours.wall:8.3f} {'-':>8} {'-':>9} {ours.cpu:8.3f} {'-':>8} {'-':>13}"
+        )
+        print(f"{r['method']:<16} {r['preset']:<6} {r['params']:9,} {theirs}  {r['note']}")
 
 
 def _one(config: BenchConfig, method: str, preset: str, url: str, tmp: Path, peers) -> dict:
-    theirs = peers.PeerStep.open(config.peer, method, preset, url) if config.peer else None
     where = tmp / f"{method}_{preset}"
-    mine = open_stage(method, preset, url, where / "ours", config.device)
-    old = as_before(open_stage(method, preset, url, where / "old", config.device))
-    fused = open_stage(method, preset, url, where / "fused", config.device, "train.optimizer=fused")
-    times: dict[str, list[float]] = {"ours": [], "before": [], "fused": [], "peer": []}
+    base = stage_base(method, url, where, config.device)
+    same = peers.same_network(method, preset, base)  # the peer's network, at the preset's sizes
+    mine = open_stage(method, preset, url, where / "ours", config.device, *same)
+    old = as_before(open_stage(method, preset, url, where / "old", config.device, *same))
+    fused = open_stage(
+        method, preset, url, where / "fused", config.device, *same, "train.optimizer=fused"
+    )
+    theirs = None
+    if config.peer:
+        planner = mine.run.state.planner
+        theirs = peers.PeerStep.open(config.peer, method, planner, config.device, where / "peer")
+    clock = peers.Clock(config.device)
+    times: dict[str, list[Any]] = {"ours": [], "before": [], "fused": [], "peer": []}
     shares = []
     paths = [("ours", mine), ("before", old), ("fused", fused)]
     for round_ in range(config.repeat):
         start = round_ * (config.steps + 1)
         for name, o in paths[round_ % 3 :] + paths[: round_ % 3]:  # each path first in turn
             fn = (lambda s, o=o: before(o, s)) if name == "before" else (lambda s, o=o: ours(o, s))
-            seconds, share = measure(fn, o.data_time, config.steps, start)
-            times[name].append(seconds)
+            timing, share = measure(fn, o.data_time, config.steps, start, clock)
+            times[name].append(timing)
             shares.append(share) if name == "ours" else None
         if theirs is not None and theirs.ready:
             batches = [
                 mine.run.batches(mine.sr.stage.name, start + k) for k in range(config.steps + 1)
             ]
-            times["peer"].append(theirs.time(batches))
-    note = theirs.note if theirs is not None else ""
-    return {
-        "method": method,
-        "preset": preset,
-        "ours": statistics.median(times["ours"]),
-        "before": statistics.median(times["before"]),
-        "fused": statistics.median(times["fused"]),
-        "share": statistics.median(shares),
-        "peer": statistics.median(times["peer"]) if times["peer"] else 0.0,
-        "note": note,
-    }
+            timing = theirs.time(batches, clock)
+            times["peer"].append(timing) if timing is not None else None
+    row = {name: _median(t, peers.Timing) if t else None for name, t in times.items()}
+    params = sum(p.numel() for p in mine.sr.params if p in mine.sr.optimizer.state)
+    row |= {"method": method, "preset": preset, "share": statistics.median(shares)}
+    row |= {"overrides": same, "params": params, "note": theirs.note if theirs else ""}
+    if row["peer"] is not None:
+        assert theirs is not None  # timed
+        row["peer_params"] = trained, total = theirs.params()
+        if trained != params:  # not the same network: flagged first
+            row["note"] = f"PARAMETERS DIFFER (ours {params:,}, theirs {trained:,}); {row['note']}"
+        if total > trained:
+            row["note"] += f"; their {total - trained:,} unused parameters (no gradient) uncounted"
+    return row
+
+
+def _median(timings: list[Any], timing: type) -> Any:
+    return timing(*(statistics.median(getattr(t, f) for t in timings) for f in ("wall", "cpu")))
 
 
 def main() -> None:
