@@ -10,11 +10,12 @@ descriptions (SCHEMA's, 512-d). For each planner and preset, its validated stage
 and ActionDiffusion's diffusion, KEPP's plan model, SCHEMA's) is opened by the loop itself
 (``clad.training.loop``) and timed three ways, alternated ``--repeat`` times:
 
-- ``ours``: the loop's step (``_train_step``: batch, loss, backward, clip, AdamW on foreach
-  kernels, the loss kept on the device), the LR schedule and the multi-tensor EMA;
+- ``ours``: the loop's step (``_train_step``: batch, loss, backward, clip, AdamW in its fused
+  kernel, the default, the loss kept on the device), the LR schedule and the multi-tensor EMA;
 - ``before``: the same with the step before: AdamW's per-parameter loop (torch's choice on a
-  CPU), ``float(loss)`` every step and the EMA one tensor at a time. Both give the same bits;
-- ``fused``: ours with ``train.optimizer=fused`` (AdamW in one kernel: opt-in, other last bits).
+  CPU), ``float(loss)`` every step and the EMA one tensor at a time (``foreach``'s bits);
+- ``foreach``: ours with ``train.optimizer=foreach`` (AdamW's multi-tensor kernels, the default
+  before the fused one: the per-parameter loop's bits).
 
 A planner with a peer is opened with the overrides that make its network and step the peer's
 at the preset's sizes (``peers.same_network``: kernel, zero-init, clipping, weight decay, ...),
@@ -247,13 +248,13 @@ def run_bench(config: BenchConfig) -> None:
         if r["overrides"]:
             print(f"{r['method']} {r['preset']}: the peer's network: {' '.join(r['overrides'])}")
     head = f"{'planner':<16} {'preset':<6} {'ours s':>8} {'ours cpu':>8} {'before s':>9}"
-    print(f"{head} {'before/ours':>11} {'fused s':>8} {'ours/fused':>10} {'data %':>7}")
+    print(f"{head} {'before/ours':>11} {'foreach s':>9} {'foreach/ours':>12} {'data %':>7}")
     for r in rows:
         ours = r["ours"]
         print(
             f"{r['method']:<16} {r['preset']:<6} {ours.wall:8.3f} {ours.cpu:8.3f} "
             f"{r['before'].wall:9.3f} {r['before'].wall / ours.wall:11.2f} "
-            f"{r['fused'].wall:8.3f} {ours.wall / r['fused'].wall:10.2f} {100 * r['share']:7.2f}"
+            f"{r['foreach'].wall:9.3f} {r['foreach'].wall / ours.wall:12.2f} {100 * r['share']:7.2f}"
         )
     if config.peer:
         _print_peers(rows)
@@ -282,17 +283,17 @@ def _one(config: BenchConfig, method: str, preset: str, url: str, tmp: Path, pee
     same = peers.same_network(method, preset, base)  # the peer's network, at the preset's sizes
     mine = open_stage(method, preset, url, where / "ours", config.device, *same)
     old = as_before(open_stage(method, preset, url, where / "old", config.device, *same))
-    fused = open_stage(
-        method, preset, url, where / "fused", config.device, *same, "train.optimizer=fused"
+    foreach = open_stage(
+        method, preset, url, where / "foreach", config.device, *same, "train.optimizer=foreach"
     )
     theirs = None
     if config.peer:
         planner = mine.run.state.planner
         theirs = peers.PeerStep.open(config.peer, method, planner, config.device, where / "peer")
     clock = peers.Clock(config.device)
-    times: dict[str, list[Any]] = {"ours": [], "before": [], "fused": [], "peer": []}
+    times: dict[str, list[Any]] = {"ours": [], "before": [], "foreach": [], "peer": []}
     shares = []
-    paths = [("ours", mine), ("before", old), ("fused", fused)]
+    paths = [("ours", mine), ("before", old), ("foreach", foreach)]
     for round_ in range(config.repeat):
         start = round_ * (config.steps + 1)
         for name, o in paths[round_ % 3 :] + paths[: round_ % 3]:  # each path first in turn
