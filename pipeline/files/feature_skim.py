@@ -5,16 +5,15 @@ or a plain ``.npy``) with ``safe_pickle``'s restricted unpickler, every opcode c
 full load, except that a long byte string is stepped over (its offset kept) instead of read, and
 keeps every byte it did read. When the frames are the one string stepped over, float32
 little-endian in C order, ``copy_frames`` reads the file once, the frames straight into the
-caller's rows, hashes it whole from the same bytes and checks that all the other bytes are
-those the skim parsed, so the bytes hashed, checked and copied are what the parse saw. Any other
-layout (``.npz``, float64, Fortran order, protocol 5 buffers, a small file, anything the skim
-refuses) gives None: the caller loads the file whole with ``safe_load``, whose errors are the
-ones a user sees. Details: docs/data.md#features.
+caller's rows, hashes it whole from the same bytes (``input_digest``) and checks that all the
+other bytes are those the skim parsed, so the bytes hashed, checked and copied are what the
+parse saw. Any other layout (``.npz``, float64, Fortran order, protocol 5 buffers, a small
+file, anything the skim refuses) gives None: the caller loads the file whole with ``safe_load``,
+whose errors are the ones a user sees. Details: docs/data.md#features.
 """
 
 from __future__ import annotations
 
-import hashlib
 import io
 import math
 import os
@@ -25,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.files import input_digest
 from pipeline.files.safe_load import (
     FRAMES_KEY,
     FileSteps,
@@ -265,7 +265,7 @@ def _layout(path: str, source: _FileSource, size: int) -> Skim | None:
 
 def copy_frames(path: str, layout: Skim, rows: np.ndarray, lo: int) -> str:
     """Read the file at ``path`` once: frames ``[lo, lo + len(rows))`` into ``rows`` (float32,
-    C order), each checked finite; returns the sha256 of the whole file.
+    C order), each checked finite; returns the digest of the whole file (``input_digest``).
 
     Every other byte must be one the skim parsed (``layout.around``), else the file changed
     since it was skimmed (an ``InputError``).
@@ -277,7 +277,8 @@ def copy_frames(path: str, layout: Skim, rows: np.ndarray, lo: int) -> str:
         if os.fstat(f.fileno()).st_size != layout.size:
             raise _changed(path)
         head = f.read(layout.frames_at)
-        digest = hashlib.sha256(head)
+        digest = input_digest.hasher()
+        digest.update(head)
         for part in (  # the rows before, this unit's, and after: all hashed, only its kept
             bytearray(lo * row_bytes),
             memoryview(rows).cast("B"),  # type: ignore[arg-type]  # numpy's stubs: 3.12+
@@ -291,7 +292,7 @@ def copy_frames(path: str, layout: Skim, rows: np.ndarray, lo: int) -> str:
         raise _changed(path)
     check_finite(path, rows, lo)
     digest.update(tail)
-    return digest.hexdigest()
+    return input_digest.spell(input_digest.CURRENT, digest.hexdigest())
 
 
 def _copy_whole(path: str, layout: Skim, rows: np.ndarray, lo: int) -> str:
@@ -305,7 +306,7 @@ def _copy_whole(path: str, layout: Skim, rows: np.ndarray, lo: int) -> str:
     frames = np.frombuffer(data, _FLOAT32, (end - at) // 4, at).reshape(-1, layout.dim)
     check_finite(path, frames[lo : lo + len(rows)], lo)
     rows[:] = frames[lo : lo + len(rows)]
-    return hashlib.sha256(data).hexdigest()
+    return input_digest.of_bytes(data)
 
 
 def _changed(path: str) -> InputError:

@@ -1,8 +1,8 @@
 """The work ``features import`` hands its workers: scan the files, then fill and write shards.
 
 A scan either skims a file (``feature_skim``: its layout, nothing of its frames read) or, when a
-committed import must stay intact should a file be bad, reads it once, hashing and checking it
-whole. A unit's write reads each of its files once, frames straight into the shard, hashing the
+committed import must stay intact should a file be bad, reads it once, hashing it (with each
+algorithm asked for: ``input_digest``) and checking it whole. A unit's write reads each of its files once, frames straight into the shard, hashing the
 file from the same bytes, then writes the shard with its crc32c. This module imports numpy and
 the file readers only, not zarr, pyarrow or the store, so a spawned worker starts quickly.
 Details: docs/data.md#features, docs/benchmarks.md#import-speed.
@@ -10,13 +10,13 @@ Details: docs/data.md#features, docs/benchmarks.md#import-speed.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.files import input_digest
 from pipeline.files.feature_skim import Skim, copy_frames, same_steps, skim
 from pipeline.files.safe_load import FRAMES_KEY, FileSteps, load_feature_file
 from pipeline.stages import feature_shards
@@ -34,30 +34,34 @@ class FileScan:
     layout: Skim | None  # where its frames lie; None: the write loads the file whole
     size: int  # bytes, and the time it was last modified: the resume plan's fingerprint
     mtime_ns: int
-    sha256: str | None = None  # when the scan read the file (a committed import to protect)
+    # when the scan read the file (a committed import to protect): its digest by algorithm
+    digests: dict[input_digest.Kind, str] = field(default_factory=dict)
 
     def fingerprint(self) -> list[int | None]:
         return [self.size, self.mtime_ns, self.layout.frames_at if self.layout else None]
 
 
-def scan_batch(paths: list[str], read: bool) -> tuple[list[str], list[FileScan]]:
-    """``paths`` and each one's ``FileScan``: skimmed, or (``read``) hashed and checked whole."""
-    return paths, [_scan(path, read) for path in paths]
+def scan_batch(
+    paths: list[str], kinds: tuple[input_digest.Kind, ...]
+) -> tuple[list[str], list[FileScan]]:
+    """``paths`` and each one's ``FileScan``: skimmed (no ``kinds``), or checked whole and hashed
+    with each of ``kinds``."""
+    return paths, [_scan(path, kinds) for path in paths]
 
 
-def _scan(path: str, read: bool) -> FileScan:
+def _scan(path: str, kinds: tuple[input_digest.Kind, ...]) -> FileScan:
     try:
         stat = os.stat(path)
-        data = _read(path) if read else None
+        data = _read(path) if kinds else None
     except OSError as exc:
         raise InputError(path, f"cannot read ({exc.strerror or type(exc).__name__})") from exc
     found = skim(path, data)
     if found is not None and data is None:
         return FileScan(found.n_frames, found.dim, found.steps, found, found.size, stat.st_mtime_ns)
     loaded = load_feature_file(path, data)  # every check of a whole load, and its errors
-    digest = None if data is None else hashlib.sha256(data).hexdigest()
+    digests = {} if data is None else {kind: input_digest.of_bytes(data, kind) for kind in kinds}
     return FileScan(
-        loaded.n_frames, loaded.dim, loaded.steps, found, stat.st_size, stat.st_mtime_ns, digest
+        loaded.n_frames, loaded.dim, loaded.steps, found, stat.st_size, stat.st_mtime_ns, digests
     )
 
 
@@ -100,7 +104,7 @@ class ShardTarget:
 @dataclass(frozen=True)
 class UnitResult:
     """A written unit: its shard's path in the dataset, its checksum (None: all fill, nothing
-    stored) and the sha256 of each file it read."""
+    stored) and the digest of each file it read (``input_digest.CURRENT``)."""
 
     index: int
     shard: str
@@ -141,7 +145,7 @@ def _backing(size: int) -> np.ndarray:
 
 
 def _copy(seg: Segment, out: np.ndarray) -> str:
-    """Rows ``[src_lo, src_hi)`` of ``seg``'s file into ``out``; the sha256 of the whole file."""
+    """Rows ``[src_lo, src_hi)`` of ``seg``'s file into ``out``; the digest of the whole file."""
     scan = seg.scan
     try:
         if scan.layout is not None:
@@ -155,4 +159,4 @@ def _copy(seg: Segment, out: np.ndarray) -> str:
     ):
         raise InputError(seg.path, "changed during import: run it again", FRAMES_KEY)
     out[:] = loaded.frames[seg.src_lo : seg.src_hi]
-    return hashlib.sha256(data).hexdigest()
+    return input_digest.of_bytes(data)

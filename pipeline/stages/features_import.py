@@ -4,8 +4,9 @@ The run: match, scan, plan (one unit per shard, so no two writers share one), wr
 recorded in the array's ``clad.import`` attribute, so a re-run after ``kill -9`` writes only what
 is missing), commit (the manifest entry last), all under the dataset's writer lock. Each file is
 read once: the scan only skims it (``feature_skim``: its layout, dim and steps) and the write
-reads it into its shard, hashing it from the same bytes (``feature_copy``). When an import is
-committed, the scan reads and checks every file whole first instead, so an up-to-date import is a
+reads it into its shard, hashing it from the same bytes (``feature_copy``, ``input_digest``).
+When an import is committed, the scan reads and checks every file whole first instead, hashing
+it also as the committed record did (sha256 before xxh3_128), so an up-to-date import is a
 no-op and a bad file leaves the committed one intact; a bad file found while writing a first
 import removes what it wrote. Details: docs/data.md#features, docs/benchmarks.md#import-speed.
 """
@@ -22,6 +23,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from pipeline.distributed import Runner, SchedulerConfig, runner
+from pipeline.files import input_digest
 from pipeline.files.feature_steps import StepsReport, merge_file_steps
 from pipeline.stages.feature_copy import (
     FileScan,
@@ -100,13 +102,13 @@ def import_features(store: Store, config: ImportConfig) -> ImportResult:
         files = _match_files(Path(config.source), stems, config.allow_missing)
         upstream = _upstream(store, dataset)
         with runner(config.scheduler) as run:
-            committed = store.stage_digest(dataset, STAGE) is not None
-            scans = _run_scan(run, files, config, read=committed)
+            committed = store.manifest(dataset).get(STAGE)
+            recorded = _recorded_kind(committed)
+            scans = _run_scan(run, files, config, _scan_kinds(committed, recorded, config.force))
             if committed and not config.force:
-                record = _record(config, _input_digests(files, scans), upstream)
+                record = _record(config, _input_digests(files, scans, kind=recorded), upstream)
                 if store.is_current(dataset, record):
-                    report = store.manifest(dataset)[STAGE]["report"]
-                    return _result(dataset, report, True)
+                    return _result(dataset, committed["report"], True)
             lengths, dim = _check_lengths(files, scans, config)
             steps = merge_file_steps(store, dataset, videos, files, scans)
             offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
@@ -158,17 +160,44 @@ def _match_files(source: Path, stems: list[str], allow_missing: bool) -> list[st
     return matched
 
 
+def _recorded_kind(committed: Mapping[str, Any] | None) -> input_digest.Kind:
+    """The algorithm of the committed import's input digests (sha256 in a store imported before
+    xxh3_128), so that a check of whether it is current compares like with like; the current
+    one when none is committed or the record's digests are of no one known kind (not current)."""
+    inputs = committed.get("inputs") if committed else None
+    if not isinstance(inputs, Mapping):
+        return input_digest.CURRENT
+    kinds = {input_digest.kind_of(d) if isinstance(d, str) else None for d in inputs.values()}
+    kind = kinds.pop() if len(kinds) == 1 else None
+    return kind or input_digest.CURRENT
+
+
+def _scan_kinds(
+    committed: Mapping[str, Any] | None, recorded: input_digest.Kind, force: bool
+) -> tuple[input_digest.Kind, ...]:
+    """What the scan hashes each file with: nothing with no import committed (it only skims),
+    else the current algorithm (the write's digests must agree) and the committed record's."""
+    if not committed:
+        return ()
+    return tuple(dict.fromkeys([input_digest.CURRENT, *([] if force else [recorded])]))
+
+
 def _input_digests(
-    files: list[str | None], scans: list[FileScan | None], read: Mapping[str, str] | None = None
+    files: list[str | None],
+    scans: list[FileScan | None],
+    read: Mapping[str, str] | None = None,
+    kind: input_digest.Kind = input_digest.CURRENT,
 ) -> dict[str, str]:
-    """``{file name: sha256}`` of the matched files: the scan's, or those the write ``read``
-    (which must agree with the scan's where it hashed too: else the file changed meanwhile)."""
+    """``{file name: digest}`` of the matched files: the scan's of ``kind``, or those the write
+    ``read`` (of the current kind; they must agree with the scan's where it hashed too: else the
+    file changed meanwhile)."""
     digests = {}
     for path, scan in zip(files, scans, strict=True):
         if path is None or scan is None:
             continue
-        digest = scan.sha256 if read is None else read[path]
-        if digest is None or (scan.sha256 is not None and scan.sha256 != digest):
+        scanned = scan.digests.get(kind)
+        digest = scanned if read is None else read[path]
+        if digest is None or (scanned is not None and scanned != digest):
             raise InputError(path, "changed during import: run it again", "frames_features")
         digests[Path(path).name] = digest
     return digests
@@ -181,17 +210,20 @@ def _upstream(store: Store, dataset: str) -> dict[str, str]:
 
 # -- scan ----------------------------------------------------------------------------------
 def _run_scan(
-    run: Runner, files: list[str | None], config: ImportConfig, read: bool
+    run: Runner,
+    files: list[str | None],
+    config: ImportConfig,
+    kinds: tuple[input_digest.Kind, ...],
 ) -> list[FileScan | None]:
-    """Per video row: the file's ``FileScan`` (read whole when ``read``), None where there is
-    no file."""
+    """Per video row: the file's ``FileScan`` (read whole and hashed with each of ``kinds``, if
+    any), None where there is no file."""
     present = [p for p in files if p is not None]
     size = config.files_per_task
     batches = [present[i : i + size] for i in range(0, len(present), size)]
     by_path: dict[str, FileScan] = {}
-    label = "hashing and checking" if read else "scanning"
+    label = "hashing and checking" if kinds else "scanning"
     with tqdm(total=len(present), desc=f"{label} feature files", unit="file", disable=None) as bar:
-        for batch, scans in run.map_unordered(scan_batch, batches, read):
+        for batch, scans in run.map_unordered(scan_batch, batches, kinds):
             by_path.update(zip(batch, scans, strict=True))
             bar.update(len(batch))
     return [None if p is None else by_path[p] for p in files]
@@ -240,7 +272,7 @@ def plan_units(
 class Progress(TypedDict):
     """The ``clad.import`` attribute of ``features`` (the progress marker): the plan digest it
     belongs to, the units written, ``{unit: [its shard's path, checksum]}`` and ``{unit: the
-    sha256 of each of its files, in segment order, in one string}`` (one JSON string a unit:
+    digest of each of its files, in segment order, joined by commas}`` (one JSON string a unit:
     the marker is rewritten after every unit, by zarr's pure-Python indented JSON encoder)."""
 
     plan: str
@@ -252,7 +284,7 @@ class Progress(TypedDict):
 @dataclass(frozen=True)
 class Written:
     """What ``_write_features`` did: units found done, units written, every shard's checksum,
-    the sha256 of every file read (by path)."""
+    the digest of every file read (by path)."""
 
     resumed: int
     written: int
@@ -309,7 +341,7 @@ def _write_features(
         for result in run.map_unordered(write_unit, todo, target):
             done.add(result.index)
             checksums[str(result.index)] = [result.shard, result.checksum]
-            inputs[str(result.index)] = "".join(
+            inputs[str(result.index)] = ",".join(
                 result.inputs[s.path] for s in segments[result.index]
             )
             progress = Progress(plan=plan, done=sorted(done), checksums=checksums, inputs=inputs)
@@ -323,13 +355,12 @@ def _write_features(
 
 
 def _agreed(units: list[Unit], inputs: Mapping[str, str]) -> dict[str, str]:
-    """``{path: sha256}`` from the units' records; a file two units read must have hashed the
+    """``{path: digest}`` from the units' records; a file two units read must have hashed the
     same (else it changed between them)."""
     digests: dict[str, str] = {}
     for unit in units:
-        record = inputs[str(unit.index)]
-        for k, seg in enumerate(unit.segments):
-            digest = record[64 * k : 64 * (k + 1)]
+        record = inputs[str(unit.index)].split(",")
+        for seg, digest in zip(unit.segments, record, strict=True):
             if digests.setdefault(seg.path, digest) != digest:
                 raise InputError(seg.path, "changed during import: run it again", "frames_features")
     return digests
@@ -344,13 +375,19 @@ def _plan_digest(
     upstream: dict[str, str],
 ) -> str:
     """What a resumed run must share with the one it resumes: the settings, upstream, offsets,
-    and each file's size, modification time and layout (the files are hashed as they are
-    written, so their digests are not known before)."""
+    each file's size, modification time and layout (the files are hashed as they are written,
+    so their digests are not known before) and the digests' algorithm (a marker of sha256
+    digests, written before xxh3_128, is not resumed: its units are written again)."""
     fingerprints = [
         [Path(p).name, *s.fingerprint()] if p and s else None
         for p, s in zip(files, scans, strict=True)
     ]
-    plan = {"params": config.params(), "upstream": upstream, "files": fingerprints}
+    plan = {
+        "params": config.params(),
+        "upstream": upstream,
+        "files": fingerprints,
+        "digest": input_digest.CURRENT,
+    }
     return digest_of({**plan, "offsets": offsets.tolist(), "dim": dim})
 
 
@@ -418,7 +455,7 @@ def _report(videos: pa.Table, files, offsets: np.ndarray, dim: int, steps: Steps
         "missing": [v for v, p in zip(ids, files, strict=True) if p is None],
         "n_missing": sum(p is None for p in files),
         "steps": steps.to_json(),
-        "hash": "sha256 of each whole file",
+        "hash": f"{input_digest.CURRENT} of each whole file",
     }
 
 

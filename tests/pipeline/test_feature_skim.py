@@ -4,13 +4,13 @@ disagree with the whole load."""
 
 from __future__ import annotations
 
-import hashlib
 import pickle
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+import xxhash
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -18,6 +18,12 @@ from pipeline.files.feature_skim import copy_frames, skim
 from pipeline.files.released import feature_file_bytes
 from pipeline.files.safe_load import load_feature_file
 from schemas import InputError
+
+
+def xxh3(data: bytes) -> str:
+    """The digest copy_frames must return, spelled as the manifest records it."""
+    return f"xxh3_128:{xxhash.xxh3_128_hexdigest(data)}"
+
 
 STEPS = {"num_steps": 2, "steps_ids": [1, 2], "steps_starts": [0.5, 3], "steps_ends": [2, 9]}
 
@@ -82,7 +88,7 @@ def test_the_layout_is_the_whole_loads_and_the_copy_its_rows_and_hash(
         assert found.same_as(skim(str(path), data))  # from the bytes in memory: the same
         for lo, hi in ((0, 40), (0, 1), (7, 23), (39, 40)):
             rows = np.empty((hi - lo, found.dim), np.float32)
-            assert copy_frames(str(path), found, rows, lo) == hashlib.sha256(data).hexdigest()
+            assert copy_frames(str(path), found, rows, lo) == xxh3(data)
             assert np.array_equal(rows, loaded.frames[lo:hi]), (name, lo, hi)
 
 
@@ -104,7 +110,7 @@ def test_a_file_changed_after_its_skim_is_an_error(tmp_path, long_frames, write_
     other = long_frames + 1
     write_s3d(path, other, STEPS)  # other frames, same layout: copied, and hashed as they are
     rows = np.empty((40, 16), np.float32)
-    assert copy_frames(str(path), found, rows, 0) == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert copy_frames(str(path), found, rows, 0) == xxh3(path.read_bytes())
     assert np.array_equal(rows, other)
 
 

@@ -10,7 +10,6 @@ scan that read and checked every file first, and ``load_feature_file`` of the fi
 
 from __future__ import annotations
 
-import hashlib
 import pickle
 from collections.abc import Callable
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import google_crc32c
 import numpy as np
 import pytest
+import xxhash
 import zarr
 
 from pipeline.distributed import SchedulerConfig
@@ -136,7 +136,8 @@ def test_an_import_stores_zarr_pythons_shards_and_their_checksums(
     }
     assert all(store.checksum("toy", p, "crc32c") == c for p, c in entry["checksums"].items())
     assert entry["inputs"] == {
-        p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in (tmp_path / "feat").iterdir()
+        p.name: f"xxh3_128:{xxhash.xxh3_128_hexdigest(p.read_bytes())}"
+        for p in (tmp_path / "feat").iterdir()
     }
     assert validate_store(store) == []
 
@@ -155,13 +156,13 @@ def test_a_first_import_skims_and_a_reimport_checks_first_and_they_record_the_sa
     _import(reimport, tmp_path / "old")
     scans = []
     real = features_import.scan_batch
-    features_import.scan_batch = lambda paths, read: scans.append(read) or real(paths, read)
+    features_import.scan_batch = lambda paths, kinds: scans.append(kinds) or real(paths, kinds)
     try:
         _import(reimport, tmp_path / "new")  # a committed entry, not current: read first
-        assert set(scans) == {True}
+        assert set(scans) == {("xxh3_128",)}
         scans.clear()
         _import(first, tmp_path / "new")  # nothing committed: skimmed
-        assert set(scans) == {False}
+        assert set(scans) == {()}
     finally:
         features_import.scan_batch = real
     ours, theirs = (_entry(s) for s in (first, reimport))

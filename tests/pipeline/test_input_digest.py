@@ -1,0 +1,97 @@
+"""``input_digest``: how a digest is spelled, and ``features import`` comparing like with like: a
+store whose manifest recorded sha256 (before xxh3_128) is neither wrongly stale nor wrongly
+fresh, and a changed file is found by its digest even with its size and time kept."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import xxhash
+
+from pipeline.distributed import SchedulerConfig
+from pipeline.files import input_digest
+from pipeline.stages import features_import
+from pipeline.stages.features_import import ImportConfig, import_features
+from pipeline.store import StageRecord, Store
+from pipeline.validate import validate_store
+
+LENGTHS = [50, 0, 33, 70, 5, 41]  # video 1 has no file
+
+
+def _import(store: Store, source: Path, **kw) -> features_import.ImportResult:
+    config = ImportConfig(
+        "toy", source, chunk_frames=8, shard_frames=32, allow_missing=True,
+        scheduler=SchedulerConfig("threads", workers=2), **kw,
+    )  # fmt: skip
+    return import_features(store, config)
+
+
+def test_a_digest_is_spelled_with_its_algorithm_and_sha256_bare():
+    data = b"frames" * 1000
+    ours, before = input_digest.of_bytes(data), input_digest.of_bytes(data, "sha256")
+    assert ours == f"xxh3_128:{xxhash.xxh3_128_hexdigest(data)}"
+    assert before == hashlib.sha256(data).hexdigest()
+    assert (input_digest.kind_of(ours), input_digest.kind_of(before)) == ("xxh3_128", "sha256")
+    for other in ("", ours.upper(), ours[:-1], f"md5:{'0' * 32}", before[:-1], f"sha256:{before}"):
+        assert input_digest.kind_of(other) is None, other
+
+
+def _as_before(store: Store, source: Path) -> None:
+    """Rewrite the committed features record as an import before xxh3_128 wrote it: the sha256
+    of each file in bare hex, and the stage digest those inputs make."""
+    path = Path(store.path("toy", "manifest.json"))
+    body = json.loads(path.read_text())
+    entry = body["stages"]["features"]
+    entry["inputs"] = {
+        name: hashlib.sha256((source / name).read_bytes()).hexdigest() for name in entry["inputs"]
+    }
+    entry["report"]["hash"] = "sha256 of each whole file"
+    record = StageRecord("features", entry["inputs"], entry["params"], entry["upstream"])
+    entry["digest"] = record.digest
+    path.write_text(json.dumps(body, indent=2))
+
+
+def test_a_store_recorded_with_sha256_is_current_until_a_file_changes(
+    tmp_path, write_tables, write_files, frames_for, write_s3d, monkeypatch
+):
+    store, source = Store(tmp_path / "s.zarr"), tmp_path / "feat"
+    write_tables(store, "toy", LENGTHS)
+    write_files(source, LENGTHS)
+    _import(store, source)
+    _as_before(store, source)
+    manifest = Path(store.path("toy", "manifest.json"))
+    old = manifest.read_bytes()
+    kinds: list[tuple[str, ...]] = []
+    real = features_import.scan_batch
+    monkeypatch.setattr(
+        features_import, "scan_batch", lambda paths, k: kinds.append(k) or real(paths, k)
+    )
+    assert _import(store, source).skipped  # the files hashed with sha256, as recorded: current
+    assert manifest.read_bytes() == old and set(kinds) == {("xxh3_128", "sha256")}
+    changed = frames_for(2, 33, 8) + 1
+    write_s3d(source / "t0_v002.npy", changed)
+    result = _import(store, source)
+    assert not result.skipped
+    group = store.group("toy", mode="r")
+    offsets = group["offsets"][:]
+    assert np.array_equal(group["features"][offsets[2] : offsets[3]], changed)
+    entry = store.manifest("toy")["features"]
+    assert {input_digest.kind_of(d) for d in entry["inputs"].values()} == {"xxh3_128"}
+    assert entry["report"]["hash"] == "xxh3_128 of each whole file"
+    assert validate_store(store) == []
+    assert _import(store, source).skipped  # and now current in xxh3_128
+
+
+def test_a_resume_plan_names_the_digest_algorithm(tmp_path, write_files, monkeypatch):
+    """A progress marker's unit inputs are in one algorithm; a marker written with another (as
+    every marker before xxh3_128) must not be resumed, so the plan it must match names it."""
+    write_files(tmp_path / "feat", [5, 7])
+    files: list[str | None] = [str(p) for p in sorted((tmp_path / "feat").iterdir())]
+    scans = list(features_import.scan_batch([f for f in files if f], ())[1])
+    config, offsets = ImportConfig("toy", tmp_path / "feat"), np.array([0, 5, 12])
+    ours = features_import._plan_digest(config, files, list(scans), offsets, 8, {})
+    monkeypatch.setattr(input_digest, "CURRENT", "sha256")
+    assert features_import._plan_digest(config, files, list(scans), offsets, 8, {}) != ours
