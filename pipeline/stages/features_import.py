@@ -2,7 +2,7 @@
 
 The run: match, scan, plan (one unit per shard, so no two writers share one), write (each unit
 recorded in the array's ``clad.import`` attribute, so a re-run after ``kill -9`` writes only what
-is missing), commit (the manifest entry last), all under the dataset's writer lock. Each file is
+is missing; removed at the commit), commit (the manifest entry last), all under the dataset's writer lock. Each file is
 read once: the scan only skims it (``feature_skim``: its layout, dim and steps) and the write
 reads it into its shard, hashing it from the same bytes (``feature_copy``, ``input_digest``).
 When an import is committed, the scan reads and checks every file whole first instead, hashing
@@ -120,6 +120,7 @@ def import_features(store: Store, config: ImportConfig) -> ImportResult:
         report = _report(videos, files, offsets, dim, steps.report)
         report["source"] = str(Path(config.source).resolve())  # where from (not in the digest)
         report["allow_missing"] = config.allow_missing
+        _drop_marker(store, dataset)
         store.commit(dataset, replace(record, report=report, checksums=written.checksums))
     return _result(dataset, report, False, written.resumed, written.written)
 
@@ -426,6 +427,17 @@ def _write_offsets(store: Store, dataset: str, offsets: np.ndarray) -> None:
 
 
 # -- commit --------------------------------------------------------------------------------
+def _drop_marker(store: Store, dataset: str) -> None:
+    """Remove the progress marker once every unit is written, before the commit: it is for
+    resuming an interrupted import only. Left on a committed one, a re-import of files changed
+    in their bytes but not in size or time (found stale by their digests) matched its plan:
+    every unit "resumed", so the write's digests were the old ones ("changed during import"),
+    and the run after that, skimming an uncommitted import, committed the old bytes."""
+    array = store.group(dataset)[layout.FEATURES]
+    if PROGRESS_ATTR in array.attrs:
+        del array.attrs[PROGRESS_ATTR]
+
+
 def _rewrite_tables(
     store: Store, dataset: str, videos: pa.Table, lengths: np.ndarray, steps
 ) -> None:

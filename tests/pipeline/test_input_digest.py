@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,14 @@ def _as_before(store: Store, source: Path) -> None:
     path.write_text(json.dumps(body, indent=2))
 
 
+def _keep_stat(path: Path, write) -> None:
+    """``write(path)`` leaving the file's size and modification time as they were."""
+    before = path.stat()
+    write(path)
+    assert path.stat().st_size == before.st_size
+    os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))
+
+
 def test_a_store_recorded_with_sha256_is_current_until_a_file_changes(
     tmp_path, write_tables, write_files, frames_for, write_s3d, monkeypatch
 ):
@@ -71,8 +80,8 @@ def test_a_store_recorded_with_sha256_is_current_until_a_file_changes(
     )
     assert _import(store, source).skipped  # the files hashed with sha256, as recorded: current
     assert manifest.read_bytes() == old and set(kinds) == {("xxh3_128", "sha256")}
-    changed = frames_for(2, 33, 8) + 1
-    write_s3d(source / "t0_v002.npy", changed)
+    changed = frames_for(2, 33, 8) + 1  # the same size: only a digest tells
+    _keep_stat(source / "t0_v002.npy", lambda p: write_s3d(p, changed))
     result = _import(store, source)
     assert not result.skipped
     group = store.group("toy", mode="r")
@@ -83,6 +92,24 @@ def test_a_store_recorded_with_sha256_is_current_until_a_file_changes(
     assert entry["report"]["hash"] == "xxh3_128 of each whole file"
     assert validate_store(store) == []
     assert _import(store, source).skipped  # and now current in xxh3_128
+
+
+def test_a_file_changed_with_its_size_and_time_kept_invalidates_the_import(
+    tmp_path, write_tables, write_files, frames_for, write_s3d
+):
+    store, source = Store(tmp_path / "s.zarr"), tmp_path / "feat"
+    write_tables(store, "toy", LENGTHS)
+    write_files(source, LENGTHS)
+    _import(store, source)
+    before = store.manifest("toy")["features"]["inputs"]["t0_v003.npy"]
+    changed = frames_for(3, 70, 8)
+    changed[69, 7] = -changed[69, 7]  # one float of the last frame
+    _keep_stat(source / "t0_v003.npy", lambda p: write_s3d(p, changed))
+    assert not _import(store, source).skipped
+    after = store.manifest("toy")["features"]["inputs"]["t0_v003.npy"]
+    assert after != before and after == input_digest.of_bytes((source / "t0_v003.npy").read_bytes())
+    group = store.group("toy", mode="r")
+    assert np.array_equal(group["features"][group["offsets"][3] : group["offsets"][4]], changed)
 
 
 def test_a_resume_plan_names_the_digest_algorithm(tmp_path, write_files, monkeypatch):
