@@ -96,7 +96,7 @@ class ShardFormat:
         is ``room`` itself, not a copy.
         """
         chunks = self.rows(room).view(np.uint32).reshape(-1, self.chunk_rows * self.dim)
-        present = chunks.any(axis=1)
+        present = _present(chunks, self.dim)
         if not present.any():
             return None
         size = np.uint64(chunks.shape[1] * 4)
@@ -114,6 +114,16 @@ class ShardFormat:
     @property
     def _index_bytes(self) -> int:
         return 16 * (self.shard_rows // self.chunk_rows) + 4
+
+
+def _present(chunks: np.ndarray, lead: int) -> np.ndarray:
+    """``chunks.any(axis=1)`` (which chunks have a bit set), reading whole only the chunks whose
+    first ``lead`` words are all zero: those tell for nearly every chunk of real features, and a
+    full pass over each 32 MiB shard was 0.05 CPU s of a 1.7 GB import."""
+    present = np.asarray(chunks[:, :lead].any(axis=1))  # an array (the stubs say maybe a bool)
+    for i in np.flatnonzero(~present):
+        present[i] = chunks[i].any()
+    return present
 
 
 def write_file(path: str, shard: bytes | np.ndarray | None) -> None:

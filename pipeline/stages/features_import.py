@@ -13,6 +13,7 @@ import removes what it wrote. Details: docs/data.md#features, docs/benchmarks.md
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -140,12 +141,13 @@ def _match_files(source: Path, stems: list[str], allow_missing: bool) -> list[st
     error unless ``allow_missing``)."""
     if not source.is_dir():
         raise InputError(source, "not a directory of feature files", "--from")
+    listed = _listed_files(source)
     matched: list[str | None] = []
     for stem in stems:
-        found = [
-            source / f"{stem}{ext}" for ext in EXTENSIONS if (source / f"{stem}{ext}").is_file()
-        ]
-        matched.append(str(found[0]) if found else None)
+        names = (f"{stem}{ext}" for ext in EXTENSIONS)
+        # a name not listed is asked of the filesystem too (a case-insensitive one matches it)
+        found = next((n for n in names if n in listed or (source / n).is_file()), None)
+        matched.append(None if found is None else str(source / found))
     if not any(matched):
         raise InputError(
             source, "no file matches any video's feature_stem (.npy or .npz)", "--from"
@@ -159,6 +161,17 @@ def _match_files(source: Path, stems: list[str], allow_missing: bool) -> list[st
             "--from",
         )
     return matched
+
+
+def _listed_files(source: Path) -> set[str]:
+    """The names of the files in ``source`` (or links to one) from one listing: a stat of each
+    video's two names cost 0.03-0.05 s for CrossTask's 2750, on the import's serial path. Empty
+    when the directory cannot be listed (its files may still be opened by name)."""
+    try:
+        with os.scandir(source) as entries:
+            return {entry.name for entry in entries if entry.is_file()}
+    except OSError:
+        return set()
 
 
 def _recorded_kind(committed: Mapping[str, Any] | None) -> input_digest.Kind:

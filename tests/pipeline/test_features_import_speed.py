@@ -80,6 +80,7 @@ def _rows(n: int, dim: int, zero: slice | None = None, negative_zero: slice | No
         (_rows(199, 8), 8, 32),  # partial last chunk and shard
         (_rows(100, 4), 8, 24),  # 3 chunks a shard: not a power of two
         (_rows(64, 3, zero=slice(8, 16)), 8, 32),  # a chunk of zeros: left out
+        (_rows(64, 3, zero=slice(8, 15)), 8, 32),  # a chunk zero but for its last row: kept
         (_rows(64, 3, negative_zero=slice(8, 16)), 8, 32),  # -0.0 is not the fill value: kept
         (_rows(70, 2, zero=slice(32, 64)), 8, 32),  # a whole shard of zeros: not stored
         (_rows(20, 5, zero=slice(16, 20)), 8, 32),  # the padded last chunk all zero
