@@ -4,7 +4,8 @@
 whether a file changed. sha256 ran at 1.7-1.9 GB/s a core, the import's largest cost (1.6x a raw
 copy of the files by itself); xxh3_128 runs at ~30 GB/s and 128 bits keep an accidental
 collision out of reach for any corpus. It is not a cryptographic hash, and need not be one here:
-whoever can edit the files can change the features without a collision. A digest is spelled
+a forged collision could only make a changed file look unchanged, so that the store keeps the
+bytes it imported (and checked) before; it never brings unchecked bytes in. A digest is spelled
 ``xxh3_128:<32 hex digits>``; a bare 64-digit hex string is the sha256 that manifests recorded
 before, which a staleness check must recompute as sha256 to compare like with like
 (``kind_of``). Details: docs/benchmarks.md#import-speed.
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+from collections.abc import Mapping
 from typing import Any, Literal, Protocol
 
 import xxhash
@@ -57,3 +59,14 @@ def kind_of(digest: str) -> Kind | None:
         if pattern.fullmatch(digest):
             return kind
     return None
+
+
+def recorded_kind(inputs: object) -> Kind:
+    """The algorithm that made every digest of a record's ``inputs`` (a manifest's JSON, so
+    checked); the current one when there are none or they are of no one known kind (such a
+    record can never be current, as it should not)."""
+    if not isinstance(inputs, Mapping) or not inputs:
+        return CURRENT
+    kinds = {kind_of(d) if isinstance(d, str) else None for d in inputs.values()}
+    found = kinds.pop() if len(kinds) == 1 else None
+    return found or CURRENT

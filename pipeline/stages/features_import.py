@@ -104,7 +104,8 @@ def import_features(store: Store, config: ImportConfig) -> ImportResult:
         upstream = _upstream(store, dataset)
         with runner(config.scheduler) as run:
             committed = store.manifest(dataset).get(STAGE)
-            recorded = _recorded_kind(committed)
+            # what made the committed digests: a check of being current compares like with like
+            recorded = input_digest.recorded_kind(committed and committed.get("inputs"))
             scans = _run_scan(run, files, config, _scan_kinds(committed, recorded, config.force))
             if committed and not config.force:
                 record = _record(config, _input_digests(files, scans, kind=recorded), upstream)
@@ -172,18 +173,6 @@ def _listed_files(source: Path) -> set[str]:
             return {entry.name for entry in entries if entry.is_file()}
     except OSError:
         return set()
-
-
-def _recorded_kind(committed: Mapping[str, Any] | None) -> input_digest.Kind:
-    """The algorithm of the committed import's input digests (sha256 in a store imported before
-    xxh3_128), so that a check of whether it is current compares like with like; the current
-    one when none is committed or the record's digests are of no one known kind (not current)."""
-    inputs = committed.get("inputs") if committed else None
-    if not isinstance(inputs, Mapping):
-        return input_digest.CURRENT
-    kinds = {input_digest.kind_of(d) if isinstance(d, str) else None for d in inputs.values()}
-    kind = kinds.pop() if len(kinds) == 1 else None
-    return kind or input_digest.CURRENT
 
 
 def _scan_kinds(

@@ -38,6 +38,9 @@ def test_a_digest_is_spelled_with_its_algorithm_and_sha256_bare():
     assert (input_digest.kind_of(ours), input_digest.kind_of(before)) == ("xxh3_128", "sha256")
     for other in ("", ours.upper(), ours[:-1], f"md5:{'0' * 32}", before[:-1], f"sha256:{before}"):
         assert input_digest.kind_of(other) is None, other
+    assert input_digest.recorded_kind({"a.npy": before, "b.npy": before}) == "sha256"
+    for odd in (None, {}, {"a.npy": before, "b.npy": ours}, {"a.npy": 3}, ["a"]):
+        assert input_digest.recorded_kind(odd) == "xxh3_128", odd  # compared so: never current
 
 
 def _as_before(store: Store, source: Path) -> None:
