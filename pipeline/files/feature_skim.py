@@ -3,11 +3,12 @@
 ``skim`` parses a feature file (a pickle or an object ``.npy`` of a dict, as the releases are,
 or a plain ``.npy``) with ``safe_pickle``'s restricted unpickler, every opcode checked as in a
 full load, except that a long byte string is stepped over (its offset kept) instead of read, and
-keeps every byte it did read. When the frames are the one string stepped over, float32
-little-endian in C order, ``copy_frames`` reads the file once, the frames straight into the
-caller's rows, hashes it whole from the same bytes (``input_digest``) and checks that all the
-other bytes are those the skim parsed, so the bytes hashed, checked and copied are what the
-parse saw. Any other layout (``.npz``, float64, Fortran order, protocol 5 buffers, a small
+keeps every byte it did read (a file whose every byte but the frames' is that of a file of its
+size the same scan skimmed is skimmed as that one). When the frames are the one string stepped
+over, float32 little-endian in C order, ``copy_frames`` reads the file once, the frames straight
+into the caller's rows, hashes it whole from the same bytes (``input_digest``) and checks that
+all the other bytes are those the skim parsed, so the bytes hashed, checked and copied are what
+the parse saw. Any other layout (``.npz``, float64, Fortran order, protocol 5 buffers, a small
 file, anything the skim refuses) gives None: the caller loads the file whole with ``safe_load``,
 whose errors are the ones a user sees. Details: docs/data.md#features.
 """
@@ -215,18 +216,55 @@ def _deferred_state(state: Any) -> bool:
     )
 
 
-def skim(path: str, data: bytes | None = None) -> Skim | None:
+def skim(
+    path: str, data: bytes | None = None, parsed: dict[int, Skim] | None = None
+) -> Skim | None:
     """The layout of the feature file at ``path`` (``data``: its bytes, when already read), or
     None when its frames are not the one float32 C-order byte string stepped over (load it whole
-    instead)."""
+    instead). ``parsed``: skims to reuse and add to (``_known``), shared by one scan's files."""
     try:
         if data is not None:
             return _layout(path, _FileSource(io.BytesIO(data), len(data)), len(data))
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
-            return _layout(path, _FileSource(f, size), size)
+            found = None if parsed is None else _known(parsed, f, size)
+            if found is None:
+                f.seek(0)
+                found = _layout(path, _FileSource(f, size), size)
+                _remember(parsed, found)
+            return found
     except Exception:  # noqa: BLE001  # refused or unusual: the whole load decides, in one line
         return None
+
+
+# Released files of one length differ only in their frames, and a skim (50 us a file of pure
+# Python, so serial across threads: 0.14 s of CrossTask's import) reads every byte but the
+# frames' and depends on nothing else but the file's size: a file whose other bytes are those
+# of a skim of a file of its size would skim the same (``_known``). Compared byte for byte.
+_PARSED_MAX = 4096  # skims a scan keeps (each a few hundred bytes)
+_AROUND_MAX = 4096  # the longest ``around`` worth keeping (and reading to compare)
+
+
+def _known(parsed: dict[int, Skim], f: Any, size: int) -> Skim | None:
+    """The skim in ``parsed`` of a file of ``size`` whose bytes but the frames' are those of
+    the open file ``f``, if there is one."""
+    found = parsed.get(size)
+    if found is None:
+        return None
+    head = f.read(found.frames_at)
+    if head != found.around[: found.frames_at]:
+        return None
+    f.seek(found.frames_end)
+    return found if head + f.read(size - found.frames_end) == found.around else None
+
+
+def _remember(parsed: dict[int, Skim] | None, found: Skim | None) -> None:
+    """Keep ``found`` in ``parsed`` when it is a released file's plain layout (no steps, which
+    differ from video to video; not in a pickle frame) and there is room."""
+    if parsed is None or found is None or found.steps is not None or found.framed:
+        return
+    if len(found.around) <= _AROUND_MAX and len(parsed) < _PARSED_MAX:
+        parsed[found.size] = found
 
 
 def _layout(path: str, source: _FileSource, size: int) -> Skim | None:

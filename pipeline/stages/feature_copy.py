@@ -42,20 +42,20 @@ class FileScan:
 
 
 def scan_batch(
-    paths: list[str], kinds: tuple[input_digest.Kind, ...]
+    paths: list[str], kinds: tuple[input_digest.Kind, ...], parsed: dict[int, Skim]
 ) -> tuple[list[str], list[FileScan]]:
-    """``paths`` and each one's ``FileScan``: skimmed (no ``kinds``), or checked whole and hashed
-    with each of ``kinds``."""
-    return paths, [_scan(path, kinds) for path in paths]
+    """``paths`` and each one's ``FileScan``: skimmed (no ``kinds``; ``parsed``: the skims to
+    reuse, shared by a scan's threads), or checked whole and hashed with each of ``kinds``."""
+    return paths, [_scan(path, kinds, parsed) for path in paths]
 
 
-def _scan(path: str, kinds: tuple[input_digest.Kind, ...]) -> FileScan:
+def _scan(path: str, kinds: tuple[input_digest.Kind, ...], parsed: dict[int, Skim]) -> FileScan:
     try:
         stat = os.stat(path)
         data = _read(path) if kinds else None
     except OSError as exc:
         raise InputError(path, f"cannot read ({exc.strerror or type(exc).__name__})") from exc
-    found = skim(path, data)
+    found = skim(path, data, parsed)
     if found is not None and data is None:
         return FileScan(found.n_frames, found.dim, found.steps, found, found.size, stat.st_mtime_ns)
     loaded = load_feature_file(path, data)  # every check of a whole load, and its errors

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from pipeline.distributed import Runner, SchedulerConfig, runner
 from pipeline.files import input_digest
+from pipeline.files.feature_skim import Skim
 from pipeline.files.feature_steps import StepsReport, merge_file_steps
 from pipeline.stages.feature_copy import (
     FileScan,
@@ -226,7 +227,9 @@ def _run_scan(
     by_path: dict[str, FileScan] = {}
     label = "hashing and checking" if kinds else "scanning"
     with tqdm(total=len(present), desc=f"{label} feature files", unit="file", disable=None) as bar:
-        for batch, scans in run.map_unordered(scan_batch, batches, kinds):
+        # one dict for all threads' tasks (a process's task gets a copy: its own batch's)
+        parsed: dict[int, Skim] = {}
+        for batch, scans in run.map_unordered(scan_batch, batches, kinds, parsed):
             by_path.update(zip(batch, scans, strict=True))
             bar.update(len(batch))
     return [None if p is None else by_path[p] for p in files]

@@ -167,3 +167,49 @@ def test_edited_files_skim_as_they_load(tmp_path, long_frames, write_s3d, edits,
     rows = np.empty(loaded.frames.shape, np.float32)
     copy_frames(str(path), found, rows, 0)
     assert np.array_equal(rows, loaded.frames)
+
+
+def test_a_skim_is_reused_for_a_file_of_its_size_only_with_the_same_other_bytes(
+    tmp_path, long_frames
+):
+    """A scan's remembered skim serves a file of the same size with other frames; the same size
+    with a shape of other numbers ([80, 8] for [40, 16]: two bytes) is parsed as itself."""
+    parsed: dict = {}
+    first = skim(str(_write(tmp_path / "a.npy", feature_file_bytes(long_frames))), parsed=parsed)
+    assert first is not None and parsed == {first.size: first}
+    other = _write(tmp_path / "b.npy", feature_file_bytes(long_frames + 1))
+    assert skim(str(other), parsed=parsed) is first
+    data = feature_file_bytes(long_frames)
+    assert data.count(b"K(K\x10") == 1  # the shape (40, 16), one BININT1 each
+    reshaped = _write(tmp_path / "c.npy", data.replace(b"K(K\x10", b"KPK\x08"))
+    found = skim(str(reshaped), parsed=parsed)
+    assert found is not None and (found.n_frames, found.dim) == (80, 8)
+    assert found.same_as(skim(str(reshaped)))
+
+
+def _write(path: Path, data: bytes) -> Path:
+    path.write_bytes(data)
+    return path
+
+
+@settings(max_examples=200, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
+@given(
+    flips=st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(0, 255)), min_size=1),
+    head=st.booleans(),
+)
+def test_flipped_bytes_skim_alike_with_and_without_a_remembered_skim(
+    tmp_path, long_frames, flips, head
+):
+    """Byte flips (the size kept; half in the first 200 bytes) of a released file without
+    steps, skimmed after the original by the same scan: as a skim of the file alone."""
+    original = feature_file_bytes(long_frames)
+    parsed: dict = {}
+    assert skim(str(_write(tmp_path / "a.npy", original)), parsed=parsed) is not None
+    data = bytearray(original)
+    for where, value in flips:
+        data[int(where * (200 if head else len(data)))] = value
+    path = _write(tmp_path / "v.npy", bytes(data))
+    alone, reused = skim(str(path)), skim(str(path), parsed=parsed)
+    assert (alone is None) == (reused is None)
+    assert alone is None or alone.same_as(reused)

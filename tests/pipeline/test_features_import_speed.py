@@ -157,7 +157,9 @@ def test_a_first_import_skims_and_a_reimport_checks_first_and_they_record_the_sa
     _import(reimport, tmp_path / "old")
     scans = []
     real = features_import.scan_batch
-    features_import.scan_batch = lambda paths, kinds: scans.append(kinds) or real(paths, kinds)
+    features_import.scan_batch = lambda paths, kinds, *a: (
+        scans.append(kinds) or real(paths, kinds, *a)
+    )
     try:
         _import(reimport, tmp_path / "new")  # a committed entry, not current: read first
         assert set(scans) == {("xxh3_128",)}

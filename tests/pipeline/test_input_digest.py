@@ -79,7 +79,7 @@ def test_a_store_recorded_with_sha256_is_current_until_a_file_changes(
     kinds: list[tuple[str, ...]] = []
     real = features_import.scan_batch
     monkeypatch.setattr(
-        features_import, "scan_batch", lambda paths, k: kinds.append(k) or real(paths, k)
+        features_import, "scan_batch", lambda paths, k, *a: kinds.append(k) or real(paths, k, *a)
     )
     assert _import(store, source).skipped  # the files hashed with sha256, as recorded: current
     assert manifest.read_bytes() == old and set(kinds) == {("xxh3_128", "sha256")}
@@ -120,7 +120,7 @@ def test_a_resume_plan_names_the_digest_algorithm(tmp_path, write_files, monkeyp
     every marker before xxh3_128) must not be resumed, so the plan it must match names it."""
     write_files(tmp_path / "feat", [5, 7])
     files: list[str | None] = [str(p) for p in sorted((tmp_path / "feat").iterdir())]
-    scans = list(features_import.scan_batch([f for f in files if f], ())[1])
+    scans = list(features_import.scan_batch([f for f in files if f], (), {})[1])
     config, offsets = ImportConfig("toy", tmp_path / "feat"), np.array([0, 5, 12])
     ours = features_import._plan_digest(config, files, list(scans), offsets, 8, {})
     monkeypatch.setattr(input_digest, "CURRENT", "sha256")
