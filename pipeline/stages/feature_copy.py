@@ -2,8 +2,9 @@
 
 A scan either skims a file (``feature_skim``: its layout, nothing of its frames read) or, when a
 committed import must stay intact should a file be bad, reads it once, hashing it (with each
-algorithm asked for: ``input_digest``) and checking it whole. A unit's write reads each of its files once, frames straight into the shard, hashing the
-file from the same bytes, then writes the shard with its crc32c. This module imports numpy and
+algorithm asked for: ``input_digest``) and checking it whole. A unit's write reads each of its
+files once, frames straight into the shard, hashing the file from the same bytes, then writes
+the shard with its crc32c. This module imports numpy and
 the file readers only, not zarr, pyarrow or the store, so a spawned worker starts quickly.
 Details: docs/data.md#features, docs/benchmarks.md#import-speed.
 """

@@ -1,14 +1,14 @@
 """``features import``: released per-video feature files -> one concatenated Zarr array.
 
 The run: match, scan, plan (one unit per shard, so no two writers share one), write (each unit
-recorded in the array's ``clad.import`` attribute, so a re-run after ``kill -9`` writes only what
-is missing; removed at the commit), commit (the manifest entry last), all under the dataset's writer lock. Each file is
-read once: the scan only skims it (``feature_skim``: its layout, dim and steps) and the write
-reads it into its shard, hashing it from the same bytes (``feature_copy``, ``input_digest``).
-When an import is committed, the scan reads and checks every file whole first instead, hashing
-it also as the committed record did (sha256 before xxh3_128), so an up-to-date import is a
-no-op and a bad file leaves the committed one intact; a bad file found while writing a first
-import removes what it wrote. Details: docs/data.md#features, docs/benchmarks.md#import-speed.
+recorded in the array's ``clad.import`` attribute, so a re-run after ``kill -9`` writes only what is
+missing; removed at the commit), commit (the manifest entry last), all under the dataset's writer
+lock. Each file is read once: the scan only skims it (``feature_skim``: its layout, dim and steps)
+and the write reads it into its shard, hashing it from the same bytes (``feature_copy``,
+``input_digest``). When an import is committed, the scan reads and checks every file whole first
+instead, hashing it also as the committed record did (sha256 before xxh3_128), so an up-to-date
+import is a no-op and a bad file leaves the committed one intact; a bad file found while writing a
+first import removes what it wrote. Details: docs/data.md#features, docs/benchmarks.md#import-speed.
 """
 
 from __future__ import annotations
@@ -339,7 +339,7 @@ def _write_features(
     marker = cast(Progress, array.attrs[PROGRESS_ATTR])
     done, checksums = set(marker["done"]), dict(marker.get("checksums", {}))
     inputs = dict(marker.get("inputs", {}))
-    todo = [u for u in units if str(u.index) not in checksums or str(u.index) not in inputs]
+    todo = [u for u in units if not _recorded(u, checksums, inputs)]
     done -= {u.index for u in todo}
     target = ShardTarget(store.root if store.local else store.url, store.local, config.dataset, fmt)
     segments = {u.index: u.segments for u in units}
@@ -358,6 +358,17 @@ def _write_features(
         assert shard is not None  # write_unit's path (only the checksum may be None)
         by_shard[shard] = checksum
     return Written(len(units) - len(todo), len(todo), by_shard, _agreed(units, inputs))
+
+
+def _recorded(unit: Unit, checksums: Mapping[str, Any], inputs: Mapping[str, Any]) -> bool:
+    """The marker records ``unit`` whole: its shard and a digest per file (else it is written
+    again, as a unit not recorded is)."""
+    record = inputs.get(str(unit.index))
+    return (
+        str(unit.index) in checksums
+        and isinstance(record, str)
+        and record.count(",") == len(unit.segments) - 1
+    )
 
 
 def _agreed(units: list[Unit], inputs: Mapping[str, str]) -> dict[str, str]:

@@ -7,10 +7,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import xxhash
+from test_features_import import _CRASHING_RUN  # the import killed after 3 recorded units
 
 from pipeline.distributed import SchedulerConfig
 from pipeline.files import input_digest
@@ -125,3 +129,28 @@ def test_a_resume_plan_names_the_digest_algorithm(tmp_path, write_files, monkeyp
     ours = features_import._plan_digest(config, files, list(scans), offsets, 8, {})
     monkeypatch.setattr(input_digest, "CURRENT", "sha256")
     assert features_import._plan_digest(config, files, list(scans), offsets, 8, {}) != ours
+
+
+def test_a_unit_whose_record_is_not_a_digest_a_file_is_written_again(
+    tmp_path, write_tables, write_files
+):
+    """After a kill -9, a recorded unit whose inputs are not one digest per file (here two
+    digests run together, as sha256 records were) is not taken as done."""
+    store, source = Store(tmp_path / "s.zarr"), tmp_path / "feat"
+    write_tables(store, "toy", LENGTHS)
+    write_files(source, LENGTHS)
+    proc = subprocess.run(
+        [sys.executable, "-c", _CRASHING_RUN, store.root, str(source), "3"],
+        capture_output=True,
+        timeout=120,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
+    meta = tmp_path / "s.zarr/toy/features/zarr.json"
+    body = json.loads(meta.read_text())
+    marker = body["attributes"]["clad.import"]
+    spanning = next(u for u, r in marker["inputs"].items() if "," in r)  # a unit of 2+ files
+    marker["inputs"][spanning] = marker["inputs"][spanning].replace(",", "")
+    meta.write_text(json.dumps(body))
+    resumed = _import(store, source)
+    assert (resumed.resumed_units, resumed.written_units) == (2, 5)
+    assert validate_store(store) == [] and _import(store, source).skipped
