@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from clad.config import UNetConfig
+from clad.diffusion.norm_mish import group_norm_mish
 
 
 class SinusoidalEmbedding(nn.Module):
@@ -45,11 +46,10 @@ class ConvBlock(nn.Module):
             assert self.conv.bias is not None  # Conv1d has a bias unless told otherwise
             nn.init.zeros_(self.conv.bias)
         self.norm = nn.GroupNorm(n_groups, c_out)
-        self.act = nn.Mish()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, c_in, L] -> [B, c_out, L]."""
-        return self.act(self.norm(self.conv(x)))
+        return group_norm_mish(self.conv(x), self.norm)
 
 
 class ResidualBlock(nn.Module):

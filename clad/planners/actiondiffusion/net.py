@@ -14,6 +14,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from clad.diffusion.norm_mish import group_norm_mish
 from clad.diffusion.unet import SinusoidalEmbedding
 from clad.planners.actiondiffusion.options import AttentionUNetConfig
 
@@ -27,7 +28,6 @@ class PaddedConvBlock(nn.Module):
         super().__init__()
         self.conv = nn.Conv1d(c_in, c_out, kernel, padding=1)
         self.norm = nn.GroupNorm(n_groups, c_out)
-        self.act = nn.Mish()
         zeroed: list[nn.Module] = []
         if zero in ("conv", "all"):
             zeroed.append(self.conv)
@@ -39,7 +39,7 @@ class PaddedConvBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, c_in, L] -> [B, c_out, L + 3 - kernel]."""
-        return self.act(self.norm(self.conv(x)))
+        return group_norm_mish(self.conv(x), self.norm)
 
 
 class AttentionBlock(nn.Module):
