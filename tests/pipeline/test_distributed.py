@@ -16,7 +16,8 @@ from hypothesis import strategies as st
 from pipeline.cli import main
 from pipeline.distributed import MAX_RETRIES, SchedulerConfig, SchedulerError, runner
 from pipeline.stages.feature_copy import FileScan
-from pipeline.stages.features_import import ImportConfig, import_features, plan_units
+from pipeline.stages.feature_units import plan_units
+from pipeline.stages.features_import import ImportConfig, import_features
 from pipeline.store import Store
 from schemas import StoreError
 
@@ -147,7 +148,7 @@ def test_disk_full_while_writing_shards_is_one_line_and_a_rerun_resumes(
 ):
     import errno
 
-    from pipeline.stages import features_import as importer
+    from pipeline.stages import feature_units as importer
 
     write_files(tmp_path / "feat", [40, 30])
     store = Store(tmp_path / "s.zarr")

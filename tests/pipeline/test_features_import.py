@@ -170,7 +170,7 @@ _CRASHING_RUN = """
 import os, signal, sys
 from pathlib import Path
 from pipeline.distributed import Runner, SchedulerConfig
-from pipeline.stages import features_import
+from pipeline.stages import feature_units
 from pipeline.stages.features_import import ImportConfig, import_features
 from pipeline.store import Store
 
@@ -179,7 +179,7 @@ map_unordered = Runner.map_unordered
 
 def map_then_kill(self, fn, items, *args):
     results = map_unordered(self, fn, items, *args)
-    if fn is not features_import.write_unit:
+    if fn is not feature_units.write_unit:
         yield from results
         return
     for count, result in enumerate(results, 1):

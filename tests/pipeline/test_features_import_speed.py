@@ -22,7 +22,7 @@ import zarr
 
 from pipeline.distributed import SchedulerConfig
 from pipeline.files.safe_load import load_feature_file, load_object
-from pipeline.stages import features_import
+from pipeline.stages import feature_scan, features_import
 from pipeline.stages.feature_shards import ShardFormat, checksum
 from pipeline.stages.features_import import ImportConfig, import_features
 from pipeline.store import Store
@@ -156,10 +156,8 @@ def test_a_first_import_skims_and_a_reimport_checks_first_and_they_record_the_sa
         write_tables(store, "toy", LENGTHS)
     _import(reimport, tmp_path / "old")
     scans = []
-    real = features_import.scan_batch
-    features_import.scan_batch = lambda paths, kinds, *a: (
-        scans.append(kinds) or real(paths, kinds, *a)
-    )
+    real = feature_scan.scan_batch
+    feature_scan.scan_batch = lambda paths, kinds, *a: scans.append(kinds) or real(paths, kinds, *a)
     try:
         _import(reimport, tmp_path / "new")  # a committed entry, not current: read first
         assert set(scans) == {("xxh3_128",)}
@@ -167,7 +165,7 @@ def test_a_first_import_skims_and_a_reimport_checks_first_and_they_record_the_sa
         _import(first, tmp_path / "new")  # nothing committed: skimmed
         assert set(scans) == {()}
     finally:
-        features_import.scan_batch = real
+        feature_scan.scan_batch = real
     ours, theirs = (_entry(s) for s in (first, reimport))
     assert ours == theirs and ours["inputs"] and ours["checksums"]
 

@@ -18,7 +18,7 @@ from test_features_import import _CRASHING_RUN  # the import killed after 3 reco
 
 from pipeline.distributed import SchedulerConfig
 from pipeline.files import input_digest
-from pipeline.stages import features_import
+from pipeline.stages import feature_copy, feature_scan, feature_units, features_import
 from pipeline.stages.features_import import ImportConfig, import_features
 from pipeline.store import StageRecord, Store
 from pipeline.validate import validate_store
@@ -81,9 +81,9 @@ def test_a_store_recorded_with_sha256_is_current_until_a_file_changes(
     manifest = Path(store.path("toy", "manifest.json"))
     old = manifest.read_bytes()
     kinds: list[tuple[str, ...]] = []
-    real = features_import.scan_batch
+    real = feature_scan.scan_batch
     monkeypatch.setattr(
-        features_import, "scan_batch", lambda paths, k, *a: kinds.append(k) or real(paths, k, *a)
+        feature_scan, "scan_batch", lambda paths, k, *a: kinds.append(k) or real(paths, k, *a)
     )
     assert _import(store, source).skipped  # the files hashed with sha256, as recorded: current
     assert manifest.read_bytes() == old and set(kinds) == {("xxh3_128", "sha256")}
@@ -124,11 +124,11 @@ def test_a_resume_plan_names_the_digest_algorithm(tmp_path, write_files, monkeyp
     every marker before xxh3_128) must not be resumed, so the plan it must match names it."""
     write_files(tmp_path / "feat", [5, 7])
     files: list[str | None] = [str(p) for p in sorted((tmp_path / "feat").iterdir())]
-    scans = list(features_import.scan_batch([f for f in files if f], (), {})[1])
+    scans = list(feature_copy.scan_batch([f for f in files if f], (), {})[1])
     config, offsets = ImportConfig("toy", tmp_path / "feat"), np.array([0, 5, 12])
-    ours = features_import._plan_digest(config, files, list(scans), offsets, 8, {})
+    ours = feature_units.plan_digest(config, files, list(scans), offsets, 8, {})
     monkeypatch.setattr(input_digest, "CURRENT", "sha256")
-    assert features_import._plan_digest(config, files, list(scans), offsets, 8, {}) != ours
+    assert feature_units.plan_digest(config, files, list(scans), offsets, 8, {}) != ours
 
 
 def test_a_unit_whose_record_is_not_a_digest_a_file_is_written_again(
