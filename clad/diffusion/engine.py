@@ -26,13 +26,18 @@ class LossOutput:
 
 
 def weighted_loss(
-    pred: torch.Tensor, x0: torch.Tensor, weights: torch.Tensor, layout: PlanLayout
+    pred_actions: torch.Tensor, x0: torch.Tensor, weights: torch.Tensor, layout: PlanLayout
 ) -> LossOutput:
-    """pred, x0 [B, T, W] (both projected), weights [T, W] -> the loss and its action error."""
-    error = (pred.float() - x0.float()) ** 2
-    loss = (error * weights).sum(dim=(1, 2)).mean()
-    action_error = layout.action_scores(error).sum(dim=(1, 2)).mean().detach()
-    return LossOutput(loss, action_error)
+    """pred_actions [B, T, A] (the prediction's action block, projected), x0 [B, T, W],
+    weights [T, W] -> the loss and its action error.
+
+    The projected prediction's other blocks are the condition, x0's own bits, so their error is
+    zero: the squared error of the action block is the whole plan's.
+    """
+    actions = layout.action
+    error = (pred_actions.float() - x0[..., actions].float()) ** 2
+    loss = (error * weights[:, actions]).sum(dim=(1, 2)).mean()
+    return LossOutput(loss, error.sum(dim=(1, 2)).mean().detach())
 
 
 def denoise(

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from clad.config import UNetConfig
@@ -115,9 +116,14 @@ class TemporalUNet(nn.Module):
         self.mid_dim = mid
 
     def forward(
-        self, x: torch.Tensor, t: torch.Tensor, constraint: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        constraint: torch.Tensor | None = None,
+        channels: slice | None = None,
     ) -> torch.Tensor:
-        """x [B, T, W], t [B] int64, constraint [B, mid_dim] or None -> [B, T, W]."""
+        """x [B, T, W], t [B] int64, constraint [B, mid_dim] or None -> [B, T, W], or only
+        the output ``channels`` [B, T, len] (``output``)."""
         h = x.transpose(1, 2)
         t_emb = self.time_mlp(t)
         skips = []
@@ -131,7 +137,19 @@ class TemporalUNet(nn.Module):
         for level in self.ups:
             h = torch.cat([h, skips.pop()], dim=1)
             h, _ = level(h, t_emb)
-        return self.final(h).transpose(1, 2)
+        return output(self.final, h, channels).transpose(1, 2)
+
+
+def output(final: nn.Sequential, h: torch.Tensor, channels: slice | None) -> torch.Tensor:
+    """The final block, then its 1x1 conv for ``channels`` only (None: all): h [B, dim, T] ->
+    [B, len, T]. Training asks for the plan's action block: the projection writes the others
+    over the prediction, so their outputs (1538 of CrossTask's 1643) would be computed, then
+    dropped, and their zero gradients taken back through the conv."""
+    h = final[0](h)
+    conv = final[1]
+    if channels is None:
+        return conv(h)
+    return F.conv1d(h, conv.weight[channels], conv.bias[channels])
 
 
 def _down(channels: int, kernel: int) -> nn.Module:

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from clad.diffusion.norm_mish import group_norm_mish
-from clad.diffusion.unet import SinusoidalEmbedding
+from clad.diffusion.unet import SinusoidalEmbedding, output
 from clad.planners.actiondiffusion.options import AttentionUNetConfig
 
 ZeroInit = Literal["none", "conv", "all"]
@@ -132,8 +132,11 @@ class AttentionUNet(nn.Module):
             nn.Conv1d(cfg.dim, width, 1),
         )
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """x [B, T, W], t [B] int64 -> [B, T, W]."""
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, channels: slice | None = None
+    ) -> torch.Tensor:
+        """x [B, T, W], t [B] int64 -> [B, T, W], or only the output ``channels`` [B, T, len]
+        (``clad.diffusion.unet.output``)."""
         h = x.transpose(1, 2)
         t_emb = self.time_mlp(t)
         skips = []
@@ -143,7 +146,7 @@ class AttentionUNet(nn.Module):
         h = self.mid2(self.mid_attention(self.mid1(h, t_emb)), t_emb)
         for level in self.ups:  # the shallowest skip goes unused, as in diffuser
             h, _ = level(torch.cat([h, skips.pop()], dim=1), t_emb)
-        return self.final(h).transpose(1, 2)
+        return output(self.final, h, channels).transpose(1, 2)
 
 
 def _one_by_one(channels: int) -> nn.Module:

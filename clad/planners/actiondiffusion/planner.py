@@ -73,7 +73,7 @@ class ActionDiffusionModel(nn.Module):
         t = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), device=x0.device)
         noise = self.noise(actions, torch.randn_like(x0))
         x_t = self.layout.project(self.schedule.add_noise(x0, noise, t), condition)
-        pred = self.layout.project(self.unet(x_t, t), condition)
+        pred = self.unet(x_t, t, channels=self.layout.action)  # project() keeps these only
         return weighted_loss(pred, x0, self.loss_weights, self.layout)
 
     @torch.no_grad()

@@ -105,9 +105,8 @@ class CLAD(nn.Module):
         condition = self.layout.condition(obs, task, actions.shape[1])
         t = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), device=x0.device)
         x_t = self.layout.project(self.schedule.add_noise(x0, torch.randn_like(x0), t), condition)
-        pred = self.layout.project(
-            self.unet(x_t, t, self.constraint_code(obs, text, sample=True)), condition
-        )
+        z_c = self.constraint_code(obs, text, sample=True)
+        pred = self.unet(x_t, t, z_c, channels=self.layout.action)  # project() keeps these only
         weights = self.loss_weights
         if actions.shape[1] != weights.shape[0]:  # a horizon other than the model's
             weights = self.layout.action_weights(

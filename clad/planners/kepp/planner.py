@@ -78,8 +78,12 @@ class Engine(nn.Module):
         """Weighted squared error of the projected x0 prediction: x0 [B, T, W] (projected)."""
         t = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), device=x0.device)
         x_t = self.project(self.schedule.add_noise(x0, torch.randn_like(x0), t), condition)
-        pred = self.project(self.unet(x_t, t), condition)
+        pred = self.projected_actions(self.unet(x_t, t, channels=self.layout.action))
         return weighted_loss(pred, x0, self.loss_weights, self.layout)
+
+    def projected_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """The action block [B, T, A] of a prediction as ``project`` leaves it: untouched."""
+        return actions
 
     def denoise(
         self, condition: torch.Tensor, sampler: SamplerSpec, generator: Generators
@@ -110,10 +114,11 @@ class StepModel(Engine):
 
     def project(self, x: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
         """Write o_s, o_g and zero every middle row, actions included."""
-        x = self.layout.project(x, condition)
-        ends = torch.zeros(x.shape[1], 1, dtype=x.dtype, device=x.device)
-        ends[0], ends[-1] = 1.0, 1.0
-        return x * ends
+        return _end_rows(self.layout.project(x, condition))
+
+    def projected_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """The action block [B, T, A] with its middle rows zeroed, as ``project`` leaves it."""
+        return _end_rows(actions)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> LossOutput:
         """The training loss. obs [B, 2, O], actions [B, T] (the middle ones are zeroed)."""
@@ -291,3 +296,10 @@ class KeppPlanner(Planner):
             f"model {format_count(parameter_count(self.plan_model))}; knowledge graph {edges} "
             f"edges over {self.dims.n_actions} actions"
         )
+
+
+def _end_rows(x: torch.Tensor) -> torch.Tensor:
+    """x [B, T, N] with every middle row zeroed (the end rows kept)."""
+    ends = torch.zeros(x.shape[1], 1, dtype=x.dtype, device=x.device)
+    ends[0], ends[-1] = 1.0, 1.0
+    return x * ends
