@@ -145,10 +145,11 @@ def output(final: nn.Sequential, h: torch.Tensor, channels: slice | None) -> tor
     [B, len, T]. Training asks for the plan's action block: the projection writes the others
     over the prediction, so their outputs (1538 of CrossTask's 1643) would be computed, then
     dropped, and their zero gradients taken back through the conv."""
-    h = final[0](h)
-    conv = final[1]
+    block, conv = final
+    h = block(h)
     if channels is None:
         return conv(h)
+    assert isinstance(conv, nn.Conv1d) and conv.bias is not None  # the U-Nets' output conv
     return F.conv1d(h, conv.weight[channels], conv.bias[channels])
 
 
