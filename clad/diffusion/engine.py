@@ -40,6 +40,28 @@ def weighted_loss(
     return LossOutput(loss, error.sum(dim=(1, 2)).mean().detach())
 
 
+def noised(
+    schedule: NoiseSchedule,
+    x0: torch.Tensor,
+    t: torch.Tensor,
+    condition: torch.Tensor,
+    layout: PlanLayout,
+    noise: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """x_t [B, T, W], q(x_t | x0) projected, for x0 [B, T, W], t [B], condition [B, T, C + O],
+    noise [B, T, W] (None: drawn here, ``randn_like(x0)``).
+
+    The noise is drawn for the whole plan, so every draw is the one it always was, but applied
+    to the action block only: the projection writes the condition over the rest. Bitwise the
+    plan ``layout.project(schedule.add_noise(x0, noise, t), condition)`` gives.
+    """
+    noise = torch.randn_like(x0) if noise is None else noise
+    actions = layout.action
+    return layout.with_action_block(
+        schedule.add_noise(x0[..., actions], noise[..., actions], t), condition
+    )
+
+
 def denoise(
     x: torch.Tensor,
     schedule: NoiseSchedule,

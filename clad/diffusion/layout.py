@@ -66,9 +66,14 @@ class PlanLayout:
         plan [B, T, W], condition [B, T, C + O] (from :meth:`condition`) -> [B, T, W].
         Not in place, so autograd sees the prediction's action block only.
         """
-        task = condition[..., : self.n_tasks].to(plan.dtype)
-        obs = condition[..., self.n_tasks :].to(plan.dtype)
-        return torch.cat([task, plan[..., self.action], obs], dim=-1)
+        return self.with_action_block(plan[..., self.action], condition)
+
+    def with_action_block(self, actions: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        """A plan from its action block and its fixed blocks: actions [B, T, A] (scores or
+        noise, any float dtype), condition [B, T, C + O] -> [B, T, W]."""
+        task = condition[..., : self.n_tasks].to(actions.dtype)
+        obs = condition[..., self.n_tasks :].to(actions.dtype)
+        return torch.cat([task, actions, obs], dim=-1)
 
     def pack(self, obs: torch.Tensor, task: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """x0 of a batch: obs [B, 2, O] f32, task [B] i64, actions [B, T] i64 -> [B, T, W]."""

@@ -68,3 +68,15 @@ def test_the_action_block_loss_is_the_projected_plan_s(net, horizon):
     index = [i for i, p in enumerate(net.parameters()) if p is final.weight][0]
     assert not after_grads[index][dropped].any()
     assert not before_grads[index][dropped].any()
+
+
+def test_the_noised_plan_is_bitwise_the_projected_noised_plan():
+    from clad.diffusion.engine import noised
+    from clad.diffusion.schedule import NoiseSchedule
+
+    x0, condition, _ = _batch(4)
+    schedule, t = NoiseSchedule(200), torch.tensor([0, 50, 100, 150, 199])
+    torch.manual_seed(5)
+    before = LAYOUT.project(schedule.add_noise(x0, torch.randn_like(x0), t), condition)
+    torch.manual_seed(5)
+    assert torch.equal(noised(schedule, x0, t, condition, LAYOUT), before)

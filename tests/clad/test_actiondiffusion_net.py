@@ -61,3 +61,20 @@ def test_dropout_on_the_skip_path_only_in_training():
         c, d = net(x, t), net(x, t)
     assert not torch.equal(a, b)
     assert torch.equal(c, d)
+
+
+@pytest.mark.parametrize("p", [0.0, 0.25, 0.5])
+def test_its_dropout_is_nn_dropout_s_function(p):
+    """Kept with probability 1 - p, scaled by 1 / (1 - p), the identity in eval mode."""
+    from clad.planners.actiondiffusion.net import Dropout
+
+    drop, x = Dropout(p), torch.full((200, 500), 3.0)
+    torch.manual_seed(1)
+    out = drop(x)
+    kept = out != 0
+    assert torch.allclose(out[kept], torch.tensor(3.0 / (1.0 - p)))
+    assert abs(kept.float().mean().item() - (1.0 - p)) < 0.01  # 100,000 draws: sd 0.0016
+    torch.manual_seed(1)
+    assert torch.equal(drop(x), out)  # the global generator, as nn.Dropout's
+    assert torch.equal(drop.eval()(x), x)
+    assert not Dropout(1.0)(x).any()

@@ -12,6 +12,7 @@ import math
 from typing import Literal
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from clad.diffusion.norm_mish import group_norm_mish
@@ -64,6 +65,28 @@ class AttentionBlock(nn.Module):
         return x + self.out(h.reshape(batch, channels, h.shape[-1]))
 
 
+class Dropout(nn.Module):
+    """``nn.Dropout``'s function: each value kept with probability 1 - p and scaled by 1/(1 - p).
+
+    On a CPU its mask is drawn as uniform numbers below 1 - p: torch's CPU ``bernoulli_`` draws
+    one value at a time, 4x slower than ``rand_like`` (a tenth of ActionDiffusion's step at
+    ``small``). The same distribution from the same generator, another stream; on a GPU, torch's.
+    """
+
+    def __init__(self, p: float):
+        super().__init__()
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [...] -> [...]."""
+        if not self.training or self.p == 0.0 or x.device.type != "cpu":
+            return F.dropout(x, self.p, self.training)
+        if self.p >= 1.0:
+            return torch.zeros_like(x)
+        keep = torch.rand_like(x) < 1.0 - self.p
+        return x * keep * (1.0 / (1.0 - self.p))
+
+
 class DropoutResidualBlock(nn.Module):
     """Two conv blocks with the time embedding after the first; Dropout on the skip input."""
 
@@ -73,7 +96,7 @@ class DropoutResidualBlock(nn.Module):
         self.second = PaddedConvBlock(c_out, c_out, 3, cfg.n_groups, zero="conv")
         self.time = nn.Sequential(nn.Mish(), nn.Linear(time_dim, c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
-        self.dropout = nn.Dropout(cfg.dropout)
+        self.dropout = Dropout(cfg.dropout)
 
     def forward(self, x: torch.Tensor, t_emb: torch.Tensor) -> torch.Tensor:
         """x [B, c_in, T], t_emb [B, time_dim] -> [B, c_out, T]."""

@@ -21,7 +21,7 @@ from torch import nn
 from clad.config import ConfigError, DataDims, RunConfig, SamplerSpec
 from clad.data.windows import Batch
 from clad.diffusion.classifier import TaskClassifier
-from clad.diffusion.engine import LossOutput, denoise, weighted_loss
+from clad.diffusion.engine import LossOutput, denoise, noised, weighted_loss
 from clad.diffusion.layout import PlanLayout
 from clad.diffusion.schedule import NoiseSchedule
 from clad.diffusion.seeds import Generators, expand, randn
@@ -72,7 +72,7 @@ class ActionDiffusionModel(nn.Module):
         condition = self.layout.condition(obs, task, actions.shape[1])
         t = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), device=x0.device)
         noise = self.noise(actions, torch.randn_like(x0))
-        x_t = self.layout.project(self.schedule.add_noise(x0, noise, t), condition)
+        x_t = noised(self.schedule, x0, t, condition, self.layout, noise)
         pred = self.unet(x_t, t, channels=self.layout.action)  # project() keeps these only
         return weighted_loss(pred, x0, self.loss_weights, self.layout)
 

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from clad.config import DataDims, Sampler
-from clad.diffusion.engine import LossOutput, denoise, weighted_loss
+from clad.diffusion.engine import LossOutput, denoise, noised, weighted_loss
 from clad.diffusion.layout import PlanLayout
 from clad.diffusion.schedule import NoiseSchedule
 from clad.diffusion.seeds import Generators, SeedBatch, expand, randn
@@ -104,7 +104,7 @@ class CLAD(nn.Module):
         x0 = self.layout.pack(obs, task, actions)
         condition = self.layout.condition(obs, task, actions.shape[1])
         t = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), device=x0.device)
-        x_t = self.layout.project(self.schedule.add_noise(x0, torch.randn_like(x0), t), condition)
+        x_t = noised(self.schedule, x0, t, condition, self.layout)
         z_c = self.constraint_code(obs, text, sample=True)
         pred = self.unet(x_t, t, z_c, channels=self.layout.action)  # project() keeps these only
         weights = self.loss_weights
