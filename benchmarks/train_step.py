@@ -68,8 +68,9 @@ class BenchConfig:
 
 
 # -- the store -----------------------------------------------------------------------------
-def build_store(root: Path, n_videos: int = 40, per_video: int = 40) -> str:
-    """CrossTask-size windows (T = 3, every 5th video val), transitions and states."""
+def build_store(root: Path, n_videos: int = 40, per_video: int = 40, test_every: int = 0) -> str:
+    """CrossTask-size windows (T = 3, every 5th video val; every ``test_every``-th test when
+    given: benchmarks/inference.py's), transitions and states."""
     # the tests' toy-store writers (the functions behind the fixtures of tests/builders/stores.py:
     # no pytest session here), at CrossTask's sizes
     from builders import stores as mh
@@ -81,7 +82,10 @@ def build_store(root: Path, n_videos: int = 40, per_video: int = 40) -> str:
 
     mh.DIM, mh.N_ACTIONS, mh.TEXT_DIM = 512, 105, 512
     lengths = [60 + i for i in range(n_videos)]
-    splits = ["train" if i % 5 else "val" for i in range(n_videos)]
+    splits = [
+        "test" if test_every and i % test_every == 0 else "train" if i % 5 else "val"
+        for i in range(n_videos)
+    ]
     store = Store(root / "bench.zarr")
     mh._write_base(store, lengths, splits, n_actions=105)
     mh._write_features(store, lengths)
