@@ -107,7 +107,7 @@ class TensorBoardLogger(Logger):
 
         self.writer = SummaryWriter(str(folder))
 
-    def start(self, hparams: Mapping[str, Any]) -> None:  # noqa: B027 - a no-op by default
+    def start(self, hparams: Mapping[str, Any]) -> None:
         plain = {key: _scalar(value) for key, value in hparams.items()}
         table = "\n".join(f"| {key} | {value} |" for key, value in plain.items())
         self.writer.add_text("config", "| key | value |\n|---|---|\n" + table)
@@ -118,7 +118,7 @@ class TensorBoardLogger(Logger):
         for key, value in values.items():
             self.writer.add_scalar(f"{stage}/{key}", value, step, walltime=at)
 
-    def close(self, failed: bool) -> None:  # noqa: B027 - a no-op by default
+    def close(self, failed: bool) -> None:
         self.writer.close()
 
 
@@ -130,7 +130,7 @@ class WandbLogger(Logger):
     def __init__(self, run_dir: Path):
         self.run_dir, self.run, self.stages = run_dir, None, set[str]()
 
-    def start(self, hparams: Mapping[str, Any]) -> None:  # noqa: B027 - a no-op by default
+    def start(self, hparams: Mapping[str, Any]) -> None:
         import wandb
 
         options: dict[str, Any] = {"project": os.environ.get("WANDB_PROJECT", "clad")}
@@ -148,7 +148,7 @@ class WandbLogger(Logger):
             self.stages.add(stage)
         self.run.log({f"{stage}/step": step, **{f"{stage}/{k}": v for k, v in values.items()}})
 
-    def close(self, failed: bool) -> None:  # noqa: B027 - a no-op by default
+    def close(self, failed: bool) -> None:
         if self.run is not None:
             self.run.finish(exit_code=1 if failed else 0)
 
@@ -168,7 +168,7 @@ class MlflowLogger(Logger):
             os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
         self.client, self.run_dir, self.run_id = MlflowClient(tracking_uri=uri), run_dir, ""
 
-    def start(self, hparams: Mapping[str, Any]) -> None:  # noqa: B027 - a no-op by default
+    def start(self, hparams: Mapping[str, Any]) -> None:
         from mlflow.entities import Param
 
         name = os.environ.get("MLFLOW_EXPERIMENT_NAME", "clad")
@@ -185,7 +185,7 @@ class MlflowLogger(Logger):
         metrics = [Metric(f"{stage}/{k}", float(v), stamp, step) for k, v in values.items()]
         self.client.log_batch(self.run_id, metrics=metrics)
 
-    def close(self, failed: bool) -> None:  # noqa: B027 - a no-op by default
+    def close(self, failed: bool) -> None:
         if self.run_id:
             self.client.set_terminated(self.run_id, "FAILED" if failed else "FINISHED")
 

@@ -8,7 +8,8 @@ each of its files once, into its shard, hashing it from the same bytes (``featur
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import contextlib
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NotRequired, TypedDict, cast
@@ -66,7 +67,7 @@ class Progress(TypedDict):
 
 @dataclass(frozen=True)
 class Written:
-    """What ``_write_features`` did: units found done, units written, every shard's checksum,
+    """What ``write_features`` did: units found done, units written, every shard's checksum,
     the digest of every file read (by path)."""
 
     resumed: int
@@ -75,29 +76,22 @@ class Written:
     inputs: dict[str, str]
 
 
-def write_or_roll_back(
-    store: Store,
-    config: ImportConfig,
-    run: Runner,
-    files: list[str | None],
-    scans: list[FileScan | None],
-    offsets: np.ndarray,
-    dim: int,
-    upstream: dict[str, str],
-) -> Written:
-    """``_write_features``; a bad file found meanwhile removes the array (nothing is committed,
-    and what a bad file's import wrote is no use to a resume) once running writes have ended."""
+@contextlib.contextmanager
+def rolled_back(store: Store, dataset: str, run: Runner) -> Iterator[None]:
+    """Around ``write_features``: a bad file found meanwhile removes the array (nothing is
+    committed, and what a bad file's import wrote is no use to a resume) once running writes
+    have ended."""
     try:
-        return _write_features(store, config, run, files, scans, offsets, dim, upstream)
+        yield
     except InputError:
         run.close()
-        group = store.group(config.dataset)
+        group = store.group(dataset)
         if layout.FEATURES in group:
             del group[layout.FEATURES]
         raise
 
 
-def _write_features(
+def write_features(
     store: Store,
     config: ImportConfig,
     run: Runner,

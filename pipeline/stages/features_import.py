@@ -26,7 +26,7 @@ from pipeline.stages.feature_scan import (
     run_scan,
     scan_kinds,
 )
-from pipeline.stages.feature_units import drop_marker, write_or_roll_back
+from pipeline.stages.feature_units import drop_marker, rolled_back, write_features
 from pipeline.store import StageRecord, Store
 from schemas import StoreError, layout, stages
 
@@ -57,7 +57,8 @@ def import_features(store: Store, config: ImportConfig) -> ImportResult:
             steps = merge_file_steps(store, dataset, videos, files, scans)
             offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
             store.uncommit(dataset, STAGE)
-            written = write_or_roll_back(store, config, run, files, scans, offsets, dim, upstream)
+            with rolled_back(store, dataset, run):
+                written = write_features(store, config, run, files, scans, offsets, dim, upstream)
         record = _record(config, input_digests(files, scans, written.inputs), upstream)
         _write_offsets(store, dataset, offsets)
         _rewrite_tables(store, dataset, videos, lengths, steps)

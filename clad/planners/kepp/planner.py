@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from clad.config import DataDims, RunConfig, SamplerSpec
-from clad.diffusion.engine import LossOutput, denoise, weighted_loss
+from clad.diffusion.engine import LossOutput, denoise, noised, weighted_loss
 from clad.diffusion.layout import PlanLayout
 from clad.diffusion.schedule import NoiseSchedule
 from clad.diffusion.seeds import Generators, expand, randn
@@ -77,13 +77,13 @@ class Engine(nn.Module):
     def loss(self, x0: torch.Tensor, condition: torch.Tensor) -> LossOutput:
         """Weighted squared error of the projected x0 prediction: x0 [B, T, W] (projected)."""
         t = torch.randint(0, self.schedule.n_steps, (x0.shape[0],), device=x0.device)
-        x_t = self.project(self.schedule.add_noise(x0, torch.randn_like(x0), t), condition)
+        x_t = self.projected_actions(noised(self.schedule, x0, t, condition, self.layout))
         pred = self.projected_actions(self.unet(x_t, t, channels=self.layout.action))
         return weighted_loss(pred, x0, self.loss_weights, self.layout)
 
-    def projected_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        """The action block [B, T, A] of a prediction as ``project`` leaves it: untouched."""
-        return actions
+    def projected_actions(self, x: torch.Tensor) -> torch.Tensor:
+        """A plan or its action block [B, T, N] as ``project`` leaves its rows: untouched."""
+        return x
 
     def denoise(
         self, condition: torch.Tensor, sampler: SamplerSpec, generator: Generators
@@ -116,9 +116,9 @@ class StepModel(Engine):
         """Write o_s, o_g and zero every middle row, actions included."""
         return _end_rows(self.layout.project(x, condition))
 
-    def projected_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        """The action block [B, T, A] with its middle rows zeroed, as ``project`` leaves it."""
-        return _end_rows(actions)
+    def projected_actions(self, x: torch.Tensor) -> torch.Tensor:
+        """A plan or its action block [B, T, N] with its middle rows zeroed, as ``project``."""
+        return _end_rows(x)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> LossOutput:
         """The training loss. obs [B, 2, O], actions [B, T] (the middle ones are zeroed)."""
